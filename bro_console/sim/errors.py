@@ -1,0 +1,5 @@
+"""Errors raised by the simulator."""
+
+
+class SimulationError(RuntimeError):
+    """A mechanics solve failed (no convergence, NaN, infeasible pins): the state it would return is wrong."""
