@@ -1,0 +1,78 @@
+"""Simulated incision (paper Sec. Incision, SPEC section 4).
+
+Cutting at the incision candidates removes every remaining attachment disc that some candidate hits,
+i.e. lies within the disc radius + 5 mm of its centre on the surface (the paper's reporting margin); the
+removed discs' nodes are unpinned by the caller. The incision accuracy of the candidates is
+:func:`bro_console.core.metrics.incision_accuracy` against the discs present before the cut.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from bro_console.core.metrics import incision_accuracy
+from bro_console.sim.scene import AttachmentDisc
+
+INCISION_MARGIN_M = 0.005
+
+
+@dataclass(frozen=True)
+class IncisionResult:
+    """Outcome of one incision.
+
+    Attributes:
+        removed: indices (into the scene's disc list) of the discs this cut removed, ascending.
+        remaining: indices of the discs still attached afterwards, ascending.
+        accuracy: fraction of candidates within radius + 5 mm of a disc present before the cut; NaN
+            when there were no candidates.
+        n_candidates: number of candidate points.
+    """
+
+    removed: tuple[int, ...]
+    remaining: tuple[int, ...]
+    accuracy: float
+    n_candidates: int
+
+
+def _candidates(candidate_points: np.ndarray) -> np.ndarray:
+    points = np.asarray(candidate_points, dtype=np.float64)
+    if points.size == 0:
+        return np.zeros((0, 2))
+    if points.ndim != 2 or points.shape[1] not in (2, 3) or not np.all(np.isfinite(points)):
+        raise ValueError(f"candidate_points must be finite with shape (n, 2) or (n, 3), got {points.shape}")
+    return points[:, :2]
+
+
+def incise(
+    discs: Sequence[AttachmentDisc],
+    active: Sequence[int],
+    candidate_points: np.ndarray,
+    margin_m: float = INCISION_MARGIN_M,
+) -> IncisionResult:
+    """Cut at ``candidate_points`` and report which of the ``active`` discs are removed.
+
+    Args:
+        discs: all of the scene's discs.
+        active: indices of the discs still attached.
+        candidate_points: (n, 2) or (n, 3) float64, metres, scene frame (z ignored); n may be 0.
+        margin_m: added to each disc radius for both the hit test and the accuracy.
+
+    Returns:
+        The :class:`IncisionResult`; nothing is modified.
+    """
+    points = _candidates(candidate_points)
+    active = sorted(int(i) for i in active)
+    centres = np.array([discs[i].centre for i in active]).reshape(-1, 2)
+    radii = np.array([discs[i].radius_m for i in active])
+    if points.shape[0] == 0 or not active:
+        hit = np.zeros(len(active), dtype=bool)
+    else:
+        distance = np.linalg.norm(points[:, None, :] - centres[None, :, :], axis=2)
+        hit = np.any(distance <= radii[None, :] + margin_m, axis=0)
+    accuracy = incision_accuracy(points, centres, radii, margin=margin_m)
+    removed = tuple(i for i, h in zip(active, hit) if h)
+    remaining = tuple(i for i, h in zip(active, hit) if not h)
+    return IncisionResult(removed, remaining, accuracy, int(points.shape[0]))
