@@ -1,0 +1,195 @@
+"""Acquisition functions of Bayesian Retraction Optimization (paper Sec. BRO and Appendix).
+
+All functions take the SBHM's predictive distribution over the query grid, f ~ N(mu_f, Sigma_f)
+(``mu``: (N,), ``cov``: (N, N)), and return one value per query point. With q+ = argmax_j mu_j and
+mu+ = mu_{q+}:
+
+    EI(q)  = (mu(q) - mu+ - eps) Phi(z) + sigma(q) psi(z),        z = (mu(q) - mu+ - eps) / sigma(q),
+             sigma(q) = sqrt(Sigma_f(q, q))                               (Jones et al. 1998)
+    nEI(q) = the same with sigma_hat(q) = sqrt(Sigma_f(q,q) + Sigma_f(q+,q+) - 2 Sigma_f(q,q+))
+                                                                          (Zhou et al. 2024)
+    UCB(q) = mu(q) + eps sigma(q)                                         (Srinivas et al. 2009)
+
+Phi and psi are the standard normal CDF and PDF. As sigma -> 0, EI -> max(mu - mu+ - eps, 0); the helper
+:func:`expected_improvement_from_moments` implements that limit and a cancellation-free form
+EI = sigma h(z), h(z) = psi(z) + z Phi(z). Because the paper's eps = 1 pushes z far into the left tail,
+the acquisition point is chosen on log EI (:func:`log_expected_improvement_from_moments`), which has the
+same argmax but does not underflow to a tie of zeros.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.special import erfcx, ndtr
+
+ACQUISITION_FUNCTIONS = ("ei", "nei", "ucb", "random")
+DEFAULT_EPS = {"ei": 1.0, "nei": 1.0, "ucb": 2.0}
+_SQRT_HALF_PI = np.sqrt(np.pi / 2.0)
+_LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
+
+
+def _check_moments(mu: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mu = np.asarray(mu, dtype=np.float64)
+    cov = np.asarray(cov, dtype=np.float64)
+    if mu.ndim != 1 or mu.shape[0] == 0:
+        raise ValueError(f"mu must have shape (N,) with N >= 1, got {mu.shape}")
+    if cov.shape != (mu.shape[0], mu.shape[0]):
+        raise ValueError(f"cov must have shape ({mu.shape[0]}, {mu.shape[0]}), got {cov.shape}")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(cov))):
+        raise ValueError("mu and cov must be finite")
+    return mu, cov
+
+
+def _std(variance: np.ndarray) -> np.ndarray:
+    # Monte-Carlo covariances can give tiny negative variances; they are zero.
+    return np.sqrt(np.maximum(variance, 0.0))
+
+
+def _h(z: np.ndarray) -> np.ndarray:
+    """h(z) = psi(z) + z Phi(z) >= 0, written as psi(z) (1 + z R(z)) with the Mills ratio for z < 0."""
+    z = np.asarray(z, dtype=np.float64)
+    psi = np.exp(-0.5 * z**2 - _LOG_SQRT_2PI)
+    negative = z < 0
+    z_neg = np.where(negative, z, 0.0)
+    mills = _SQRT_HALF_PI * erfcx(-z_neg / np.sqrt(2.0))  # Phi(z) / psi(z), finite for z <= 0
+    return np.where(negative, psi * (1.0 + z_neg * mills), psi + np.where(negative, 0.0, z) * ndtr(z))
+
+
+def expected_improvement_from_moments(improvement: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """EI = improvement Phi(z) + sigma psi(z), z = improvement / sigma; limit max(improvement, 0) at sigma = 0.
+
+    Args:
+        improvement: (N,) mu(q) - mu+ - eps.
+        sigma: (N,) >= 0 predictive standard deviation.
+    """
+    improvement = np.asarray(improvement, dtype=np.float64)
+    sigma = np.asarray(sigma, dtype=np.float64)
+    positive = sigma > 0
+    safe_sigma = np.where(positive, sigma, 1.0)
+    return np.where(positive, safe_sigma * _h(improvement / safe_sigma), np.maximum(improvement, 0.0))
+
+
+def log_expected_improvement_from_moments(improvement: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """log EI, finite wherever EI > 0 even when EI underflows (-inf where EI is exactly 0).
+
+    log EI = log sigma + log h(z); for z < -1, log h(z) = log psi(z) + log1p(z R(z)), R the Mills ratio;
+    otherwise log h(z) directly.
+    """
+    improvement = np.asarray(improvement, dtype=np.float64)
+    sigma = np.asarray(sigma, dtype=np.float64)
+    positive = sigma > 0
+    safe_sigma = np.where(positive, sigma, 1.0)
+    z = improvement / safe_sigma
+    tail = z < -1.0
+    z_tail = np.where(tail, z, -2.0)
+    log_tail = (
+        -0.5 * z_tail**2 - _LOG_SQRT_2PI + np.log1p(z_tail * _SQRT_HALF_PI * erfcx(-z_tail / np.sqrt(2.0)))
+    )
+    with np.errstate(divide="ignore"):
+        log_body = np.log(_h(np.where(tail, 0.0, z)))
+        log_zero_sigma = np.log(np.maximum(improvement, 0.0))
+    return np.where(positive, np.log(safe_sigma) + np.where(tail, log_tail, log_body), log_zero_sigma)
+
+
+def expected_improvement(mu: np.ndarray, cov: np.ndarray, eps: float = 1.0) -> np.ndarray:
+    """EI(q) over the query grid with sigma(q) = sqrt(Sigma_f(q, q)) (paper Appendix).
+
+    Args:
+        mu: (N,) predictive mean mu_f.
+        cov: (N, N) predictive covariance Sigma_f.
+        eps: exploration margin (paper: 1.0).
+
+    Returns:
+        (N,) EI values, >= 0.
+    """
+    mu, cov = _check_moments(mu, cov)
+    return expected_improvement_from_moments(mu - mu.max() - eps, _std(np.diag(cov)))
+
+
+def noisy_sigma(cov: np.ndarray, best_index: int) -> np.ndarray:
+    """sigma_hat(q) = sqrt(Sigma_f(q,q) + Sigma_f(q+,q+) - 2 Sigma_f(q,q+)): std of f(q) - f(q+)."""
+    diag = np.diag(cov)
+    return _std(diag + diag[best_index] - 2.0 * cov[:, best_index])
+
+
+def noisy_expected_improvement(mu: np.ndarray, cov: np.ndarray, eps: float = 1.0) -> np.ndarray:
+    """nEI(q): EI with sigma_hat(q), the std of f(q) - f(q+) (paper Appendix; zero at q = q+ by design).
+
+    Args:
+        mu: (N,) predictive mean mu_f.
+        cov: (N, N) predictive covariance Sigma_f.
+        eps: exploration margin (paper: 1.0).
+    """
+    mu, cov = _check_moments(mu, cov)
+    best = int(np.argmax(mu))
+    return expected_improvement_from_moments(mu - mu[best] - eps, noisy_sigma(cov, best))
+
+
+def upper_confidence_bound(mu: np.ndarray, cov: np.ndarray, eps: float = 2.0) -> np.ndarray:
+    """UCB(q) = mu(q) + eps sigma(q) (paper Appendix; paper eps = 2.0)."""
+    mu, cov = _check_moments(mu, cov)
+    return mu + eps * _std(np.diag(cov))
+
+
+def _log_ei_scores(mu: np.ndarray, cov: np.ndarray, eps: float, noisy: bool) -> np.ndarray:
+    best = int(np.argmax(mu))
+    sigma = noisy_sigma(cov, best) if noisy else _std(np.diag(cov))
+    return log_expected_improvement_from_moments(mu - mu[best] - eps, sigma)
+
+
+_SCORES: dict[str, Callable[[np.ndarray, np.ndarray, float], np.ndarray]] = {
+    "ei": lambda mu, cov, eps: _log_ei_scores(mu, cov, eps, noisy=False),
+    "nei": lambda mu, cov, eps: _log_ei_scores(mu, cov, eps, noisy=True),
+    "ucb": upper_confidence_bound,
+}
+
+
+def acquisition_values(name: str, mu: np.ndarray, cov: np.ndarray, eps: float | None = None) -> np.ndarray:
+    """The named acquisition function on the grid: EI, nEI or UCB values (zeros for "random")."""
+    if name not in ACQUISITION_FUNCTIONS:
+        raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
+    mu, cov = _check_moments(mu, cov)
+    if name == "random":
+        return np.zeros_like(mu)
+    eps = DEFAULT_EPS[name] if eps is None else float(eps)
+    functions = {"ei": expected_improvement, "nei": noisy_expected_improvement, "ucb": upper_confidence_bound}
+    return functions[name](mu, cov, eps)
+
+
+def select_acquisition_point(
+    name: str,
+    mu: np.ndarray,
+    cov: np.ndarray,
+    rng: np.random.Generator,
+    eps: float | None = None,
+    allowed: np.ndarray | None = None,
+) -> int:
+    """Index of q* = argmax over the grid of the named acquisition function (exhaustive search).
+
+    "random" is the paper's no-acquisition baseline: q* uniform over the (allowed) grid. EI and nEI are
+    ranked on log EI (same argmax, no underflow); if EI is exactly zero everywhere (all sigma = 0 and no
+    improvement) the highest mu breaks the tie. Ties resolve to the lowest index.
+
+    Args:
+        name: one of "ei", "nei", "ucb", "random".
+        mu: (N,) predictive mean; cov: (N, N) predictive covariance.
+        rng: random generator (used only by "random").
+        eps: exploration parameter; default the paper's (EI 1.0, nEI 1.0, UCB 2.0).
+        allowed: optional (N,) bool mask of eligible query points.
+    """
+    if name not in ACQUISITION_FUNCTIONS:
+        raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
+    mu, cov = _check_moments(mu, cov)
+    mask = np.ones(mu.shape[0], dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+    if mask.shape != mu.shape or not mask.any():
+        raise ValueError(f"allowed must be a (N,) bool mask with at least one True, got shape {mask.shape}")
+    candidates = np.flatnonzero(mask)
+    if name == "random":
+        return int(rng.choice(candidates))
+    eps = DEFAULT_EPS[name] if eps is None else float(eps)
+    scores = _SCORES[name](mu, cov, eps)[candidates]
+    if not np.isfinite(scores).any():
+        scores = mu[candidates]
+    return int(candidates[int(np.argmax(scores))])

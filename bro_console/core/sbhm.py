@@ -1,0 +1,307 @@
+"""Sequential Bayesian Hilbert Map (paper Sec. "Sequential Bayesian Hilbert Map" and "Updating the SBHM").
+
+The attachment map is a variational Bayesian logistic regression on radial-basis features:
+
+    p(y = 1 | q, w) = sigmoid(w^T phi(q)),
+    phi(q) = [1, k(q, x_1), ..., k(q, x_M)],   k(q, x) = exp(-gamma ||q - x||^2),
+    w ~ N(m, S).
+
+One time step updates the prior N(m_{t-1}, S_{t-1}) with a dataset D = {(q_i, y_i)} by the EM algorithm of
+Jaakkola & Jordan (1997) / Bishop PRML Sec. 10.6 (paper eqs. for m^new, S^new and xi^new):
+
+    E-step:  (S^new)^-1 = S_{t-1}^-1 + 2 sum_i lambda(xi_i) phi_i phi_i^T
+             m^new      = S^new ( S_{t-1}^-1 m_{t-1} + sum_i (y_i - 1/2) phi_i )
+    M-step:  xi_i^2     = phi_i^T (S^new + m^new m^new^T) phi_i
+    lambda(xi) = (sigmoid(xi) - 1/2) / (2 xi),   lambda(0) = 1/8.
+
+The prior (m_{t-1}, S_{t-1}) is held fixed during EM (it is not overwritten inside the loop). xi starts at
+0. The map is stored as the precision matrix S^-1 and its Cholesky factor; no explicit inverse is formed.
+
+Observations at the same query point share phi and therefore xi, so the dataset is aggregated per
+distinct point: with n_j observations and s_j ones at point j, the sums become
+sum_j 2 n_j lambda(xi_j) phi_j phi_j^T and sum_j (s_j - n_j / 2) phi_j, which is algebraically identical
+to the per-row formulas and N_e times cheaper for an N_e-member ensemble.
+
+Predictive mean (probit approximation, Bishop PRML eq. 4.154; the paper's squared variance is a typo):
+
+    p(y = 1 | q, m, S) ~= sigmoid( m^T phi / sqrt(1 + pi s2 / 8) ),   s2 = phi^T S phi.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import blas, cho_solve, cholesky, solve_triangular
+
+_ARRAY_KEYS = ("hinge_points", "mean", "precision")
+
+
+@dataclass(frozen=True)
+class SBHMUpdateResult:
+    """Summary of one :meth:`SBHM.update` (one time step).
+
+    Attributes:
+        n_observations: rows of D used (after validation).
+        n_unique_points: distinct query points the rows were aggregated to.
+        iterations: EM iterations run (E-step followed by M-step).
+        max_xi_change: largest |xi_new - xi_old| in the last M-step (inf if no M-step ran).
+        converged: True when ``tol`` was given and ``max_xi_change < tol`` stopped the loop.
+    """
+
+    n_observations: int
+    n_unique_points: int
+    iterations: int
+    max_xi_change: float
+    converged: bool
+
+
+def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
+    """lambda(xi) = (sigmoid(xi) - 1/2) / (2 xi) with its limit 1/8 at xi = 0.
+
+    Uses sigmoid(x) - 1/2 = tanh(x / 2) / 2, i.e. lambda = tanh(xi / 2) / (4 xi), which has no
+    cancellation for small xi; below 1e-6 the Taylor value 1/8 - xi^2 / 96 is exact to double precision.
+    """
+    xi = np.abs(np.asarray(xi, dtype=np.float64))
+    small = xi < 1e-6
+    safe = np.where(small, 1.0, xi)
+    return np.where(small, 0.125 - xi**2 / 96.0, np.tanh(safe / 2.0) / (4.0 * safe))
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """Numerically stable logistic function."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.exp(-np.logaddexp(0.0, -x))
+
+
+class SBHM:
+    """Sequential Bayesian Hilbert Map over a fixed set of RBF hinge points.
+
+    Args:
+        hinge_points: (M, D) float64, metres, scene frame (D = 2 or 3). In bro-console the hinge points
+            are the query points.
+        gamma: RBF width gamma in m^-2 (1e4 = length scale of about 7 mm, SPEC section 2).
+        prior_variance: sigma of the initial prior S_0 = sigma I (m_0 = 0). 1e4 as in public BHM code.
+
+    Learned state: ``mean`` (M+1,) and ``precision`` (M+1, M+1), bias weight first.
+    """
+
+    def __init__(self, hinge_points: np.ndarray, gamma: float = 1e4, prior_variance: float = 1e4) -> None:
+        hinges = np.asarray(hinge_points, dtype=np.float64)
+        if hinges.ndim != 2 or hinges.shape[0] == 0 or hinges.shape[1] not in (2, 3):
+            raise ValueError(f"hinge_points must have shape (M, 2) or (M, 3) with M >= 1, got {hinges.shape}")
+        if not np.all(np.isfinite(hinges)):
+            raise ValueError("hinge_points contain NaN or inf")
+        if not (np.isfinite(gamma) and gamma > 0):
+            raise ValueError(f"gamma must be a positive finite number, got {gamma}")
+        if not (np.isfinite(prior_variance) and prior_variance > 0):
+            raise ValueError(f"prior_variance must be a positive finite number, got {prior_variance}")
+        self.hinge_points = hinges
+        self.gamma = float(gamma)
+        self.prior_variance = float(prior_variance)
+        d = hinges.shape[0] + 1
+        self.mean = np.zeros(d)
+        self.precision = np.eye(d) / self.prior_variance
+        self.n_updates = 0
+        self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+
+    @property
+    def dim(self) -> int:
+        """Number of weights d = M + 1."""
+        return self.mean.shape[0]
+
+    # ------------------------------------------------------------------ features and validation
+    def _check_points(self, points: np.ndarray, name: str = "points") -> np.ndarray:
+        pts = np.asarray(points, dtype=np.float64)
+        dim = self.hinge_points.shape[1]
+        if pts.ndim != 2 or pts.shape[1] != dim:
+            raise ValueError(f"{name} must have shape (n, {dim}) like hinge_points, got {pts.shape}")
+        bad = ~np.all(np.isfinite(pts), axis=1)
+        if bad.any():
+            raise ValueError(f"{name} contain NaN or inf at row {int(np.flatnonzero(bad)[0])}")
+        return pts
+
+    def features(self, points: np.ndarray) -> np.ndarray:
+        """phi(q) = [1, exp(-gamma ||q - x_1||^2), ..., exp(-gamma ||q - x_M||^2)].
+
+        Args:
+            points: (n, D) float64, metres, same frame and dimension as the hinge points.
+
+        Returns:
+            (n, M+1) float64 feature matrix.
+        """
+        pts = self._check_points(points)
+        return self._features(pts)
+
+    def _features(self, pts: np.ndarray) -> np.ndarray:
+        sq = (
+            np.sum(pts**2, axis=1)[:, None]
+            + np.sum(self.hinge_points**2, axis=1)[None, :]
+            - 2.0 * pts @ self.hinge_points.T
+        )
+        phi = np.empty((pts.shape[0], self.dim))
+        phi[:, 0] = 1.0
+        np.exp(-self.gamma * np.maximum(sq, 0.0), out=phi[:, 1:])
+        return phi
+
+    def cholesky_factor(self) -> np.ndarray:
+        """Lower Cholesky factor L of the precision, S^-1 = L L^T (cached)."""
+        if self._cholesky is None:
+            self._cholesky = cholesky(self.precision, lower=True, check_finite=False)
+        return self._cholesky
+
+    # ------------------------------------------------------------------ update
+    def update(
+        self, points: np.ndarray, labels: np.ndarray, n_iter: int = 20, tol: float | None = None
+    ) -> SBHMUpdateResult:
+        """One time step: posterior of the current map given the dataset D = (points, labels).
+
+        Args:
+            points: (n, D) float64, metres; repeated rows (one per ensemble member) are aggregated.
+            labels: (n,) values in {0, 1} (bool, int or float).
+            n_iter: maximum number of EM iterations (the paper's method uses 20).
+            tol: stop early once max |xi_new - xi_old| < tol (changes the posterior; see SPEC section 2).
+
+        Returns:
+            An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
+            unchanged and the result reports 0 observations.
+
+        Raises:
+            ValueError: on NaN/inf points, labels outside {0, 1}, mismatched lengths or wrong dimension;
+                the map is left unchanged.
+        """
+        pts = self._check_points(points)
+        y = np.asarray(labels)
+        if y.ndim != 1 or y.shape[0] != pts.shape[0]:
+            raise ValueError(f"labels must have shape ({pts.shape[0]},) to match points, got {y.shape}")
+        if not isinstance(n_iter, (int, np.integer)) or n_iter < 1:
+            raise ValueError(f"n_iter must be a positive integer, got {n_iter!r}")
+        if tol is not None and not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be None or a positive number, got {tol}")
+        if y.dtype.kind not in "biuf":
+            raise ValueError(f"labels must be numeric 0/1, got dtype {y.dtype}")
+        bad = ~((y == 0) | (y == 1))
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"labels must be 0 or 1, got {y[i]} at index {i}")
+        if pts.shape[0] == 0:
+            return SBHMUpdateResult(0, 0, 0, 0.0, False)
+
+        unique, inverse = np.unique(pts, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
+        ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
+        mean, precision, chol, iterations, change, converged = self._em(
+            self._features(unique), counts, ones, n_iter, tol
+        )
+        # Commit the new state only after every step succeeded (bad input never half-applies).
+        self.mean, self.precision, self._cholesky = mean, precision, chol
+        self.n_updates += 1
+        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged)
+
+    def _em(
+        self, phi: np.ndarray, counts: np.ndarray, ones: np.ndarray, n_iter: int, tol: float | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool]:
+        prior_precision = self.precision
+        rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
+        xi = np.zeros(phi.shape[0])
+        change, converged = np.inf, False
+        for iteration in range(1, n_iter + 1):
+            # E-step: P = P_prior + Phi^T diag(2 n lambda(xi)) Phi (symmetric rank-k update, lower half).
+            scaled = phi * np.sqrt(2.0 * counts * jaakkola_lambda(xi))[:, None]
+            precision_lower = blas.dsyrk(1.0, scaled, beta=1.0, c=prior_precision, trans=1, lower=1)
+            chol = cholesky(precision_lower, lower=True, check_finite=False)
+            mean = cho_solve((chol, True), rhs, check_finite=False)
+            # M-step: xi^2 = phi^T S phi + (phi^T m)^2, with phi^T S phi = ||L^-1 phi||^2.
+            projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
+            xi_new = np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            change = float(np.max(np.abs(xi_new - xi)))
+            xi = xi_new
+            if tol is not None and change < tol:
+                converged = True
+                break
+        precision = np.tril(precision_lower) + np.tril(precision_lower, -1).T
+        return mean, precision, np.tril(chol), iteration, change, converged
+
+    # ------------------------------------------------------------------ prediction
+    def covariance(self) -> np.ndarray:
+        """S = (S^-1)^-1, computed on demand from the Cholesky factor of the precision."""
+        return cho_solve((self.cholesky_factor(), True), np.eye(self.dim), check_finite=False)
+
+    def latent_moments(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean m^T phi and variance s2 = phi^T S phi of the latent a = w^T phi at each point."""
+        phi = self.features(points)
+        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        return phi @ self.mean, np.einsum("ij,ij->j", projected, projected)
+
+    def predict_mean(self, points: np.ndarray) -> np.ndarray:
+        """Probit-approximated p(y = 1 | q, m, S) = sigmoid(m^T phi / sqrt(1 + pi s2 / 8)).
+
+        Args:
+            points: (n, D) float64, metres.
+
+        Returns:
+            (n,) float64 in (0, 1).
+        """
+        mu_a, s2 = self.latent_moments(points)
+        return sigmoid(mu_a / np.sqrt(1.0 + np.pi * s2 / 8.0))
+
+    def predict(
+        self, points: np.ndarray, n_samples: int = 500, rng: np.random.Generator | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance of f(w) = [p(y=1 | q_1, w), ..., p(y=1 | q_n, w)] (SPEC section 2).
+
+        mu_f is the probit approximation of :meth:`predict_mean`; Sigma_f is the sample covariance of f
+        over ``n_samples`` draws w = m + L^-T z, z ~ N(0, I), L the Cholesky factor of the precision.
+
+        Args:
+            points: (n, D) float64, metres.
+            n_samples: Monte-Carlo draws (>= 2).
+            rng: random generator (default ``np.random.default_rng(0)``, so results are reproducible).
+
+        Returns:
+            mu_f: (n,) float64; Sigma_f: (n, n) float64 symmetric.
+        """
+        if n_samples < 2:
+            raise ValueError(f"n_samples must be at least 2, got {n_samples}")
+        rng = np.random.default_rng(0) if rng is None else rng
+        phi = self.features(points)
+        z = rng.standard_normal((self.dim, n_samples))
+        weights = self.mean[:, None] + solve_triangular(
+            self.cholesky_factor(), z, lower=True, trans="T", check_finite=False
+        )
+        f = sigmoid(phi @ weights)
+        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        s2 = np.einsum("ij,ij->j", projected, projected)
+        mu_f = sigmoid((phi @ self.mean) / np.sqrt(1.0 + np.pi * s2 / 8.0))
+        return mu_f, np.cov(f)
+
+    # ------------------------------------------------------------------ persistence
+    def to_dict(self) -> dict[str, np.ndarray | float | int]:
+        """State as plain arrays and numbers (for ``np.savez`` or the session store); exact round trip."""
+        return {
+            "hinge_points": self.hinge_points.copy(),
+            "gamma": self.gamma,
+            "prior_variance": self.prior_variance,
+            "mean": self.mean.copy(),
+            "precision": self.precision.copy(),
+            "n_updates": self.n_updates,
+        }
+
+    @classmethod
+    def from_dict(cls, state: dict[str, np.ndarray | float | int]) -> "SBHM":
+        """Rebuild a map saved with :meth:`to_dict` (bit-for-bit the same state)."""
+        missing = [k for k in (*_ARRAY_KEYS, "gamma", "prior_variance") if k not in state]
+        if missing:
+            raise ValueError(f"SBHM state is missing keys: {missing}")
+        sbhm = cls(np.asarray(state["hinge_points"]), float(state["gamma"]), float(state["prior_variance"]))
+        mean = np.array(state["mean"], dtype=np.float64)
+        precision = np.array(state["precision"], dtype=np.float64)
+        if mean.shape != (sbhm.dim,) or precision.shape != (sbhm.dim, sbhm.dim):
+            raise ValueError(
+                f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
+            )
+        sbhm.mean, sbhm.precision = mean, precision
+        sbhm.n_updates = int(state.get("n_updates", 0))
+        sbhm._cholesky = None
+        return sbhm
