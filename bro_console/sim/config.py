@@ -94,10 +94,10 @@ class MechanicsConfig:
 
     gravity_m_s2: float = field(default=9.81, metadata=_range(0.0, 100.0))
     load_steps: int = field(default=10, metadata=_range(1, 1000))
-    max_newton_iterations: int = field(default=60, metadata=_range(1, 10000))
-    tolerance_n: float = field(default=1e-6, metadata=_range(1e-14, 1.0))
+    max_newton_iterations: int = field(default=50, metadata=_range(1, 10000))
+    tolerance_n: float = field(default=1e-5, metadata=_range(1e-14, 1.0))
     grasp_band_m: float = field(default=0.01, metadata=_range(0.0005, 0.5))
-    contact_stiffness_n_m: float = field(default=200.0, metadata=_range(0.0, 1e9))
+    contact_stiffness_n_m: float = field(default=1e4, metadata=_range(0.0, 1e9))
 
 
 @dataclass(frozen=True)
