@@ -1,0 +1,151 @@
+"""Bit-exact encoding of arrays as npz blobs, and of a :class:`StepRecord` as one ``steps`` row.
+
+Arrays keep dtype, shape and every bit. An exactly symmetric square matrix named in ``symmetric``
+(the SBHM precision, Sigma_f) is stored as its upper triangle and mirrored back on load, which halves
+the largest blobs; "exactly" is tested on the raw bits, so -0.0 and 0.0 are never confused.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from typing import Any
+
+import numpy as np
+
+from bro_console.loop.records import (
+    Observations,
+    OperatorDecision,
+    Proposal,
+    StepMetrics,
+    StepRecord,
+)
+
+_TRIU = "~triu"
+SYMMETRIC_KEYS = frozenset({"sigma_f", "precision"})
+
+
+class CorruptBlobError(ValueError):
+    """A stored blob could not be decoded (the database file was damaged or written by other code)."""
+
+
+def _exactly_symmetric(matrix: np.ndarray) -> bool:
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1] or matrix.dtype.kind not in "fiu":
+        return False
+    bits = matrix.view(f"u{matrix.dtype.itemsize}")
+    return bool(np.array_equal(bits, np.ascontiguousarray(bits.T)))
+
+
+def pack_arrays(arrays: dict[str, np.ndarray], *, compress: bool = True) -> bytes:
+    """npz bytes of ``arrays`` (keys must not contain '/'); symmetric matrices in SYMMETRIC_KEYS packed."""
+    stored: dict[str, np.ndarray] = {}
+    for key, value in arrays.items():
+        array = np.asarray(value)
+        if key in SYMMETRIC_KEYS and _exactly_symmetric(array):
+            stored[key + _TRIU] = array[np.triu_indices(array.shape[0])]
+        else:
+            stored[key] = array
+    buffer = io.BytesIO()
+    (np.savez_compressed if compress else np.savez)(buffer, **stored)
+    return buffer.getvalue()
+
+
+def unpack_arrays(blob: bytes) -> dict[str, np.ndarray]:
+    """Inverse of :func:`pack_arrays`; CorruptBlobError if ``blob`` is not such an npz."""
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+            stored = {key: npz[key] for key in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise CorruptBlobError(f"stored array blob is corrupt: {error}") from None
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in stored.items():
+        if key.endswith(_TRIU):
+            n = int(round((np.sqrt(8 * len(value) + 1) - 1) / 2))
+            rows, cols = np.triu_indices(n)
+            matrix = np.empty((n, n), dtype=value.dtype)
+            matrix[rows, cols] = value
+            matrix[cols, rows] = value
+            arrays[key[: -len(_TRIU)]] = matrix
+        else:
+            arrays[key] = value
+    return arrays
+
+
+def state_arrays(state: dict[str, np.ndarray | float | int]) -> dict[str, np.ndarray]:
+    """An ``SBHM.to_dict()``-like state as arrays (numbers become 0-d arrays)."""
+    return {key: np.asarray(value) for key, value in state.items()}
+
+
+def state_from_arrays(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray | float | int]:
+    """Inverse of :func:`state_arrays`: 0-d arrays back to Python numbers."""
+    return {key: (value.item() if value.ndim == 0 else value) for key, value in arrays.items()}
+
+
+def step_arrays(record: StepRecord) -> dict[str, np.ndarray]:
+    """The record's arrays (all but the SBHM state) under flat npz names."""
+    arrays = {
+        "cloud": record.cloud,
+        "probabilities": record.probabilities,
+        "observations.points": record.observations.points,
+        "observations.ones": record.observations.ones,
+        "observations.total": record.observations.total,
+        "mu_f": record.mu_f,
+        "sigma_f": record.sigma_f,
+        "proposal.incision_indices": record.proposal.incision_indices,
+    }
+    if record.cloud_colors is not None:
+        arrays["cloud_colors"] = record.cloud_colors
+    arrays.update({f"extras.{name}": np.asarray(value) for name, value in record.extras.items()})
+    return arrays
+
+
+def step_row(record: StepRecord, *, compress: bool = True) -> dict[str, Any]:
+    """Column values of the ``steps`` row for ``record`` (see the schema in ``session_store``)."""
+    plane = record.proposal.plane
+    metrics = record.metrics
+    return {
+        "step_index": record.index,
+        "created_s": record.created_s,
+        "acquisition_index": record.proposal.acquisition_index,
+        "plane_a": None if plane is None else float(plane[0]),
+        "plane_b": None if plane is None else float(plane[1]),
+        "plane_c": None if plane is None else float(plane[2]),
+        "n_points": len(record.cloud),
+        "n_candidates": len(record.proposal.incision_indices),
+        "decisions": json.dumps([d.to_json() for d in record.decisions], allow_nan=False),
+        "timings": json.dumps(record.timings_s, allow_nan=False),
+        "driver_state": json.dumps(record.driver_state, allow_nan=False),
+        "rng_state": json.dumps(record.rng_state, allow_nan=False),
+        "auprc": metrics.auprc,
+        "discs_left": metrics.discs_left,
+        "incision_accuracy": metrics.incision_accuracy,
+        "arrays": pack_arrays(step_arrays(record), compress=compress),
+        "sbhm": pack_arrays(state_arrays(record.sbhm_state), compress=compress),
+    }
+
+
+def record_from_row(row: dict[str, Any]) -> StepRecord:
+    """Rebuild the :class:`StepRecord` stored in ``row`` (a mapping of the ``steps`` columns)."""
+    arrays = unpack_arrays(row["arrays"])
+    plane = None if row["plane_a"] is None else np.array([row["plane_a"], row["plane_b"], row["plane_c"]])
+    return StepRecord(
+        index=row["step_index"],
+        cloud=arrays["cloud"],
+        probabilities=arrays["probabilities"],
+        observations=Observations(
+            arrays["observations.points"], arrays["observations.ones"], arrays["observations.total"]
+        ),
+        sbhm_state=state_from_arrays(unpack_arrays(row["sbhm"])),
+        mu_f=arrays["mu_f"],
+        sigma_f=arrays["sigma_f"],
+        proposal=Proposal(row["acquisition_index"], plane, arrays["proposal.incision_indices"]),
+        rng_state=json.loads(row["rng_state"]),
+        decisions=tuple(OperatorDecision(**d) for d in json.loads(row["decisions"])),
+        timings_s=json.loads(row["timings"]),
+        driver_state=json.loads(row["driver_state"]),
+        metrics=StepMetrics(row["auprc"], row["discs_left"], row["incision_accuracy"]),
+        cloud_colors=arrays.get("cloud_colors"),
+        extras={key[len("extras."):]: value for key, value in arrays.items() if key.startswith("extras.")},
+        created_s=row["created_s"],
+    )
