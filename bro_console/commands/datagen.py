@@ -1,0 +1,34 @@
+"""``bro-console datagen``: simulate classifier training examples into a folder (see
+:mod:`bro_console.perception.datagen` for the file format)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "Simulate attachment-classifier training examples (random tissue, discs, retraction, cloud, labels)."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scene", required=True, help="box | cylinder | ellipsoid, or a scene TOML path")
+    parser.add_argument("--n", type=int, required=True, help="number of examples (indices 0..n-1)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed; example i uses a hash of (seed, i)")
+    parser.add_argument("--out", required=True, help="output folder, e.g. data/box")
+    parser.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    parser.add_argument("--ray-address", default=None,
+                        help="run on a Ray cluster instead ('auto', 'ray://host:10001', or 'local')")
+    parser.add_argument("--points", type=int, default=2048, help="points per cloud (default 2048)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from bro_console.perception.datagen import generate
+
+    result = generate(
+        args.scene, args.n, args.seed, args.out,
+        workers=args.workers, ray_address=args.ray_address, n_points=args.points, progress=not args.no_progress,
+    )
+    print(
+        f"{result.examples} examples in {result.out_dir} ({result.written} simulated now, "
+        f"{result.skipped} already there, {len(result.failed)} failed: {result.failed[:10]})"
+    )
+    return 0
