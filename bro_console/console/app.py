@@ -1,0 +1,125 @@
+"""The operator console: one viser server, the shared 3D view and status, a control panel per operator tab.
+
+How the loop plugs in::
+
+    commands: queue.Queue[OperatorCommand] = queue.Queue()
+    console = Console(on_command=commands.put)   # prints http://127.0.0.1:8080/?token=...
+    console.show(view)                           # every step (and every solver frame to animate)
+    cmd = commands.get()                         # Approve / Skip / AdjustPlane / PickQueryPoint / ShowStep ...
+
+``on_command`` is called from viser's worker threads, one call per operator action, so hand the command to
+the loop's own thread (a ``queue.Queue`` is enough) rather than acting inside the callback.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import viser
+
+from bro_console.console import operator_commands as oc
+from bro_console.console.access import AccessGate, new_token, operator_url
+from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel
+from bro_console.console.scene import ConsoleScene, SceneOptions
+from bro_console.console.view_state import ConsoleView
+
+
+class ShareTunnelDisabledError(RuntimeError):
+    """Raised when anything asks the console's server for a public share URL."""
+
+
+class Console:
+    """The operator console.
+
+    Args:
+        on_command: receives every command an operator issues (called on a viser worker thread).
+        host: interface to bind; 127.0.0.1 by default (reach it from elsewhere through an SSH tunnel).
+        port: TCP port; 0 picks a free one.
+        token: the operator token; default: a fresh :func:`~bro_console.console.access.new_token`.
+        scene_options: appearance of the 3D view.
+        print_url: print the operator URL (with the token) once, at start.
+    """
+
+    def __init__(self, *, on_command: oc.CommandCallback, host: str = "127.0.0.1", port: int = 8080,
+                 token: str | None = None, scene_options: SceneOptions | None = None,
+                 print_url: bool = True) -> None:
+        self._on_command = on_command
+        self._lock = threading.RLock()
+        self._panels: dict[int, OperatorPanel] = {}
+        self._history: dict[int, dict[str, np.ndarray]] = {}
+        self.token = token or new_token()
+        self.server = viser.ViserServer(host=host, port=port, label="bro-console", verbose=False)
+        self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
+        self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
+        self.scene = ConsoleScene(self.server, options=scene_options)
+        self.status = StatusPanel(self.server)
+        self.gate = AccessGate(self.server, self.token, on_operator=self._add_operator)
+        self.scene.on_pick(self._pick)
+        self.server.on_client_disconnect(self._remove_operator)
+        self.host = host
+        self.port = self.server.get_port()
+        if print_url:
+            print(f"bro-console operator URL (keep it private): {self.url}", flush=True)
+
+    @property
+    def url(self) -> str:
+        """The operator URL, token included."""
+        return operator_url(self.host, self.port, self.token)
+
+    @property
+    def view(self) -> ConsoleView | None:
+        """The view on screen (None before the first :meth:`show`)."""
+        return self.scene.view
+
+    def show(self, view: ConsoleView) -> None:
+        """Draw ``view`` for every browser and bring every operator panel in line with it."""
+        with self._lock:
+            self.scene.draw(view)
+            layer = self.scene.layer or next(iter(view.layers))
+            self._history[view.step] = {name: np.asarray(v).copy() for name, v in view.layers.items()}
+            self.status.show(view, layer)
+            for panel in self._panels.values():
+                panel.show(view, layer)
+
+    def stop(self) -> None:
+        """Close the server (every browser disconnects)."""
+        self.server.stop()
+
+    def _set_layer(self, name: str) -> None:
+        with self._lock:
+            self.scene.set_layer(name)
+            if self.scene.view is not None:
+                self.status.show(self.scene.view, name)
+            for panel in self._panels.values():
+                panel.select_layer(name)
+
+    def _set_cloud_visible(self, visible: bool) -> None:
+        with self._lock:
+            self.scene.set_cloud_visible(visible)
+            for panel in self._panels.values():
+                panel.show_cloud.value = visible
+
+    def _add_operator(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            panel = OperatorPanel(client, emit=self._on_command,
+                                  display=DisplayCallbacks(self._set_layer, self._set_cloud_visible),
+                                  view=self.scene.view, layer=self.scene.layer, history=self._history)
+            self._panels[client.client_id] = panel
+
+    def _remove_operator(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            self._panels.pop(client.client_id, None)
+
+    def _pick(self, client_id: int, index: int) -> None:
+        with self._lock:
+            panel = self._panels.get(client_id)
+            view = self.scene.view
+        if panel is None or view is None or not self.gate.is_operator(client_id):
+            return  # a viewer's click changes nothing
+        panel.inspect(index)
+        self._on_command(oc.PickQueryPoint(client_id, view.step, index=index))
+
+
+def _refuse_share_url(verbose: bool = True) -> str | None:
+    raise ShareTunnelDisabledError("the console never opens viser's public share tunnel; use an SSH tunnel")

@@ -1,0 +1,196 @@
+"""Small geometric helpers of the console: the q* star, ray picking, the lifted-region polygon, disc rings.
+
+Pure numpy; all positions in the scene frame (metres), S is the plane z = 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def star_mesh(outer_radius: float, *, inner_ratio: float = 0.45, thickness: float = 0.002,
+              n_tips: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """A flat star prism centred at the origin, lying in the xy plane.
+
+    Args:
+        outer_radius: tip radius in metres.
+        inner_ratio: inner (notch) radius / outer radius.
+        thickness: extent along z in metres.
+        n_tips: number of tips.
+
+    Returns:
+        vertices (4 n_tips + 2, 3) float64 metres, faces (8 n_tips, 3) int32, outward-facing.
+    """
+    if outer_radius <= 0 or thickness <= 0 or not 0 < inner_ratio < 1 or n_tips < 3:
+        raise ValueError("star_mesh needs outer_radius > 0, thickness > 0, 0 < inner_ratio < 1, n_tips >= 3")
+    k = 2 * n_tips
+    angles = np.pi / 2 + np.arange(k) * np.pi / n_tips
+    radii = np.where(np.arange(k) % 2 == 0, outer_radius, outer_radius * inner_ratio)
+    ring = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
+    h = thickness / 2
+    top = np.column_stack([ring, np.full(k, h)])
+    bottom = np.column_stack([ring, np.full(k, -h)])
+    vertices = np.vstack([top, bottom, [[0, 0, h], [0, 0, -h]]])
+    ct, cb = 2 * k, 2 * k + 1
+    i = np.arange(k)
+    j = (i + 1) % k
+    faces = np.vstack([
+        np.column_stack([np.full(k, ct), i, j]),                 # top fan (counter-clockwise from +z)
+        np.column_stack([np.full(k, cb), k + j, k + i]),         # bottom fan
+        np.column_stack([i, k + i, k + j]),                      # side quads, two triangles each
+        np.column_stack([i, k + j, j]),
+    ])
+    return vertices, faces.astype(np.int32)
+
+
+def ray_mesh_hit(origin: np.ndarray, direction: np.ndarray, vertices: np.ndarray,
+                 faces: np.ndarray) -> np.ndarray | None:
+    """First intersection of a ray with a triangle mesh (Moller-Trumbore, both faces count).
+
+    Args:
+        origin: (3,) ray origin, metres, scene frame.
+        direction: (3,) ray direction (any length > 0), scene frame.
+        vertices: (V, 3) metres, scene frame.  faces: (F, 3) int.
+
+    Returns:
+        (3,) the nearest hit point in front of the origin, or None when the ray misses.
+    """
+    o = np.asarray(origin, dtype=np.float64)
+    d = np.asarray(direction, dtype=np.float64)
+    tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-15
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = o - tri[:, 0]
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    v = (q @ d) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    if not np.any(hit):
+        return None
+    return o + np.min(t[hit]) * d
+
+
+def grid_spacing(query_points: np.ndarray) -> float:
+    """Median nearest-neighbour distance of the query points in the xy plane (metres); 5 mm for one point."""
+    xy = np.asarray(query_points)[:, :2]
+    if len(xy) < 2:
+        return 0.005
+    dist, _ = cKDTree(xy).query(xy, k=2)
+    return float(np.median(dist[:, 1]))
+
+
+def pick_query_point(ray_origin: np.ndarray, ray_direction: np.ndarray, query_points: np.ndarray,
+                     tissue_vertices: np.ndarray, tissue_faces: np.ndarray) -> int | None:
+    """The query point a click ray selects.
+
+    The ray hits the tissue surface if it can (the query point under the hit, nearest in xy), otherwise the
+    plane of the query grid (z = mean z of the query points). A hit farther than 1.5 grid spacings from every
+    query point selects nothing.
+
+    Args:
+        ray_origin, ray_direction: (3,) click ray in the scene frame (viser's SceneNodePointerEvent).
+        query_points: (N, 3) metres, scene frame.
+        tissue_vertices: (V, 3) metres, scene frame.  tissue_faces: (F, 3) int.
+
+    Returns:
+        Index into ``query_points``, or None.
+    """
+    q = np.asarray(query_points, dtype=np.float64)
+    hit = ray_mesh_hit(ray_origin, ray_direction, tissue_vertices, tissue_faces) if len(tissue_faces) else None
+    if hit is None:
+        o = np.asarray(ray_origin, dtype=np.float64)
+        d = np.asarray(ray_direction, dtype=np.float64)
+        if abs(d[2]) < 1e-12:
+            return None
+        t = (q[:, 2].mean() - o[2]) / d[2]
+        if t <= 0:
+            return None
+        hit = o + t * d
+    dist = np.hypot(q[:, 0] - hit[0], q[:, 1] - hit[1])
+    j = int(np.argmin(dist))
+    return j if dist[j] <= 1.5 * grid_spacing(q) else None
+
+
+def half_plane_polygon(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray:
+    """The part of an axis-aligned rectangle on the lifted side a x + b y >= c (Sutherland-Hodgman clip).
+
+    Args:
+        xy_min, xy_max: (2,) rectangle corners, metres.
+        plane: (a, b, c) with (a, b) a unit vector.
+
+    Returns:
+        (k, 2) convex polygon vertices in counter-clockwise order; k = 0 when nothing is lifted.
+    """
+    a, b, c = plane
+    corners = np.array([[xy_min[0], xy_min[1]], [xy_max[0], xy_min[1]],
+                        [xy_max[0], xy_max[1]], [xy_min[0], xy_max[1]]], dtype=np.float64)
+    sd = corners @ np.array([a, b]) - c
+    out: list[np.ndarray] = []
+    for i in range(4):
+        p, r = corners[i], corners[(i + 1) % 4]
+        sp, sr = sd[i], sd[(i + 1) % 4]
+        if sp >= 0:
+            out.append(p)
+        if (sp >= 0) != (sr >= 0):
+            out.append(p + (sp / (sp - sr)) * (r - p))
+    return np.array(out).reshape(-1, 2)
+
+
+def fan_triangles(n_vertices: int) -> np.ndarray:
+    """(n - 2, 3) int32 fan triangulation of a convex polygon with n vertices."""
+    i = np.arange(1, max(n_vertices - 1, 1))
+    return np.column_stack([np.zeros_like(i), i, i + 1]).astype(np.int32)
+
+
+def hinge_quad(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[float, float, float],
+               height: float, z0: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The retraction plane drawn as a vertical rectangle over the hinge line inside the rectangle.
+
+    Args:
+        xy_min, xy_max: (2,) rectangle that bounds the drawing, metres.
+        plane: (a, b, c), the hinge line a x + b y = c on S.
+        height: rectangle height above ``z0``, metres.  z0: base height, metres.
+
+    Returns:
+        vertices (4, 3), faces (2, 3) int32; None when the hinge line misses the rectangle.
+    """
+    a, b, c = plane
+    normal = np.array([a, b])
+    direction = np.array([-b, a])
+    foot = c * normal
+    # The line's parameter range inside the rectangle (slab clipping per axis).
+    lo, hi = -np.inf, np.inf
+    for k in range(2):
+        if abs(direction[k]) < 1e-12:
+            if not xy_min[k] <= foot[k] <= xy_max[k]:
+                return None
+            continue
+        t1 = (xy_min[k] - foot[k]) / direction[k]
+        t2 = (xy_max[k] - foot[k]) / direction[k]
+        lo, hi = max(lo, min(t1, t2)), min(hi, max(t1, t2))
+    if hi <= lo:
+        return None
+    p0, p1 = foot + lo * direction, foot + hi * direction
+    vertices = np.array([[*p0, z0], [*p1, z0], [*p1, z0 + height], [*p0, z0 + height]])
+    return vertices, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+
+
+def ring_segments(centres: np.ndarray, radii: np.ndarray, *, n: int = 32) -> np.ndarray:
+    """Horizontal circles as line segments.
+
+    Args:
+        centres: (D, 3) metres.  radii: (D,) metres.  n: segments per circle.
+
+    Returns:
+        (D n, 2, 3) float64 segment end points (viser's ``add_line_segments`` layout).
+    """
+    ang = np.linspace(0, 2 * np.pi, n + 1)
+    circle = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+    pts = np.asarray(centres)[:, None, :] + np.asarray(radii)[:, None, None] * circle[None]
+    return np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)

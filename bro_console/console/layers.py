@@ -1,0 +1,88 @@
+"""How each heat-map layer is coloured, and its colour-bar legend (a small matplotlib-rendered image)."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+
+from bro_console.console import view_state as vs
+
+
+@dataclass(frozen=True)
+class LayerStyle:
+    """Colouring of one heat-map layer.
+
+    Attributes:
+        label: human-readable name shown in the selector and on the legend.
+        colormap: matplotlib colormap name.
+        vmin, vmax: the colour range; None means the layer's own minimum / maximum at this step.
+    """
+
+    label: str
+    colormap: str
+    vmin: float | None = None
+    vmax: float | None = None
+
+
+LAYER_STYLES: dict[str, LayerStyle] = {
+    vs.POSTERIOR_MEAN: LayerStyle("Posterior mean p(attached)", "viridis", 0.0, 1.0),
+    vs.POSTERIOR_STD: LayerStyle("Posterior std", "magma"),
+    vs.ACQUISITION: LayerStyle("Acquisition value", "plasma"),
+    vs.CLASSIFIER_VOTES: LayerStyle("Classifier votes (fraction attached)", "viridis", 0.0, 1.0),
+    vs.OCCLUSION: LayerStyle("Occluded", "Greys", 0.0, 1.0),
+    vs.GROUND_TRUTH: LayerStyle("Ground-truth attachment", "Reds", 0.0, 1.0),
+}
+
+
+def layer_style(name: str) -> LayerStyle:
+    """The style of a layer; a layer without a registered style is auto-scaled viridis."""
+    return LAYER_STYLES.get(name, LayerStyle(name.replace("_", " ").capitalize(), "viridis"))
+
+
+def color_range(style: LayerStyle, values: np.ndarray) -> tuple[float, float]:
+    """(vmin, vmax) for ``values`` (N,) under ``style``; a constant layer gets a unit-wide range."""
+    lo = float(np.min(values)) if style.vmin is None else style.vmin
+    hi = float(np.max(values)) if style.vmax is None else style.vmax
+    if hi - lo < 1e-12:
+        hi = lo + 1.0
+    return lo, hi
+
+
+def colorize(style: LayerStyle, values: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 RGB colours of ``values`` (N,) under ``style``."""
+    import matplotlib
+
+    lo, hi = color_range(style, values)
+    rgba = matplotlib.colormaps[style.colormap](np.clip((np.asarray(values) - lo) / (hi - lo), 0.0, 1.0))
+    return (rgba[:, :3] * 255).round().astype(np.uint8)
+
+
+def colorbar_image(style: LayerStyle, values: np.ndarray, *, width_px: int = 320, height_px: int = 72) -> np.ndarray:
+    """A horizontal colour bar with ticks and the layer's label.
+
+    Args:
+        style: the layer's style.  values: (N,) the layer's values (for auto-scaled ranges).
+        width_px, height_px: image size in pixels.
+
+    Returns:
+        (height_px, width_px, 3) uint8 RGB image.
+    """
+    import matplotlib
+
+    from matplotlib.colorbar import ColorbarBase
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
+    lo, hi = color_range(style, values)
+    dpi = 100
+    fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
+    ax = fig.add_axes((0.05, 0.36, 0.9, 0.28))
+    ColorbarBase(ax, cmap=matplotlib.colormaps[style.colormap], norm=Normalize(lo, hi), orientation="horizontal")
+    ax.tick_params(labelsize=8, length=2, pad=1)
+    ax.set_title(style.label, fontsize=9, pad=4)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="rgba", dpi=dpi)
+    w, h = (int(round(x)) for x in fig.canvas.get_width_height())
+    return np.frombuffer(buf.getvalue(), dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()

@@ -1,0 +1,99 @@
+"""The typed commands the operator's panel sends to the loop.
+
+Every command names the client that issued it (to record who decided what) and the step that was on screen
+when it was issued, so the loop can refuse a command about a proposal it has already replaced.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+Mode = Literal["supervised", "autonomous"]
+MODES: tuple[Mode, ...] = ("supervised", "autonomous")
+ACQUISITION_FUNCTIONS: tuple[str, ...] = ("ei", "nei", "ucb", "random")
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    """Base of every operator command.
+
+    Attributes:
+        client_id: viser client id of the operator's browser tab.
+        step: the step shown in that tab when the command was issued.
+    """
+
+    client_id: int
+    step: int
+
+
+@dataclass(frozen=True)
+class Approve(OperatorCommand):
+    """Execute the proposal shown at ``step`` (retraction plane and incisions)."""
+
+
+@dataclass(frozen=True)
+class Skip(OperatorCommand):
+    """Discard the proposal shown at ``step`` without executing it."""
+
+
+@dataclass(frozen=True)
+class Pause(OperatorCommand):
+    """Hold the loop after the current action."""
+
+
+@dataclass(frozen=True)
+class Resume(OperatorCommand):
+    """Continue a paused loop."""
+
+
+@dataclass(frozen=True)
+class Stop(OperatorCommand):
+    """End the session after the current action."""
+
+
+@dataclass(frozen=True)
+class EmergencyStop(OperatorCommand):
+    """Halt the robot now, mid-motion included."""
+
+
+@dataclass(frozen=True)
+class SetMode(OperatorCommand):
+    """Switch between waiting for approval (supervised) and executing proposals directly (autonomous)."""
+
+    mode: Mode
+
+
+@dataclass(frozen=True)
+class SetAcquisition(OperatorCommand):
+    """Choose the acquisition function (``ACQUISITION_FUNCTIONS``) for the next proposals."""
+
+    name: str
+
+
+@dataclass(frozen=True)
+class AdjustPlane(OperatorCommand):
+    """Override the proposed retraction plane: normal (cos angle, sin angle), offset c in metres.
+
+    The plane is a x + b y = c with (a, b) = (cos angle_rad, sin angle_rad); the lifted side is >= c.
+    """
+
+    angle_rad: float
+    offset_m: float
+
+
+@dataclass(frozen=True)
+class PickQueryPoint(OperatorCommand):
+    """The operator clicked query point ``index``: inspect it and propose it as the new q*."""
+
+    index: int
+
+
+@dataclass(frozen=True)
+class ShowStep(OperatorCommand):
+    """Show the stored state of step ``target_step`` (step-through; re-runs nothing)."""
+
+    target_step: int
+
+
+CommandCallback = Callable[[OperatorCommand], None]

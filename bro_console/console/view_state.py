@@ -1,0 +1,172 @@
+"""Everything the console draws for one step of the dissection loop, as one validated dataclass.
+
+The loop (or a replay of the session store) builds a :class:`ConsoleView` per step and hands it to
+``Console.show``; nothing in the console reads the loop's state any other way. All positions are in the
+scene frame (metres), whose z = 0 plane is the resection surface S (SPEC section 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bro_console.camera.frames import CameraIntrinsics
+
+# Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
+POSTERIOR_MEAN = "posterior_mean"
+POSTERIOR_STD = "posterior_std"
+ACQUISITION = "acquisition"
+CLASSIFIER_VOTES = "classifier_votes"
+OCCLUSION = "occlusion"
+GROUND_TRUTH = "ground_truth"
+
+
+@dataclass(frozen=True)
+class ArmLinkMesh:
+    """One rigid link of the robot arm.
+
+    Attributes:
+        name: unique link name (used as the scene-node name).
+        vertices: (V, 3) float, metres, link frame.
+        faces: (F, 3) int triangle indices into ``vertices``.
+        link_to_scene: (4, 4) float64 rigid transform, link frame -> scene frame.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    link_to_scene: np.ndarray
+
+    def __post_init__(self) -> None:
+        _check_mesh(f"arm link {self.name!r}", self.vertices, self.faces)
+        if np.shape(self.link_to_scene) != (4, 4):
+            raise ValueError(f"link_to_scene of {self.name!r} must have shape (4, 4), got {np.shape(self.link_to_scene)}")
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """The depth camera that observes the tissue.
+
+    Attributes:
+        intrinsics: pinhole intrinsics of the depth image.
+        camera_to_scene: (4, 4) float64 rigid transform, camera frame (OpenCV: x right, y down,
+            z forward) -> scene frame.
+    """
+
+    intrinsics: CameraIntrinsics
+    camera_to_scene: np.ndarray
+
+    def __post_init__(self) -> None:
+        if np.shape(self.camera_to_scene) != (4, 4):
+            raise ValueError(f"camera_to_scene must have shape (4, 4), got {np.shape(self.camera_to_scene)}")
+
+
+@dataclass(frozen=True)
+class ConsoleView:
+    """The state of one step, as the operator sees it.
+
+    Attributes:
+        step: index of the step shown (0-based).
+        tissue_vertices: (V, 3) float, metres, scene frame: the current tissue surface.
+        tissue_faces: (F, 3) int triangle indices into ``tissue_vertices``.
+        query_points: (N, 3) float, metres, scene frame: the query grid Q on S.
+        layers: heat-map layers, name -> (N,) float values on the query points (names such as
+            ``POSTERIOR_MEAN``; probabilities in [0, 1], the acquisition value in its own units).
+        cloud_points: (n, 3) float, metres, scene frame: the observed partial point cloud P_t.
+        cloud_colors: (n, 3) uint8 RGB of ``cloud_points`` (None: drawn in one colour).
+        acquisition_index: index into ``query_points`` of the acquisition point q* (None: no proposal).
+        retraction_plane: (a, b, c) of the proposed plane a x + b y = c, (a, b) a unit vector; the lifted
+            side is a x + b y >= c (None: no proposal).
+        lifted_mask: (N,) bool, query points on the lifted side of ``retraction_plane``.
+        incision_candidates: (k,) int indices into ``query_points``.
+        cut_disc_centres: (D, 3) float, metres, scene frame: centres of the discs cut so far.
+        cut_disc_radii: (D,) float, metres.
+        arm_links: the arm's link meshes at this step (empty: no arm drawn).
+        camera: the depth camera (None: no frustum drawn).
+        latest_step: the newest step that exists (the step slider's range); defaults to ``step``.
+        status: one line of status text for every viewer ("step 3: waiting for approval").
+    """
+
+    step: int
+    tissue_vertices: np.ndarray
+    tissue_faces: np.ndarray
+    query_points: np.ndarray
+    layers: dict[str, np.ndarray]
+    cloud_points: np.ndarray | None = None
+    cloud_colors: np.ndarray | None = None
+    acquisition_index: int | None = None
+    retraction_plane: tuple[float, float, float] | None = None
+    lifted_mask: np.ndarray | None = None
+    incision_candidates: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cut_disc_centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    cut_disc_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    arm_links: tuple[ArmLinkMesh, ...] = ()
+    camera: CameraPose | None = None
+    latest_step: int | None = None
+    status: str = ""
+
+    def __post_init__(self) -> None:
+        if self.step < 0:
+            raise ValueError(f"step must be >= 0, got {self.step}")
+        if self.latest_step is not None and self.latest_step < self.step:
+            raise ValueError(f"latest_step must be >= step ({self.step}), got {self.latest_step}")
+        _check_mesh("tissue", self.tissue_vertices, self.tissue_faces)
+        n = _check_points("query_points", self.query_points)
+        if n == 0:
+            raise ValueError("query_points must hold at least one point")
+        if not self.layers:
+            raise ValueError("layers must hold at least one layer")
+        for name, values in self.layers.items():
+            if np.shape(values) != (n,):
+                raise ValueError(f"layers[{name!r}] must have shape ({n},), got {np.shape(values)}")
+            if not np.all(np.isfinite(values)):
+                raise ValueError(f"layers[{name!r}] must be finite")
+        if self.cloud_points is not None:
+            m = _check_points("cloud_points", self.cloud_points)
+            if self.cloud_colors is not None and np.shape(self.cloud_colors) != (m, 3):
+                raise ValueError(f"cloud_colors must have shape ({m}, 3), got {np.shape(self.cloud_colors)}")
+        elif self.cloud_colors is not None:
+            raise ValueError("cloud_colors given without cloud_points")
+        if self.acquisition_index is not None and not 0 <= self.acquisition_index < n:
+            raise ValueError(f"acquisition_index must be in [0, {n}), got {self.acquisition_index}")
+        if self.retraction_plane is not None:
+            a, b, _ = self.retraction_plane
+            if abs(np.hypot(a, b) - 1.0) > 1e-6:
+                raise ValueError(f"retraction_plane (a, b) must be a unit vector, got ({a}, {b})")
+        if self.lifted_mask is not None and np.shape(self.lifted_mask) != (n,):
+            raise ValueError(f"lifted_mask must have shape ({n},), got {np.shape(self.lifted_mask)}")
+        candidates = np.asarray(self.incision_candidates)
+        if candidates.ndim != 1 or (candidates.size and (candidates.min() < 0 or candidates.max() >= n)):
+            raise ValueError(f"incision_candidates must be a 1-D array of indices in [0, {n})")
+        d = _check_points("cut_disc_centres", self.cut_disc_centres)
+        if np.shape(self.cut_disc_radii) != (d,):
+            raise ValueError(f"cut_disc_radii must have shape ({d},), got {np.shape(self.cut_disc_radii)}")
+
+    @property
+    def n_query_points(self) -> int:
+        """N, the number of query points."""
+        return int(self.query_points.shape[0])
+
+    @property
+    def newest_step(self) -> int:
+        """The newest step that exists (``latest_step``, or ``step`` when that is unset)."""
+        return self.step if self.latest_step is None else self.latest_step
+
+
+def _check_points(name: str, points: np.ndarray) -> int:
+    shape = np.shape(points)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError(f"{name} must be finite")
+    return int(shape[0])
+
+
+def _check_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+    v = _check_points(f"{name} vertices", vertices)
+    shape = np.shape(faces)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"{name} faces must have shape (F, 3), got {shape}")
+    if shape[0] and (np.min(faces) < 0 or np.max(faces) >= v):
+        raise ValueError(f"{name} faces must index vertices in [0, {v})")

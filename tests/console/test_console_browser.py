@@ -1,0 +1,236 @@
+"""The console in a real browser: Debian's headless Chromium (SwiftShader WebGL) driven by Playwright."""
+
+from __future__ import annotations
+
+import io
+import queue
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, synthetic_view
+
+from bro_console.console import operator_commands as oc
+from bro_console.console.app import Console, ShareTunnelDisabledError
+from bro_console.console.layers import colorize, layer_style
+from bro_console.console.scene import SceneOptions
+from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
+
+pytest.importorskip("playwright")
+LOAD_TIMEOUT_MS = 45_000
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield chromium
+        finally:
+            chromium.close()
+
+
+@pytest.fixture(scope="module")
+def console() -> Iterator[tuple[Console, queue.Queue]]:
+    commands: queue.Queue = queue.Queue()
+    app = Console(on_command=commands.put, port=0, print_url=False, scene_options=SceneOptions(environment_map=None))
+    try:
+        app.show(synthetic_view(2, latest_step=3))
+        yield app, commands
+    finally:
+        app.stop()
+
+
+@pytest.fixture(scope="module")
+def operator(browser, console) -> Iterator[tuple[object, int]]:
+    """A tab opened with the printed operator URL (token in ?token=); yields (page, its client id)."""
+    app, _ = console
+    context = browser.new_context(viewport=VIEWPORT)  # fresh profile: empty localStorage
+    try:
+        page = context.new_page()
+        page.goto(app.url)
+        page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
+        (client_id,) = app.gate.operator_ids
+        yield page, client_id
+    finally:
+        context.close()
+
+
+@pytest.fixture()
+def viewer_context(browser) -> Iterator[object]:
+    context = browser.new_context(viewport=VIEWPORT)
+    try:
+        yield context
+    finally:
+        context.close()
+
+
+def _drain(commands: queue.Queue) -> None:
+    while not commands.empty():
+        commands.get_nowait()
+
+
+def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 10.0) -> oc.OperatorCommand:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            cmd = commands.get(timeout=max(0.05, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if isinstance(cmd, kind):
+            return cmd
+    raise AssertionError(f"no {kind.__name__} command within {timeout_s} s")
+
+
+def _inputs(page):
+    """Every visible input element of the page (text fields, selects, sliders, checkboxes)."""
+    return page.locator("input:visible, textarea:visible, select:visible, [role=slider]:visible")
+
+
+def _screenshot(page) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(np.int16)
+
+
+def _scene_region(image: np.ndarray) -> np.ndarray:
+    """The part of the viewport left of the control panel and below the notification toast."""
+    return image[160:, : int(image.shape[1] * 0.66)]
+
+
+def _screen_point(app: Console, client_id: int, point: np.ndarray, page) -> tuple[float, float]:
+    """Viewport pixel of a scene-frame point, from the client's camera (viser cameras are OpenCV-style)."""
+    import viser.transforms as vtf
+
+    cam = app.server.get_clients()[client_id].camera
+    rot = vtf.SO3(np.asarray(cam.wxyz)).as_matrix()
+    p_cam = rot.T @ (point - np.asarray(cam.position))
+    box = page.locator("canvas").first.bounding_box()
+    f = 0.5 * box["height"] / np.tan(cam.fov / 2)
+    return (box["x"] + box["width"] / 2 + f * p_cam[0] / p_cam[2],
+            box["y"] + box["height"] / 2 + f * p_cam[1] / p_cam[2])
+
+
+def _wait_camera(app: Console, client_id: int, timeout_s: float = 10.0) -> None:
+    """Wait until the client's camera reports the framed pose (looking at the grid centre)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        cam = app.server.get_clients()[client_id].camera
+        if np.allclose(cam.look_at, app.server.initial_camera.look_at, atol=1e-3):
+            return
+        time.sleep(0.1)
+    raise AssertionError("the client's camera never reached the framed pose")
+
+
+def test_console_renders_non_blank_scene(console, operator) -> None:
+    app, _ = console
+    page, client_id = operator
+    render = app.server.get_clients()[client_id].get_render(height=240, width=320, timeout=30.0)
+    assert render.shape == (240, 320, 3)
+    assert render.std() > 10.0
+    region = _scene_region(_screenshot(page))
+    gold = (region[..., 0] > 200) & (region[..., 1] > 140) & (region[..., 2] < 90)
+    assert gold.sum() > 20, "the gold q* star is not on screen"
+    assert len(np.unique(region.reshape(-1, 3), axis=0)) > 200, "the scene looks blank"
+
+
+def test_console_operator_approves_and_steps(console, operator) -> None:
+    app, commands = console
+    page, client_id = operator
+    _drain(commands)
+    page.get_by_role("button", name="Approve").click()
+    approve = _next_command(commands, oc.Approve)
+    assert (approve.client_id, approve.step) == (client_id, 2)
+    page.get_by_role("button", name="EMERGENCY STOP").click()
+    assert _next_command(commands, oc.EmergencyStop).client_id == client_id
+    page.get_by_role("button", name="Previous step").click()
+    assert _next_command(commands, oc.ShowStep).target_step == 1
+
+
+def test_console_click_on_surface_picks_query_point(console, operator) -> None:
+    app, commands = console
+    page, client_id = operator
+    _drain(commands)
+    _wait_camera(app, client_id)
+    view = app.view
+    target = int(np.argmin(np.hypot(view.query_points[:, 0] + 0.03, view.query_points[:, 1] - 0.0)))
+    on_top = view.query_points[target] + [0.0, 0.0, 0.012]  # the box's top face above the query point
+    x, y = _screen_point(app, client_id, on_top, page)
+    page.mouse.click(x, y)
+    pick = _next_command(commands, oc.PickQueryPoint)
+    picked = view.query_points[pick.index]
+    assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
+    page.get_by_text(f"Query point {pick.index}").wait_for(timeout=10_000)
+
+
+def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
+    app, _ = console
+    page, _ = operator
+    view = app.view
+    before = _scene_region(_screenshot(page))
+    page.get_by_label("Heat-map layer").click()
+    page.get_by_role("option", name=layer_style(POSTERIOR_STD).label).click()
+    deadline = time.monotonic() + 10.0
+    while app.scene.layer != POSTERIOR_STD and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert app.scene.layer == POSTERIOR_STD
+    expected = colorize(layer_style(POSTERIOR_STD), view.layers[POSTERIOR_STD])
+    assert np.array_equal(app.scene.handles.heat_map.colors, expected)
+    time.sleep(1.5)  # let the browser draw the new colours
+    after = _scene_region(_screenshot(page))
+    changed = np.abs(after - before).max(axis=-1) > 40
+    assert changed.mean() > 0.02, "the heat map in the browser did not change colour"
+    app._set_layer(POSTERIOR_MEAN)
+
+
+def test_console_viewer_without_token_has_no_controls(console, operator, viewer_context) -> None:
+    app, commands = console
+    _, operator_id = operator
+    _drain(commands)
+    page = viewer_context.new_page()
+    page.goto(f"http://127.0.0.1:{app.port}/")
+    page.get_by_text("Step 2").wait_for(timeout=LOAD_TIMEOUT_MS)
+    page.get_by_role("button", name="Unlock controls").wait_for(timeout=LOAD_TIMEOUT_MS)
+    time.sleep(1.0)
+    for label in ("Approve", "Skip", "EMERGENCY STOP", "Pause", "Resume", "Stop session", "Previous step",
+                  "Next step", "Share"):
+        assert page.get_by_role("button", name=label).count() == 0, label
+    for label in ("Mode", "Acquisition", "Heat-map layer", "Plane angle (deg)", "Step", "Observed cloud"):
+        assert page.get_by_text(label, exact=True).count() == 0, label
+    # Its only input is the login panel's token field.
+    assert _inputs(page).count() == 1
+    (viewer_id,) = set(app.server.get_clients()) - {operator_id}
+    assert not app.gate.is_operator(viewer_id)
+    # A wrong token is refused; a click on the tissue changes nothing.
+    page.get_by_role("textbox").fill("not-the-token-" + "x" * 20)
+    page.get_by_role("button", name="Unlock controls").click()
+    page.get_by_text("Wrong token").wait_for(timeout=10_000)
+    _wait_camera(app, viewer_id)
+    x, y = _screen_point(app, viewer_id, app.view.query_points[400] + [0, 0, 0.012], page)
+    page.mouse.click(x, y)
+    time.sleep(1.5)
+    assert commands.empty()
+    assert not app.gate.is_operator(viewer_id)
+
+
+def test_console_typed_token_unlocks_and_survives_reload(console, viewer_context) -> None:
+    app, _ = console
+    page = viewer_context.new_page()
+    page.goto(f"http://127.0.0.1:{app.port}/")
+    page.get_by_role("button", name="Unlock controls").wait_for(timeout=LOAD_TIMEOUT_MS)
+    page.get_by_role("textbox").fill(app.token)
+    page.get_by_role("button", name="Unlock controls").click()
+    page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
+    assert "token" not in page.url
+    page.reload()
+    page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
+
+
+def test_console_share_tunnel_is_disabled(console) -> None:
+    app, _ = console
+    with pytest.raises(ShareTunnelDisabledError):
+        app.server.request_share_url()
+    assert app.server.get_host() == "127.0.0.1"
