@@ -1,0 +1,113 @@
+"""Weight-free tissue segmentation of a real cloud: drop the dominant plane, keep the largest cluster.
+
+The paper segmented the tissue with Segment Anything, whose weights are not available here. A tissue
+sample lying on the resection surface is, geometrically, a blob on a plane, so: (1) fit the dominant
+plane by RANSAC (open3d ``segment_plane``) and remove its inliers (the surface, within
+``plane_distance_m``); (2) cluster what is left by DBSCAN (open3d ``cluster_dbscan``) and keep the largest
+cluster (the tissue), dropping instruments' stray points, speckle and outliers. Cost: DBSCAN is the
+dominant term; subsample a full-resolution frame (``depth_to_cloud(..., stride=2)``) for speed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Parameters of :func:`segment_tissue`.
+
+    Attributes:
+        plane_distance_m: RANSAC inlier distance: points closer to the plane are surface, metres.
+        ransac_iterations: RANSAC iterations of the plane fit.
+        cluster_eps_m: DBSCAN neighbourhood radius, metres (about 2-3 point spacings).
+        cluster_min_points: DBSCAN core-point neighbour count.
+        seed: seed of open3d's RANSAC sampling (results are reproducible).
+    """
+
+    plane_distance_m: float = 0.004
+    ransac_iterations: int = 1000
+    cluster_eps_m: float = 0.006
+    cluster_min_points: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("plane_distance_m", "cluster_eps_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SegmentationConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("ransac_iterations", "cluster_min_points"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"SegmentationConfig.{name} must be an int >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, eq=False)
+class TissueSegmentation:
+    """Result of :func:`segment_tissue`.
+
+    Attributes:
+        mask: (n,) bool over the input points: True for the tissue (the largest cluster off the plane).
+        points: (k, 3) float64, the tissue points (``input[mask]``), same frame and units as the input.
+        colors: (k, 3) uint8 of those points, or None if no colours were given.
+        plane: (4,) float64 (a, b, c, d) of the removed plane a x + b y + c z + d = 0, unit (a, b, c).
+        n_plane_inliers: points removed as the plane.
+        n_clusters: DBSCAN clusters found off the plane (0: nothing but plane and noise; mask all False).
+    """
+
+    mask: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray | None
+    plane: np.ndarray
+    n_plane_inliers: int
+    n_clusters: int
+
+
+def segment_tissue(
+    points: np.ndarray, colors: np.ndarray | None = None, config: SegmentationConfig = SegmentationConfig()
+) -> TissueSegmentation:
+    """Segment the tissue from a cloud of it lying on the resection surface.
+
+    Args:
+        points: (n, 3) float, metres, any frame (camera or scene); n >= 3.
+        colors: (n, 3) uint8 RGB of the points, or None.
+        config: plane and cluster parameters.
+
+    Returns:
+        The tissue mask and points, the removed plane, and counts.
+    """
+    import open3d as o3d
+
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind not in "fiu":
+        raise ValueError(f"points must be a numeric (n, 3) array, got {points.dtype} {points.shape}")
+    if len(points) < 3:
+        raise ValueError(f"points must hold at least 3 points to fit a plane, got {len(points)}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points must be finite")
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.shape != points.shape or colors.dtype != np.uint8:
+            raise ValueError(f"colors must be uint8 of shape {points.shape}, got {colors.dtype} {colors.shape}")
+    o3d.utility.random.seed(config.seed)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    plane, inliers = cloud.segment_plane(config.plane_distance_m, 3, config.ransac_iterations)
+    plane = np.asarray(plane, dtype=np.float64)
+    plane /= np.linalg.norm(plane[:3])
+    off_plane = np.ones(len(points), bool)
+    off_plane[np.asarray(inliers, dtype=np.int64)] = False
+    mask = np.zeros(len(points), bool)
+    n_clusters = 0
+    remaining = np.flatnonzero(off_plane)
+    if len(remaining):
+        labels = np.asarray(
+            cloud.select_by_index(remaining.tolist()).cluster_dbscan(config.cluster_eps_m, config.cluster_min_points)
+        )
+        n_clusters = int(labels.max()) + 1 if len(labels) else 0
+        if n_clusters:
+            largest = np.bincount(labels[labels >= 0]).argmax()
+            mask[remaining[labels == largest]] = True
+    return TissueSegmentation(
+        mask=mask, points=points[mask].astype(np.float64), colors=None if colors is None else colors[mask],
+        plane=plane, n_plane_inliers=len(inliers), n_clusters=n_clusters,
+    )
