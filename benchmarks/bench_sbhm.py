@@ -7,8 +7,10 @@ points. Printed per grid:
 - ``SBHM.update`` time at 20 EM iterations;
 - the ratio to a naive implementation (one feature row per observation, explicit inverse), both run at
   the same small number of iterations in this run (the naive one takes minutes at 20);
-- flops of one EM iteration (2 u d^2 + d^3 / 3, u distinct points) against this machine's measured dense
-  matrix-multiply rate: the ratio says how close the update is to the BLAS bound;
+- flops of one EM iteration against this machine's measured dense matrix-multiply rate: the ratio says
+  how close the update is to the BLAS bound. With u distinct points and d weights the iteration costs
+  (4/3) u^3 in the data-space form (u < d) and 2 u d^2 + d^3 / 3 in the weight-space form; the one-off
+  set-up (2 u d^2 + u^2 d) and final posterior (u d^2 + d^3 / 3) are included, spread over 20 iterations;
 - ``predict`` time (500 Monte-Carlo draws, full N x N covariance).
 """
 
@@ -68,14 +70,16 @@ def bench(grid_size: int, members: int, rate: float, naive_iters: int) -> None:
     fitted = SBHM(queries)
     fitted.update(points, labels)
     predict_s = _timed(lambda: fitted.predict(queries, n_samples=500, rng=np.random.default_rng(1)))
-    flops = 2 * u * d**2 + d**3 / 3
+    per_iteration = 4 / 3 * u**3 if u < d else 2 * u * d**2 + d**3 / 3
+    once = (2 * u * d**2 + u**2 * d if u < d else 0) + u * d**2 + d**3 / 3
+    flops = per_iteration + once / 20
     bound_s = flops / rate
     per_iter = ours_20 / 20
     print(
         f"grid {grid_size}x{grid_size} (d={d}, {len(points)} labels at {u} points):\n"
         f"  SBHM.update 20 EM iterations  {ours_20:8.3f} s  ({per_iter * 1e3:.1f} ms/iteration)\n"
         f"  naive per-row, {naive_iters} iterations   {naive_k:8.3f} s  vs ours {ours_k:.3f} s  -> {naive_k / ours_k:.1f}x faster\n"
-        f"  one EM iteration: {flops / 1e9:.2f} GFLOP, BLAS bound {bound_s * 1e3:.1f} ms -> {per_iter / bound_s:.2f}x the bound\n"
+        f"  one EM iteration (amortised): {flops / 1e9:.2f} GFLOP, BLAS bound {bound_s * 1e3:.1f} ms -> {per_iter / bound_s:.2f}x the bound\n"
         f"  predict (500 draws, {len(queries)}x{len(queries)} covariance) {predict_s:.3f} s"
     )
 

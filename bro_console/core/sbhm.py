@@ -68,6 +68,13 @@ def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
     return np.where(small, 0.125 - xi**2 / 96.0, np.tanh(safe / 2.0) / (4.0 * safe))
 
 
+def _lower_cholesky(matrix: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor from the lower triangle, always on a Fortran-ordered copy so the same
+    matrix gives bit-identical factors wherever it comes from (a C-ordered input would be factorised
+    as its transpose, with a different rounding order)."""
+    return np.tril(cholesky(np.asfortranarray(matrix), lower=True, check_finite=False))
+
+
 def sigmoid(x: np.ndarray) -> np.ndarray:
     """Numerically stable logistic function."""
     x = np.asarray(x, dtype=np.float64)
@@ -147,7 +154,7 @@ class SBHM:
     def cholesky_factor(self) -> np.ndarray:
         """Lower Cholesky factor L of the precision, S^-1 = L L^T (cached)."""
         if self._cholesky is None:
-            self._cholesky = cholesky(self.precision, lower=True, check_finite=False)
+            self._cholesky = _lower_cholesky(self.precision)
         return self._cholesky
 
     # ------------------------------------------------------------------ update
@@ -204,24 +211,67 @@ class SBHM:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
+        xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
         xi = np.zeros(phi.shape[0])
         change, converged = np.inf, False
         for iteration in range(1, n_iter + 1):
-            # E-step: P = P_prior + Phi^T diag(2 n lambda(xi)) Phi (symmetric rank-k update, lower half).
-            scaled = phi * np.sqrt(2.0 * counts * jaakkola_lambda(xi))[:, None]
-            precision_lower = blas.dsyrk(1.0, scaled, beta=1.0, c=prior_precision, trans=1, lower=1)
-            chol = cholesky(precision_lower, lower=True, check_finite=False)
-            mean = cho_solve((chol, True), rhs, check_finite=False)
-            # M-step: xi^2 = phi^T S phi + (phi^T m)^2, with phi^T S phi = ||L^-1 phi||^2.
-            projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
-            xi_new = np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            xi_new = xi_step(2.0 * counts * jaakkola_lambda(xi))
             change = float(np.max(np.abs(xi_new - xi)))
-            xi = xi_new
+            xi_previous, xi = xi, xi_new
             if tol is not None and change < tol:
                 converged = True
                 break
+        # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
+        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
+        return mean, precision, chol, iteration, change, converged
+
+    def _posterior(
+        self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """E-step: P = P_prior + Phi^T diag(weights) Phi, m = P^-1 rhs (Cholesky, no inverse)."""
+        scaled = phi * np.sqrt(weights)[:, None]
+        precision_lower = blas.dsyrk(1.0, scaled, beta=1.0, c=self.precision, trans=1, lower=1)
+        chol = _lower_cholesky(precision_lower)
+        mean = cho_solve((chol, True), rhs, check_finite=False)
         precision = np.tril(precision_lower) + np.tril(precision_lower, -1).T
-        return mean, precision, np.tril(chol), iteration, change, converged
+        return mean, precision, chol
+
+    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray):
+        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2."""
+
+        def step(weights: np.ndarray) -> np.ndarray:
+            mean, _, chol = self._posterior(phi, rhs, weights)
+            projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
+            return np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+
+        return step
+
+    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray):
+        """The same E+M step in the u-dimensional data space (u distinct points < d), by Woodbury.
+
+        With the prior covariance S_0 = (L_0 L_0^T)^-1, B = L_0^-1 Phi^T, K = Phi S_0 Phi^T = B^T B,
+        k = Phi S_0 rhs and W = diag(weights), the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
+
+            Phi S Phi^T = K - X^T X,   Phi m = k - X^T y,
+            X = L_M^-1 W^1/2 K,   y = L_M^-1 W^1/2 k,   L_M L_M^T = I + W^1/2 K W^1/2,
+
+        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once.
+        """
+        b = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        kernel = b.T @ b
+        kernel_diag = np.einsum("ij,ij->j", b, b)
+        k_rhs = b.T @ solve_triangular(self.cholesky_factor(), rhs, lower=True, check_finite=False)
+        identity = np.eye(phi.shape[0])
+
+        def step(weights: np.ndarray) -> np.ndarray:
+            root = np.sqrt(weights)
+            chol = cholesky(identity + root[:, None] * kernel * root[None, :], lower=True, check_finite=False)
+            x = solve_triangular(chol, root[:, None] * kernel, lower=True, check_finite=False)
+            y = solve_triangular(chol, root * k_rhs, lower=True, check_finite=False)
+            variance = np.maximum(kernel_diag - np.einsum("ij,ij->j", x, x), 0.0)
+            return np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
+
+        return step
 
     # ------------------------------------------------------------------ prediction
     def covariance(self) -> np.ndarray:

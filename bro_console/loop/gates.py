@@ -1,0 +1,155 @@
+"""Approval gates: the pending proposals an operator decides on, and how a decision is validated.
+
+A step has two gates (issue 5): the *retraction* gate (expose q* with a plane) and the *incision* gate
+(cut the candidates). In ``autonomous`` mode a gate approves at once; in ``supervised`` mode it waits for
+an operator :class:`Decision`. Overrides are validated against the pending proposal and re-planned where
+needed; an invalid decision is refused with a reason and the proposal stays pending. Nothing here talks
+to a robot: the loop executes what a gate returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from bro_console.core.retraction import RetractionPlane, plan_retraction
+
+DECISION_KINDS = ("approve", "override", "skip", "pause", "stop")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """An operator's decision at a gate.
+
+    Attributes:
+        gate: "retraction" or "incision".
+        kind: "approve" (execute the pending proposal), "override" (change it; it stays pending until
+            approved), "skip" (retraction: observe without retracting; incision: cut nothing), "pause"
+            or "stop" (end the run).
+        operator: who decided (a console client id, a script name, "autonomous").
+        q_star_index: override of the acquisition point (index into the query points).
+        plane: override of the plane, (a, b, c) with the lifted side a x + b y >= c; (a, b) is normalised.
+        incision_indices: override of the points to cut (indices into the query points).
+    """
+
+    gate: str
+    kind: str
+    operator: str = "operator"
+    q_star_index: int | None = None
+    plane: tuple[float, float, float] | None = None
+    incision_indices: tuple[int, ...] | None = None
+
+    def payload(self) -> dict:
+        """The override's details as JSON (stored with the step)."""
+        data: dict = {}
+        if self.q_star_index is not None:
+            data["q_star_index"] = int(self.q_star_index)
+        if self.plane is not None:
+            data["plane"] = [float(v) for v in self.plane]
+        if self.incision_indices is not None:
+            data["incision_indices"] = [int(i) for i in self.incision_indices]
+        return data
+
+
+@dataclass(frozen=True, eq=False)
+class RetractionProposal:
+    """The retraction pending at the retraction gate.
+
+    Attributes:
+        q_star_index: index of q* in the query points.
+        plane: the retraction plane (lifts q*).
+        lifted_mask: (N,) bool, lifted query points.
+        cost: sum of p(attached) over the lifted points (the planner's objective).
+        overridden: True when an operator changed q* or the plane.
+    """
+
+    q_star_index: int
+    plane: RetractionPlane
+    lifted_mask: np.ndarray
+    cost: float
+    overridden: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class IncisionProposal:
+    """The incision pending at the incision gate.
+
+    Attributes:
+        indices: (k,) int64 query-point indices to cut.
+        visible: (N,) bool, query points the ensemble saw at this step (only these may be cut).
+        overridden: True when an operator changed the set.
+    """
+
+    indices: np.ndarray
+    visible: np.ndarray
+    overridden: bool = False
+
+
+@dataclass(frozen=True)
+class DecisionResult:
+    """Whether a decision was accepted, and why not."""
+
+    accepted: bool
+    reason: str = ""
+
+
+@dataclass
+class GateContext:
+    """What validation of a retraction override needs: the grid, the current map, the planner's rng seed."""
+
+    query_points: np.ndarray
+    p_attached: np.ndarray
+    plane_samples: int
+    planner_seed: list[int] = field(default_factory=list)
+
+
+def normalised_plane(plane: tuple[float, float, float]) -> RetractionPlane:
+    """A RetractionPlane from (a, b, c) of any scale: (a, b, c) / ||(a, b)||."""
+    a, b, c = (float(v) for v in plane)
+    norm = float(np.hypot(a, b))
+    if not (np.isfinite(norm) and np.isfinite(c)) or norm < 1e-12:
+        raise ValueError(f"plane must be finite (a, b, c) with (a, b) != 0, got {plane}")
+    return RetractionPlane((a / norm, b / norm), c / norm)
+
+
+def apply_retraction_override(
+    proposal: RetractionProposal, decision: Decision, context: GateContext
+) -> RetractionProposal:
+    """The proposal after an override; ValueError (with the reason) if the override is invalid.
+
+    A new q* without a plane is re-planned with the same planner as the loop; a given plane must lift
+    the (new or current) q*.
+    """
+    n = context.query_points.shape[0]
+    q_star = proposal.q_star_index if decision.q_star_index is None else decision.q_star_index
+    if not isinstance(q_star, (int, np.integer)) or not 0 <= int(q_star) < n:
+        raise ValueError(f"q* must be a query point index in [0, {n}), got {decision.q_star_index!r}")
+    q_star = int(q_star)
+    if decision.plane is None:
+        if decision.q_star_index is None:
+            raise ValueError("an override needs a new q* or a new plane")
+        rng = np.random.default_rng(context.planner_seed + [q_star])
+        plan = plan_retraction(context.query_points, context.p_attached, q_star, context.plane_samples, rng)
+        return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost, overridden=True)
+    plane = normalised_plane(decision.plane)
+    if plane.signed_distance(context.query_points[q_star : q_star + 1])[0] < 0.0:
+        raise ValueError(f"the plane {plane.as_tuple()} does not lift q* (query point {q_star})")
+    lifted = plane.lifted(context.query_points)
+    cost = float(context.p_attached[lifted].sum())
+    return RetractionProposal(q_star, plane, lifted, cost, overridden=True)
+
+
+def apply_incision_override(proposal: IncisionProposal, decision: Decision) -> IncisionProposal:
+    """The incision set after an override; ValueError if a point is not a visible query point."""
+    if decision.incision_indices is None:
+        raise ValueError("an incision override needs incision_indices")
+    indices = np.asarray(decision.incision_indices, dtype=np.int64).reshape(-1)
+    n = proposal.visible.shape[0]
+    bad = indices[(indices < 0) | (indices >= n)]
+    if bad.size:
+        raise ValueError(f"incision point {int(bad[0])} is not a query point index in [0, {n})")
+    hidden = indices[~proposal.visible[indices]]
+    if hidden.size:
+        raise ValueError(f"incision point {int(hidden[0])} is occluded at this step: only visible points can be cut")
+    return replace(proposal, indices=np.unique(indices), overridden=True)

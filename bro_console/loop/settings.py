@@ -1,0 +1,84 @@
+"""Settings of one dissection run (issue 5: everything a run may vary, stored with the session)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.core.incision import PRESETS, IncisionRule
+
+GATE_MODES = ("autonomous", "supervised")
+CLASSIFIERS = ("ensemble", "single-noisy")
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Per-run settings of the loop (Algorithm 1).
+
+    Attributes:
+        acquisition: "ei", "nei", "ucb" or "random" (paper's baseline).
+        eps: acquisition parameter; None = the paper's (EI 1.0, nEI 1.0, UCB 2.0).
+        gamma: SBHM RBF width, m^-2 (1e4).
+        prior_variance: SBHM prior variance sigma (1e4).
+        em_iterations: EM iterations per update (the paper's method: 20).
+        em_tol: optional EM stopping tolerance on xi (a different posterior; see SPEC section 2).
+        incision_preset: "simulation" (0.9, 50 %) or "real-world" (0.83, 41 %).
+        classifier: "ensemble" (all members) or "single-noisy" (member 0 with Gaussian logit noise).
+        logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).
+        mc_samples: Monte-Carlo draws for Sigma_f.
+        plane_samples: candidate planes for the retraction planner.
+        max_steps: step limit (paper: 20).
+        mode: "autonomous" (gates approve at once) or "supervised" (gates wait for the operator).
+        seed: seed of every random choice of the run.
+    """
+
+    acquisition: str = "ei"
+    eps: float | None = None
+    gamma: float = 1e4
+    prior_variance: float = 1e4
+    em_iterations: int = 20
+    em_tol: float | None = None
+    incision_preset: str = "simulation"
+    classifier: str = "ensemble"
+    logit_noise_std: float = 2.0
+    mc_samples: int = 500
+    plane_samples: int = 2000
+    max_steps: int = 20
+    mode: str = "autonomous"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.acquisition in ACQUISITION_FUNCTIONS, f"acquisition must be one of {ACQUISITION_FUNCTIONS}"),
+            (self.incision_preset in PRESETS, f"incision_preset must be one of {tuple(PRESETS)}"),
+            (self.classifier in CLASSIFIERS, f"classifier must be one of {CLASSIFIERS}"),
+            (self.mode in GATE_MODES, f"mode must be one of {GATE_MODES}"),
+            (self.gamma > 0 and self.prior_variance > 0, "gamma and prior_variance must be positive"),
+            (self.em_iterations >= 1 and self.max_steps >= 1, "em_iterations and max_steps must be >= 1"),
+            (self.mc_samples >= 2 and self.plane_samples >= 1, "mc_samples >= 2 and plane_samples >= 1"),
+            (self.em_tol is None or self.em_tol > 0, "em_tol must be None or positive"),
+            (self.logit_noise_std >= 0, "logit_noise_std must be >= 0"),
+            (0 <= self.seed < 2**63, "seed must be in [0, 2**63)"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"LoopSettings: {message}")
+
+    @property
+    def incision_rule(self) -> IncisionRule:
+        """The incision rule of the preset."""
+        return PRESETS[self.incision_preset]
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-JSON form (stored in the session row)."""
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> "LoopSettings":
+        """Inverse of :meth:`to_json`; unknown keys are refused with their names."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"LoopSettings: unknown settings {unknown}")
+        return cls(**data)
