@@ -37,7 +37,7 @@ def _exactly_symmetric(matrix: np.ndarray) -> bool:
     return bool(np.array_equal(bits, np.ascontiguousarray(bits.T)))
 
 
-def pack_arrays(arrays: dict[str, np.ndarray], *, compress: bool = True) -> bytes:
+def pack_arrays(arrays: dict[str, np.ndarray], *, compress: bool = False) -> bytes:
     """npz bytes of ``arrays`` (keys must not contain '/'); symmetric matrices in SYMMETRIC_KEYS packed."""
     stored: dict[str, np.ndarray] = {}
     for key, value in arrays.items():
@@ -100,7 +100,7 @@ def step_arrays(record: StepRecord) -> dict[str, np.ndarray]:
     return arrays
 
 
-def step_row(record: StepRecord, *, compress: bool = True) -> dict[str, Any]:
+def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
     """Column values of the ``steps`` row for ``record`` (see the schema in ``session_store``)."""
     plane = record.proposal.plane
     metrics = record.metrics

@@ -148,8 +148,10 @@ class SessionStore:
     Args:
         path: the database file; created (with its schema) unless ``create`` is False.
         create: False to refuse a missing file (FileNotFoundError) instead of creating one.
-        compress: store arrays with ``np.savez_compressed`` (True) or uncompressed ``np.savez`` (faster,
-            about 10 % larger for float64 maps); either way the round trip is bit-exact.
+        compress: store arrays with ``np.savez_compressed`` (True) or ``np.savez`` (False, the default):
+            the SBHM precision and Sigma_f are full-entropy float64 that deflate only to about 0.88 of
+            their size, at 8x the write time (30 x 30 grid: 6.8 vs 7.7 MB, 860 vs 110 ms per step; see
+            ``benchmarks/bench_store.py``). Either way the round trip is bit-exact.
         before_commit: fault-injection hook for tests, called inside the step transaction just before
             COMMIT (e.g. to kill the process there).
 
@@ -161,7 +163,7 @@ class SessionStore:
         path: str | Path,
         *,
         create: bool = True,
-        compress: bool = True,
+        compress: bool = False,
         before_commit: Callable[[], None] | None = None,
     ) -> None:
         self.path = Path(path)

@@ -68,12 +68,12 @@ def test_every_field_round_trips_bit_exact(tmp_path):
     assert [r.index for r in reopened.steps(session_id)] == [0, 1, 2]
 
 
-def test_uncompressed_store_is_also_bit_exact_and_asymmetric_matrices_survive(tmp_path):
+def test_compressed_store_is_also_bit_exact_and_asymmetric_matrices_survive(tmp_path):
     record = make_record(0)
     assert not np.array_equal(record.sigma_f, record.sigma_f.T)  # the factory's Sigma_f is not symmetric
     symmetric_precision = record.sbhm_state["precision"]
     assert np.array_equal(symmetric_precision, symmetric_precision.T)
-    store = SessionStore(tmp_path / "raw.db", compress=False)
+    store = SessionStore(tmp_path / "deflated.db", compress=True)
     session_id = store.create_session(make_info())
     store.append_step(session_id, record)
     assert_records_identical(store.step(session_id, 0), record)
