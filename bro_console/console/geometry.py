@@ -194,3 +194,36 @@ def ring_segments(centres: np.ndarray, radii: np.ndarray, *, n: int = 32) -> np.
     circle = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
     pts = np.asarray(centres)[:, None, :] + np.asarray(radii)[:, None, None] * circle[None]
     return np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
+
+
+def grid_raster(query_points: np.ndarray, *, pixels_per_cell: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which query point each pixel of a top-down image of the grid shows (nearest in xy).
+
+    The heat map is drawn as one unlit image lying on S, so it keeps its true colours under any lighting and
+    stays flat from any view angle. A pixel shows its nearest query point if that lies within half a grid
+    spacing per axis (a regular grid tiles completely), else nothing.
+
+    Args:
+        query_points: (N, 3) metres, scene frame.
+        pixels_per_cell: image pixels per grid spacing.
+
+    Returns:
+        index (H, W) int64 into ``query_points`` (-1: empty), row 0 at the smallest y (viser images follow the
+        OpenCV convention: image rows grow along the local +y axis); xy_min (2,), xy_max (2,) metres, the
+        image's extent in the scene.
+    """
+    q = np.asarray(query_points, dtype=np.float64)[:, :2]
+    spacing = grid_spacing(query_points)
+    xy_min = q.min(axis=0) - spacing / 2
+    xy_max = q.max(axis=0) + spacing / 2
+    pixel = spacing / pixels_per_cell
+    w, h = (int(np.ceil(e / pixel)) for e in xy_max - xy_min)
+    xy_max = xy_min + pixel * np.array([w, h])
+    xs = xy_min[0] + (np.arange(w) + 0.5) * pixel
+    ys = xy_min[1] + (np.arange(h) + 0.5) * pixel
+    px, py = np.meshgrid(xs, ys, indexing="xy")
+    centres = np.column_stack([px.ravel(), py.ravel()])
+    _, nearest = cKDTree(q).query(centres)
+    near = np.all(np.abs(centres - q[nearest]) <= spacing * 0.5 + 1e-9, axis=1)
+    index = np.where(near, nearest, -1).reshape(h, w)
+    return index, xy_min, xy_max

@@ -29,7 +29,7 @@ class StatusPanel:
     """
 
     def __init__(self, server: viser.ViserServer) -> None:
-        with server.gui.add_folder("Status", order=10):
+        with server.gui.add_folder("Status", order=-950):
             self.status = server.gui.add_markdown("Waiting for the first step.")
             self.legend = server.gui.add_image(np.full((64, 320, 3), 255, dtype=np.uint8), format="png")
 

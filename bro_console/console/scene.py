@@ -56,7 +56,7 @@ class SceneHandles:
     surface: viser.MeshHandle
     tissue: viser.MeshHandle
     cloud: viser.PointCloudHandle
-    heat_map: viser.PointCloudHandle
+    heat_map: viser.ImageHandle
     lifted_region: viser.MeshHandle
     lifted_outline: viser.LineSegmentsHandle
     retraction_plane: viser.MeshHandle
@@ -89,6 +89,8 @@ class ConsoleScene:
         self._layer: str | None = None
         self._handles: SceneHandles | None = None
         self._pick_callbacks: list[PickCallback] = []
+        self._raster: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._heat_colors: np.ndarray | None = None
         server.scene.configure_environment_map(self._options.environment_map)
         server.scene.configure_default_lights(True, cast_shadow=False)
 
@@ -103,6 +105,11 @@ class ConsoleScene:
     def view(self) -> ConsoleView | None:
         """The view drawn last (None before the first :meth:`draw`)."""
         return self._view
+
+    @property
+    def heat_map_colors(self) -> np.ndarray | None:
+        """(N, 3) uint8 colour of each query point in the heat map shown (None before the first draw)."""
+        return self._heat_colors
 
     @property
     def layer(self) -> str | None:
@@ -140,8 +147,8 @@ class ConsoleScene:
         if self._view is None or name not in self._view.layers:
             known = [] if self._view is None else sorted(self._view.layers)
             raise ValueError(f"name must be one of {known}, got {name!r}")
+        self._paint_heat_map(self._view, name)
         self._layer = name
-        self.handles.heat_map.colors = colorize(layer_style(name), self._view.layers[name])
 
     def set_cloud_visible(self, visible: bool) -> None:
         """Show or hide the observed point cloud."""
@@ -166,16 +173,14 @@ class ConsoleScene:
                                    receive_shadow=False)
         cloud = s.add_point_cloud("/cloud", _EMPTY_POINT, CLOUD_COLOR, point_size=self._options.cloud_point_size,
                                   point_shape="circle", precision="float32")
-        heat_map = s.add_point_cloud("/heat_map", (view.query_points + [0, 0, 0.0005]).astype(np.float32),
-                                     np.zeros((view.n_query_points, 3), dtype=np.uint8),
-                                     point_size=0.95 * spacing, point_shape="square", precision="float32",
-                                     point_shading="flat")
+        heat_map = s.add_image("/heat_map", np.zeros((2, 2, 4), dtype=np.uint8), 1.0, 1.0, format="png",
+                               cast_shadow=False, receive_shadow=False)
         lifted = s.add_mesh_simple("/lifted_region", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFTED_COLOR,
                                    opacity=0.35, side="double", cast_shadow=False, receive_shadow=False)
         outline = s.add_line_segments("/lifted_outline", _EMPTY_SEGMENT, PLANE_COLOR, thickness=3.0,
                                       thickness_units="screen")
         plane = s.add_mesh_simple("/retraction_plane", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=PLANE_COLOR,
-                                  opacity=0.35, side="double", flat_shading=True, cast_shadow=False,
+                                  opacity=0.3, side="double", material="toon3", cast_shadow=False,
                                   receive_shadow=False)
         sv, sf = geometry.star_mesh(max(1.6 * spacing, 0.006), thickness=0.0025)
         star = s.add_mesh_simple("/acquisition_star", sv.astype(np.float32), sf, color=GOLD, flat_shading=True,
@@ -183,7 +188,7 @@ class ConsoleScene:
         stem = s.add_line_segments("/acquisition_stem", _EMPTY_SEGMENT, GOLD, thickness=3.0,
                                    thickness_units="screen")
         candidates = s.add_point_cloud("/incision_candidates", _EMPTY_POINT, INCISION_PINK,
-                                       point_size=0.6 * spacing, point_shape="circle", precision="float32",
+                                       point_size=0.4 * spacing, point_shape="circle", precision="float32",
                                        point_shading="flat")
         cuts = s.add_line_segments("/cut_discs", _EMPTY_SEGMENT, CUT_COLOR, thickness=3.0,
                                    thickness_units="screen")
@@ -208,8 +213,7 @@ class ConsoleScene:
         else:
             h.cloud.visible = False
 
-        h.heat_map.points = (view.query_points + [0, 0, 0.0005]).astype(np.float32)
-        h.heat_map.colors = colorize(layer_style(self._layer or ""), view.layers[self._layer or ""])
+        self._paint_heat_map(view, self._layer or "")
 
         lo, hi = self._footprint(view)
         pad = 0.5 * geometry.grid_spacing(view.query_points)
@@ -290,6 +294,24 @@ class ConsoleScene:
             if name not in shown:
                 node.visible = False
 
+    def _paint_heat_map(self, view: ConsoleView, layer: str) -> None:
+        """Colour the query grid by ``layer``, as an unlit RGBA image lying just above S."""
+        h = self.handles
+        if self._raster is None or not np.array_equal(self._raster[3], view.query_points):
+            index, lo, hi = geometry.grid_raster(view.query_points)
+            self._raster = (index, lo, hi, view.query_points.copy())
+            h.heat_map.render_width, h.heat_map.render_height = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+            z = float(view.query_points[:, 2].mean()) + 0.0005
+            h.heat_map.position = (float(lo[0] + hi[0]) / 2, float(lo[1] + hi[1]) / 2, z)
+        index = self._raster[0]
+        colors = colorize(layer_style(layer), view.layers[layer])
+        rgba = np.zeros((*index.shape, 4), dtype=np.uint8)
+        inside = index >= 0
+        rgba[inside, :3] = colors[index[inside]]
+        rgba[inside, 3] = 255
+        h.heat_map.image = rgba
+        self._heat_colors = colors
+
     @staticmethod
     def _footprint(view: ConsoleView) -> tuple[np.ndarray, np.ndarray]:
         """xy bounding box (lo (2,), hi (2,)) of the query grid and the tissue, metres."""
@@ -297,17 +319,22 @@ class ConsoleScene:
         return xy.min(axis=0), xy.max(axis=0)
 
     def _frame_camera(self, view: ConsoleView) -> None:
-        """Look at the tissue from the front and above, far enough to see the whole footprint."""
+        """Look at the tissue from the front (-y) and above, far enough to see the whole footprint.
+
+        The look-at point sits right of the footprint's centre, so the tissue appears left of the middle of the
+        canvas, clear of the control panel that floats over its right side.
+        """
         lo, hi = self._footprint(view)
-        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, float(view.query_points[:, 2].mean())])
         extent = float(np.max(hi - lo))
-        eye = centre + np.array([0.0, -0.8 * extent, 0.95 * extent])
+        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, float(view.query_points[:, 2].mean())])
+        target = centre + np.array([0.22 * extent, 0.0, 0.0])
+        eye = target + np.array([0.0, -0.75 * extent, 0.9 * extent])
         cam = self._server.initial_camera
-        cam.look_at = tuple(centre)
+        cam.look_at = tuple(target)
         cam.position = tuple(eye)
         cam.up = (0.0, 0.0, 1.0)
         for client in self._server.get_clients().values():
-            client.camera.look_at = centre
+            client.camera.look_at = target
             client.camera.position = eye
 
     def _handle_click(self, event: viser.SceneNodePointerEvent) -> None:

@@ -3,11 +3,7 @@ free loopback port, and Debian's headless Chromium driven by Playwright (torn do
 
 from __future__ import annotations
 
-import queue
-from collections.abc import Iterator
-
 import numpy as np
-import pytest
 
 from bro_console.camera.frames import CameraIntrinsics, look_at
 from bro_console.console import view_state as vs

@@ -178,7 +178,7 @@ def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
         time.sleep(0.05)
     assert app.scene.layer == POSTERIOR_STD
     expected = colorize(layer_style(POSTERIOR_STD), view.layers[POSTERIOR_STD])
-    assert np.array_equal(app.scene.handles.heat_map.colors, expected)
+    assert np.array_equal(app.scene.heat_map_colors, expected)
     time.sleep(1.5)  # let the browser draw the new colours
     after = _scene_region(_screenshot(page))
     changed = np.abs(after - before).max(axis=-1) > 40

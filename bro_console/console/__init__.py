@@ -1,0 +1,4 @@
+"""The viser operator console: ``Console`` (app.py) serves ``ConsoleView`` steps (view_state.py) to browsers,
+draws them (scene.py), gates controls behind the operator token (access.py) and emits ``OperatorCommand``s
+(operator_commands.py) from the operator's panel (panels.py). Import submodules directly: this package
+imports nothing heavy by itself."""

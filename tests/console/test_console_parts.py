@@ -1,0 +1,136 @@
+"""The console's parts without a browser: view validation, geometry, colours, token, scene updates."""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+
+import numpy as np
+import pytest
+from conftest import box_mesh, synthetic_view
+
+from bro_console.console import geometry
+from bro_console.console import view_state as vs
+from bro_console.console.access import AccessGate, new_token, operator_url
+from bro_console.console.layers import colorbar_image, colorize, layer_style
+
+
+def test_console_view_rejects_bad_input_naming_the_argument() -> None:
+    view = synthetic_view()
+    with pytest.raises(ValueError, match="posterior_std"):
+        dataclasses.replace(view, layers={**view.layers, vs.POSTERIOR_STD: np.zeros(5)})
+    with pytest.raises(ValueError, match="acquisition_index"):
+        dataclasses.replace(view, acquisition_index=900)
+    with pytest.raises(ValueError, match="unit vector"):
+        dataclasses.replace(view, retraction_plane=(1.0, 1.0, 0.0))
+    with pytest.raises(ValueError, match="tissue faces"):
+        dataclasses.replace(view, tissue_faces=view.tissue_faces + len(view.tissue_vertices))
+    with pytest.raises(ValueError, match="incision_candidates"):
+        dataclasses.replace(view, incision_candidates=np.array([-1]))
+    with pytest.raises(ValueError, match="cloud_colors"):
+        dataclasses.replace(view, cloud_colors=np.zeros((3, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match="latest_step"):
+        dataclasses.replace(view, step=3, latest_step=2)
+    assert view.newest_step == view.step == 0
+
+
+def test_console_star_mesh_is_closed_and_flat() -> None:
+    import trimesh
+
+    v, f = geometry.star_mesh(0.01, thickness=0.002)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+    assert np.isclose(np.ptp(v[:, 2]), 0.002) and np.isclose(np.abs(v[:, :2]).max(), 0.01)
+
+
+def test_console_ray_hits_box_top_and_picks_query_point_below() -> None:
+    v, f = box_mesh((0.10, 0.08, 0.012))
+    hit = geometry.ray_mesh_hit(np.array([0.01, 0.02, 1.0]), np.array([0.0, 0.0, -1.0]), v, f)
+    assert np.allclose(hit, [0.01, 0.02, 0.012])
+    assert geometry.ray_mesh_hit(np.array([0.2, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), v, f) is None
+    query = synthetic_view().query_points
+    target = 465
+    top = query[target] + [0.0, 0.0, 0.012]
+    eye = np.array([0.0, -0.12, 0.15])
+    picked = geometry.pick_query_point(eye, top - eye, query, v, f)
+    assert picked == target
+    # Outside the tissue the ray lands on the grid plane; far outside the grid nothing is picked.
+    corner = query[0]
+    assert geometry.pick_query_point(eye, corner - eye, query, v, f) == 0
+    assert geometry.pick_query_point(eye, np.array([0.5, 0.5, 0.0]) - eye, query, v, f) is None
+    assert geometry.pick_query_point(eye, np.array([0.0, 0.0, 1.0]), query, v, f) is None
+
+
+def test_console_lifted_polygon_and_hinge_quad() -> None:
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    poly = geometry.half_plane_polygon(lo, hi, (1.0, 0.0, 0.5))  # lifted: x >= 0.5
+    x, y = poly[:, 0], poly[:, 1]
+    area = 0.5 * abs(np.dot(x, np.roll(y, 1)) - np.dot(y, np.roll(x, 1)))
+    assert np.isclose(area, 1.0) and np.all(x >= 0.5 - 1e-12)
+    assert len(geometry.half_plane_polygon(lo, hi, (1.0, 0.0, 2.0))) == 0
+    assert len(geometry.fan_triangles(len(poly))) == len(poly) - 2
+    a, b = np.cos(0.3), np.sin(0.3)
+    verts, faces = geometry.hinge_quad(lo, hi, (a, b, 0.2), 0.05, 0.0)
+    assert np.allclose(verts[:, :2] @ [a, b], 0.2) and np.allclose(np.ptp(verts[:, 2]), 0.05)
+    assert geometry.hinge_quad(lo, hi, (1.0, 0.0, 3.0), 0.05, 0.0) is None
+    rings = geometry.ring_segments(np.array([[0.0, 0.0, 0.0]]), np.array([0.01]), n=16)
+    assert rings.shape == (16, 2, 3) and np.allclose(np.linalg.norm(rings[..., :2], axis=-1), 0.01)
+
+
+def test_console_layer_colours_and_legend() -> None:
+    style = layer_style(vs.POSTERIOR_MEAN)
+    colours = colorize(style, np.array([0.0, 0.5, 1.0, 2.0]))
+    assert colours.dtype == np.uint8 and colours.shape == (4, 3)
+    assert np.array_equal(colours[2], colours[3])  # clipped to the fixed [0, 1] range
+    auto = colorize(layer_style(vs.ACQUISITION), np.array([3.0, 4.0]))
+    assert not np.array_equal(auto[0], auto[1])  # auto-scaled
+    assert layer_style("my_layer").label == "My layer"
+    image = colorbar_image(style, np.array([0.0, 1.0]))
+    assert image.shape == (72, 320, 3) and image.std() > 20
+
+
+def test_console_token_and_gate_checks() -> None:
+    import viser
+
+    token = new_token()
+    assert len(token) == 43 and token != new_token()
+    assert operator_url("127.0.0.1", 8080, token) == f"http://127.0.0.1:8080/?token={token}"
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        with pytest.raises(ValueError, match="token"):
+            AccessGate(server, "short", on_operator=lambda client: None)
+        gate = AccessGate(server, token, on_operator=lambda client: None)
+        assert gate.check(token) and gate.check(f" {token}\n")
+        assert not gate.check(token[:-1]) and not gate.check("")
+        assert not gate.is_operator(0) and gate.operator_ids == frozenset()
+    finally:
+        server.stop()
+
+
+def test_console_scene_updates_in_place() -> None:
+    from bro_console.console.app import Console
+    from bro_console.console.scene import SceneOptions
+
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        app.show(synthetic_view(0))
+        handles = app.scene.handles
+        tissue, heat = handles.tissue, handles.heat_map
+        bare = dataclasses.replace(synthetic_view(1), acquisition_index=None, retraction_plane=None,
+                                   lifted_mask=None, camera=None, cloud_points=None)
+        app.show(bare)
+        assert app.scene.handles.tissue is tissue and app.scene.handles.heat_map is heat
+        assert not handles.star.visible and not handles.retraction_plane.visible and not handles.camera.visible
+        assert not handles.cloud.visible
+        view = synthetic_view(2)
+        app.show(view)
+        assert handles.star.visible and handles.retraction_plane.visible and handles.lifted_region.visible
+        assert np.allclose(handles.star.position[:2], view.query_points[view.acquisition_index, :2])
+        assert handles.star.position[2] > 0.012  # above the tissue's top
+        expected = colorize(layer_style(vs.POSTERIOR_MEAN), view.layers[vs.POSTERIOR_MEAN])
+        assert np.array_equal(app.scene.heat_map_colors, expected)
+        with pytest.raises(ValueError, match="name must be one of"):
+            app.scene.set_layer("no_such_layer")
+    finally:
+        app.stop()
