@@ -24,7 +24,7 @@ class SegmentationConfig:
         ransac_iterations: RANSAC iterations of the plane fit.
         cluster_eps_m: DBSCAN neighbourhood radius, metres (about 2-3 point spacings).
         cluster_min_points: DBSCAN core-point neighbour count.
-        seed: seed of open3d's RANSAC sampling (results are reproducible).
+        seed: seed of open3d's RANSAC sampling (with the least-squares refit, results are reproducible).
     """
 
     plane_distance_m: float = 0.004
@@ -50,7 +50,8 @@ class TissueSegmentation:
         mask: (n,) bool over the input points: True for the tissue (the largest cluster off the plane).
         points: (k, 3) float64, the tissue points (``input[mask]``), same frame and units as the input.
         colors: (k, 3) uint8 of those points, or None if no colours were given.
-        plane: (4,) float64 (a, b, c, d) of the removed plane a x + b y + c z + d = 0, unit (a, b, c).
+        plane: (4,) float64 (a, b, c, d) of the removed plane a x + b y + c z + d = 0, unit (a, b, c),
+            d >= 0 (least-squares refit on the RANSAC inliers).
         n_plane_inliers: points removed as the plane.
         n_clusters: DBSCAN clusters found off the plane (0: nothing but plane and noise; mask all False).
     """
@@ -61,6 +62,30 @@ class TissueSegmentation:
     plane: np.ndarray
     n_plane_inliers: int
     n_clusters: int
+
+
+def _refine_plane(points: np.ndarray, plane: np.ndarray, distance_m: float, rounds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares refit of a RANSAC plane on its inliers until the inlier set stops changing.
+
+    open3d runs RANSAC on several threads, so its plane varies slightly from run to run even with a
+    fixed seed; the refit converges to the same plane and inlier set from any of them.
+    Returns the plane (a, b, c, d) with unit normal, signed so that d >= 0 (the frame's origin, i.e. the
+    camera for a camera-frame cloud, is on the positive side), and the (n,) inlier mask.
+    """
+    plane = plane / np.linalg.norm(plane[:3])
+    inliers = np.abs(points @ plane[:3] + plane[3]) <= distance_m
+    for _ in range(rounds):
+        if inliers.sum() < 3:
+            break
+        centroid = points[inliers].mean(axis=0)
+        normal = np.linalg.svd(points[inliers] - centroid, full_matrices=False)[2][-1]
+        normal = normal if normal @ plane[:3] >= 0 else -normal
+        plane = np.append(normal, -normal @ centroid)
+        refit = np.abs(points @ normal + plane[3]) <= distance_m
+        if np.array_equal(refit, inliers):
+            break
+        inliers = refit
+    return (plane if plane[3] >= 0 else -plane), inliers
 
 
 def segment_tissue(
@@ -92,10 +117,9 @@ def segment_tissue(
     o3d.utility.random.seed(config.seed)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     plane, inliers = cloud.segment_plane(config.plane_distance_m, 3, config.ransac_iterations)
-    plane = np.asarray(plane, dtype=np.float64)
-    plane /= np.linalg.norm(plane[:3])
-    off_plane = np.ones(len(points), bool)
-    off_plane[np.asarray(inliers, dtype=np.int64)] = False
+    plane, on_plane = _refine_plane(points.astype(np.float64), np.asarray(plane, np.float64),
+                                    config.plane_distance_m)
+    off_plane = ~on_plane
     mask = np.zeros(len(points), bool)
     n_clusters = 0
     remaining = np.flatnonzero(off_plane)
@@ -109,5 +133,5 @@ def segment_tissue(
             mask[remaining[labels == largest]] = True
     return TissueSegmentation(
         mask=mask, points=points[mask].astype(np.float64), colors=None if colors is None else colors[mask],
-        plane=plane, n_plane_inliers=len(inliers), n_clusters=n_clusters,
+        plane=plane, n_plane_inliers=int(on_plane.sum()), n_clusters=n_clusters,
     )

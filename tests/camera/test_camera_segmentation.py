@@ -48,6 +48,8 @@ def test_keeps_the_bump_and_drops_plane_blob_and_outliers():
     np.testing.assert_array_equal(result.colors, colors[result.mask])
     again = segment_tissue(points, colors)
     np.testing.assert_array_equal(again.mask, result.mask)
+    np.testing.assert_array_equal(again.plane, result.plane)
+    assert result.plane[3] >= 0
 
 
 def test_plane_only_gives_an_empty_mask_and_bad_input_is_refused():
