@@ -1,0 +1,103 @@
+"""The protocol every robot backend implements (simulator, dVRK), and the records it returns.
+
+The dissection loop talks to a :class:`RobotDriver` only: it observes, carries out a planned retraction
+(grasp, carry along the waypoints, hold), releases, has an incision carried out, and can stop the arm at
+once from any thread. Any failure of the arm or its link is a :class:`DriverFault`; the loop pauses on it,
+keeps its state, and retries the command once the operator says the arm is back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from bro_console.camera.frames import RGBDFrame
+from bro_console.robot.trajectory import RetractionTrajectory
+
+
+class DriverFault(RuntimeError):
+    """The arm cannot carry out or finish a command (lost link, stale state, not converged, stopped).
+
+    The driver has stopped the arm where possible. It keeps no latched fault state: once the cause is gone
+    (the arm publishes again) the next command works; an emergency stop stays latched until
+    :meth:`RobotDriver.clear_stop`.
+    """
+
+
+class WorkspaceError(DriverFault, ValueError):
+    """A commanded goal lies outside the driver's workspace box; nothing was sent to the arm."""
+
+
+@dataclass(frozen=True)
+class JointState:
+    """Joint state of the arm, for rendering.
+
+    Attributes:
+        names: joint names in DH order.
+        positions: (6,) float64, rad (m for the insertion joint).
+        jaw_rad: jaw opening angle, rad.
+        timestamp_s: time of the measurement in seconds (monotonic clock of the driver's process).
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    jaw_rad: float
+    timestamp_s: float
+
+
+@dataclass(frozen=True)
+class IncisionReport:
+    """Outcome of :meth:`RobotDriver.execute_incision`.
+
+    Attributes:
+        points: (n, 3) float64, metres, scene frame: the incision points that were requested.
+        performed: True if the cut was made (simulator) or the operator confirmed it was made (real robot).
+        performed_by: "simulator", "operator" or "robot".
+        note: free text from the backend or the operator (why it was not performed, etc.).
+        seconds: wall time from the request to the outcome.
+    """
+
+    points: np.ndarray
+    performed: bool
+    performed_by: str
+    note: str
+    seconds: float
+
+
+@runtime_checkable
+class RobotDriver(Protocol):
+    """Backend-independent arm interface used by the dissection loop.
+
+    Every motion method blocks until the motion has finished (or raises :class:`DriverFault`); ``stop``
+    may be called from any other thread and makes a blocked motion raise :class:`DriverFault` at once.
+    """
+
+    def observe(self) -> RGBDFrame:
+        """One RGB-D frame of the scene (camera frame + ``camera_to_scene``)."""
+        ...
+
+    def execute_retraction(self, trajectory: RetractionTrajectory) -> None:
+        """Grasp at the trajectory's grasp point, carry along its waypoints, and hold at the last one."""
+        ...
+
+    def release(self) -> None:
+        """Open the jaw, letting the held tissue go, and back off from it."""
+        ...
+
+    def execute_incision(self, points: np.ndarray) -> IncisionReport:
+        """Cut at ``points`` ((n, 3) float64, metres, scene frame), or have the operator do it."""
+        ...
+
+    def stop(self) -> None:
+        """Emergency stop: halt the arm now (callable from any thread); latched until :meth:`clear_stop`."""
+        ...
+
+    def clear_stop(self) -> None:
+        """Re-arm the driver after :meth:`stop`."""
+        ...
+
+    def joint_state(self) -> JointState:
+        """The arm's current joint state (for rendering)."""
+        ...
