@@ -157,16 +157,16 @@ class DissectionLoop:
         self.session_id = session_id
         if store is not None and session_id is None:
             info = session_info or SessionInfo(scene="unknown", settings={}, seed=settings.seed, robot_backend="unknown")
-            info = replace(info, settings=settings.to_json(), seed=settings.seed, query_points=q)
+            info = replace(info, settings={**info.settings, "loop": settings.to_json()}, seed=settings.seed, query_points=q)
             self.session_id = store.create_session(info)
         self.next_retraction = self._initial_proposal()
 
     # ------------------------------------------------------------------ resume
     @classmethod
-    def resume(cls, store: Any, session_id: int, driver: Any, classifier: Classifier) -> "DissectionLoop":
+    def from_store(cls, store: Any, session_id: int, driver: Any, classifier: Classifier) -> "DissectionLoop":
         """Continue a stored session from its last committed step with exactly the same state."""
         stored = store.session(session_id)
-        settings = LoopSettings.from_json(stored.info.settings)
+        settings = LoopSettings.from_json(stored.info.settings["loop"])
         if stored.info.query_points is None:
             raise ValueError(f"session {session_id} has no query points; it cannot be resumed")
         loop = cls(driver, classifier, stored.info.query_points, settings, store=store, session_id=session_id)

@@ -17,7 +17,7 @@ from bro_console.core.retraction import RetractionPlane
 from bro_console.loop.engine import GroundTruth
 from bro_console.sim.dissection import SimulatedDissection
 from bro_console.sim.incision import IncisionResult
-from bro_console.sim.mechanics import RetractionResult
+from bro_console.sim.mechanics import RetractionResult, top_surface_nodes
 
 
 class EmergencyStopped(RuntimeError):
@@ -38,14 +38,22 @@ class SimDriver:
         self.last_retraction: RetractionResult | None = None
         self.removed_discs: list[int] = []
         self._stopped = threading.Event()
+        self._top_nodes = top_surface_nodes(sim.scene.mesh)
 
     def _check_running(self) -> None:
         if self._stopped.is_set():
             raise EmergencyStopped("the simulated arm is emergency-stopped")
 
-    def execute_retraction(self, plane: RetractionPlane, q_star_index: int) -> RetractionResult:
-        """Grasp and retract about ``plane`` (q* is what the plane is meant to expose); hold the tissue."""
+    def execute_retraction(self, plane: RetractionPlane, q_star_index: int) -> RetractionResult | None:
+        """Grasp and retract about ``plane`` (q* is what the plane is meant to expose); hold the tissue.
+
+        A plane whose lifted side holds no tissue (q* lies in the grid's margin, already in view) needs
+        no motion: nothing is grasped and None is returned.
+        """
         self._check_running()
+        if not np.any(plane.lifted(self.sim.positions[self._top_nodes])):
+            self.last_retraction = None
+            return None
         result = self.sim.retract(plane)
         if self._stopped.is_set():  # stopped while the solver ran: do not hold a half-finished pose
             self.sim.release()
