@@ -64,7 +64,9 @@ class TissueSegmentation:
     n_clusters: int
 
 
-def _refine_plane(points: np.ndarray, plane: np.ndarray, distance_m: float, rounds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def _refine_plane(
+    points: np.ndarray, plane: np.ndarray, distance_m: float, rounds: int = 5
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares refit of a RANSAC plane on its inliers until the inlier set stops changing.
 
     open3d runs RANSAC on several threads, so its plane varies slightly from run to run even with a

@@ -9,6 +9,7 @@ Arrays are encoded before the write transaction starts, so the write lock is hel
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sqlite3
 import subprocess
@@ -133,6 +134,9 @@ def code_git_commit() -> str | None:
     """Commit of the checkout this package runs from (``-dirty`` if tracked files changed), or None."""
     package_dir = Path(__file__).resolve().parent
     try:
+        # the package must be a tracked file of the checkout (not an installed copy inside some repo)
+        subprocess.run(["git", "ls-files", "--error-unmatch", Path(__file__).name], cwd=package_dir,
+                       capture_output=True, timeout=5, check=True)
         sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package_dir, capture_output=True, text=True,
                              timeout=5, check=True).stdout.strip()
         dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], cwd=package_dir, capture_output=True,
@@ -254,6 +258,7 @@ class SessionStore:
         """
         if not isinstance(record, StepRecord):
             raise ValueError(f"record must be a StepRecord, got {type(record).__name__}")
+        record = dataclasses.replace(record)  # re-validate: its arrays may have been changed in place since
         stored = self.session(session_id)
         query_points = stored.info.query_points
         if query_points is not None and record.probabilities.shape[1] != len(query_points):

@@ -12,7 +12,8 @@ from bro_console.camera.segmentation import SegmentationConfig, segment_tissue
 def synthetic_cloud(seed: int = 0):
     """Points (n, 3) in a tilted frame, with a label per point: 0 plane, 1 bump, 2 small blob, 3 outlier.
 
-    Plane: 20 x 20 cm at 2 mm spacing (a D405 at 25 cm, every 3rd pixel), 0.5 mm noise. Bump: a spherical cap of 4 cm radius, 1.5 cm high.
+    Plane: 20 x 20 cm at 2 mm spacing (a D405 at 25 cm, every 3rd pixel), 0.5 mm noise.
+    Bump: a spherical cap of 4 cm radius, 1.5 cm high.
     Small blob: a 1 cm ball of 80 points 6 cm from the bump. Outliers: 40 uniform points in the volume.
     """
     rng = np.random.default_rng(seed)

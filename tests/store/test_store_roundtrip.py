@@ -132,6 +132,18 @@ def test_duplicate_and_out_of_order_steps_are_refused_and_nothing_is_written(tmp
     assert store.session(session_id).n_steps == 2
 
 
+def test_arrays_changed_in_place_after_construction_are_refused_too(tmp_path):
+    store = SessionStore(tmp_path / "m.db")
+    session_id = store.create_session(make_info())
+    record = make_record(0)
+    record.sigma_f[3, 4] = np.nan
+    with pytest.raises(ValueError, match="sigma_f must be finite"):
+        store.append_step(session_id, record)
+    with pytest.raises(ValueError, match="must be a StepRecord"):
+        store.append_step(session_id, {"index": 0})
+    assert row_count(tmp_path / "m.db") == 0 and store.session(session_id).n_steps == 0
+
+
 def test_wrong_session_size_unknown_session_and_missing_step(tmp_path):
     store = SessionStore(tmp_path / "w.db")
     session_id = store.create_session(make_info(n_side=5))
