@@ -28,6 +28,10 @@ class CameraTimeoutError(TimeoutError):
     """No complete depth + colour frameset arrived within the timeout (camera unplugged or stalled)."""
 
 
+class CameraNotFoundError(RuntimeError):
+    """No connected RealSense matches (or it cannot stream the requested profiles)."""
+
+
 class FrameSource(Protocol):
     """What :class:`RealSenseCamera` reads from: ``rs.pipeline`` and ``rs.syncer`` both qualify."""
 
@@ -108,7 +112,12 @@ class RealSenseCamera:
             config.enable_device(serial)
         config.enable_stream(rs.stream.depth, width, height, rs.format.z16, fps)
         config.enable_stream(rs.stream.color, width, height, rs.format.rgb8, fps)
-        pipeline.start(config)
+        try:
+            pipeline.start(config)
+        except RuntimeError as error:
+            which = f"serial {serial}" if serial is not None else "any camera"
+            raise CameraNotFoundError(f"could not start a RealSense ({which}, {width}x{height} @ {fps} fps "
+                                      f"z16 + rgb8): {error}") from None
         return cls._started(pipeline, camera_to_scene, pipeline.stop, kwargs)
 
     @classmethod

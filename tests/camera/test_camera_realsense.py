@@ -171,3 +171,13 @@ def test_refused_arguments_leave_the_device_stopped(calibration):
     camera = RealSenseCamera.from_device(synthetic.device, calibration[0])  # the sensors could be reopened
     camera.close()
     camera.close()
+
+
+@pytest.mark.slow  # librealsense's pipeline waits 15 s for a device before giving up
+def test_open_without_a_connected_camera_says_so(calibration):
+    from bro_console.camera.realsense import CameraNotFoundError
+
+    if len(rs.context().query_devices()) > 0:
+        pytest.skip("a RealSense is connected; this checks the no-camera error")
+    with pytest.raises(CameraNotFoundError, match="serial 123"):
+        RealSenseCamera.open(calibration[0], serial="123")
