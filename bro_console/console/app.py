@@ -86,7 +86,8 @@ class Console:
         """Close the server (every browser disconnects)."""
         self.server.stop()
 
-    def _set_layer(self, name: str) -> None:
+    def set_layer(self, name: str) -> None:
+        """Colour the heat map by layer ``name`` of the current view, for every browser."""
         with self._lock:
             self.scene.set_layer(name)
             if self.scene.view is not None:
@@ -94,7 +95,8 @@ class Console:
             for panel in self._panels.values():
                 panel.select_layer(name)
 
-    def _set_cloud_visible(self, visible: bool) -> None:
+    def set_cloud_visible(self, visible: bool) -> None:
+        """Show or hide the observed cloud, for every browser."""
         with self._lock:
             self.scene.set_cloud_visible(visible)
             for panel in self._panels.values():
@@ -103,7 +105,7 @@ class Console:
     def _add_operator(self, client: viser.ClientHandle) -> None:
         with self._lock:
             panel = OperatorPanel(client, emit=self._on_command,
-                                  display=DisplayCallbacks(self._set_layer, self._set_cloud_visible),
+                                  display=DisplayCallbacks(self.set_layer, self.set_cloud_visible),
                                   view=self.scene.view, layer=self.scene.layer, history=self._history)
             self._panels[client.client_id] = panel
 

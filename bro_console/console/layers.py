@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 from dataclasses import dataclass
 
@@ -62,20 +63,27 @@ def colorize(style: LayerStyle, values: np.ndarray) -> np.ndarray:
 def colorbar_image(style: LayerStyle, values: np.ndarray, *, width_px: int = 320, height_px: int = 72) -> np.ndarray:
     """A horizontal colour bar with ticks and the layer's label.
 
+    Rendering costs tens of milliseconds, so images are cached per (style, range rounded to 3 significant
+    digits, size): fixed-range layers render once, auto-scaled ones once per distinct range.
+
     Args:
         style: the layer's style.  values: (N,) the layer's values (for auto-scaled ranges).
         width_px, height_px: image size in pixels.
 
     Returns:
-        (height_px, width_px, 3) uint8 RGB image.
+        (height_px, width_px, 3) uint8 RGB image (read-only: shared by the cache).
     """
-    import matplotlib
+    lo, hi = (float(f"{x:.3g}") for x in color_range(style, values))
+    return _render_colorbar(style, lo, hi, width_px, height_px)
 
+
+@functools.lru_cache(maxsize=64)
+def _render_colorbar(style: LayerStyle, lo: float, hi: float, width_px: int, height_px: int) -> np.ndarray:
+    import matplotlib
     from matplotlib.colorbar import ColorbarBase
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
-    lo, hi = color_range(style, values)
     dpi = 100
     fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
     ax = fig.add_axes((0.05, 0.36, 0.9, 0.28))
@@ -85,4 +93,6 @@ def colorbar_image(style: LayerStyle, values: np.ndarray, *, width_px: int = 320
     buf = io.BytesIO()
     fig.savefig(buf, format="rgba", dpi=dpi)
     w, h = (int(round(x)) for x in fig.canvas.get_width_height())
-    return np.frombuffer(buf.getvalue(), dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+    image = np.frombuffer(buf.getvalue(), dtype=np.uint8).reshape(h, w, 4)[:, :, :3].copy()
+    image.setflags(write=False)
+    return image

@@ -31,13 +31,17 @@ class StatusPanel:
     def __init__(self, server: viser.ViserServer) -> None:
         with server.gui.add_folder("Status", order=-950):
             self.status = server.gui.add_markdown("Waiting for the first step.")
-            self.legend = server.gui.add_image(np.full((64, 320, 3), 255, dtype=np.uint8), format="png")
+            self.legend = server.gui.add_image(np.full((72, 320, 3), 255, dtype=np.uint8), format="png")
+        self._legend_shown: np.ndarray | None = None
 
     def show(self, view: ConsoleView, layer: str) -> None:
         """Show the status of ``view`` and the legend of ``layer`` (a key of ``view.layers``)."""
         line = f"**Step {view.step}** of {view.newest_step}"
         self.status.content = f"{line}  \n{view.status}" if view.status else line
-        self.legend.image = colorbar_image(layer_style(layer), view.layers[layer])
+        legend = colorbar_image(layer_style(layer), view.layers[layer])
+        if legend is not self._legend_shown:  # cached images are shared: identity means unchanged
+            self.legend.image = legend
+            self._legend_shown = legend
 
 
 @dataclass

@@ -9,10 +9,11 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT, synthetic_view
+from conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console, ShareTunnelDisabledError
+from bro_console.console.demo_view import demo_view
 from bro_console.console.layers import colorize, layer_style
 from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
@@ -38,7 +39,7 @@ def console() -> Iterator[tuple[Console, queue.Queue]]:
     commands: queue.Queue = queue.Queue()
     app = Console(on_command=commands.put, port=0, print_url=False, scene_options=SceneOptions(environment_map=None))
     try:
-        app.show(synthetic_view(2, latest_step=3))
+        app.show(demo_view(2, latest_step=3))
         yield app, commands
     finally:
         app.stop()
@@ -183,7 +184,7 @@ def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
     after = _scene_region(_screenshot(page))
     changed = np.abs(after - before).max(axis=-1) > 40
     assert changed.mean() > 0.02, "the heat map in the browser did not change colour"
-    app._set_layer(POSTERIOR_MEAN)
+    app.set_layer(POSTERIOR_MEAN)
 
 
 def test_console_viewer_without_token_has_no_controls(console, operator, viewer_context) -> None:

@@ -7,16 +7,16 @@ import queue
 
 import numpy as np
 import pytest
-from conftest import box_mesh, synthetic_view
 
 from bro_console.console import geometry
 from bro_console.console import view_state as vs
 from bro_console.console.access import AccessGate, new_token, operator_url
+from bro_console.console.demo_view import box_mesh, demo_view
 from bro_console.console.layers import colorbar_image, colorize, layer_style
 
 
 def test_console_view_rejects_bad_input_naming_the_argument() -> None:
-    view = synthetic_view()
+    view = demo_view()
     with pytest.raises(ValueError, match="posterior_std"):
         dataclasses.replace(view, layers={**view.layers, vs.POSTERIOR_STD: np.zeros(5)})
     with pytest.raises(ValueError, match="acquisition_index"):
@@ -48,7 +48,7 @@ def test_console_ray_hits_box_top_and_picks_query_point_below() -> None:
     hit = geometry.ray_mesh_hit(np.array([0.01, 0.02, 1.0]), np.array([0.0, 0.0, -1.0]), v, f)
     assert np.allclose(hit, [0.01, 0.02, 0.012])
     assert geometry.ray_mesh_hit(np.array([0.2, 0.0, 1.0]), np.array([0.0, 0.0, -1.0]), v, f) is None
-    query = synthetic_view().query_points
+    query = demo_view().query_points
     target = 465
     top = query[target] + [0.0, 0.0, 0.012]
     eye = np.array([0.0, -0.12, 0.15])
@@ -114,16 +114,16 @@ def test_console_scene_updates_in_place() -> None:
     app = Console(on_command=queue.Queue().put, port=0, print_url=False,
                   scene_options=SceneOptions(environment_map=None))
     try:
-        app.show(synthetic_view(0))
+        app.show(demo_view(0))
         handles = app.scene.handles
         tissue, heat = handles.tissue, handles.heat_map
-        bare = dataclasses.replace(synthetic_view(1), acquisition_index=None, retraction_plane=None,
+        bare = dataclasses.replace(demo_view(1), acquisition_index=None, retraction_plane=None,
                                    lifted_mask=None, camera=None, cloud_points=None)
         app.show(bare)
         assert app.scene.handles.tissue is tissue and app.scene.handles.heat_map is heat
         assert not handles.star.visible and not handles.retraction_plane.visible and not handles.camera.visible
         assert not handles.cloud.visible
-        view = synthetic_view(2)
+        view = demo_view(2)
         app.show(view)
         assert handles.star.visible and handles.retraction_plane.visible and handles.lifted_region.visible
         assert np.allclose(handles.star.position[:2], view.query_points[view.acquisition_index, :2])

@@ -1,0 +1,104 @@
+"""Console cost of one loop step: server-side time to push a full ConsoleView, with and without a browser.
+
+Times, side by side in one run on the demo step (30 x 30 grid, a subdivided box surface, a cloud of the
+given size): ``Console.show`` (tissue mesh, cloud, heat-map image, plane, star, candidates, panels) with no
+browser connected and with one operator tab in headless Chromium (SwiftShader); a heat-map layer switch; and
+the latency from a Playwright click on Approve to the command reaching the ``on_command`` callback.
+
+    python benchmarks/bench_console.py [--repeats 20] [--cloud 20000] [--subdivisions 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import time
+
+import numpy as np
+
+from bro_console.console import operator_commands as oc
+from bro_console.console.app import Console
+from bro_console.console.demo_view import demo_view
+from bro_console.console.scene import SceneOptions
+from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
+
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def time_show(app: Console, views: list, repeats: int) -> np.ndarray:
+    """Seconds per ``app.show`` call, alternating between the given views so every call changes everything."""
+    out = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        app.show(views[i % len(views)])
+        app.server.flush()
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
+def time_layer_switch(app: Console, repeats: int) -> np.ndarray:
+    out = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        app.set_layer(POSTERIOR_STD if i % 2 == 0 else POSTERIOR_MEAN)
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--cloud", type=int, default=20000, help="observed-cloud points per step")
+    parser.add_argument("--subdivisions", type=int, default=5, help="box surface: 12 * 4**k triangles")
+    args = parser.parse_args()
+
+    views = [demo_view(s, latest_step=3, subdivisions=args.subdivisions, cloud_points=args.cloud) for s in (2, 3)]
+    print(f"step: {len(views[0].tissue_faces)} tissue triangles, {len(views[0].cloud_points)} cloud points, "
+          f"{views[0].n_query_points} query points, {len(views[0].layers)} layers")
+    commands: queue.Queue = queue.Queue()
+    app = Console(on_command=commands.put, port=0, print_url=False, scene_options=SceneOptions(environment_map=None))
+    try:
+        first = time_show(app, views[:1], 1)[0]
+        alone = time_show(app, views, args.repeats)
+        switch_alone = time_layer_switch(app, args.repeats)
+
+        from playwright.sync_api import sync_playwright
+
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
+                page.goto(app.url)
+                approve = page.get_by_role("button", name="Approve")
+                approve.wait_for(timeout=60_000)
+                connected = time_show(app, views, args.repeats)
+                switch_connected = time_layer_switch(app, args.repeats)
+                latencies = []
+                for _ in range(5):
+                    while not commands.empty():
+                        commands.get_nowait()
+                    t0 = time.perf_counter()
+                    approve.click()
+                    while not isinstance(commands.get(timeout=10), oc.Approve):
+                        pass
+                    latencies.append(time.perf_counter() - t0)
+            finally:
+                browser.close()
+    finally:
+        app.stop()
+
+    def row(name: str, seconds: np.ndarray) -> None:
+        print(f"{name:<44s} median {1e3 * np.median(seconds):7.1f} ms   max {1e3 * seconds.max():7.1f} ms")
+
+    print(f"{'first show (creates every scene node)':<44s} {1e3 * first:7.1f} ms")
+    row("show, no browser", alone)
+    row("show, one operator tab connected", connected)
+    row("layer switch, no browser", switch_alone)
+    row("layer switch, one tab connected", switch_connected)
+    row("Approve click -> on_command (Playwright)", np.array(latencies))
+    print(f"ratio show connected / alone: {np.median(connected) / np.median(alone):.2f}")
+
+
+if __name__ == "__main__":
+    main()
