@@ -78,7 +78,7 @@ class CameraConfig:
     width: int = field(default=320, metadata=_range(16, 4096))
     height: int = field(default=240, metadata=_range(16, 4096))
     vertical_fov_deg: float = field(default=58.0, metadata=_range(5.0, 150.0))
-    eye_m: tuple[float, float, float] = field(default=(0.0, -0.1, 0.28), metadata=_range(-2.0, 2.0, length=3))
+    eye_m: tuple[float, float, float] = field(default=(0.0, -0.1, 0.25), metadata=_range(-2.0, 2.0, length=3))
     target_m: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0), metadata=_range(-2.0, 2.0, length=3))
     min_depth_m: float = field(default=0.07, metadata=_range(0.0, 10.0))
     max_depth_m: float = field(default=0.5, metadata=_range(0.01, 10.0))
@@ -88,8 +88,10 @@ class CameraConfig:
 class MechanicsConfig:
     """Retraction mechanics and solver settings.
 
-    The grasp is the band of top-surface nodes whose signed distance from the retraction plane is within
-    ``grasp_band_m`` of the lifted side's far edge (see :mod:`bro_console.sim.mechanics`).
+    The grasp is the band of top-surface nodes whose signed distance from the fold line is within
+    max(``grasp_band_m``, ``grasp_band_fraction`` x the lifted extent) of the lifted side's far edge; the
+    fold line lies ``fold_setback_thicknesses`` tissue thicknesses behind the plane's line on the
+    non-lifted side (see :mod:`bro_console.sim.mechanics`).
     """
 
     gravity_m_s2: float = field(default=9.81, metadata=_range(0.0, 100.0))
@@ -97,6 +99,8 @@ class MechanicsConfig:
     max_newton_iterations: int = field(default=50, metadata=_range(1, 10000))
     tolerance_n: float = field(default=1e-5, metadata=_range(1e-14, 1.0))
     grasp_band_m: float = field(default=0.01, metadata=_range(0.0005, 0.5))
+    grasp_band_fraction: float = field(default=0.5, metadata=_range(0.0, 1.0))
+    fold_setback_thicknesses: float = field(default=1.0, metadata=_range(0.0, 5.0))
     contact_stiffness_n_m: float = field(default=1e4, metadata=_range(0.0, 1e9))
 
 

@@ -1,15 +1,25 @@
 """Retraction mechanics: grasp the lifted side's far edge and carry it along the goal-shape arc.
 
-Grasp region (the design the issue leaves to us): the *top-surface* nodes (nodes of boundary faces whose
-outward normal points up, n_z > 0.5) on the lifted side whose signed distance d from the retraction plane
-is within ``grasp_band_m`` of the largest such d, i.e. a band along the far edge of the lifted side, as a
-jaw closed on the tissue's edge. Grasping the far edge rather than a jaw-sized patch in the middle makes
-the whole lifted flap hang from the grasp, so the surface between hinge and edge, q* included, is exposed.
+Fold line: the paper's goal shape rotates the lifted side (d >= 0, d = a x + b y - c) 90 degrees about the
+plane's line on S. For tissue 1-1.5 cm thick, a fold exactly there pushes the bend's material (about one
+thickness of it) out over the first centimetre of the lifted side and hides q* there (measured: q* visible
+in 62 % of disc-free planned retractions). So the fold line is set back by ``fold_setback_thicknesses``
+(default 1) tissue thicknesses t into the non-lifted side: the goal shape is taken about the plane
+d = -t (the same normal, offset c - t); the bend then lies behind the plane's line and the lifted side is
+exposed (100 % / 96 % visible, see the report). ``fold_setback_thicknesses = 0`` gives the paper's goal
+shape exactly.
 
-Motion: the grasped nodes follow the goal shape's arc, x_g(s) = goal_shape(X_g, plane, s * angle) for
-load parameter s = k / n (k = 1..n, n = ``load_steps``), with X_g their rest positions: at s = 1 the patch
-is exactly on the paper's goal shape. The remaining attachment discs' nodes stay pinned at rest; gravity and
-the frictionless floor act on everything else; each load step is a quasi-static Neo-Hookean solve
+Grasp region (the design the issue leaves to us): the *top-surface* nodes (nodes of boundary faces whose
+outward normal points up, n_z > 0.5) on the folded side whose distance d from the fold line is at least
+d_max - max(``grasp_band_m``, ``grasp_band_fraction`` d_max), d_max the largest such d: a band along the
+far edge of the flap as wide as half the flap, like a broad retractor closed on the edge. A narrow band
+lets the flap hang from a corner (oblique planes on a BOX) or buckle under its own weight (E about 1 kPa,
+rho g L about 1 kPa) over q*; half the flap keeps it up.
+
+Motion: the grasped nodes follow the goal shape's arc, x_g(s) = goal_shape(X_g, fold, s * angle) for
+load parameter s = k / n (k = 1..n, n = ``load_steps``), X_g their rest positions: at s = 1 the patch is
+exactly on the (set-back) goal shape. The remaining attachment discs' nodes stay pinned at rest; gravity
+and the frictionless floor act on everything else; each load step is a quasi-static Neo-Hookean solve
 (:class:`bro_console.sim.fem.QuasiStaticSolver`), and the load steps double as animation frames.
 
 Release: letting go lays the tissue back on the surface; with pins only at rest positions, the released
@@ -40,6 +50,7 @@ class RetractionResult:
 
     Attributes:
         plane: the retraction plane; angle: the commanded rotation, radians.
+        fold: the fold line actually rotated about: ``plane`` moved back by the setback.
         positions: (V, 3) float64 settled node positions, metres, scene frame.
         frames: the load-step states (each (V, 3)), in order; the last equals ``positions``.
         grasp_nodes: (g,) int64 grasped node indices; grasp_targets: (g, 3) their commanded positions.
@@ -52,6 +63,7 @@ class RetractionResult:
 
     plane: RetractionPlane
     angle: float
+    fold: RetractionPlane
     positions: np.ndarray
     frames: tuple[np.ndarray, ...]
     grasp_nodes: np.ndarray
@@ -72,8 +84,9 @@ def top_surface_nodes(mesh: TetMesh) -> np.ndarray:
     return np.unique(faces[up])
 
 
-def grasp_region(mesh: TetMesh, plane: RetractionPlane, band_m: float) -> np.ndarray:
-    """The grasped nodes: top-surface nodes with d >= max d - band_m on the lifted side (module docstring).
+def grasp_region(mesh: TetMesh, plane: RetractionPlane, band_m: float, band_fraction: float = 0.0) -> np.ndarray:
+    """The grasped nodes: top-surface nodes on the lifted side with d >= d_max - max(band_m, band_fraction
+    d_max), d the signed distance from ``plane`` and d_max its largest value there (module docstring).
 
     Raises:
         ValueError: the plane lifts no top-surface node.
@@ -82,7 +95,8 @@ def grasp_region(mesh: TetMesh, plane: RetractionPlane, band_m: float) -> np.nda
     d = plane.signed_distance(mesh.nodes[top])
     if not np.any(d >= 0.0):
         raise ValueError(f"plane: {plane.as_tuple()} lifts no tissue")
-    return np.sort(top[d >= d.max() - band_m])
+    d_max = float(d.max())
+    return np.sort(top[d >= d_max - max(band_m, band_fraction * d_max)])
 
 
 def inverted_elements(mesh: TetMesh, positions: np.ndarray) -> int:
@@ -134,12 +148,15 @@ class TissueMechanics:
         if not (np.isfinite(angle) and 0.0 < angle <= np.pi):
             raise ValueError(f"angle must be in (0, pi], got {angle}")
         discs = self.pinned_disc_nodes()
-        grasp = np.setdiff1d(grasp_region(self.scene.mesh, plane, self.config.grasp_band_m), discs)
+        setback = self.config.fold_setback_thicknesses * self.scene.thickness_m
+        fold = RetractionPlane(plane.normal, plane.offset - setback)
+        band = grasp_region(self.scene.mesh, fold, self.config.grasp_band_m, self.config.grasp_band_fraction)
+        grasp = np.setdiff1d(band, discs)
         pinned = np.concatenate([discs, grasp])
         rest_discs, rest_grasp = self.rest[discs], self.rest[grasp]
 
         def path(s: float) -> np.ndarray:
-            return np.vstack([rest_discs, goal_shape(rest_grasp, plane, s * angle)])
+            return np.vstack([rest_discs, goal_shape(rest_grasp, fold, s * angle)])
 
         start = time.perf_counter()
         steps = self.solver.solve_trajectory(pinned, path, self.config.load_steps, self.rest.copy())
@@ -151,6 +168,7 @@ class TissueMechanics:
         return RetractionResult(
             plane=plane,
             angle=float(angle),
+            fold=fold,
             positions=positions,
             frames=tuple(step.positions for step in steps),
             grasp_nodes=grasp,
