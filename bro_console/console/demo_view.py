@@ -62,7 +62,7 @@ def demo_view(step: int = 0, *, latest_step: int | None = None, seed: int = 7, s
     lifted = query[:, :2] @ [a, b] >= c
     candidates = np.flatnonzero(mean > 0.6)
     cam = CameraIntrinsics.from_fov(320, 240, 55.0)
-    camera_to_scene = look_at(np.array([0.0, -0.2, 0.25]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    camera_to_scene = look_at(np.array([-0.09, 0.13, 0.06]), np.zeros(3), np.array([0.0, 0.0, 1.0]))
     return vs.ConsoleView(
         step=step, tissue_vertices=verts, tissue_faces=faces, query_points=query,
         layers={vs.POSTERIOR_MEAN: mean, vs.POSTERIOR_STD: std, vs.ACQUISITION: acquisition,

@@ -83,11 +83,13 @@ def _render_colorbar(style: LayerStyle, lo: float, hi: float, width_px: int, hei
     from matplotlib.colorbar import ColorbarBase
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     dpi = 100
     fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
     ax = fig.add_axes((0.05, 0.36, 0.9, 0.28))
     ColorbarBase(ax, cmap=matplotlib.colormaps[style.colormap], norm=Normalize(lo, hi), orientation="horizontal")
+    ax.xaxis.set_major_locator(MaxNLocator(5))
     ax.tick_params(labelsize=8, length=2, pad=1)
     ax.set_title(style.label, fontsize=9, pad=4)
     buf = io.BytesIO()

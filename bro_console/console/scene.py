@@ -192,7 +192,7 @@ class ConsoleScene:
                                        point_shading="flat")
         cuts = s.add_line_segments("/cut_discs", _EMPTY_SEGMENT, CUT_COLOR, thickness=3.0,
                                    thickness_units="screen")
-        camera = s.add_camera_frustum("/camera", fov=1.0, aspect=4 / 3, scale=0.03, thickness=2.0,
+        camera = s.add_camera_frustum("/camera", fov=1.0, aspect=4 / 3, scale=0.02, thickness=2.0,
                                       thickness_units="screen", color=(30, 30, 30), visible=False)
         for clickable in (surface, tissue):
             clickable.on_click(self._handle_click)

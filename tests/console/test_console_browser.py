@@ -149,6 +149,9 @@ def test_console_operator_approves_and_steps(console, operator) -> None:
     assert _next_command(commands, oc.EmergencyStop).client_id == client_id
     page.get_by_role("button", name="Previous step").click()
     assert _next_command(commands, oc.ShowStep).target_step == 1
+    page.get_by_role("combobox", name="Mode", exact=True).click()
+    page.get_by_role("option", name="autonomous").click()
+    assert _next_command(commands, oc.SetMode).mode == "autonomous"
 
 
 def test_console_click_on_surface_picks_query_point(console, operator) -> None:
@@ -172,7 +175,7 @@ def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
     page, _ = operator
     view = app.view
     before = _scene_region(_screenshot(page))
-    page.get_by_label("Heat-map layer").click()
+    page.get_by_role("combobox", name="Heat-map layer").click()
     page.get_by_role("option", name=layer_style(POSTERIOR_STD).label).click()
     deadline = time.monotonic() + 10.0
     while app.scene.layer != POSTERIOR_STD and time.monotonic() < deadline:
