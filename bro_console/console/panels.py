@@ -81,8 +81,13 @@ class OperatorPanel:
         self._layer_by_label: dict[str, str] = {}
         gui = client.gui
 
-        self.emergency_stop = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON,
-                                             order=-1000, hint="Halt the robot now.")
+        # A floating window of its own, so scrolling the control panel can never hide it.
+        self.safety = gui.add_panel()
+        with self.safety.add_tab("Safety", viser.Icon.ALERT_OCTAGON):
+            self.emergency_stop = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON,
+                                                 hint="Halt the robot now.")
+        self.safety.float(x=15, y=-70)
+        self.safety.set_width(240)
         with gui.add_folder("Proposal", order=-900):
             self.proposal = gui.add_markdown("No proposal yet.")
             self.approve = gui.add_button("Approve", color="green", icon=viser.Icon.CHECK)
