@@ -30,14 +30,15 @@ from rest, so 20 steps can run in any order).
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, goal_shape
 from bro_console.sim.config import MechanicsConfig
-from bro_console.sim.fem import NeoHookeanMaterial, QuasiStaticSolver, SolverSettings
+from bro_console.sim.errors import SimulationError
+from bro_console.sim.fem import NeoHookeanMaterial, QuasiStaticSolver, SolveResult, SolverSettings
 from bro_console.sim.mesh import TetMesh
 from bro_console.sim.scene import Scene
 
@@ -52,7 +53,8 @@ class RetractionResult:
         plane: the retraction plane; angle: the commanded rotation, radians.
         fold: the fold line actually rotated about: ``plane`` moved back by the setback.
         positions: (V, 3) float64 settled node positions, metres, scene frame.
-        frames: the load-step states (each (V, 3)), in order; the last equals ``positions``.
+        frames: the load-step states (each (V, 3)), in order; the last equals ``positions``
+            (``load_steps`` of them, twice as many when the solve needed its retry).
         grasp_nodes: (g,) int64 grasped node indices; grasp_targets: (g, 3) their commanded positions.
         grasp_error_m: largest distance of a grasped node from its commanded position.
         residual_n: largest free-node force norm of the final solve, N.
@@ -116,17 +118,31 @@ class TissueMechanics:
     def __init__(self, scene: Scene, config: MechanicsConfig | None = None) -> None:
         self.scene = scene
         self.config = scene.config.mechanics if config is None else config
-        material = NeoHookeanMaterial(scene.youngs_modulus_pa, scene.poisson_ratio, scene.density_kg_m3)
-        settings = SolverSettings(
-            tol_residual_n=self.config.tolerance_n,
-            max_newton_iters=self.config.max_newton_iterations,
-            contact_stiffness_n_per_m=self.config.contact_stiffness_n_m,
-            gravity_m_s2=(0.0, 0.0, -self.config.gravity_m_s2),
-        )
-        self.solver = QuasiStaticSolver(scene.mesh, material, settings)
+        self.material = NeoHookeanMaterial(scene.youngs_modulus_pa, scene.poisson_ratio, scene.density_kg_m3)
+        self.solver = self._solver(self.config.max_newton_iterations)
+        self._retry_solver: QuasiStaticSolver | None = None
         self.rest = scene.mesh.nodes.copy()
         self.positions = self.rest.copy()
         self.active_discs: tuple[int, ...] = tuple(range(len(scene.discs)))
+
+    def _solver(self, max_newton_iterations: int) -> QuasiStaticSolver:
+        settings = SolverSettings(
+            tol_residual_n=self.config.tolerance_n,
+            max_newton_iters=max_newton_iterations,
+            contact_stiffness_n_per_m=self.config.contact_stiffness_n_m,
+            gravity_m_s2=(0.0, 0.0, -self.config.gravity_m_s2),
+        )
+        return QuasiStaticSolver(self.scene.mesh, self.material, settings)
+
+    def _solve(self, pinned: np.ndarray, path: Callable[[float], np.ndarray]) -> list[SolveResult]:
+        """Load-stepped solve; on failure, one retry with twice the load steps and Newton iterations
+        (about 1 retraction in 100 of the planner's random planes needs it)."""
+        try:
+            return self.solver.solve_trajectory(pinned, path, self.config.load_steps, self.rest.copy())
+        except SimulationError:
+            if self._retry_solver is None:
+                self._retry_solver = self._solver(2 * self.config.max_newton_iterations)
+            return self._retry_solver.solve_trajectory(pinned, path, 2 * self.config.load_steps, self.rest.copy())
 
     def pinned_disc_nodes(self) -> np.ndarray:
         """(p,) int64 nodes pinned by the discs still attached."""
@@ -143,7 +159,7 @@ class TissueMechanics:
 
         Raises:
             ValueError: the plane lifts no tissue, or the angle is outside (0, pi].
-            bro_console.sim.errors.SimulationError: a load step failed to converge.
+            bro_console.sim.errors.SimulationError: a load step failed to converge, also on the retry.
         """
         if not (np.isfinite(angle) and 0.0 < angle <= np.pi):
             raise ValueError(f"angle must be in (0, pi], got {angle}")
@@ -159,7 +175,7 @@ class TissueMechanics:
             return np.vstack([rest_discs, goal_shape(rest_grasp, fold, s * angle)])
 
         start = time.perf_counter()
-        steps = self.solver.solve_trajectory(pinned, path, self.config.load_steps, self.rest.copy())
+        steps = self._solve(pinned, path)
         seconds = time.perf_counter() - start
         positions = steps[-1].positions
         targets = path(1.0)[discs.size :]
