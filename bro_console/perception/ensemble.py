@@ -8,9 +8,10 @@ Input handling (validated here, at the public boundary):
 
 * ``cloud`` must be (n, 3) with n >= 1 and ``query_points`` (N, 3) with N >= 1, all finite; otherwise
   ``ValueError`` naming the argument.
-* Clouds with more than ``ModelConfig.n_points`` points are subsampled to that many: the points are
-  sorted lexicographically and a fixed-seed random subset is taken, so the result depends on the set
-  of points, not on their order.
+* Clouds with more than ``ModelConfig.n_points`` points are subsampled to that many, and the global
+  feature sees ``ModelConfig.global_points`` of those: each time the points are sorted lexicographically
+  and a fixed-seed random subset is taken, so the result depends on the set of points, not on their
+  order.
 * Cloud points outside the trained workspace (normalised |x| or |y| > ``workspace_limit``, or z outside
   [-workspace_limit, workspace_limit]; 30 cm around the query grid's centre by default) are dropped
   with a logged warning. If no point is left, a warning is logged and every query point gets
@@ -186,10 +187,11 @@ class AttachmentEnsemble:
             logits[..., OCCLUDED] = 0.0
             return logits
         cloud = subsample_cloud(cloud, self.config.n_points)
+        global_cloud = subsample_cloud(cloud, self.config.global_points)
         with torch.inference_mode():
-            c = torch.as_tensor(cloud, dtype=torch.float32, device=self.device).unsqueeze(0)
-            q = torch.as_tensor(query_points, dtype=torch.float32, device=self.device).unsqueeze(0)
-            logits = self.net(c, q, shared=True)[:, 0].double().cpu().numpy()
+            c, g, q = (torch.as_tensor(a, dtype=torch.float32, device=self.device).unsqueeze(0)
+                       for a in (cloud, global_cloud, query_points))
+            logits = self.net(c, q, shared=True, global_cloud=g)[:, 0].double().cpu().numpy()
         if self.logit_noise_std > 0:
             logits = logits + self._noise_rng.normal(0.0, self.logit_noise_std, size=logits.shape)
         return logits

@@ -33,7 +33,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
 N_CLASSES = 3
@@ -52,7 +54,9 @@ class ModelConfig:
         scale_m: normalisation length s, metres.
         local_scale_m: length unit of the local offsets, metres.
         n_points: clouds larger than this are subsampled to it (deterministically, see
-            :func:`bro_console.perception.ensemble.subsample_cloud`) before the network sees them.
+            :func:`bro_console.perception.ensemble.subsample_cloud`); the local features use these points.
+        global_points: the global feature is max-pooled over a subsample of this many of them (random
+            per step in training, fixed-seed at inference); the per-point MLP dominates the cost.
         workspace_limit: cloud points whose normalised |x|, |y| or z exceed this are outside the trained
             workspace (3.0 = 30 cm from the query grid's centre at s = 0.1 m).
     """
@@ -64,6 +68,7 @@ class ModelConfig:
     scale_m: float = 0.1
     local_scale_m: float = 0.02
     n_points: int = 2048
+    global_points: int = 2048
     workspace_limit: float = 3.0
 
     def to_dict(self) -> dict:
@@ -144,16 +149,19 @@ def normalise(
 
 
 def knn_xy(cloud: torch.Tensor, queries: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of each query's k nearest cloud points in (x, y).
+    """Indices of each query's k nearest cloud points in (x, y) (a k-d tree per scene, on the CPU).
 
     Args:
         cloud: (B, n, 3); queries: (B, N, 3); k: clipped to n.
 
     Returns:
-        (B, N, min(k, n)) int64 indices into the cloud.
+        (B, N, min(k, n)) int64 indices into the cloud, on the cloud's device.
     """
-    d2 = torch.cdist(queries[..., :2], cloud[..., :2])
-    return torch.topk(d2, min(k, cloud.shape[-2]), dim=-1, largest=False, sorted=False).indices
+    k = min(k, cloud.shape[-2])
+    c = cloud[..., :2].detach().cpu().numpy()
+    q = queries[..., :2].detach().cpu().numpy()
+    idx = np.stack([cKDTree(c[b]).query(q[b], k=k)[1].reshape(q.shape[1], k) for b in range(c.shape[0])])
+    return torch.from_numpy(idx.astype(np.int64)).to(cloud.device)
 
 
 def _max_gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -205,7 +213,13 @@ class AttachmentNet(nn.Module):
         return len(self.seeds)
 
     def forward(
-        self, cloud: torch.Tensor, queries: torch.Tensor, shared: bool = False, centre: torch.Tensor | None = None
+        self,
+        cloud: torch.Tensor,
+        queries: torch.Tensor,
+        shared: bool = False,
+        centre: torch.Tensor | None = None,
+        global_cloud: torch.Tensor | None = None,
+        neighbours: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Logits for every member, scene and query point.
 
@@ -216,24 +230,34 @@ class AttachmentNet(nn.Module):
             shared: whether all members see the same input.
             centre: (..., 1, 2) the query grid's centre per scene (see :func:`normalise`); default: the
                 mean of ``queries``.
+            global_cloud: the points (a subset of ``cloud``, same leading shape, any count) the global
+                feature pools over; default ``cloud``.
+            neighbours: (B or E*B, N, k) indices into ``cloud`` of each query's nearest points in (x, y)
+                (:func:`knn_xy`); default: computed here. Training precomputes them once per scene.
 
         Returns:
             (E, B, N, 3) logits.
         """
         c = self.config
         e = self.n_members
+        if centre is None:
+            centre = queries[..., :2].mean(dim=-2, keepdim=True)
+        global_cloud, _ = normalise(cloud if global_cloud is None else global_cloud, queries, c.scale_m, centre)
         cloud, queries = normalise(cloud, queries, c.scale_m, centre)
-        idx = knn_xy(cloud.reshape(-1, *cloud.shape[-2:]), queries.reshape(-1, *queries.shape[-2:]), c.k_neighbours)
+        idx = neighbours
+        if idx is None:
+            idx = knn_xy(cloud.reshape(-1, *cloud.shape[-2:]), queries.reshape(-1, *queries.shape[-2:]), c.k_neighbours)
         if shared:
             cloud = cloud.unsqueeze(0).expand(e, *cloud.shape)
             queries = queries.unsqueeze(0).expand(e, *queries.shape)
+            global_cloud = global_cloud.unsqueeze(0).expand(e, *global_cloud.shape)
         r = c.scale_m / c.local_scale_m
         w, b = self.local.weight, self.local.bias
         surface_q = torch.cat([queries[..., :2], torch.zeros_like(queries[..., 2:])], dim=-1)
         point_term = torch.bmm((r * cloud).reshape(e, -1, 3), w).reshape(*cloud.shape[:-1], -1)
         query_term = torch.baddbmm(-b, (r * surface_q).reshape(e, -1, 3), w).reshape(*queries.shape[:-1], -1)
         local = torch.relu_(_max_gather(point_term, idx) - query_term)  # (E, B, N, C_l)
-        g = _run_mlp(self.point_mlp, cloud).amax(dim=-2)  # (E, B, C)
+        g = _run_mlp(self.point_mlp, global_cloud).amax(dim=-2)  # (E, B, C)
         h = self.head_query(torch.cat([queries, local], dim=-1))
         h = torch.relu_(h + self.head_global(g).unsqueeze(-2))
         return _run_mlp(self.head_mlp, h, last_relu=False)

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bro_console.perception.ensemble import AttachmentEnsemble
-from bro_console.perception.model import ATTACHED, N_CLASSES, AttachmentNet, ModelConfig
+from bro_console.perception.ensemble import AttachmentEnsemble, subsample_cloud
+from bro_console.perception.model import ATTACHED, N_CLASSES, AttachmentNet, ModelConfig, knn_xy
 
 LOG = logging.getLogger(__name__)
 SPLITS = ("train", "val", "test")
@@ -47,7 +47,8 @@ class TrainConfig:
         queries_per_scene: query points drawn per scene and step (None: the whole grid).
         val_fraction, test_fraction: split fractions (by scene seed).
         val_every: epochs between validation passes (and at the last epoch).
-        model: the architecture (``model.n_points`` is also the cloud subsample size in training).
+        model: the architecture (clouds are capped at its ``n_points`` as at inference; the
+            ``global_points`` subset is drawn at random per member, scene and step).
         note: what this preset scaled, for the model card.
     """
 
@@ -71,15 +72,16 @@ PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(note="the paper's recipe: 20 members, 160 epochs, lr x0.1 every 80, attached x6"),
     "dev": TrainConfig(
         members=10,
-        epochs=40,
-        lr_step_epochs=20,
+        epochs=24,
+        lr_step_epochs=16,
         batch_size=8,
         queries_per_scene=256,
-        val_every=5,
-        model=ModelConfig(n_points=1024),
+        val_every=4,
+        model=ModelConfig(global_points=256),
         note=(
-            "scaled for 2 CPU cores: 10 members (paper 20), 40 epochs with lr x0.1 every 20 (paper 160 / 80), "
-            "batch 8 scenes, 256 random query points per scene and step, clouds subsampled to 1024 points"
+            "scaled for 2 CPU cores: 10 members (paper 20), 24 epochs with lr x0.1 after 16 (paper 160 / 80), "
+            "batch 8 scenes, 256 random query points per scene and step (paper: our full grid), global "
+            "feature pooled over 256 random cloud points (paper preset: all 2048)"
         ),
     ),
 }
@@ -156,21 +158,50 @@ def _loss(logits: torch.Tensor, labels: torch.Tensor, weight: torch.Tensor) -> t
     return (ce.sum(dim=1) / w.sum(dim=1).clamp(min=1e-12)).sum()
 
 
-def _batch(data: ExampleSet, idx: np.ndarray, cfg: TrainConfig, gen: torch.Generator, device: torch.device):
-    """Tensors for one step: idx (E, B) scene indices -> cloud (E, B, n', 3), queries, labels, centres."""
-    clouds = torch.from_numpy(data.clouds[idx])  # (E, B, n, 3)
-    n_points = min(cfg.model.n_points, clouds.shape[2])
-    pick = torch.rand(clouds.shape[:3], generator=gen).argsort(dim=-1)[..., :n_points]
-    clouds = torch.gather(clouds, 2, pick.unsqueeze(-1).expand(-1, -1, -1, 3))
+def _random_points(clouds: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """A random subset of n points of every cloud (E, B, m, 3) (all of them when m <= n)."""
+    if clouds.shape[2] <= n:
+        return clouds
+    pick = torch.rand(clouds.shape[:3], generator=gen).argsort(dim=-1)[..., :n]
+    return torch.gather(clouds, 2, pick.unsqueeze(-1).expand(-1, -1, -1, 3))
+
+
+def prepare(data: ExampleSet, model: ModelConfig) -> tuple[ExampleSet, np.ndarray]:
+    """Clouds capped at ``model.n_points`` exactly as at inference, and every query's k nearest cloud points.
+
+    The neighbours depend only on the scene, so they are found once here instead of once per member and
+    step. Returns the capped set and (S, N_max, k) int64 neighbour indices.
+    """
+    clouds = np.stack([subsample_cloud(c, model.n_points) for c in data.clouds])
+    capped = replace(data, clouds=clouds)
+    nb = []
+    with torch.no_grad():
+        for i in range(0, len(data), 64):
+            c = torch.from_numpy(clouds[i : i + 64])
+            q = torch.from_numpy(data.queries[i : i + 64])
+            nb.append(knn_xy(c, q, model.k_neighbours).numpy())
+    return capped, np.concatenate(nb)
+
+
+def _batch(
+    data: ExampleSet, neighbours: np.ndarray, idx: np.ndarray, cfg: TrainConfig, gen: torch.Generator, device: torch.device
+):
+    """Tensors for one step, idx (E, B) scene indices: cloud (E, B, n, 3), its random global subset,
+    queries (E, B, N, 3), labels (E, B, N), centres (E, B, 1, 2), neighbours (E*B, N, k)."""
+    clouds = torch.from_numpy(data.clouds[idx])
+    global_clouds = _random_points(clouds, cfg.model.global_points, gen)
     queries = torch.from_numpy(data.queries[idx])
     labels = torch.from_numpy(data.labels[idx])
+    nb = torch.from_numpy(neighbours[idx])
     if cfg.queries_per_scene is not None and cfg.queries_per_scene < labels.shape[-1]:
         score = torch.rand(labels.shape, generator=gen) + (labels < 0).float() * 2.0  # valid points first
         qpick = score.argsort(dim=-1)[..., : cfg.queries_per_scene]
         queries = torch.gather(queries, 2, qpick.unsqueeze(-1).expand(-1, -1, -1, 3))
         labels = torch.gather(labels, 2, qpick)
+        nb = torch.gather(nb, 2, qpick.unsqueeze(-1).expand(-1, -1, -1, nb.shape[-1]))
     centres = torch.from_numpy(data.centres[idx]).unsqueeze(-2)
-    return clouds.to(device), queries.to(device), labels.to(device), centres.to(device)
+    nb = nb.reshape(-1, *nb.shape[2:])
+    return tuple(t.to(device) for t in (clouds, global_clouds, queries, labels, centres, nb))
 
 
 @dataclass
@@ -271,7 +302,7 @@ def train(data: ExampleSet, cfg: TrainConfig, device: str | None = None, progres
     weight = torch.tensor([1.0, cfg.attached_weight, 1.0], device=dev)
     rngs = [np.random.default_rng([s, 1]) for s in seeds]
     gen = torch.Generator().manual_seed(cfg.seed)
-    train_set = parts["train"]
+    train_set, neighbours = prepare(parts["train"], cfg.model)
     steps = max(1, len(train_set) // cfg.batch_size)
     history: dict[str, list[float]] = {"train_loss": [], "val_epoch": [], "val_loss": [], "val_precision": [], "val_recall": []}
     t0 = time.perf_counter()
@@ -282,8 +313,9 @@ def train(data: ExampleSet, cfg: TrainConfig, device: str | None = None, progres
         total = 0.0
         for step in range(steps):
             idx = order[:, step * cfg.batch_size : (step + 1) * cfg.batch_size]
-            clouds, queries, labels, centres = _batch(train_set, idx, cfg, gen, dev)
-            loss = _loss(net(clouds, queries, centre=centres), labels, weight)
+            clouds, global_clouds, queries, labels, centres, nb = _batch(train_set, neighbours, idx, cfg, gen, dev)
+            logits = net(clouds, queries, centre=centres, global_cloud=global_clouds, neighbours=nb)
+            loss = _loss(logits, labels, weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -1,0 +1,60 @@
+"""``bro-console train``: train the attachment classifier ensemble on datagen output (see
+:mod:`bro_console.perception.training` for the recipe, split and metrics)."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "Train the PointNet attachment-classifier ensemble and report test precision/recall per primitive."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="folder searched recursively for datagen .npz examples")
+    parser.add_argument("--out", required=True, help="output folder (weights, metrics.json, training_curve.png, MODEL_CARD.md)")
+    parser.add_argument("--preset", default="dev", help="paper (the paper's full recipe) | dev (2-core scale-down); default dev")
+    parser.add_argument("--members", type=int, help="ensemble size N_e (overrides the preset)")
+    parser.add_argument("--epochs", type=int, help="epochs (overrides the preset)")
+    parser.add_argument("--lr", type=float, help="Adam learning rate")
+    parser.add_argument("--lr-step-epochs", type=int, help="multiply the learning rate by --lr-gamma every this many epochs")
+    parser.add_argument("--lr-gamma", type=float, help="learning-rate decay factor (paper 0.1)")
+    parser.add_argument("--attached-weight", type=float, help="cross-entropy weight of the attached class (paper 6)")
+    parser.add_argument("--batch-size", type=int, help="scenes per step")
+    parser.add_argument("--queries-per-scene", type=int, help="query points drawn per scene and step (0: whole grid)")
+    parser.add_argument("--seed", type=int, help="member j uses seed + j")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+_OVERRIDES = ("members", "epochs", "lr", "lr_step_epochs", "lr_gamma", "attached_weight", "batch_size", "seed")
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    import torch
+
+    from bro_console.perception.model_card import write_model_card
+    from bro_console.perception.training import PRESETS, load_examples, train, write_outputs
+
+    if args.preset not in PRESETS:
+        raise SystemExit(f"--preset must be one of {', '.join(PRESETS)}, got {args.preset!r}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = PRESETS[args.preset]
+    changes = {k: getattr(args, k) for k in _OVERRIDES if getattr(args, k) is not None}
+    if args.queries_per_scene is not None:
+        changes["queries_per_scene"] = args.queries_per_scene or None
+    if changes:
+        cfg = replace(cfg, **changes, note=cfg.note + f"; overridden on the command line: {changes}")
+    data = load_examples(args.data)
+    result = train(data, cfg, device=args.device, progress=not args.no_progress)
+    metrics = write_outputs(result, cfg, args.out, args.preset)
+    write_model_card(metrics, f"{args.out}/MODEL_CARD.md")
+    print(f"trained {cfg.members} members for {cfg.epochs} epochs in {result.seconds:.0f} s -> {args.out}")
+    for prim, ev in result.test.items():
+        print(
+            f"  test {prim:9s} scenes {ev.scenes:4d}  attached precision {ev.mean_precision:.3f} recall "
+            f"{ev.mean_recall:.3f} (ensemble average; paper 0.343 / 0.584)"
+        )
+    return 0
