@@ -82,6 +82,13 @@ class Console:
             for panel in self._panels.values():
                 panel.show(view, layer)
 
+    def refuse(self, command: oc.OperatorCommand, reason: str) -> None:
+        """Show ``reason`` to the tab that issued ``command`` (the loop refused it; nothing was executed)."""
+        with self._lock:
+            panel = self._panels.get(command.client_id)
+        if panel is not None:
+            panel.show_refusal(reason)
+
     def stop(self) -> None:
         """Close the server (every browser disconnects)."""
         self.server.stop()

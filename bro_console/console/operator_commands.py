@@ -9,9 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Literal
 
+from bro_console.console.view_state import Gate
+
 Mode = Literal["supervised", "autonomous"]
 MODES: tuple[Mode, ...] = ("supervised", "autonomous")
-ACQUISITION_FUNCTIONS: tuple[str, ...] = ("ei", "nei", "ucb", "random")
 
 
 @dataclass(frozen=True)
@@ -29,12 +30,17 @@ class OperatorCommand:
 
 @dataclass(frozen=True)
 class Approve(OperatorCommand):
-    """Execute the proposal shown at ``step`` (retraction plane and incisions)."""
+    """Execute the proposal pending at ``gate`` of ``step`` (refuse it if that is no longer what is pending)."""
+
+    gate: Gate
 
 
 @dataclass(frozen=True)
 class Skip(OperatorCommand):
-    """Discard the proposal shown at ``step`` without executing it."""
+    """Do not execute the proposal pending at ``gate`` of ``step`` (retraction: observe without retracting;
+    incision: cut nothing)."""
+
+    gate: Gate
 
 
 @dataclass(frozen=True)
@@ -66,7 +72,8 @@ class SetMode(OperatorCommand):
 
 @dataclass(frozen=True)
 class SetAcquisition(OperatorCommand):
-    """Choose the acquisition function (``ACQUISITION_FUNCTIONS``) for the next proposals."""
+    """Choose the acquisition function (``bro_console.core.acquisition.ACQUISITION_FUNCTIONS``) for the next
+    proposals."""
 
     name: str
 

@@ -17,6 +17,7 @@ import viser
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.layers import colorbar_image, layer_style
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTERIOR_MEAN, POSTERIOR_STD,
                                             ConsoleView)
 
@@ -90,6 +91,7 @@ class OperatorPanel:
         self.safety.set_width(240)
         with gui.add_folder("Proposal", order=-900):
             self.proposal = gui.add_markdown("No proposal yet.")
+            self.notice = gui.add_markdown("", visible=False)
             self.approve = gui.add_button("Approve", color="green", icon=viser.Icon.CHECK)
             self.skip = gui.add_button("Skip", icon=viser.Icon.PLAYER_SKIP_FORWARD)
             self.plane_angle = gui.add_slider("Plane angle (deg)", -180.0, 180.0, 1.0, 0.0)
@@ -99,7 +101,7 @@ class OperatorPanel:
             self.resume = gui.add_button("Resume", icon=viser.Icon.PLAYER_PLAY)
             self.stop = gui.add_button("Stop session", icon=viser.Icon.PLAYER_STOP)
             self.mode = gui.add_dropdown("Mode", oc.MODES, initial_value="supervised")
-            self.acquisition = gui.add_dropdown("Acquisition", oc.ACQUISITION_FUNCTIONS, initial_value="ei")
+            self.acquisition = gui.add_dropdown("Acquisition", ACQUISITION_FUNCTIONS, initial_value="ei")
         with gui.add_folder("View", order=-700):
             self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",))
             self.show_cloud = gui.add_checkbox("Observed cloud", True)
@@ -120,10 +122,18 @@ class OperatorPanel:
 
     def _wire(self) -> None:
         simple: list[tuple[viser.GuiButtonHandle, type[oc.OperatorCommand]]] = [
-            (self.emergency_stop, oc.EmergencyStop), (self.approve, oc.Approve), (self.skip, oc.Skip),
-            (self.pause, oc.Pause), (self.resume, oc.Resume), (self.stop, oc.Stop)]
+            (self.emergency_stop, oc.EmergencyStop), (self.pause, oc.Pause), (self.resume, oc.Resume),
+            (self.stop, oc.Stop)]
         for button, kind in simple:
             button.on_click(lambda _e, kind=kind: self._command(kind))
+
+        def decide(kind: type[oc.Approve] | type[oc.Skip]) -> None:
+            gate = None if self._view is None else self._view.pending_gate
+            if gate is not None:  # the gate the operator saw travels with the decision
+                self._command(lambda c, s: kind(c, s, gate=gate))
+
+        self.approve.on_click(lambda _e: decide(oc.Approve))
+        self.skip.on_click(lambda _e: decide(oc.Skip))
 
         def user(event: viser.GuiEvent) -> bool:  # server-side assignments (show()) carry no client
             return event.client is not None
@@ -181,21 +191,20 @@ class OperatorPanel:
         self.step.value = view.step
         self.previous.disabled = view.step == 0
         self.next.disabled = view.step >= view.newest_step
-        has_proposal = view.retraction_plane is not None
-        self.approve.disabled = self.skip.disabled = not has_proposal
-        if has_proposal:
+        self.approve.disabled = self.skip.disabled = view.pending_gate is None
+        self.notice.visible = False
+        if view.retraction_plane is not None:
             a, b, c = view.retraction_plane
             self.plane_angle.value = round(math.degrees(math.atan2(b, a)), 1)
             self.plane_offset.value = float(np.clip(round(c * 1000.0, 1), -150.0, 150.0))
-            q = "none" if view.acquisition_index is None else str(view.acquisition_index)
-            lifted = "?" if view.lifted_mask is None else str(int(np.count_nonzero(view.lifted_mask)))
-            self.proposal.content = (f"Retraction at q* = **{q}**: plane {a:+.3f} x {b:+.3f} y = {c * 1000:.1f} mm, "
-                                     f"{lifted} query points lifted, "
-                                     f"{len(view.incision_candidates)} incision candidates.")
-        else:
-            self.proposal.content = "No proposal at this step."
+        self.proposal.content = _proposal_text(view)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
+
+    def show_refusal(self, reason: str) -> None:
+        """Tell the operator why the loop refused this tab's last command (until the next step is shown)."""
+        self.notice.content = f"**Refused:** {reason}"
+        self.notice.visible = True
 
     def select_layer(self, name: str) -> None:
         """Show ``name`` as the selected heat-map layer (display only; emits nothing)."""
@@ -218,6 +227,18 @@ class OperatorPanel:
         self.inspector.content = (
             f"**Query point {index}** at ({q[0]:.1f}, {q[1]:.1f}) mm  \n{current}\n\n"
             "| step | mean | std | acq. | votes |\n|---|---|---|---|---|\n" + "\n".join(rows))
+
+
+def _proposal_text(view: ConsoleView) -> str:
+    """What is waiting for approval, in one or two lines."""
+    if view.pending_gate == "incision":
+        return f"**Incision** of {len(view.incision_candidates)} candidate points (pink)."
+    if view.pending_gate == "retraction" and view.retraction_plane is not None:
+        a, b, c = view.retraction_plane
+        q = "-" if view.acquisition_index is None else str(view.acquisition_index)
+        lifted = "" if view.lifted_mask is None else f", {int(np.count_nonzero(view.lifted_mask))} query points lifted"
+        return f"**Retraction** at q* = {q}: plane {a:+.3f} x {b:+.3f} y = {c * 1000:.1f} mm{lifted}."
+    return "Nothing waiting for approval."
 
 
 def _fmt(values: np.ndarray | None, index: int) -> str:

@@ -8,6 +8,7 @@ scene frame (metres), whose z = 0 plane is the resection surface S (SPEC section
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -20,6 +21,9 @@ ACQUISITION = "acquisition"
 CLASSIFIER_VOTES = "classifier_votes"
 OCCLUSION = "occlusion"
 GROUND_TRUTH = "ground_truth"
+
+Gate = Literal["retraction", "incision"]
+GATES: tuple[Gate, ...] = ("retraction", "incision")
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,8 @@ class ConsoleView:
         arm_links: the arm's link meshes at this step (empty: no arm drawn).
         camera: the depth camera (None: no frustum drawn).
         latest_step: the newest step that exists (the step slider's range); defaults to ``step``.
+        pending_gate: the gate waiting for the operator ("retraction": q* and the plane; "incision": the
+            candidates), or None (nothing to approve: running, autonomous, or a stored step).
         status: one line of status text for every viewer ("step 3: waiting for approval").
     """
 
@@ -104,11 +110,14 @@ class ConsoleView:
     arm_links: tuple[ArmLinkMesh, ...] = ()
     camera: CameraPose | None = None
     latest_step: int | None = None
+    pending_gate: Gate | None = None
     status: str = ""
 
     def __post_init__(self) -> None:
         if self.step < 0:
             raise ValueError(f"step must be >= 0, got {self.step}")
+        if self.pending_gate is not None and self.pending_gate not in GATES:
+            raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
         if self.latest_step is not None and self.latest_step < self.step:
             raise ValueError(f"latest_step must be >= step ({self.step}), got {self.latest_step}")
         _check_mesh("tissue", self.tissue_vertices, self.tissue_faces)

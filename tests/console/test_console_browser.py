@@ -144,7 +144,7 @@ def test_console_operator_approves_and_steps(console, operator) -> None:
     _drain(commands)
     page.get_by_role("button", name="Approve").click()
     approve = _next_command(commands, oc.Approve)
-    assert (approve.client_id, approve.step) == (client_id, 2)
+    assert (approve.client_id, approve.step, approve.gate) == (client_id, 2, "retraction")
     page.get_by_role("button", name="EMERGENCY STOP").click()
     assert _next_command(commands, oc.EmergencyStop).client_id == client_id
     page.get_by_role("button", name="Previous step").click()
@@ -168,6 +168,25 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
     page.get_by_text(f"Query point {pick.index}").wait_for(timeout=10_000)
+
+
+def test_console_plane_override_and_refusal_reason(console, operator) -> None:
+    app, commands = console
+    page, client_id = operator
+    _drain(commands)
+    a, b, c = app.view.retraction_plane
+    angle = page.get_by_role("slider").first  # "Plane angle (deg)", the panel's first slider
+    angle.focus()
+    angle.press("ArrowRight")
+    adjust = _next_command(commands, oc.AdjustPlane)
+    assert adjust.client_id == client_id
+    turned_deg = np.degrees(adjust.angle_rad - np.arctan2(b, a))
+    assert 0.0 < turned_deg <= 1.5  # one 1-degree slider step (the slider snaps to whole degrees first)
+    assert np.isclose(adjust.offset_m, round(c * 1000.0, 1) / 1000.0)
+    app.refuse(adjust, "q* would not be lifted by this plane")
+    page.get_by_text("q* would not be lifted by this plane").wait_for(timeout=10_000)
+    app.show(app.view)  # the next view clears the notice
+    page.get_by_text("q* would not be lifted by this plane").wait_for(state="hidden", timeout=10_000)
 
 
 def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
