@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import yourdfpy
 
-from bro_console.robot.kinematics import DEFAULT_SCENE_FROM_RCM
+from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
 from bro_console.robot.psm_model import JAW_JOINT, JOINT_NAMES, default_urdf_path
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, goal_shape
-from bro_console.robot.kinematics import PsmKinematics
+from bro_console.robot.ik import SerialKinematics
 from bro_console.robot.psm_model import JAW_LIMITS_RAD
 
 JAW_OPEN_RAD = float(np.deg2rad(60.0))
@@ -102,7 +102,7 @@ def default_grasp_point(points: np.ndarray, plane: RetractionPlane, *, edge_band
     return edge[int(np.argmax(edge[:, 2]))].copy()
 
 
-def plan_retraction_trajectory(grasp_point: np.ndarray, plane: RetractionPlane, kinematics: PsmKinematics, *,
+def plan_retraction_trajectory(grasp_point: np.ndarray, plane: RetractionPlane, kinematics: SerialKinematics, *,
                                angle_rad: float = np.pi / 2, n_carry_waypoints: int = 12,
                                approach_height_m: float = 0.02, jaw_open_rad: float = JAW_OPEN_RAD,
                                jaw_closed_rad: float = JAW_CLOSED_RAD) -> RetractionTrajectory:

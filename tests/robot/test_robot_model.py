@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from bro_console.robot.arm_mesh import ArmMesh
+from bro_console.robot.dh_kinematics import DhKinematics
 from bro_console.robot.kinematics import DEFAULT_SCENE_FROM_RCM, PsmKinematics
 from bro_console.robot.psm_model import TIP_LINK, default_urdf_path, psm_urdf_text
 
@@ -45,8 +46,9 @@ def test_robot_committed_urdf_is_the_generated_one():
     assert default_urdf_path().read_text() == psm_urdf_text()
 
 
-def test_robot_fk_matches_dh_table_at_sample_joints():
-    kinematics = PsmKinematics(scene_from_base=np.eye(4))
+@pytest.mark.parametrize("model", [PsmKinematics, DhKinematics])
+def test_robot_fk_matches_dh_table_at_sample_joints(model):
+    kinematics = model(scene_from_base=np.eye(4))
     rng = np.random.default_rng(3)
     samples = np.vstack([np.zeros(6), LOWER, UPPER, rng.uniform(LOWER, UPPER, size=(50, 6))])
     poses = kinematics.forward_batch(samples)
@@ -54,6 +56,13 @@ def test_robot_fk_matches_dh_table_at_sample_joints():
     assert max(errors) < 1e-6
     # zero pose: the tip is q3 - 0.4318 + 0.4162 + 0.0091 = -0.0065 m along the shaft (-z), inside the cannula
     np.testing.assert_allclose(poses[0][:3, 3], [0.0, 0.0, 0.0065], atol=1e-8)
+
+
+def test_robot_dh_jacobian_matches_the_urdf_one():
+    numpy_model, urdf_model = DhKinematics(), PsmKinematics()
+    rng = np.random.default_rng(4)
+    for q in rng.uniform(urdf_model.limits.lower, urdf_model.limits.upper, size=(20, 6)):
+        np.testing.assert_allclose(numpy_model.jacobian(q)[0], urdf_model.jacobian(q)[0], atol=1e-7)
 
 
 def test_robot_joint_limits_come_from_the_facts_sheet():

@@ -1,0 +1,31 @@
+"""``bro-console dvrk-emulator``: an emulated dVRK PSM on the CRTK topics of a ROS 1 master."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+
+HELP = "Run an emulated dVRK PSM speaking CRTK topics (ROS 1; needs ROS_MASTER_URI and a running master)."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--arm", default="PSM1", help="arm namespace (default PSM1)")
+    parser.add_argument("--rate", type=float, default=100.0, help="state publishing rate in Hz (default 100)")
+    parser.add_argument("--max-speed", type=float, default=0.05,
+                        help="tool-tip speed along move_cp lines, m/s (default 0.05)")
+    parser.add_argument("--jaw-speed", type=float, default=2.0, help="jaw speed, rad/s (default 2.0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate <= 0 or args.max_speed <= 0 or args.jaw_speed <= 0:
+        raise SystemExit("dvrk-emulator: --rate, --max-speed and --jaw-speed must be positive")
+    from bro_console.robot.emulator import EmulatorConfig, run_emulator
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    config = EmulatorConfig(max_speed_m_s=args.max_speed, jaw_speed_rad_s=args.jaw_speed)
+    run_emulator(args.arm, rate_hz=args.rate, config=config, stop=stop, on_ready=lambda: print(
+        f"dvrk-emulator: ready, serving /{args.arm}/ at {args.rate:g} Hz (Ctrl-C to stop)", flush=True))
+    return 0

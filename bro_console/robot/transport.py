@@ -1,0 +1,117 @@
+"""The CRTK transport interface: what a dVRK arm publishes and accepts, independent of ROS 1 / ROS 2.
+
+A transport moves CRTK messages and nothing else: it keeps the latest state message of each kind with the
+time it arrived and sends commands. All poses are in the arm's base frame (the frame of the arm's
+``measured_cp``), (4, 4) float64 homogeneous transforms in metres; the driver does the scene <-> arm
+conversion, the timing and the safety checks. :mod:`bro_console.robot.ros1` implements it with rospy; a
+ROS 2 / ``crtk.ral`` transport only has to implement :class:`CrtkTransport`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+CRTK_STATES = ("DISABLED", "ENABLED", "PAUSED", "FAULT")
+"""Operating states defined by CRTK."""
+
+
+@dataclass(frozen=True)
+class TimedPose:
+    """A pose message as received.
+
+    Attributes:
+        pose: (4, 4) float64, metres, tool frame -> arm base frame.
+        stamp_s: the message header's time in seconds (0.0 = the arm flags the data invalid).
+        received_s: ``time.monotonic()`` when it arrived.
+    """
+
+    pose: np.ndarray
+    stamp_s: float
+    received_s: float
+
+
+@dataclass(frozen=True)
+class TimedJoints:
+    """A joint-state message as received.
+
+    Attributes:
+        names: joint names.
+        positions: (n,) float64, rad or m.
+        stamp_s: header time in seconds (0.0 = invalid).
+        received_s: ``time.monotonic()`` when it arrived.
+    """
+
+    names: tuple[str, ...]
+    positions: np.ndarray
+    stamp_s: float
+    received_s: float
+
+
+@dataclass(frozen=True)
+class OperatingState:
+    """A CRTK operating state as received (``state`` is one of :data:`CRTK_STATES`)."""
+
+    state: str
+    is_homed: bool
+    is_busy: bool
+    received_s: float
+
+
+@runtime_checkable
+class CrtkTransport(Protocol):
+    """Client side of one CRTK arm (e.g. ``/PSM1``). Methods never block longer than a send."""
+
+    arm: str
+
+    def measured_cp(self) -> TimedPose | None:
+        """Latest ``measured_cp`` or ``None`` if none arrived yet."""
+        ...
+
+    def measured_js(self) -> TimedJoints | None:
+        """Latest ``measured_js``."""
+        ...
+
+    def jaw_measured_js(self) -> TimedJoints | None:
+        """Latest ``jaw/measured_js``."""
+        ...
+
+    def operating_state(self) -> OperatingState | None:
+        """Latest ``operating_state``."""
+        ...
+
+    def commands_connected(self) -> bool:
+        """True once the arm subscribes to every command topic (a command sent earlier may be lost)."""
+        ...
+
+    def move_cp(self, pose: np.ndarray) -> None:
+        """Send an interpolated Cartesian goal ((4, 4), arm base frame) on ``move_cp``."""
+        ...
+
+    def jaw_move_jp(self, angle_rad: float) -> None:
+        """Send a jaw goal on ``jaw/move_jp``."""
+        ...
+
+    def state_command(self, command: str) -> None:
+        """Send ``enable``, ``home`` or ``disable`` on ``state_command``."""
+        ...
+
+    def close(self) -> None:
+        """Unregister every publisher and subscriber."""
+        ...
+
+
+def pose_to_xyz_quat(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(4, 4) pose -> position (3,) and quaternion (4,) in (x, y, z, w) order (ROS convention)."""
+    return pose[:3, 3].copy(), Rotation.from_matrix(pose[:3, :3]).as_quat()
+
+
+def xyz_quat_to_pose(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """Position (3,) and (x, y, z, w) quaternion -> (4, 4) pose."""
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
+    pose[:3, 3] = position
+    return pose
