@@ -32,6 +32,18 @@ def _shaded_surface(ax: Any, surface: TriangleMesh, colour: tuple[float, float, 
     ax.add_collection3d(Poly3DCollection(triangles, facecolors=np.outer(shade, colour), edgecolors=(0, 0, 0, 0.15), linewidths=0.2))
 
 
+def _tissue_crop(frame: RGBDFrame, margin_px: int = 12) -> tuple[slice, slice]:
+    """Row and column slices of the image around the pixels that see tissue."""
+    v, u = np.nonzero(frame.depth_m > 0)
+    if v.size == 0:
+        return slice(None), slice(None)
+    h, w = frame.depth_m.shape
+    return (
+        slice(max(0, v.min() - margin_px), min(h, v.max() + margin_px + 1)),
+        slice(max(0, u.min() - margin_px), min(w, u.max() + margin_px + 1)),
+    )
+
+
 def _frame_3d(ax: Any, points: np.ndarray, title: str) -> None:
     lo, hi = points.min(axis=0), points.max(axis=0)
     lo[2], hi[2] = 0.0, max(hi[2], 0.01)
@@ -106,9 +118,10 @@ def draw_retraction(
     ax.legend(loc="upper left", fontsize=8)
     _frame_3d(ax, all_points, f"retracted {np.rad2deg(result.angle):.0f} deg, {summary['seconds']:.2f} s")
 
+    rows, cols = _tissue_crop(frame)
     ax = fig.add_subplot(2, 3, 3)
-    ax.imshow(frame.color)
-    ax.set_title("camera colour image", fontsize=10)
+    ax.imshow(frame.color[rows, cols])
+    ax.set_title("camera colour image (cropped to the tissue)", fontsize=10)
     ax.axis("off")
 
     ax = fig.add_subplot(2, 3, 4, projection="3d")
@@ -133,7 +146,7 @@ def draw_retraction(
     )
 
     ax = fig.add_subplot(2, 3, 6)
-    depth = np.where(frame.depth_m > 0, frame.depth_m, np.nan)
+    depth = np.where(frame.depth_m > 0, frame.depth_m, np.nan)[rows, cols]
     image = ax.imshow(depth, cmap="magma_r")
     fig.colorbar(image, ax=ax, shrink=0.7, label="depth (m)")
     ax.set_title("tissue-segmented depth image", fontsize=10)
