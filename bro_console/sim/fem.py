@@ -61,6 +61,9 @@ __all__ = [
 _FEASIBLE_FRACTION = 0.8  # of the largest step that keeps every J > 0
 _ARMIJO = 1e-4
 _MAX_BACKTRACKS = 40
+_EXTRAPOLATE = 0.75  # of the linear prediction; an exact quadratic gains 0.5
+_MAX_EXTRAPOLATION = 1024.0
+_EXACT_CONTRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -75,7 +78,7 @@ class SolverSettings:
     """
 
     tol_residual_n: float = 1e-5
-    max_newton_iters: int = 50
+    max_newton_iters: int = 200
     contact_stiffness_n_per_m: float = 1e4
     gravity_m_s2: tuple[float, float, float] = (0.0, 0.0, -9.81)
 
@@ -366,8 +369,8 @@ class QuasiStaticSolver:
         step_pins = target - x[pinned]
         moving = bool(np.any(step_pins != 0.0))
         energy = self._energy(x, contact)
-        residual = np.inf
-        exact = False  # exact Hessian once a full Newton step was accepted: quadratic convergence
+        residual = previous_residual = np.inf
+        exact = False
         for iteration in range(settings.max_newton_iters + 1):
             grad = self._gradient(x, contact)
             residual = float(np.sqrt((grad[free_nodes] ** 2).sum(axis=1)).max()) if free_dofs.size else 0.0
@@ -381,7 +384,8 @@ class QuasiStaticSolver:
             dx[pinned] = step_pins
             if free_dofs.size:
                 dx.ravel()[free_dofs] = self._newton_direction(x, grad, dx, system, contact, moving, exact)
-            alpha = min(1.0, _FEASIBLE_FRACTION * self._max_feasible_step(x, dx))
+            cap = _FEASIBLE_FRACTION * self._max_feasible_step(x, dx)
+            alpha = min(1.0, cap)
             if moving:
                 x = x + alpha * dx
                 if alpha == 1.0:
@@ -391,22 +395,50 @@ class QuasiStaticSolver:
                 energy = self._energy(x, contact)
                 continue
             slope = float(np.dot(grad.ravel()[free_dofs], dx.ravel()[free_dofs]))
-            for _ in range(_MAX_BACKTRACKS):
-                trial = x + alpha * dx
-                trial_energy = self._energy(trial, contact)
-                if trial_energy <= energy + _ARMIJO * alpha * slope:
-                    break
-                alpha *= 0.5
-            else:
-                raise SimulationError(
-                    f"line search failed at Newton iteration {iteration} (residual {residual:.3e} N)"
-                )
-            x, energy = trial, trial_energy
-            exact = alpha == 1.0
+            alpha, x, energy = self._line_search(x, dx, energy, slope, alpha, cap, contact, iteration, residual)
+            # Exact Hessian while full steps shrink the residual fast (quadratic convergence near the
+            # minimum); the projected one otherwise: it takes longer steps across snap-throughs.
+            exact = alpha >= 1.0 and residual < _EXACT_CONTRACTION * previous_residual
+            previous_residual = residual
         raise SimulationError(
             f"no convergence in {settings.max_newton_iters} Newton iterations: residual {residual:.3e} N "
             f"> tol {settings.tol_residual_n:.1e} N" + (" with pins not yet in place" if moving else "")
         )
+
+    def _line_search(
+        self,
+        x: np.ndarray,
+        dx: np.ndarray,
+        energy: float,
+        slope: float,
+        alpha: float,
+        cap: float,
+        contact: np.ndarray,
+        iteration: int,
+        residual: float,
+    ) -> tuple[float, np.ndarray, float]:
+        """Armijo backtracking from alpha; returns (alpha, x + alpha dx, E there).
+
+        When the full step gains much more than the quadratic model predicts (slope / 2), the energy is
+        still falling steeply along dx (a soft mode: the tissue folding over or sliding on the floor), so
+        the step is doubled while the energy keeps dropping, up to the feasibility cap.
+        """
+        for _ in range(_MAX_BACKTRACKS):
+            trial = x + alpha * dx
+            trial_energy = self._energy(trial, contact)
+            if trial_energy <= energy + _ARMIJO * alpha * slope:
+                break
+            alpha *= 0.5
+        else:
+            raise SimulationError(f"line search failed at Newton iteration {iteration} (residual {residual:.3e} N)")
+        if alpha == 1.0 and trial_energy - energy < _EXTRAPOLATE * slope:
+            while 2.0 * alpha <= min(cap, _MAX_EXTRAPOLATION):
+                longer = x + 2.0 * alpha * dx
+                longer_energy = self._energy(longer, contact)
+                if longer_energy >= trial_energy:
+                    break
+                alpha, trial, trial_energy = 2.0 * alpha, longer, longer_energy
+        return alpha, trial, trial_energy
 
     def _newton_direction(
         self,
