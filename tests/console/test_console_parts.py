@@ -136,3 +136,37 @@ def test_console_scene_updates_in_place() -> None:
             app.scene.set_layer("no_such_layer")
     finally:
         app.stop()
+
+
+def test_console_view_from_step_record() -> None:
+    from bro_console.console.from_record import view_from_record
+    from bro_console.loop.records import Observations, Proposal, StepRecord, rng_state
+
+    rng = np.random.default_rng(3)
+    g = np.arange(10) * 0.005
+    query = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    n = len(query)
+    probabilities = np.full((4, n, 3), [0.7, 0.2, 0.1])
+    probabilities[:3, 5] = [0.1, 0.8, 0.1]   # 3 of 4 members vote "attached" at point 5
+    probabilities[:, 7] = [0.1, 0.1, 0.8]    # everyone says occluded at point 7
+    mu = np.clip(rng.uniform(0, 1, n), 0, 1)
+    cov = np.diag(np.full(n, 0.04))
+    record = StepRecord(
+        index=4, cloud=rng.uniform(0, 0.05, (50, 3)), probabilities=probabilities,
+        observations=Observations.from_labels(query[:3], np.array([0, 1, 0])),
+        sbhm_state={"mean": np.zeros(n + 1), "precision": np.eye(n + 1)}, mu_f=mu, sigma_f=cov,
+        proposal=Proposal(12, np.array([0.0, 2.0, 0.05]), np.array([1, 2])), rng_state=rng_state(rng))
+    verts, faces = box_mesh((0.04, 0.04, 0.01), subdivisions=0)
+    view = view_from_record(record, query_points=query, tissue_vertices=verts, tissue_faces=faces,
+                            ground_truth=np.arange(n) % 2 == 0, latest_step=6, pending_gate="retraction")
+    assert view.step == 4 and view.newest_step == 6 and view.acquisition_index == 12
+    assert view.retraction_plane == (0.0, 1.0, 0.025)  # (a, b) normalised, c with it
+    assert np.array_equal(view.lifted_mask, query[:, 1] >= 0.025)
+    assert np.allclose(view.layers[vs.POSTERIOR_STD], 0.2) and np.array_equal(view.layers[vs.POSTERIOR_MEAN], mu)
+    assert view.layers[vs.CLASSIFIER_VOTES][5] == 0.75 and view.layers[vs.CLASSIFIER_VOTES][0] == 0.0
+    assert view.layers[vs.OCCLUSION][7] == 1.0 and view.layers[vs.OCCLUSION].sum() == 1.0
+    assert view.layers[vs.GROUND_TRUTH][:2].tolist() == [1.0, 0.0]
+    assert np.all(np.isfinite(view.layers[vs.ACQUISITION]))
+    assert np.array_equal(view.query_points[:, 2], np.zeros(n)) and list(view.incision_candidates) == [1, 2]
+    with pytest.raises(ValueError, match="query_points"):
+        view_from_record(record, query_points=query[:5], tissue_vertices=verts, tissue_faces=faces)

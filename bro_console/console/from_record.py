@@ -1,0 +1,86 @@
+"""A stored step (:class:`~bro_console.loop.records.StepRecord`) as a :class:`ConsoleView`.
+
+The record holds the map and the decision; the scene around it (tissue surface, arm, camera, cut discs) comes
+from the simulator or the robot and is passed in. Used for live steps and for step-through of a stored
+session alike, so both show the same thing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bro_console.console import view_state as vs
+from bro_console.core.acquisition import acquisition_values
+from bro_console.loop.records import StepRecord
+
+
+def record_layers(record: StepRecord, *, acquisition: str = "ei",
+                  ground_truth: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The heat-map layers of one step (N,) each.
+
+    - posterior mean: mu_f; posterior std: sqrt(diag Sigma_f) (SPEC section 2);
+    - acquisition: the named function's value on the grid (SPEC section 5; zeros for "random");
+    - classifier votes: fraction of ensemble members whose argmax class is "attached" (SPEC section 3);
+    - occlusion: 1 where the ensemble's mean p(occluded) > 0.5 (the points dropped from D), else 0;
+    - ground truth (simulation only): ``ground_truth`` (N,) bool/0-1, y_t.
+
+    Args:
+        record: the step.  acquisition: one of ``ACQUISITION_FUNCTIONS``.
+        ground_truth: (N,) attachment labels y_t, or None (real robot).
+    """
+    mu, cov = record.mu_f, record.sigma_f
+    votes = np.argmax(record.probabilities, axis=2)
+    layers = {
+        vs.POSTERIOR_MEAN: mu,
+        vs.POSTERIOR_STD: np.sqrt(np.clip(np.diag(cov), 0.0, None)),
+        vs.ACQUISITION: acquisition_values(acquisition, mu, cov),
+        vs.CLASSIFIER_VOTES: np.mean(votes == 1, axis=0),
+        vs.OCCLUSION: (record.probabilities[:, :, 2].mean(axis=0) > 0.5).astype(np.float64),
+    }
+    if ground_truth is not None:
+        truth = np.asarray(ground_truth)
+        if truth.shape != mu.shape:
+            raise ValueError(f"ground_truth must have shape {mu.shape}, got {truth.shape}")
+        layers[vs.GROUND_TRUTH] = truth.astype(np.float64)
+    return layers
+
+
+def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,
+                     tissue_faces: np.ndarray, acquisition: str = "ei", ground_truth: np.ndarray | None = None,
+                     pending_gate: vs.Gate | None = None, latest_step: int | None = None,
+                     cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
+                     arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: vs.CameraPose | None = None,
+                     status: str = "") -> vs.ConsoleView:
+    """Everything the console shows for ``record``.
+
+    Args:
+        record: the step (map, cloud, proposal).
+        query_points: (N, 2) or (N, 3) metres, scene frame (z = 0 when 2-D): the session's query grid.
+        tissue_vertices: (V, 3) metres, scene frame.  tissue_faces: (F, 3) int.
+        acquisition, ground_truth: see :func:`record_layers`.
+        pending_gate: the gate waiting for the operator, or None (a stored step: nothing to approve).
+        latest_step: the session's newest step (the step slider's range).
+        cut_disc_centres: (D, 3) metres; cut_disc_radii: (D,) metres; None: no cut discs.
+        arm_links, camera, status: passed through to the view.
+    """
+    q = np.asarray(query_points, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] not in (2, 3) or len(q) != len(record.mu_f):
+        raise ValueError(f"query_points must have shape ({len(record.mu_f)}, 2 or 3), got {q.shape}")
+    if q.shape[1] == 2:
+        q = np.column_stack([q, np.zeros(len(q))])
+    plane = lifted = None
+    if record.proposal.plane is not None:
+        a, b, c = record.proposal.plane
+        norm = float(np.hypot(a, b))
+        plane = (float(a) / norm, float(b) / norm, float(c) / norm)
+        lifted = q[:, :2] @ np.array(plane[:2]) >= plane[2]
+    centres = np.zeros((0, 3)) if cut_disc_centres is None else np.asarray(cut_disc_centres, dtype=np.float64)
+    radii = np.zeros(0) if cut_disc_radii is None else np.asarray(cut_disc_radii, dtype=np.float64)
+    return vs.ConsoleView(
+        step=record.index, tissue_vertices=np.asarray(tissue_vertices), tissue_faces=np.asarray(tissue_faces),
+        query_points=q, layers=record_layers(record, acquisition=acquisition, ground_truth=ground_truth),
+        cloud_points=record.cloud if len(record.cloud) else None,
+        cloud_colors=record.cloud_colors if len(record.cloud) else None,
+        acquisition_index=record.proposal.acquisition_index, retraction_plane=plane, lifted_mask=lifted,
+        incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
+        arm_links=arm_links, camera=camera, latest_step=latest_step, pending_gate=pending_gate, status=status)
