@@ -170,3 +170,26 @@ def test_one_and_max_discs_over_50_seeds(name: str, which: str) -> None:
         sim = SimulatedDissection.sample(_with_discs(name, count), seed)
         plane, _ = _planned_plane(sim, seed)
         _check_retraction(sim, plane)
+
+
+def test_twenty_step_dissection_with_the_true_map_removes_every_disc() -> None:
+    """Algorithm 1 with an oracle map: retract to expose a random q*, cut where attached points are seen."""
+    sim = SimulatedDissection.sample(_with_discs("cylinder", 3), 9)
+    rng = np.random.default_rng(0)
+    under = np.flatnonzero(sim.scene.in_footprint(sim.query_points))
+    for _ in range(20):
+        if sim.discs_left == 0:
+            break
+        truth = sim.truth().astype(float)
+        q_star = int(rng.choice(under))
+        plane = plan_retraction(sim.query_points, truth, q_star, n_samples=200, rng=rng).plane
+        result = sim.retract(plane)
+        assert result.inverted_elements == 0 and result.max_pin_drift_m <= 1e-4
+        labels = sim.labels()
+        sim.release()
+        before = sim.discs_left
+        cut = sim.incise(sim.query_points[labels == 1])
+        assert sim.discs_left == before - len(cut.removed)
+        if cut.n_candidates:
+            assert cut.accuracy == 1.0
+    assert sim.discs_left == 0

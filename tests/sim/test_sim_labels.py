@@ -26,9 +26,12 @@ def test_disc_rule_one_visible_point_makes_the_whole_disc_attached() -> None:
         classifier_labels(visible[None], discs)
 
 
-def _trimesh_labels(sim: SimulatedDissection) -> np.ndarray:
-    """Labels from scratch: trimesh's numpy ray-triangle test for occlusion, the paper's disc rule inline."""
+def _trimesh_labels(sim: SimulatedDissection, extra: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Labels from scratch: trimesh's numpy ray-triangle test for occlusion (tissue plus an ``extra``
+    occluder), the paper's disc rule inline."""
     vertices, faces = sim.surface()
+    if extra is not None:
+        vertices, faces = np.vstack([vertices, extra[0]]), np.vstack([faces, extra[1] + vertices.shape[0]])
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     q = sim.query_points
     eye = sim.camera.eye
@@ -65,3 +68,18 @@ def test_labels_match_an_independent_ray_cast(name: str, seed: int, plane: tuple
     assert (labels[under] != OCCLUDED).sum() > (rest_labels[under] != OCCLUDED).sum() + 10
     truth = sim.truth()
     assert np.all(truth[labels == ATTACHED] == 1)
+
+
+def test_the_arm_occludes_labels_and_cloud() -> None:
+    sim = SimulatedDissection.sample(load_scene_config("box"), 1)
+    sim.retract(RetractionPlane((0.0, -1.0), 0.0))
+    free_labels, free_cloud = sim.labels(), sim.cloud()
+    # A 2 cm wide bar (the arm's shaft) across the camera's view, 12 cm above the surface.
+    bar = np.array([[-0.2, -0.05, 0.12], [0.2, -0.05, 0.12], [0.2, -0.03, 0.12], [-0.2, -0.03, 0.12]])
+    arm = (bar, np.array([[0, 1, 2], [0, 2, 3]]))
+    sim.occluders = (arm,)
+    labels, cloud = sim.labels(), sim.cloud()
+    assert np.array_equal(labels, _trimesh_labels(sim, arm))
+    assert (labels == OCCLUDED).sum() > (free_labels == OCCLUDED).sum()
+    assert cloud.shape[0] < free_cloud.shape[0]
+
