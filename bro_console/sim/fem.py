@@ -48,6 +48,7 @@ from bro_console.sim.fem_material import (
     element_hessians,
     shape_gradients,
 )
+from bro_console.sim.fem_step import max_feasible_step
 from bro_console.sim.mesh import TetMesh
 
 __all__ = [
@@ -315,37 +316,6 @@ class QuasiStaticSolver:
             self._free_cache[key] = _FreeSystem(self._pattern, free_dofs)
         return self._free_cache[key]
 
-    def _max_feasible_step(self, x: np.ndarray, dx: np.ndarray) -> float:
-        """Largest a in (0, 1.25] with det(Ds + t dDs) > 0 for all t < a and all tets (inf if none binds)."""
-        e, d = x[self.mesh.tets], dx[self.mesh.tets]
-        a = np.swapaxes(e[:, 1:] - e[:, :1], 1, 2)  # columns
-        b = np.swapaxes(d[:, 1:] - d[:, :1], 1, 2)
-
-        def triple(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
-            return np.einsum("ti,ti->t", p, np.cross(q, r))
-
-        a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
-        b0, b1, b2 = b[:, :, 0], b[:, :, 1], b[:, :, 2]
-        c0 = triple(a0, a1, a2)
-        c1 = (triple(b0, a1, a2) + triple(a0, b1, a2) + triple(a0, a1, b2)) / c0
-        c2 = (triple(a0, b1, b2) + triple(b0, a1, b2) + triple(b0, b1, a2)) / c0
-        c3 = triple(b0, b1, b2) / c0
-        limit = 1.0 / _FEASIBLE_FRACTION
-        candidate = np.abs(c1) * limit + np.abs(c2) * limit**2 + np.abs(c3) * limit**3 >= 1.0
-        if not np.any(candidate):
-            return np.inf
-        # Roots of 1 + c1 a + c2 a^2 + c3 a^3 as beta = 1 / a: beta^3 + c1 beta^2 + c2 beta + c3 = 0.
-        m = int(candidate.sum())
-        companion = np.zeros((m, 3, 3))
-        companion[:, 0, :] = -np.stack([c1[candidate], c2[candidate], c3[candidate]], axis=1)
-        companion[:, 1, 0] = 1.0
-        companion[:, 2, 1] = 1.0
-        beta = np.linalg.eigvals(companion)
-        real = (np.abs(beta.imag) <= 1e-6 * np.abs(beta)) & (beta.real > 0.0)
-        if not np.any(real):
-            return np.inf
-        return float(1.0 / beta.real[real].max())
-
     def _result(self, x: np.ndarray, residual: float, iterations: int, contact: np.ndarray) -> SolveResult:
         j = self._jacobians(x)
         return SolveResult(
@@ -384,7 +354,7 @@ class QuasiStaticSolver:
             dx[pinned] = step_pins
             if free_dofs.size:
                 dx.ravel()[free_dofs] = self._newton_direction(x, grad, dx, system, contact, moving, exact)
-            cap = _FEASIBLE_FRACTION * self._max_feasible_step(x, dx)
+            cap = _FEASIBLE_FRACTION * max_feasible_step(x, dx, self.mesh.tets, _MAX_EXTRAPOLATION / _FEASIBLE_FRACTION)
             alpha = min(1.0, cap)
             if moving:
                 x = x + alpha * dx

@@ -18,6 +18,7 @@ from bro_console.sim.fem_material import (
     element_hessians,
     shape_gradients,
 )
+from bro_console.sim.fem_step import max_feasible_step
 from bro_console.sim.mesh import box_mesh
 
 MU, LAM = 345.0, 3103.0
@@ -296,3 +297,25 @@ def test_bad_shapes_raise_value_error_naming_the_argument():
         solver.solve_trajectory(np.array([0]), lambda s: mesh.nodes[:1], 0, mesh.nodes)
     with pytest.raises(ValueError, match="tol_residual_n"):
         SolverSettings(tol_residual_n=0.0)
+
+
+def test_max_feasible_step_finds_the_first_inversion():
+    x, tets, _, _, _ = random_elements(60, seed=7)
+    rng = np.random.default_rng(8)
+    alphas = np.linspace(0.0, 4.0, 4001)
+    for _ in range(20):
+        dx = 0.01 * rng.normal(size=x.shape)
+        step = max_feasible_step(x, dx, tets, 4.0)
+        e = x[tets][None] + alphas[:, None, None, None] * dx[tets][None]
+        det = np.linalg.det(e[:, :, 1:] - e[:, :, :1])  # (alphas, T)
+        bad = np.flatnonzero((det <= 0).any(axis=1))
+        if bad.size == 0:
+            assert step == np.inf
+        else:
+            first = alphas[bad[0]]
+            assert first - 1e-3 <= step <= first
+    # Collapsing every tet onto its first node: a triple root at a = 1, found from below to within the
+    # cube root of rounding; a translation never inverts.
+    collapse = x[tets[:, :1]].repeat(4, axis=1).reshape(-1, 3) - x
+    assert 1.0 - 1e-5 < max_feasible_step(x, collapse, tets, 4.0) <= 1.0
+    assert max_feasible_step(x, np.ones_like(x), tets, 4.0) == np.inf
