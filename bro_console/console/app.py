@@ -20,7 +20,7 @@ import viser
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.access import AccessGate, new_token, operator_url
-from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel
+from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel, StepMetricsRow
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.view_state import ConsoleView
 
@@ -48,6 +48,7 @@ class Console:
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
         self._history: dict[int, dict[str, np.ndarray]] = {}
+        self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
         self.server = viser.ViserServer(host=host, port=port, label="bro-console", verbose=False)
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
@@ -78,7 +79,8 @@ class Console:
             self.scene.draw(view)
             layer = self.scene.layer or next(iter(view.layers))
             self._history[view.step] = {name: np.asarray(v).copy() for name, v in view.layers.items()}
-            self.status.show(view, layer)
+            self._metrics[view.step] = StepMetricsRow.of(view)
+            self.status.show(view, layer, self._metrics)
             for panel in self._panels.values():
                 panel.show(view, layer)
 
@@ -98,7 +100,7 @@ class Console:
         with self._lock:
             self.scene.set_layer(name)
             if self.scene.view is not None:
-                self.status.show(self.scene.view, name)
+                self.status.show(self.scene.view, name, self._metrics)
             for panel in self._panels.values():
                 panel.select_layer(name)
 
@@ -127,7 +129,7 @@ class Console:
         if panel is None or view is None or not self.gate.is_operator(client_id):
             return  # a viewer's click changes nothing
         panel.inspect(index)
-        self._on_command(oc.PickQueryPoint(client_id, view.step, index=index))
+        self._on_command(oc.PickQueryPoint(client_id, view.step, index=index, gate=view.pending_gate))
 
 
 def _refuse_share_url(verbose: bool = True) -> str | None:

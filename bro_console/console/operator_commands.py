@@ -91,9 +91,15 @@ class AdjustPlane(OperatorCommand):
 
 @dataclass(frozen=True)
 class PickQueryPoint(OperatorCommand):
-    """The operator clicked query point ``index``: inspect it and propose it as the new q*."""
+    """The operator clicked query point ``index`` (it is shown in the inspector).
+
+    ``gate`` is the gate pending on screen: at "retraction" the click proposes ``index`` as the new q* (the loop
+    re-plans the plane and shows it before approval); at "incision" it adds ``index`` to or removes it from
+    the candidates; at None it only inspects.
+    """
 
     index: int
+    gate: Gate | None
 
 
 @dataclass(frozen=True)

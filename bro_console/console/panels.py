@@ -14,6 +14,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 import viser
+from viser import uplot
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.layers import colorbar_image, layer_style
@@ -23,7 +24,8 @@ from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTE
 
 
 class StatusPanel:
-    """Server-scoped, read-only: the status line and the colour-bar legend of the layer shown.
+    """Server-scoped, read-only: the status line, the colour-bar legend of the layer shown, and the metrics
+    over the steps (AUPRC and discs left in simulation, map entropy always).
 
     Args:
         server: the viser server (every browser sees this panel).
@@ -33,16 +35,44 @@ class StatusPanel:
         with server.gui.add_folder("Status", order=-950):
             self.status = server.gui.add_markdown("Waiting for the first step.")
             self.legend = server.gui.add_image(np.full((72, 320, 3), 255, dtype=np.uint8), format="png")
+        with server.gui.add_folder("Metrics over steps", order=20, expand_by_default=False):
+            self.metrics = server.gui.add_uplot(
+                (np.zeros(1), np.zeros(1), np.zeros(1)),
+                (uplot.Series(label="step"), uplot.Series(label="AUPRC", stroke="#1f77b4", width=2),
+                 uplot.Series(label="entropy (bits)", stroke="#d62728", width=2)),
+                scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(range=(0.0, 1.0))},
+                aspect=1.6)
+            self.discs = server.gui.add_markdown("")
         self._legend_shown: np.ndarray | None = None
 
-    def show(self, view: ConsoleView, layer: str) -> None:
-        """Show the status of ``view`` and the legend of ``layer`` (a key of ``view.layers``)."""
+    def show(self, view: ConsoleView, layer: str, history: Mapping[int, StepMetricsRow]) -> None:
+        """Show the status of ``view``, the legend of ``layer`` (a key of ``view.layers``) and ``history``."""
         line = f"**Step {view.step}** of {view.newest_step}"
         self.status.content = f"{line}  \n{view.status}" if view.status else line
         legend = colorbar_image(layer_style(layer), view.layers[layer])
         if legend is not self._legend_shown:  # cached images are shared: identity means unchanged
             self.legend.image = legend
             self._legend_shown = legend
+        steps = sorted(history)
+        rows = [history[s] for s in steps]
+        self.metrics.data = (np.array(steps, dtype=np.float64),
+                             np.array([np.nan if r.auprc is None else r.auprc for r in rows]),
+                             np.array([np.nan if r.entropy_bits is None else r.entropy_bits for r in rows]))
+        discs = [f"{s}: {r.discs_left}" for s, r in zip(steps, rows) if r.discs_left is not None]
+        self.discs.content = ("Attached discs left, per step: " + ", ".join(discs)) if discs else ""
+
+
+@dataclass(frozen=True)
+class StepMetricsRow:
+    """The metrics of one step the status panel plots (None where unknown)."""
+
+    auprc: float | None
+    discs_left: int | None
+    entropy_bits: float | None
+
+    @classmethod
+    def of(cls, view: ConsoleView) -> "StepMetricsRow":
+        return cls(view.auprc, view.discs_left, view.map_entropy_bits)
 
 
 @dataclass

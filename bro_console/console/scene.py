@@ -40,7 +40,7 @@ class SceneOptions:
         tissue_opacity: opacity of the tissue mesh (translucent so the map on S below shows through).
         cloud_point_size: observed-cloud point size, metres.
         environment_map: viser HDRI name, or None for plain lights (use None in tests: software WebGL).
-        show_cloud: whether the observed cloud starts visible.
+        show_cloud: whether the observed cloud starts visible (see :meth:`ConsoleScene.set_cloud_visible`).
     """
 
     tissue_opacity: float = 0.45
@@ -85,6 +85,7 @@ class ConsoleScene:
     def __init__(self, server: viser.ViserServer, *, options: SceneOptions | None = None) -> None:
         self._server = server
         self._options = options or SceneOptions()
+        self._show_cloud = self._options.show_cloud
         self._view: ConsoleView | None = None
         self._layer: str | None = None
         self._handles: SceneHandles | None = None
@@ -152,7 +153,7 @@ class ConsoleScene:
 
     def set_cloud_visible(self, visible: bool) -> None:
         """Show or hide the observed point cloud."""
-        self._options.show_cloud = visible
+        self._show_cloud = visible
         if self._view is not None:
             self.handles.cloud.visible = visible and self._view.cloud_points is not None
 
@@ -209,7 +210,7 @@ class ConsoleScene:
             h.cloud.points = view.cloud_points.astype(np.float32)
             h.cloud.colors = (np.asarray(view.cloud_colors, dtype=np.uint8) if view.cloud_colors is not None
                               else np.tile(np.array(CLOUD_COLOR, dtype=np.uint8), (len(view.cloud_points), 1)))
-            h.cloud.visible = self._options.show_cloud
+            h.cloud.visible = self._show_cloud
         else:
             h.cloud.visible = False
 

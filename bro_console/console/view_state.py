@@ -89,6 +89,8 @@ class ConsoleView:
         arm_links: the arm's link meshes at this step (empty: no arm drawn).
         camera: the depth camera (None: no frustum drawn).
         latest_step: the newest step that exists (the step slider's range); defaults to ``step``.
+        auprc: AUPRC of the posterior mean against the attachment truth at this step (simulation only).
+        discs_left: attachment discs still attached (simulation only).
         pending_gate: the gate waiting for the operator ("retraction": q* and the plane; "incision": the
             candidates), or None (nothing to approve: running, autonomous, or a stored step).
         status: one line of status text for every viewer ("step 3: waiting for approval").
@@ -110,12 +112,18 @@ class ConsoleView:
     arm_links: tuple[ArmLinkMesh, ...] = ()
     camera: CameraPose | None = None
     latest_step: int | None = None
+    auprc: float | None = None
+    discs_left: int | None = None
     pending_gate: Gate | None = None
     status: str = ""
 
     def __post_init__(self) -> None:
         if self.step < 0:
             raise ValueError(f"step must be >= 0, got {self.step}")
+        if self.auprc is not None and not 0.0 <= self.auprc <= 1.0:
+            raise ValueError(f"auprc must lie in [0, 1], got {self.auprc}")
+        if self.discs_left is not None and self.discs_left < 0:
+            raise ValueError(f"discs_left must be >= 0, got {self.discs_left}")
         if self.pending_gate is not None and self.pending_gate not in GATES:
             raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
         if self.latest_step is not None and self.latest_step < self.step:
@@ -156,6 +164,18 @@ class ConsoleView:
     def n_query_points(self) -> int:
         """N, the number of query points."""
         return int(self.query_points.shape[0])
+
+    @property
+    def map_entropy_bits(self) -> float | None:
+        """Mean binary entropy of the posterior mean over the query points, bits (None without that layer).
+
+        H = -(1/N) sum_j [p_j log2 p_j + (1 - p_j) log2 (1 - p_j)], p = the POSTERIOR_MEAN layer: 1 for a map
+        that knows nothing (p = 1/2 everywhere), 0 for a certain one.
+        """
+        if POSTERIOR_MEAN not in self.layers:
+            return None
+        p = np.clip(np.asarray(self.layers[POSTERIOR_MEAN], dtype=np.float64), 1e-12, 1 - 1e-12)
+        return float(np.mean(-(p * np.log2(p) + (1 - p) * np.log2(1 - p))))
 
     @property
     def newest_step(self) -> int:

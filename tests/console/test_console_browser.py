@@ -165,6 +165,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     x, y = _screen_point(app, client_id, on_top, page)
     page.mouse.click(x, y)
     pick = _next_command(commands, oc.PickQueryPoint)
+    assert (pick.client_id, pick.gate) == (client_id, "retraction")
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
     page.get_by_text(f"Query point {pick.index}").wait_for(timeout=10_000)

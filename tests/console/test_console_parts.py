@@ -34,6 +34,12 @@ def test_console_view_rejects_bad_input_naming_the_argument() -> None:
     with pytest.raises(ValueError, match="latest_step"):
         dataclasses.replace(view, step=3, latest_step=2)
     assert view.newest_step == view.step == 0
+    with pytest.raises(ValueError, match="auprc"):
+        dataclasses.replace(view, auprc=1.5)
+    half = dataclasses.replace(view, layers={vs.POSTERIOR_MEAN: np.full(900, 0.5)})
+    certain = dataclasses.replace(view, layers={vs.POSTERIOR_MEAN: (np.arange(900) % 2).astype(float)})
+    assert np.isclose(half.map_entropy_bits, 1.0) and certain.map_entropy_bits < 1e-9
+    assert dataclasses.replace(view, layers={vs.POSTERIOR_STD: np.ones(900)}).map_entropy_bits is None
 
 
 def test_console_star_mesh_is_closed_and_flat() -> None:
