@@ -369,8 +369,8 @@ class DissectionLoop:
         frame = self.driver.observe()
         if not isinstance(frame, RGBDFrame):
             raise LoopError(f"the driver returned {type(frame).__name__}, not an RGBDFrame")
-        if not np.all(np.isfinite(frame.depth_m) | (frame.depth_m == 0)) and np.isnan(frame.depth_m).all():
-            raise LoopError("observation: the depth image is all NaN")
+        if np.isnan(frame.depth_m).all():
+            raise LoopError("observation: the depth image is all NaN (camera fault)")
         cloud, colors = depth_to_cloud(frame)
         if cloud.shape[0] == 0:
             raise LoopError("observation: the point cloud is empty (no valid depth in range)")

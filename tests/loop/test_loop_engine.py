@@ -1,0 +1,184 @@
+"""The dissection loop on the simulator: autonomous runs, scripted supervision, faults, bad input, resume."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.gates import Decision
+from bro_console.loop.settings import LoopSettings
+from bro_console.loop.simulation import resume_simulated_loop, simulated_loop
+from bro_console.store import SessionStore
+
+
+def settings(**overrides):
+    base = dict(max_steps=3, mc_samples=100, plane_samples=200, seed=5)
+    base.update(overrides)
+    return LoopSettings(**base)
+
+
+def test_autonomous_run_commits_every_step_and_is_deterministic(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
+    events = []
+    loop.subscribe(events.append)
+    records = loop.run()
+    assert len(records) == loop.step_index == store.session(loop.session_id).n_steps
+    assert all(0.0 <= r.metrics.auprc <= 1.0 for r in records)
+    assert records[-1].proposal.acquisition_index is None or loop.step_index < 3
+    # Each executed q* is lifted by its plane, as proposed at the step before.
+    for r in records:
+        a, b, c = r.extras["executed_plane"]
+        q = loop.query_points[r.extras["executed_q_star"][0]]
+        assert a * q[0] + b * q[1] >= c
+    again = simulated_loop(tiny_scene, 3, settings(), classifier=untrained_ensemble).run()
+    for r1, r2 in zip(records, again):
+        np.testing.assert_array_equal(r1.mu_f, r2.mu_f)
+        assert r1.proposal.acquisition_index == r2.proposal.acquisition_index
+    loop.events.close()
+    kinds = {e.kind for e in events}
+    assert {"state", "proposal", "posterior", "step"} <= kinds
+
+
+def _drive(loop, script, timeout_s=60.0):
+    """Run one step in a thread and answer each pending gate with the next scripted decision."""
+    results, outcome = [], {}
+    worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
+    worker.start()
+    deadline = time.monotonic() + timeout_s
+    script = list(script)
+    while worker.is_alive() and time.monotonic() < deadline:
+        gate, proposal = loop.pending()
+        if gate is not None and script:
+            results.append((script[0], loop.submit(script.pop(0)), proposal))
+        time.sleep(0.01)
+    if worker.is_alive():
+        loop.emergency_stop()  # never leave a thread waiting at a gate
+    worker.join(timeout=5.0)
+    assert not script, f"decisions left unused: {script}"
+    return outcome["o"], results
+
+
+def test_supervised_run_with_scripted_decisions(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), store=store, classifier=untrained_ensemble)
+    n = loop.query_points.shape[0]
+    target = (loop.next_retraction.q_star_index + n // 2) % n
+    script = [
+        Decision("incision", "approve", "alice"),  # wrong gate first: refused
+        Decision("retraction", "override", "alice", q_star_index=n + 5),  # not a query point: refused
+        Decision("retraction", "override", "alice", q_star_index=target),  # re-planned for the new q*
+        Decision("retraction", "approve", "alice"),
+        Decision("incision", "override", "alice", incision_indices=(0,)),
+        Decision("incision", "approve", "alice"),
+    ]
+    outcome, results = _drive(loop, script)
+    accepted = [r.accepted for _, r, _ in results]
+    assert accepted[:3] == [False, False, True]  # wrong gate, bad q*, good q*
+    refusals = [r.reason for _, r, _ in results if not r.accepted]
+    assert any("query point index" in reason for reason in refusals)
+    record = outcome.record
+    assert record is not None and store.session(loop.session_id).n_steps == 1
+    assert record.extras["executed_q_star"][0] == target
+    a, b, c = record.extras["executed_plane"]
+    q = loop.query_points[target]
+    assert a * q[0] + b * q[1] >= c
+    operators = {d.operator for d in record.decisions}
+    assert operators == {"alice"}
+    kinds = [(d.gate, d.kind) for d in record.decisions]
+    assert ("retraction", "override") in kinds and ("retraction", "approve") in kinds
+    # The incision override was valid only if point 0 was visible; otherwise it was refused with a reason.
+    visible0 = bool(record.extras["visible"][0])
+    incision_override = [r for d, r, _ in results if d.gate == "incision" and d.kind == "override"][0]
+    assert incision_override.accepted == visible0
+    if not visible0:
+        assert "occluded" in incision_override.reason
+    loop.events.close()
+
+
+def test_invalid_plane_override_is_refused_and_proposal_stays(tiny_scene, untrained_ensemble):
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    proposal = loop.next_retraction
+    q = loop.query_points[proposal.q_star_index]
+    # A plane whose lifted side excludes q*: a x + b y >= c with c beyond q*.
+    bad = (1.0, 0.0, float(q[0]) + 0.05)
+    script = [Decision("retraction", "override", "bob", plane=bad), Decision("retraction", "stop", "bob")]
+    outcome, results = _drive(loop, script)
+    assert not results[0][1].accepted and "does not lift q*" in results[0][1].reason
+    assert outcome.record is None and loop.step_index == 0 and loop.next_retraction is proposal
+    loop.events.close()
+
+
+class _FaultyCamera:
+    """Wraps the real SimDriver; its camera returns an unusable frame for the next ``n_bad`` observations."""
+
+    def __init__(self, driver, n_bad, value):
+        self.driver, self.n_bad, self.value = driver, n_bad, value
+
+    def observe(self):
+        frame = self.driver.observe()
+        if self.n_bad > 0:
+            self.n_bad -= 1
+            return RGBDFrame(np.full_like(frame.depth_m, self.value), frame.color, frame.intrinsics,
+                             frame.camera_to_scene)
+        return frame
+
+    def __getattr__(self, name):
+        return getattr(self.driver, name)
+
+
+@pytest.mark.parametrize("value, message", [(np.nan, "all NaN"), (0.0, "cloud is empty")])
+def test_bad_observation_changes_nothing(tmp_path, tiny_scene, untrained_ensemble, value, message):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
+    loop.driver = _FaultyCamera(loop.driver, 1, value)
+    mean, precision = loop.sbhm.mean.copy(), loop.sbhm.precision.copy()
+    proposal = loop.next_retraction
+    outcome = loop.step()
+    assert outcome.record is None and message in outcome.reason
+    assert loop.step_index == 0 and loop.next_retraction is proposal and loop.state == "fault"
+    np.testing.assert_array_equal(loop.sbhm.mean, mean)
+    np.testing.assert_array_equal(loop.sbhm.precision, precision)
+    assert store.session(loop.session_id).n_steps == 0
+    assert loop.driver.sim.last_retraction is None  # the tissue was released
+    # The next attempt with a working camera goes through.
+    assert loop.step().record is not None and store.session(loop.session_id).n_steps == 1
+    loop.events.close()
+
+
+def test_emergency_stop_during_retraction(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
+    states = []
+    loop.subscribe(lambda e: states.append(e.data.get("state")) if e.kind == "state" else None)
+    outcome = {}
+    worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
+    worker.start()
+    while loop.state != "retracting" and worker.is_alive():
+        time.sleep(0.001)
+    loop.emergency_stop()
+    worker.join(timeout=30)
+    assert outcome["o"].record is None and "emergency" in outcome["o"].reason.lower()
+    assert loop.emergency_stopped and loop.state == "stopped"
+    assert store.session(loop.session_id).n_steps == 0
+    assert loop.step().record is None  # refuses to go on after an e-stop
+    loop.events.close()
+
+
+def test_resume_continues_exactly(tmp_path, tiny_scene, untrained_ensemble):
+    path = tmp_path / "s.db"
+    full = simulated_loop(tiny_scene, 4, settings(max_steps=4), classifier=untrained_ensemble).run()
+    first = simulated_loop(tiny_scene, 4, settings(max_steps=4), store=SessionStore(path), classifier=untrained_ensemble)
+    first.run(max_steps=2)
+    session = first.session_id
+    del first  # the process "dies" between steps; only the file survives
+    resumed = resume_simulated_loop(SessionStore(path), session, classifier=untrained_ensemble)
+    assert resumed.step_index == 2
+    rest = resumed.run()
+    assert len(rest) == len(full) - 2
+    for a, b in zip(full[2:], rest):
+        np.testing.assert_array_equal(a.mu_f, b.mu_f)
+        np.testing.assert_array_equal(a.sbhm_state["precision"], b.sbhm_state["precision"])
+        assert a.proposal.acquisition_index == b.proposal.acquisition_index
