@@ -32,7 +32,7 @@ from bro_console.robot.driver import DriverFault, IncisionReport, JointState, Wo
 from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM, rotation_angle
 from bro_console.robot.psm_model import JOINT_NAMES
 from bro_console.robot.trajectory import JAW_OPEN_RAD, RetractionTrajectory
-from bro_console.robot.transport import CrtkTransport, TimedPose
+from bro_console.robot.transport import CrtkTransport, OperatingState, TimedPose
 
 
 @dataclass(frozen=True)
@@ -153,7 +153,6 @@ class DvrkDriver:
         self._scene_from_arm = scene_from_arm
         self._arm_from_scene = np.linalg.inv(scene_from_arm)
         self._stopped = threading.Event()
-        self._link_lost_at = -np.inf
 
     # -- RobotDriver -------------------------------------------------------------------------------
     def observe(self) -> RGBDFrame:
@@ -245,7 +244,6 @@ class DvrkDriver:
     def _fresh_pose(self) -> TimedPose:
         measured, age = self._measured()
         if measured is None or age > self.config.state_timeout_s:
-            self._link_lost_at = time.monotonic()
             self._hold()
             raise DriverFault(f"measured_cp from /{self.transport.arm} is stale or missing "
                               f"(age {age:.3f} s > {self.config.state_timeout_s} s); arm stopped")
@@ -279,29 +277,25 @@ class DvrkDriver:
             self._stopped.wait(self.config.poll_s)
 
     def _ensure_ready(self) -> None:
-        """Wait for the arm to publish, then enable and home it if needed (DriverFault on timeout).
-
-        After a lost link the cached operating state may predate a restart of the arm, so only a state
-        received after the outage counts.
-        """
+        """Wait for the arm to publish, then enable and home it if needed (DriverFault on timeout)."""
         self._check_stopped()
-        timeout, lost_at = self.config.ready_timeout_s, self._link_lost_at
+        timeout = self.config.ready_timeout_s
 
-        def state():  # the latest operating state if it is newer than the last outage
-            current = self.transport.operating_state()
-            return current if current is not None and current.received_s > lost_at else None
+        def state_is(predicate: Callable[[OperatingState], bool]) -> bool:
+            state = self.transport.operating_state()
+            return state is not None and predicate(state)
 
         self._wait(lambda: self._measured()[1] <= self.config.state_timeout_s and self.transport.commands_connected()
-                   and state() is not None, timeout, "fresh measured_cp and operating_state (is the arm running?)",
-                   require_fresh=False)
-        if state().state != "ENABLED":
+                   and state_is(lambda _: True), timeout,
+                   "fresh measured_cp and operating_state (is the arm running?)", require_fresh=False)
+        if not state_is(lambda s: s.state == "ENABLED"):
             self.transport.state_command("enable")
-            self._wait(lambda: state().state == "ENABLED", timeout, "state ENABLED",
+            self._wait(lambda: state_is(lambda s: s.state == "ENABLED"), timeout, "state ENABLED",
                        resend=lambda: self.transport.state_command("enable"))
-        if not state().is_homed:
+        if not state_is(lambda s: s.is_homed):
             self.transport.state_command("home")
-            self._wait(lambda: state().is_homed and not state().is_busy, timeout, "homing",
-                       resend=lambda: None if state().is_busy else self.transport.state_command("home"),
+            self._wait(lambda: state_is(lambda s: s.is_homed and not s.is_busy), timeout, "homing",
+                       resend=lambda: None if state_is(lambda s: s.is_busy) else self.transport.state_command("home"),
                        resend_every_s=1.0)
 
     def _send_move_cp(self, pose_scene: np.ndarray) -> None:

@@ -100,12 +100,17 @@ def _pose_from_msg(msg: Any) -> np.ndarray:
 class Ros1Transport:
     """CRTK client of one arm over rospy (see :class:`bro_console.robot.transport.CrtkTransport`).
 
+    The cached operating state must not outlive the arm: when ``measured_cp`` resumes after a gap of more
+    than ``outage_s``, a state received before the gap is dropped (the arm may have restarted disabled),
+    so the driver waits for the arm's new state instead of trusting the old one.
+
     Args:
         arm: the arm's namespace, e.g. ``"PSM1"``.
         node_name: name of this process's node if it is not initialised yet.
+        outage_s: a ``measured_cp`` gap longer than this counts as an outage.
     """
 
-    def __init__(self, arm: str = "PSM1", *, node_name: str = "bro_console") -> None:
+    def __init__(self, arm: str = "PSM1", *, node_name: str = "bro_console", outage_s: float = 0.5) -> None:
         if not arm or "/" in arm.strip("/"):
             raise ValueError(f"arm must be a plain namespace such as 'PSM1', got {arm!r}")
         self.arm = arm.strip("/")
@@ -118,9 +123,10 @@ class Ros1Transport:
         self._pose_type, self._joint_type = PoseStamped, JointState
         self._string_type = crtk_message("crtk_msgs/StringStamped")
         self._latest: dict[str, Any] = {}
+        self._outage_s = outage_s
         ns = f"/{self.arm}/"
         self._subscribers = [
-            rospy.Subscriber(ns + "measured_cp", PoseStamped, self._store("measured_cp", self._pose)),
+            rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp),
             rospy.Subscriber(ns + "measured_js", JointState, self._store("measured_js", self._joints)),
             rospy.Subscriber(ns + "jaw/measured_js", JointState, self._store("jaw/measured_js", self._joints)),
             rospy.Subscriber(ns + "operating_state", crtk_message("crtk_msgs/OperatingState"),
@@ -135,9 +141,13 @@ class Ros1Transport:
             self._latest[key] = convert(msg, time.monotonic())
         return callback
 
-    @staticmethod
-    def _pose(msg: Any, received_s: float) -> TimedPose:
-        return TimedPose(_pose_from_msg(msg), _stamp_s(msg), received_s)
+    def _on_measured_cp(self, msg: Any) -> None:
+        now = time.monotonic()
+        previous, state = self._latest.get("measured_cp"), self._latest.get("operating_state")
+        if previous is not None and now - previous.received_s > self._outage_s and state is not None \
+                and state.received_s < previous.received_s + self._outage_s / 2:
+            del self._latest["operating_state"]
+        self._latest["measured_cp"] = TimedPose(_pose_from_msg(msg), _stamp_s(msg), now)
 
     @staticmethod
     def _joints(msg: Any, received_s: float) -> TimedJoints:

@@ -80,7 +80,7 @@ class CrtkTransport(Protocol):
         ...
 
     def operating_state(self) -> OperatingState | None:
-        """Latest ``operating_state``."""
+        """Latest ``operating_state``; ``None`` if none arrived yet or it predates an outage of measured_cp."""
         ...
 
     def commands_connected(self) -> bool:
