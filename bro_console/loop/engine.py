@@ -60,6 +60,9 @@ from bro_console.loop.records import (
 from bro_console.loop.records import Observations as AggregatedLabels
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import observations as build_observations
+from bro_console.robot.dh_kinematics import DhKinematics
+from bro_console.robot.ik import SerialKinematics
+from bro_console.robot.trajectory import RetractionTrajectory, default_grasp_point, plan_retraction_trajectory
 
 LOG = logging.getLogger(__name__)
 
@@ -118,6 +121,8 @@ class DissectionLoop:
         store: optional session store; with it every step is committed in one transaction.
         session_id: the session to append to (created from ``session_info`` when None).
         session_info: the session row to create (scene, backend); settings and seed are filled in.
+        kinematics: the arm's kinematics for trajectory planning (default: the driver's, else the DH
+            model of the PSM at the default placement).
     """
 
     def __init__(
@@ -129,11 +134,13 @@ class DissectionLoop:
         store: Any | None = None,
         session_id: int | None = None,
         session_info: SessionInfo | None = None,
+        kinematics: SerialKinematics | None = None,
     ) -> None:
         q = np.asarray(query_points, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
             raise ValueError(f"query_points must be a finite (N, 3) array, got shape {q.shape}")
         self.driver = driver
+        self.kinematics = kinematics or getattr(driver, "kinematics", None) or DhKinematics()
         self.classifier = classifier
         self.query_points = q
         self.settings = settings
@@ -345,10 +352,14 @@ class DissectionLoop:
             return StepOutcome(None, "stopped by " + decision.operator)
         try:
             if decision.kind == "approve":
-                self._set_state("retracting")
                 start = time.perf_counter()
-                self.driver.execute_retraction(retraction.plane, retraction.q_star_index)
-                timings["retract"] = time.perf_counter() - start
+                trajectory = self._trajectory(retraction)
+                timings["trajectory"] = time.perf_counter() - start
+                if trajectory is not None:
+                    self._set_state("retracting")
+                    start = time.perf_counter()
+                    self.driver.execute_retraction(trajectory)
+                    timings["retract"] = time.perf_counter() - start
             return self._after_retraction(t, retraction, decisions, timings)
         except Exception as error:  # a fault, a bad observation, an e-stop: nothing is committed
             return self._abort(error)
@@ -364,6 +375,20 @@ class DissectionLoop:
             self._set_state("fault")
         self._publish("fault", {"reason": reason})
         return StepOutcome(None, reason)
+
+    def _trajectory(self, retraction: RetractionProposal) -> RetractionTrajectory | None:
+        """Tool waypoints for the approved retraction, planned on the tissue as the camera sees it now.
+
+        Returns None when the lifted side holds no observed tissue (q* is already in view: nothing to
+        move). Raises ValueError when the arm cannot reach a waypoint (the step is aborted, not half-done).
+        """
+        cloud, _, _ = self._observe()
+        try:
+            grasp = default_grasp_point(cloud, retraction.plane)
+        except ValueError:
+            LOG.info("step %d: the plane lifts no observed tissue; q* is in view without a retraction", self.step_index)
+            return None
+        return plan_retraction_trajectory(grasp, retraction.plane, self.kinematics)
 
     def _observe(self) -> tuple[np.ndarray, np.ndarray | None, RGBDFrame]:
         frame = self.driver.observe()
@@ -479,12 +504,12 @@ class DissectionLoop:
         start = time.perf_counter()
         if self.store is not None:
             self.store.append_step(self.session_id, record)
-        timings["store"] = time.perf_counter() - start
+        store_seconds = time.perf_counter() - start
 
         # Commit: only now does the loop's state move to step t + 1.
         self.sbhm, self.cut, self.last_record = sbhm, self.cut | cut_now, record
         self.next_retraction, self.step_index, self.finished = next_retraction, t + 1, finished
-        self._publish("step", {"record": record})
+        self._publish("step", {"record": record, "store_seconds": store_seconds})
         self._set_state("done" if finished else "idle")
         if finished:
             self._publish("finished", {"discs_left": metrics.discs_left})

@@ -1,89 +1,124 @@
-"""The simulator behind the robot-driver interface the loop uses (the dVRK driver has the same methods).
+"""The simulator behind the :class:`~bro_console.robot.driver.RobotDriver` protocol (as the dVRK driver).
 
-The simulated PSM's job is the retraction the simulator's mechanics carry out (grasp the lifted side's
-far edge, carry it along the goal-shape arc, hold); an incision removes the discs the cut points hit.
-An emergency stop aborts at the next load step boundary and lays the tissue back at rest.
+A retraction trajectory is carried out by the simulator's mechanics: the jaw closes on the lifted side's
+far edge and the grasp follows the goal-shape arc of the trajectory's plane (see
+:mod:`bro_console.sim.mechanics`); the simulated PSM follows the trajectory's waypoints (wrist-straight
+joints of :class:`~bro_console.robot.dh_kinematics.DhKinematics`) and, while it holds the tissue, is an
+occluder for the camera, as the real arm is. On release the arm backs off out of the camera's view.
+An incision removes the attachment discs the cut points hit.
 """
 
 from __future__ import annotations
 
 import threading
+import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
-from bro_console.core.retraction import RetractionPlane
 from bro_console.loop.engine import GroundTruth
+from bro_console.robot.arm_mesh import ArmMesh
+from bro_console.robot.dh_kinematics import DhKinematics
+from bro_console.robot.driver import DriverFault, IncisionReport, JointState
+from bro_console.robot.psm_model import JOINT_NAMES
+from bro_console.robot.trajectory import JAW_OPEN_RAD, RetractionTrajectory
 from bro_console.sim.dissection import SimulatedDissection
-from bro_console.sim.incision import IncisionResult
 from bro_console.sim.mechanics import RetractionResult, top_surface_nodes
 
 
-class EmergencyStopped(RuntimeError):
-    """The driver was stopped; it refuses motion until :meth:`SimDriver.clear_stop`."""
+@dataclass(frozen=True)
+class SimIncisionReport(IncisionReport):
+    """An :class:`IncisionReport` with the simulator's ground truth of the cut.
+
+    Attributes:
+        removed_discs: indices of the discs the cut removed.
+        accuracy: fraction of the cut points inside an attached disc (radius + 5 mm); NaN for no points.
+    """
+
+    removed_discs: tuple[int, ...] = ()
+    accuracy: float = float("nan")
 
 
 class SimDriver:
-    """Drive a :class:`SimulatedDissection` like a robot.
+    """Drive a :class:`SimulatedDissection` like the robot.
 
     Args:
         sim: the simulated scene.
+        arm: the arm model used for joint states and occlusion (default: the generated PSM URDF).
+        kinematics: the arm's kinematics (default: the DH model at the default RCM placement).
     """
 
     backend = "sim"
 
-    def __init__(self, sim: SimulatedDissection) -> None:
+    def __init__(self, sim: SimulatedDissection, arm: ArmMesh | None = None,
+                 kinematics: DhKinematics | None = None) -> None:
         self.sim = sim
+        self.arm = ArmMesh() if arm is None else arm
+        self.kinematics = DhKinematics() if kinematics is None else kinematics
         self.last_retraction: RetractionResult | None = None
         self.removed_discs: list[int] = []
+        self._joints = np.zeros(len(JOINT_NAMES))
+        self._jaw = JAW_OPEN_RAD
         self._stopped = threading.Event()
         self._top_nodes = top_surface_nodes(sim.scene.mesh)
 
     def _check_running(self) -> None:
         if self._stopped.is_set():
-            raise EmergencyStopped("the simulated arm is emergency-stopped")
+            raise DriverFault("the simulated arm is emergency-stopped")
 
-    def execute_retraction(self, plane: RetractionPlane, q_star_index: int) -> RetractionResult | None:
-        """Grasp and retract about ``plane`` (q* is what the plane is meant to expose); hold the tissue.
-
-        A plane whose lifted side holds no tissue (q* lies in the grid's margin, already in view) needs
-        no motion: nothing is grasped and None is returned.
-        """
+    def execute_retraction(self, trajectory: RetractionTrajectory) -> None:
+        """Grasp, carry along the trajectory's goal-shape arc and hold (blocking; see the module docstring)."""
+        if not isinstance(trajectory, RetractionTrajectory):
+            raise ValueError(f"trajectory must be a RetractionTrajectory, got {type(trajectory).__name__}")
         self._check_running()
+        plane = trajectory.plane
         if not np.any(plane.lifted(self.sim.positions[self._top_nodes])):
-            self.last_retraction = None
-            return None
-        result = self.sim.retract(plane)
+            raise ValueError(f"the plane {plane.as_tuple()} lifts no tissue")
+        result = self.sim.retract(plane, trajectory.angle_rad)
         if self._stopped.is_set():  # stopped while the solver ran: do not hold a half-finished pose
-            self.sim.release()
-            raise EmergencyStopped("emergency stop during the retraction; tissue released")
+            self.release()
+            raise DriverFault("emergency stop during the retraction; the tissue was released")
         self.last_retraction = result
-        return result
+        self._joints = self.kinematics.wrist_straight_joints(trajectory.positions[-1])
+        self._jaw = float(trajectory.jaw_rad[-1])
+        self.sim.occluders = (self.arm.triangles(self._joints, self._jaw),)
 
     def observe(self) -> RGBDFrame:
-        """The fixed camera's RGB-D frame of the current tissue state."""
-        return self.sim.observe()
+        """The fixed camera's RGB-D frame of the current state (the holding arm occludes)."""
+        return self.sim.observe(timestamp_s=time.monotonic())
 
     def release(self) -> None:
-        """Open the jaw: the tissue lies back at rest."""
+        """Open the jaw and back off: the tissue lies back at rest, the arm leaves the camera's view."""
         self.sim.release()
+        self.sim.occluders = ()
         self.last_retraction = None
+        self._jaw = JAW_OPEN_RAD
 
-    def execute_incision(self, points: np.ndarray) -> IncisionResult:
-        """Cut at ``points`` (k, 3) metres; the discs hit are removed."""
+    def execute_incision(self, points: np.ndarray) -> SimIncisionReport:
+        """Cut at ``points`` ((k, 3) metres, scene frame); the discs hit are removed."""
         self._check_running()
+        start = time.perf_counter()
         result = self.sim.incise(points)
         self.removed_discs.extend(result.removed)
-        return result
+        return SimIncisionReport(
+            points=np.asarray(points, dtype=np.float64), performed=True, performed_by="simulator",
+            note=f"removed discs {list(result.removed)}", seconds=time.perf_counter() - start,
+            removed_discs=result.removed, accuracy=float(result.accuracy),
+        )
 
     def stop(self) -> None:
-        """Emergency stop (thread-safe): refuse all further motion."""
+        """Emergency stop (thread-safe): refuse all further motion until :meth:`clear_stop`."""
         self._stopped.set()
 
     def clear_stop(self) -> None:
         """Accept motion again after an emergency stop."""
         self._stopped.clear()
+
+    def joint_state(self) -> JointState:
+        """The simulated arm's joints (for rendering)."""
+        return JointState(JOINT_NAMES, self._joints.copy(), self._jaw, time.monotonic())
 
     def ground_truth(self) -> GroundTruth:
         """The simulator's attachment truth y_t and the number of discs left."""
@@ -96,6 +131,7 @@ class SimDriver:
             "removed_discs": sorted(int(i) for i in self.removed_discs),
             "discs_left": self.sim.discs_left,
             "stopped": self._stopped.is_set(),
+            "joints": [float(v) for v in self._joints],
         }
         if self.last_retraction is not None:
             r = self.last_retraction
@@ -108,6 +144,6 @@ class SimDriver:
     def restore(self, state: dict[str, Any]) -> None:
         """Bring a freshly sampled scene to a stored state: the same discs cut, tissue at rest."""
         removed = [int(i) for i in state.get("removed_discs", [])]
-        self.sim.release()
+        self.release()
         self.sim.mechanics.detach(removed)
         self.removed_discs = removed
