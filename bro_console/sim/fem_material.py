@@ -149,13 +149,18 @@ def _svd3(f: np.ndarray, u: np.ndarray, s: np.ndarray, v: np.ndarray, c: np.ndar
         for j in range(3):
             c[i, j] = f[0, i] * f[0, j] + f[1, i] * f[1, j] + f[2, i] * f[2, j]
     _jacobi_eigh3(c, s, fv)
-    order = np.argsort(-s)
-    for k in range(3):
-        for i in range(3):
-            v[i, k] = fv[i, order[k]]
-    squares = s.copy()
-    for k in range(3):
-        s[k] = np.sqrt(max(squares[order[k]], 0.0))
+    # order the eigenpairs by decreasing eigenvalue (a three-element sorting network)
+    i0, i1, i2 = 0, 1, 2
+    if s[i0] < s[i1]:
+        i0, i1 = i1, i0
+    if s[i1] < s[i2]:
+        i1, i2 = i2, i1
+    if s[i0] < s[i1]:
+        i0, i1 = i1, i0
+    s0, s1, s2 = np.sqrt(max(s[i0], 0.0)), np.sqrt(max(s[i1], 0.0)), np.sqrt(max(s[i2], 0.0))
+    for i in range(3):
+        v[i, 0], v[i, 1], v[i, 2] = fv[i, i0], fv[i, i1], fv[i, i2]
+    s[0], s[1], s[2] = s0, s1, s2
     if _det3(v) < 0.0:
         for i in range(3):
             v[i, 2] = -v[i, 2]
@@ -196,6 +201,16 @@ def _energies_kernel(x, tets, g, vol, mu, lam, out):
         out[t] = vol[t] * (0.5 * mu * (i1 - 3.0) - mu * log_j + 0.5 * lam * log_j * log_j)
 
 
+@numba.njit(cache=True, inline="always")
+def _cofactor(f: np.ndarray, cof: np.ndarray) -> None:
+    """cof(F) = J F^-T into cof (3, 3)."""
+    for p in range(3):
+        for q in range(3):
+            p1, p2 = (p + 1) % 3, (p + 2) % 3
+            q1, q2 = (q + 1) % 3, (q + 2) % 3
+            cof[p, q] = f[p1, q1] * f[p2, q2] - f[p1, q2] * f[p2, q1]
+
+
 @numba.njit(cache=True)
 def _gradients_kernel(x, tets, g, vol, mu, lam, out):
     f = np.empty((3, 3))
@@ -203,12 +218,7 @@ def _gradients_kernel(x, tets, g, vol, mu, lam, out):
     for t in range(tets.shape[0]):
         _deformation_gradient(x, tets, g, t, f)
         j = _det3(f)
-        # F^-T = cof(F) / J
-        for p in range(3):
-            for q in range(3):
-                p1, p2 = (p + 1) % 3, (p + 2) % 3
-                q1, q2 = (q + 1) % 3, (q + 2) % 3
-                cof[p, q] = f[p1, q1] * f[p2, q2] - f[p1, q2] * f[p2, q1]
+        _cofactor(f, cof)
         coef = (lam * np.log(j) - mu) / j
         for a in range(4):
             for i in range(3):
@@ -219,7 +229,32 @@ def _gradients_kernel(x, tets, g, vol, mu, lam, out):
 
 
 @numba.njit(cache=True)
-def _hessians_kernel(x, tets, g, vol, mu, lam, project, out):
+def _exact_hessians_kernel(x, tets, g, vol, mu, lam, out):
+    """Closed form: V [mu (G_a . G_b) d_ik + (mu - lam ln J) B_ak B_bi + lam B_ai B_bk], B_a = F^-T G_a."""
+    f = np.empty((3, 3))
+    cof = np.empty((3, 3))
+    b = np.empty((4, 3))
+    for t in range(tets.shape[0]):
+        _deformation_gradient(x, tets, g, t, f)
+        j = _det3(f)
+        _cofactor(f, cof)
+        for a in range(4):
+            for i in range(3):
+                b[a, i] = (cof[i, 0] * g[t, a, 0] + cof[i, 1] * g[t, a, 1] + cof[i, 2] * g[t, a, 2]) / j
+        twist = mu - lam * np.log(j)
+        for a in range(4):
+            for c in range(4):
+                gg = mu * (g[t, a, 0] * g[t, c, 0] + g[t, a, 1] * g[t, c, 1] + g[t, a, 2] * g[t, c, 2])
+                for i in range(3):
+                    for k in range(3):
+                        value = twist * b[a, k] * b[c, i] + lam * b[a, i] * b[c, k]
+                        if i == k:
+                            value += gg
+                        out[t, 3 * a + i, 3 * c + k] = vol[t] * value
+
+
+@numba.njit(cache=True)
+def _projected_hessians_kernel(x, tets, g, vol, mu, lam, out):
     f = np.empty((3, 3))
     u = np.empty((3, 3))
     s = np.empty(3)
@@ -262,7 +297,7 @@ def _hessians_kernel(x, tets, g, vol, mu, lam, project, out):
                 coeff[6 + m, a, i] = _SQRT_HALF * w[a, j]
                 coeff[6 + m, a, j] = _SQRT_HALF * w[a, i]
         for m in range(9):
-            if project and values[m] < 0.0:
+            if values[m] < 0.0:
                 values[m] = 0.0
             for a in range(4):
                 for i in range(3):
@@ -310,9 +345,11 @@ def element_hessians(
 ) -> np.ndarray:
     """d2W/dx2 per tet -> (T, 12, 12), dof order 3 a + i (node a, coordinate i). det F > 0 required.
 
-    project=True clamps the nine eigenvalues of dP/dF at 0, so every element Hessian is positive
-    semi-definite (projected Newton); project=False gives the exact Hessian.
+    project=True clamps the nine eigenvalues of dP/dF at 0 (analytic eigensystem, module docstring), so
+    every element Hessian is positive semi-definite (projected Newton); project=False gives the exact
+    Hessian from its closed form (no SVD, several times cheaper).
     """
     out = np.empty((tets.shape[0], 12, 12))
-    _hessians_kernel(positions, tets, g, volumes, float(mu), float(lam), bool(project), out)
+    kernel = _projected_hessians_kernel if project else _exact_hessians_kernel
+    kernel(positions, tets, g, volumes, float(mu), float(lam), out)
     return out

@@ -86,28 +86,37 @@ def test_exact_element_hessian_matches_central_differences():
     assert np.abs(fd - hess).max() < 1e-5 * np.abs(hess).max()
 
 
+def to_nodal(c, g, vol):
+    """Element Hessians (T, 12, 12) from dP/dF (T, 3, 3, 3, 3): V G_a^T dP/dF G_b."""
+    return vol[:, None, None] * np.einsum("tijkl,taj,tbl->taibk", c, g, g).reshape(-1, 12, 12)
+
+
 @pytest.mark.parametrize("case", ["random", "rest", "repeated_singular_values"])
-def test_analytic_eigensystem_reproduces_the_closed_form_hessian(case):
-    x, tets, g, vol, rest = random_elements(30, seed=2)
+def test_hessians_match_the_closed_form_and_its_eigenvalue_clamp(case):
+    """Exact kernel = closed-form dP/dF; projected kernel = numerically clamped eigenvalues of dP/dF."""
+    x, tets, g, vol, rest = random_elements(30, seed=2, strain=0.35)
     if case != "random":  # degenerate singular values: F = I, and F = R diag(1.2, 1.2, 0.8)
         f = np.eye(3) if case == "rest" else np.diag([1.2, 1.2, 0.8])
         q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
         q *= np.sign(np.linalg.det(q))
         x = np.einsum("ij,taj->tai", q @ f, rest).reshape(-1, 3)
-    f_all = np.einsum("tai,taj->tij", x.reshape(-1, 4, 3), g)
-    c = closed_form_stress_derivative(f_all)
-    reference = vol[:, None, None] * np.einsum("tijkl,taj,tbl->taibk", c, g, g).reshape(-1, 12, 12)
-    hess = element_hessians(x, tets, g, vol, MU, LAM, project=False)
-    assert np.abs(hess - reference).max() < 1e-9 * np.abs(reference).max()
+    c = closed_form_stress_derivative(np.einsum("tai,taj->tij", x.reshape(-1, 4, 3), g))
+    reference = to_nodal(c, g, vol)
+    scale = np.abs(reference).max()
+    assert np.abs(element_hessians(x, tets, g, vol, MU, LAM, project=False) - reference).max() < 1e-10 * scale
+    values, vectors = np.linalg.eigh(c.reshape(-1, 9, 9))
+    clamped = np.einsum("tim,tm,tjm->tij", vectors, np.maximum(values, 0.0), vectors).reshape(c.shape)
+    projected = element_hessians(x, tets, g, vol, MU, LAM, project=True)
+    assert np.abs(projected - to_nodal(clamped, g, vol)).max() < 1e-9 * scale
 
 
-def test_projected_hessian_is_psd_and_exact_where_the_exact_one_is():
+def test_projected_hessian_is_psd_and_only_adds_stiffness():
     x, tets, g, vol, _ = random_elements(200, seed=4, strain=0.35)
     exact = element_hessians(x, tets, g, vol, MU, LAM, project=False)
     projected = element_hessians(x, tets, g, vol, MU, LAM, project=True)
-    scale = np.abs(exact).max(axis=(1, 2))
-    min_projected = np.linalg.eigvalsh(projected).min(axis=1)
-    assert np.all(min_projected >= -1e-10 * scale)
+    scale = np.abs(exact).max(axis=(1, 2))[:, None]
+    assert np.all(np.linalg.eigvalsh(projected) >= -1e-10 * scale)
+    assert np.all(np.linalg.eigvalsh(projected - exact) >= -1e-10 * scale)
     f = np.einsum("tai,taj->tij", x.reshape(-1, 4, 3), g)
     psd = np.linalg.eigvalsh(closed_form_stress_derivative(f).reshape(-1, 9, 9)).min(axis=1) >= 0.0
     assert 0 < psd.sum() < psd.size  # the sample covers both cases
