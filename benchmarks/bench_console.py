@@ -2,7 +2,8 @@
 
 Times, side by side in one run on the demo step (30 x 30 grid, a subdivided box surface, a cloud of the
 given size): ``Console.show`` (tissue mesh, cloud, heat-map image, plane, star, candidates, panels) with no
-browser connected and with one operator tab in headless Chromium (SwiftShader); a heat-map layer switch; and
+browser connected and with one operator tab in headless Chromium (SwiftShader); ``Console.animate`` (one
+solver frame); a heat-map layer switch; and
 the latency from a Playwright click on Approve to the command reaching the ``on_command`` callback.
 
     python benchmarks/bench_console.py [--repeats 20] [--cloud 20000] [--subdivisions 5]
@@ -37,6 +38,19 @@ def time_show(app: Console, views: list, repeats: int) -> np.ndarray:
     return np.array(out)
 
 
+def time_animate(app: Console, repeats: int) -> np.ndarray:
+    """Seconds per ``app.animate`` call (one solver frame: the tissue surface moves, nothing else)."""
+    base = app.view.tissue_vertices
+    out = []
+    for i in range(repeats):
+        frame = base + [0.0, 0.0, 0.0005 * (i % 5)]
+        t0 = time.perf_counter()
+        app.animate(frame)
+        app.server.flush()
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
 def time_layer_switch(app: Console, repeats: int) -> np.ndarray:
     out = []
     for i in range(repeats):
@@ -62,6 +76,7 @@ def main() -> None:
         first = time_show(app, views[:1], 1)[0]
         alone = time_show(app, views, args.repeats)
         switch_alone = time_layer_switch(app, args.repeats)
+        animate_alone = time_animate(app, args.repeats)
 
         from playwright.sync_api import sync_playwright
 
@@ -74,6 +89,7 @@ def main() -> None:
                 approve.wait_for(timeout=60_000)
                 connected = time_show(app, views, args.repeats)
                 switch_connected = time_layer_switch(app, args.repeats)
+                animate_connected = time_animate(app, args.repeats)
                 latencies = []
                 for _ in range(5):
                     while not commands.empty():
@@ -96,6 +112,8 @@ def main() -> None:
     row("show, one operator tab connected", connected)
     row("layer switch, no browser", switch_alone)
     row("layer switch, one tab connected", switch_connected)
+    row("animate (tissue frame), no browser", animate_alone)
+    row("animate (tissue frame), one tab connected", animate_connected)
     row("Approve click -> on_command (Playwright)", np.array(latencies))
     print(f"ratio show connected / alone: {np.median(connected) / np.median(alone):.2f}")
 

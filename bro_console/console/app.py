@@ -4,7 +4,8 @@ How the loop plugs in::
 
     commands: queue.Queue[OperatorCommand] = queue.Queue()
     console = Console(on_command=commands.put)   # prints http://127.0.0.1:8080/?token=...
-    console.show(view)                           # every step (and every solver frame to animate)
+    console.show(view)                           # every change of state (new step, proposal, gate)
+    console.animate(tissue_vertices, arm_links=links)  # every solver frame of a retraction (cheap)
     cmd = commands.get()                         # Approve / Skip / AdjustPlane / PickQueryPoint / ShowStep ...
 
 ``on_command`` is called from viser's worker threads, one call per operator action, so hand the command to
@@ -22,7 +23,7 @@ from bro_console.console import operator_commands as oc
 from bro_console.console.access import AccessGate, new_token, operator_url
 from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel, StepMetricsRow
 from bro_console.console.scene import ConsoleScene, SceneOptions
-from bro_console.console.view_state import ConsoleView
+from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 
 
 class ShareTunnelDisabledError(RuntimeError):
@@ -83,6 +84,16 @@ class Console:
             self.status.show(view, layer, self._metrics)
             for panel in self._panels.values():
                 panel.show(view, layer)
+
+    def animate(self, tissue_vertices: np.ndarray, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
+        """One animation frame of a retraction: move the tissue surface (and the arm), nothing else.
+
+        Args:
+            tissue_vertices: (V, 3) metres, scene frame; same vertex count and faces as the view shown.
+            arm_links: the arm at this frame (None: unchanged).
+        """
+        with self._lock:
+            self.scene.animate(tissue_vertices, arm_links=arm_links)
 
     def refuse(self, command: oc.OperatorCommand, reason: str) -> None:
         """Show ``reason`` to the tab that issued ``command`` (the loop refused it; nothing was executed)."""

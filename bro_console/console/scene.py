@@ -8,6 +8,7 @@ thing. This module draws and nothing else: no controls, no robot.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -17,7 +18,7 @@ import viser.transforms as vtf
 
 from bro_console.console import geometry
 from bro_console.console.layers import colorize, layer_style
-from bro_console.console.view_state import POSTERIOR_MEAN, ConsoleView
+from bro_console.console.view_state import POSTERIOR_MEAN, ArmLinkMesh, ConsoleView
 
 GOLD = (255, 196, 0)
 INCISION_PINK = (255, 64, 170)
@@ -92,6 +93,7 @@ class ConsoleScene:
         self._pick_callbacks: list[PickCallback] = []
         self._raster: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._heat_colors: np.ndarray | None = None
+        self._arm_meshes: dict[str, tuple[int, int]] = {}
         server.scene.configure_environment_map(self._options.environment_map)
         server.scene.configure_default_lights(True, cast_shadow=False)
 
@@ -142,6 +144,26 @@ class ConsoleScene:
             self._update(view)
         if first:
             self._frame_camera(view)
+
+    def animate(self, tissue_vertices: np.ndarray, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
+        """Move the tissue surface (and the arm) without redrawing anything else: one solver frame.
+
+        Args:
+            tissue_vertices: (V, 3) metres, scene frame, same V and faces as the view shown.
+            arm_links: the arm's links at this frame (None: leave the arm as it is).
+        """
+        if self._view is None:
+            raise RuntimeError("ConsoleScene.animate used before the first draw()")
+        if np.shape(tissue_vertices) != self._view.tissue_vertices.shape:
+            raise ValueError(f"tissue_vertices must have shape {self._view.tissue_vertices.shape}, "
+                             f"got {np.shape(tissue_vertices)}")
+        moved = dataclasses.replace(self._view, tissue_vertices=np.asarray(tissue_vertices),
+                                    arm_links=self._view.arm_links if arm_links is None else arm_links)
+        with self._server.atomic():
+            self.handles.tissue.vertices = moved.tissue_vertices.astype(np.float32)
+            if arm_links is not None:
+                self._place_arm(arm_links)
+        self._view = moved
 
     def set_layer(self, name: str) -> None:
         """Recolour the heat map by layer ``name`` of the current view."""
@@ -276,17 +298,23 @@ class ConsoleScene:
         else:
             h.camera.visible = False
 
+        self._place_arm(view.arm_links)
+
+    def _place_arm(self, links: tuple[ArmLinkMesh, ...]) -> None:
+        """Pose the arm's links; a link's mesh is only re-sent when a different array is given."""
+        h = self.handles
         shown = set()
-        for link in view.arm_links:
+        for link in links:
             node = h.arm_links.get(link.name)
             if node is None:
                 node = self._server.scene.add_mesh_simple(
                     f"/arm/{link.name}", link.vertices.astype(np.float32), link.faces.astype(np.int32),
                     color=(170, 175, 185), cast_shadow=False, receive_shadow=False)
                 h.arm_links[link.name] = node
-            else:
+            elif self._arm_meshes.get(link.name) != (id(link.vertices), id(link.faces)):
                 node.vertices = link.vertices.astype(np.float32)
                 node.faces = link.faces.astype(np.int32)
+            self._arm_meshes[link.name] = (id(link.vertices), id(link.faces))
             node.wxyz = vtf.SO3.from_matrix(link.link_to_scene[:3, :3]).wxyz
             node.position = link.link_to_scene[:3, 3]
             node.visible = True

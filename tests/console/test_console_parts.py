@@ -176,3 +176,27 @@ def test_console_view_from_step_record() -> None:
     assert np.array_equal(view.query_points[:, 2], np.zeros(n)) and list(view.incision_candidates) == [1, 2]
     with pytest.raises(ValueError, match="query_points"):
         view_from_record(record, query_points=query[:5], tissue_vertices=verts, tissue_faces=faces)
+
+
+def test_console_animate_moves_tissue_and_arm_only() -> None:
+    from bro_console.console.app import Console
+    from bro_console.console.scene import SceneOptions
+
+    v, f = box_mesh((0.01, 0.01, 0.05), subdivisions=0)
+    link = vs.ArmLinkMesh("shaft", v, f, np.eye(4))
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        view = dataclasses.replace(demo_view(1), arm_links=(link,))
+        app.show(view)
+        lifted = view.tissue_vertices + [0.0, 0.0, 0.01]
+        pose = np.eye(4)
+        pose[:3, 3] = [0.02, 0.0, 0.03]
+        app.animate(lifted, arm_links=(dataclasses.replace(link, link_to_scene=pose),))
+        assert np.allclose(app.scene.handles.tissue.vertices, lifted)
+        assert np.allclose(app.scene.handles.arm_links["shaft"].position, [0.02, 0.0, 0.03])
+        assert np.array_equal(app.view.tissue_vertices, lifted) and app.view.step == 1
+        with pytest.raises(ValueError, match="tissue_vertices"):
+            app.animate(lifted[:5])
+    finally:
+        app.stop()
