@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import open3d as o3d
@@ -65,6 +66,7 @@ class SimCamera:
         """(3,) camera centre, metres, scene frame."""
         return self.camera_to_scene[:3, 3].copy()
 
+    @cached_property
     def _pixel_rays(self) -> np.ndarray:
         """(H*W, 6) float32 rays (origin, direction) whose direction has unit optical-axis component, so a
         hit parameter t equals the pixel's depth."""
@@ -93,7 +95,7 @@ class SimCamera:
             The frame; depth_m (H, W) float32 metres, 0 where no tissue is seen first or out of range.
         """
         k = self.intrinsics
-        hits = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(self._pixel_rays()))
+        hits = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(self._pixel_rays))
         t_hit = hits["t_hit"].numpy().reshape(k.height, k.width)
         geometry = hits["geometry_ids"].numpy().reshape(k.height, k.width)
         hit = np.isfinite(t_hit)
