@@ -119,8 +119,12 @@ _HALF_PI = float(np.pi / 2)
 # the parallelogram and the yaw drive sit on the shaft's far side, above the port (the RCM).
 LINK_PRIMITIVES: dict[str, tuple[Primitive, ...]] = {
     ROOT_LINK: (Primitive("sphere", (0.006,)),),
-    # yaw axis = z of this frame; the yaw drive sits 25-40 cm up that axis, away from the port
-    "yaw_link": (Primitive("cylinder", (0.03, 0.15), (0.0, 0.0, 0.33)),),
+    # yaw axis = z of this frame; the yaw drive sits 25-40 cm along that axis, joined to the parallelogram's
+    # pivot by a bar (kept 15 cm or more from the port so it stays clear of the tissue)
+    "yaw_link": (
+        Primitive("cylinder", (0.03, 0.15), (0.0, 0.0, 0.33)),
+        Primitive("box", (0.02, 0.02, 0.18), (0.0, 0.0, 0.21)),
+    ),
     # shaft direction = -y of this frame; the parallelogram bars run parallel to it, 8 cm behind
     "pitch_link": (
         Primitive("box", (0.03, 0.42, 0.03), (0.08, 0.31, 0.0)),

@@ -8,6 +8,7 @@
   </link>
   <link name="yaw_link">
     <visual><origin xyz="0.0 0.0 0.33" rpy="0.0 0.0 0.0"/><geometry><cylinder radius="0.03" length="0.15"/></geometry><material name="arm"/></visual>
+    <visual><origin xyz="0.0 0.0 0.21" rpy="0.0 0.0 0.0"/><geometry><box size="0.02 0.02 0.18"/></geometry><material name="arm"/></visual>
   </link>
   <link name="pitch_link">
     <visual><origin xyz="0.08 0.31 0.0" rpy="0.0 0.0 0.0"/><geometry><box size="0.03 0.42 0.03"/></geometry><material name="arm"/></visual>

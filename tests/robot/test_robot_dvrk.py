@@ -58,11 +58,55 @@ def test_robot_crtk_messages_match_the_crtk_msgs_package():
     assert crtk_message("crtk_msgs/StringStamped")._md5sum == "5e3e46086181199270f1ac3a28a5977f"
 
 
+class Recorder:
+    """Counts every message on the arm's command topics."""
+
+    def __init__(self) -> None:
+        rospy = import_rospy()
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import JointState
+
+        self.counts = {"move_cp": 0, "jaw/move_jp": 0, "state_command": 0}
+        self.move_cp: list[tuple[float, np.ndarray]] = []  # (receive time, position in the arm frame)
+        types = {"move_cp": PoseStamped, "jaw/move_jp": JointState,
+                 "state_command": crtk_message("crtk_msgs/StringStamped")}
+        self.subscribers = [rospy.Subscriber(f"/PSM1/{name}", types[name], self._count(name)) for name in types]
+
+    def _count(self, name: str):
+        def callback(msg) -> None:
+            self.counts[name] += 1
+            if name == "move_cp":
+                p = msg.pose.position
+                self.move_cp.append((time.monotonic(), np.array([p.x, p.y, p.z])))
+        return callback
+
+    def wait_connected(self, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while any(s.get_num_connections() == 0 for s in self.subscribers):
+            assert time.monotonic() < deadline, "recorder never connected"
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
+            subscriber.unregister()
+
+
 def test_robot_dvrk_retraction_ends_where_commanded(driver, trajectory):
-    driver.execute_retraction(trajectory)
-    assert_at_end(driver, trajectory)
-    state = driver.transport.operating_state()
-    assert state.state == "ENABLED" and state.is_homed and not state.is_busy
+    recorder = Recorder()
+    try:
+        recorder.wait_connected()
+        driver.execute_retraction(trajectory)
+        assert_at_end(driver, trajectory)
+        state = driver.transport.operating_state()
+        assert state.state == "ENABLED" and state.is_homed and not state.is_busy
+        # the commanded motion respects the speed limit: short increments, paced
+        times = np.array([t for t, _ in recorder.move_cp])
+        positions = np.array([p for _, p in recorder.move_cp])
+        steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+        assert len(steps) > 10 and steps.max() <= CONFIG.max_step_m + 1e-9
+        assert steps.sum() / (times[-1] - times[0]) <= CONFIG.max_speed_m_s
+    finally:
+        recorder.close()
 
 
 def run_in_thread(action) -> tuple[threading.Thread, dict]:
@@ -110,35 +154,6 @@ def test_robot_dvrk_without_arm_faults_after_timeout(transport, ros_master):
     with pytest.raises(DriverFault, match="is the arm running"):
         driver.release()
     assert time.monotonic() - start < 1.5
-
-
-class Recorder:
-    """Counts every message on the arm's command topics."""
-
-    def __init__(self) -> None:
-        rospy = import_rospy()
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import JointState
-
-        self.counts = {"move_cp": 0, "jaw/move_jp": 0, "state_command": 0}
-        types = {"move_cp": PoseStamped, "jaw/move_jp": JointState,
-                 "state_command": crtk_message("crtk_msgs/StringStamped")}
-        self.subscribers = [rospy.Subscriber(f"/PSM1/{name}", types[name], self._count(name)) for name in types]
-
-    def _count(self, name: str):
-        def callback(_msg) -> None:
-            self.counts[name] += 1
-        return callback
-
-    def wait_connected(self, timeout_s: float = 5.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while any(s.get_num_connections() == 0 for s in self.subscribers):
-            assert time.monotonic() < deadline, "recorder never connected"
-            time.sleep(0.02)
-
-    def close(self) -> None:
-        for subscriber in self.subscribers:
-            subscriber.unregister()
 
 
 def test_robot_dvrk_out_of_workspace_goals_refused_nothing_sent(driver, trajectory):
