@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import signal
+import sys
 import threading
 
 HELP = "Run an emulated dVRK PSM speaking CRTK topics (ROS 1; needs ROS_MASTER_URI and a running master)."
@@ -26,6 +27,10 @@ def run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     config = EmulatorConfig(max_speed_m_s=args.max_speed, jaw_speed_rad_s=args.jaw_speed)
-    run_emulator(args.arm, rate_hz=args.rate, config=config, stop=stop, on_ready=lambda: print(
-        f"dvrk-emulator: ready, serving /{args.arm}/ at {args.rate:g} Hz (Ctrl-C to stop)", flush=True))
+    try:
+        run_emulator(args.arm, rate_hz=args.rate, config=config, stop=stop, on_ready=lambda: print(
+            f"dvrk-emulator: ready, serving /{args.arm}/ at {args.rate:g} Hz (Ctrl-C to stop)", flush=True))
+    except RuntimeError as error:
+        print(f"dvrk-emulator: {error}", file=sys.stderr)
+        return 1
     return 0

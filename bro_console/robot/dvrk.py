@@ -306,6 +306,8 @@ class DvrkDriver:
     def _move_to(self, target: np.ndarray) -> None:
         """Move the tool tip to ``target`` ((4, 4), scene frame) in speed-limited increments and converge."""
         start = self.tool_pose()
+        # both ends inside the (convex) box keep every increment inside it
+        self._check_workspace(start[:3, 3], "the arm's current position")
         distance = float(np.linalg.norm(target[:3, 3] - start[:3, 3]))
         angle = rotation_angle(target[:3, :3] @ start[:3, :3].T)
         n_steps = max(1, int(np.ceil(max(distance / self.config.max_step_m, angle / self.config.max_step_rad))))

@@ -58,10 +58,18 @@ def ensure_node(name: str = "bro_console", *, anonymous: bool = True) -> str:
     """Initialise this process's rospy node once (later calls return the existing node's name).
 
     Signals are left to the caller (``disable_signals=True``), so a host program or pytest keeps Ctrl-C.
+
+    Raises:
+        RuntimeError: no master answers at ``ROS_MASTER_URI``.
     """
     rospy = import_rospy()
+    import rosgraph
+
     with _node_lock:
         if not rospy.core.is_initialized():
+            if not rosgraph.is_master_online():
+                raise RuntimeError(f"no ROS master answers at ROS_MASTER_URI={rosgraph.get_master_uri()} "
+                                   "(start one with `rosmaster --core`)")
             rospy.init_node(name, anonymous=anonymous, disable_signals=True)
     return rospy.get_name()
 

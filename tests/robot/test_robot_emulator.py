@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 
 from bro_console.cli import build_parser
 from bro_console.robot.dh_kinematics import DhKinematics
 from bro_console.robot.emulator import EmulatedPsm, EmulatorConfig
 from bro_console.robot.psm_model import JAW_LIMITS_RAD
+from bro_console.robot.ros_processes import free_port, ros_environment
 
 
 def homed_arm(config: EmulatorConfig) -> EmulatedPsm:
@@ -67,3 +71,10 @@ def test_robot_emulator_refuses_what_a_dvrk_refuses():
 def test_robot_emulator_command_is_registered():
     args = build_parser().parse_args(["dvrk-emulator", "--arm", "PSM2", "--max-speed", "0.1"])
     assert args.arm == "PSM2" and args.max_speed == 0.1 and args.rate == 100.0
+
+
+def test_robot_emulator_command_without_master_says_so():
+    env = ros_environment(f"http://127.0.0.1:{free_port()}/")
+    result = subprocess.run([sys.executable, "-m", "bro_console.cli", "dvrk-emulator"], env=env,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "no ROS master answers" in result.stderr
