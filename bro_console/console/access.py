@@ -4,7 +4,8 @@ viser has no authentication and accepts websocket connections from any origin, s
 controls itself. The token (``secrets.token_urlsafe``) is printed once at start, Jupyter-style, as
 ``http://127.0.0.1:8080/?token=...``. A browser presents it in one of two ways:
 
-1. typed into the "Operator token" field of the login panel every new tab shows;
+1. typed into the "Operator token" field of the login panel every new tab shows (clicking "Unlock
+   controls" with the field empty retries the token the tab already holds);
 2. opened with ``?token=...`` in the URL: a tiny script in the login panel copies the query parameter
    into the tab's ``localStorage`` and strips it from the address bar; the server reads it back through
    ``client.local_storage``. A token accepted once is kept there, so a reload reconnects as operator.
@@ -67,7 +68,7 @@ class AccessGate:
     def __init__(self, server: viser.ViserServer, token: str, *,
                  on_operator: Callable[[viser.ClientHandle], None],
                  on_viewer: Callable[[viser.ClientHandle], None] | None = None,
-                 storage_wait_s: float = 3.0) -> None:
+                 storage_wait_s: float = 10.0) -> None:
         if len(token) < 16:
             raise ValueError(f"token must be at least 16 characters, got {len(token)}")
         self._server = server
@@ -116,8 +117,11 @@ class AccessGate:
 
         @unlock.on_click
         def _(event: viser.GuiEvent) -> None:
-            if self.check(field.value):
-                client.local_storage.set_item(STORAGE_KEY, field.value.strip())
+            # An empty field retries the token the tab already holds (?token= or an earlier login).
+            typed = field.value.strip()
+            candidate = typed or self._stored_token(client, wait_s=2.0) or ""
+            if candidate and self.check(candidate):
+                client.local_storage.set_item(STORAGE_KEY, candidate)
                 grant()
             else:
                 field.value = ""
@@ -127,9 +131,10 @@ class AccessGate:
         if stored and self.check(stored):
             grant()
 
-    def _stored_token(self, client: viser.ClientHandle) -> str | None:
-        """The token the tab reports through the login snippet, waiting up to ``storage_wait_s`` for it."""
-        deadline = time.monotonic() + self._storage_wait_s
+    def _stored_token(self, client: viser.ClientHandle, *, wait_s: float | None = None) -> str | None:
+        """The token the tab reports through the login snippet, waiting up to ``wait_s`` (default
+        ``storage_wait_s``) for it."""
+        deadline = time.monotonic() + (self._storage_wait_s if wait_s is None else wait_s)
         while time.monotonic() < deadline:
             try:
                 value = client.local_storage.get_item(_HANDSHAKE_KEY, timeout=max(0.1, deadline - time.monotonic()))

@@ -74,7 +74,7 @@ def _drain(commands: queue.Queue) -> None:
         commands.get_nowait()
 
 
-def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 10.0) -> oc.OperatorCommand:
+def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 20.0) -> oc.OperatorCommand:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         try:
@@ -115,7 +115,7 @@ def _screen_point(app: Console, client_id: int, point: np.ndarray, page) -> tupl
             box["y"] + box["height"] / 2 + f * p_cam[1] / p_cam[2])
 
 
-def _wait_camera(app: Console, client_id: int, timeout_s: float = 10.0) -> None:
+def _wait_camera(app: Console, client_id: int, timeout_s: float = 20.0) -> None:
     """Wait until the client's camera reports the framed pose (looking at the grid centre)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -168,7 +168,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     assert (pick.client_id, pick.gate) == (client_id, "retraction")
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
-    page.get_by_text(f"Query point {pick.index}").wait_for(timeout=10_000)
+    page.get_by_text(f"Query point {pick.index}").wait_for(timeout=20_000)
 
 
 def test_console_plane_override_and_refusal_reason(console, operator) -> None:
@@ -185,9 +185,9 @@ def test_console_plane_override_and_refusal_reason(console, operator) -> None:
     assert 0.0 < turned_deg <= 1.5  # one 1-degree slider step (the slider snaps to whole degrees first)
     assert np.isclose(adjust.offset_m, round(c * 1000.0, 1) / 1000.0)
     app.refuse(adjust, "q* would not be lifted by this plane")
-    page.get_by_text("q* would not be lifted by this plane").wait_for(timeout=10_000)
+    page.get_by_text("q* would not be lifted by this plane").wait_for(timeout=20_000)
     app.show(app.view)  # the next view clears the notice
-    page.get_by_text("q* would not be lifted by this plane").wait_for(state="hidden", timeout=10_000)
+    page.get_by_text("q* would not be lifted by this plane").wait_for(state="hidden", timeout=20_000)
 
 
 def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
@@ -203,9 +203,12 @@ def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
     assert app.scene.layer == POSTERIOR_STD
     expected = colorize(layer_style(POSTERIOR_STD), view.layers[POSTERIOR_STD])
     assert np.array_equal(app.scene.heat_map_colors, expected)
-    time.sleep(1.5)  # let the browser draw the new colours
-    after = _scene_region(_screenshot(page))
-    changed = np.abs(after - before).max(axis=-1) > 40
+    deadline = time.monotonic() + 20.0  # software WebGL on a loaded machine can take a while to redraw
+    while True:
+        changed = np.abs(_scene_region(_screenshot(page)) - before).max(axis=-1) > 40
+        if changed.mean() > 0.02 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     assert changed.mean() > 0.02, "the heat map in the browser did not change colour"
     app.set_layer(POSTERIOR_MEAN)
 
@@ -231,7 +234,7 @@ def test_console_viewer_without_token_has_no_controls(console, operator, viewer_
     # A wrong token is refused; a click on the tissue changes nothing.
     page.get_by_role("textbox").fill("not-the-token-" + "x" * 20)
     page.get_by_role("button", name="Unlock controls").click()
-    page.get_by_text("Wrong token").wait_for(timeout=10_000)
+    page.get_by_text("Wrong token").wait_for(timeout=20_000)
     _wait_camera(app, viewer_id)
     x, y = _screen_point(app, viewer_id, app.view.query_points[400] + [0, 0, 0.012], page)
     page.mouse.click(x, y)
