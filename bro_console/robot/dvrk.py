@@ -153,6 +153,16 @@ class DvrkDriver:
         self._scene_from_arm = scene_from_arm
         self._arm_from_scene = np.linalg.inv(scene_from_arm)
         self._stopped = threading.Event()
+        # serialises motion sends with stop(): no increment can slip out after the stop's hold command
+        self._send_lock = threading.Lock()
+
+    @classmethod
+    def over_ros1(cls, arm: str = "PSM1", **kwargs) -> "DvrkDriver":
+        """A driver on a :class:`~bro_console.robot.ros1.Ros1Transport` for ``/<arm>/`` (ROS_MASTER_URI from
+        the environment); ``kwargs`` go to the constructor."""
+        from bro_console.robot.ros1 import Ros1Transport
+
+        return cls(Ros1Transport(arm), **kwargs)
 
     # -- RobotDriver -------------------------------------------------------------------------------
     def observe(self) -> RGBDFrame:
@@ -201,7 +211,8 @@ class DvrkDriver:
 
     def stop(self) -> None:
         self._stopped.set()
-        self._hold()
+        with self._send_lock:
+            self._hold()
 
     def clear_stop(self) -> None:
         self._stopped.clear()
@@ -289,19 +300,28 @@ class DvrkDriver:
                    and state_is(lambda _: True), timeout,
                    "fresh measured_cp and operating_state (is the arm running?)", require_fresh=False)
         if not state_is(lambda s: s.state == "ENABLED"):
-            self.transport.state_command("enable")
-            self._wait(lambda: state_is(lambda s: s.state == "ENABLED"), timeout, "state ENABLED",
-                       resend=lambda: self.transport.state_command("enable"))
+            def enable() -> None:
+                self._send(lambda: self.transport.state_command("enable"))
+
+            enable()
+            self._wait(lambda: state_is(lambda s: s.state == "ENABLED"), timeout, "state ENABLED", resend=enable)
         if not state_is(lambda s: s.is_homed):
-            self.transport.state_command("home")
+            def home() -> None:
+                self._send(lambda: self.transport.state_command("home"))
+
+            home()
             self._wait(lambda: state_is(lambda s: s.is_homed and not s.is_busy), timeout, "homing",
-                       resend=lambda: None if state_is(lambda s: s.is_busy) else self.transport.state_command("home"),
-                       resend_every_s=1.0)
+                       resend=lambda: None if state_is(lambda s: s.is_busy) else home(), resend_every_s=1.0)
+
+    def _send(self, command: Callable[[], None]) -> None:
+        """Send one command to the arm unless the emergency stop is active (atomic with :meth:`stop`)."""
+        with self._send_lock:
+            self._check_stopped()
+            command()
 
     def _send_move_cp(self, pose_scene: np.ndarray) -> None:
         self._check_workspace(pose_scene[:3, 3], "move_cp goal")
-        self._check_stopped()
-        self.transport.move_cp(self._arm_from_scene @ pose_scene)
+        self._send(lambda: self.transport.move_cp(self._arm_from_scene @ pose_scene))
 
     def _move_to(self, target: np.ndarray) -> None:
         """Move the tool tip to ``target`` ((4, 4), scene frame) in speed-limited increments and converge."""
@@ -332,8 +352,7 @@ class DvrkDriver:
 
     def _set_jaw(self, angle_rad: float) -> None:
         """Command the jaw and wait until it is there or has stalled (closed on tissue)."""
-        self._check_stopped()
-        self.transport.jaw_move_jp(angle_rad)
+        self._send(lambda: self.transport.jaw_move_jp(angle_rad))
         history: list[tuple[float, float]] = []
         start = time.monotonic()
 

@@ -49,8 +49,12 @@ def assert_at_end(driver: DvrkDriver, trajectory: RetractionTrajectory) -> None:
     assert abs(state.jaw_rad - JAW_CLOSED_RAD) < CONFIG.jaw_tolerance_rad
 
 
-def test_robot_dvrk_driver_is_a_robot_driver(transport):
-    assert isinstance(DvrkDriver(transport), RobotDriver)
+def test_robot_dvrk_driver_is_a_robot_driver(ros_master):
+    driver = DvrkDriver.over_ros1("PSM9")
+    try:
+        assert isinstance(driver, RobotDriver) and driver.transport.arm == "PSM9"
+    finally:
+        driver.transport.close()
 
 
 def test_robot_crtk_messages_match_the_crtk_msgs_package():
