@@ -47,7 +47,8 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
 
 def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,
                      tissue_faces: np.ndarray, acquisition: str = "ei", ground_truth: np.ndarray | None = None,
-                     pending_gate: vs.Gate | None = None, latest_step: int | None = None,
+                     pending_gate: vs.Gate | None = None, mode: str | None = None,
+                     latest_step: int | None = None,
                      cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
                      arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: vs.CameraPose | None = None,
                      status: str = "") -> vs.ConsoleView:
@@ -57,8 +58,10 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         record: the step (map, cloud, proposal).
         query_points: (N, 2) or (N, 3) metres, scene frame (z = 0 when 2-D): the session's query grid.
         tissue_vertices: (V, 3) metres, scene frame.  tissue_faces: (F, 3) int.
-        acquisition, ground_truth: see :func:`record_layers`.
+        acquisition, ground_truth: see :func:`record_layers` (``acquisition`` is also shown as the loop's
+            acquisition function).
         pending_gate: the gate waiting for the operator, or None (a stored step: nothing to approve).
+        mode: the loop's mode ("supervised" / "autonomous"), or None.
         latest_step: the session's newest step (the step slider's range).
         cut_disc_centres: (D, 3) metres; cut_disc_radii: (D,) metres; None: no cut discs.
         arm_links, camera, status: passed through to the view.
@@ -84,4 +87,5 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         acquisition_index=record.proposal.acquisition_index, retraction_plane=plane, lifted_mask=lifted,
         incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
         arm_links=arm_links, camera=camera, latest_step=latest_step, auprc=record.metrics.auprc,
-        discs_left=record.metrics.discs_left, pending_gate=pending_gate, status=status)
+        discs_left=record.metrics.discs_left, mode=mode, acquisition_function=acquisition,
+        pending_gate=pending_gate, status=status)

@@ -221,6 +221,10 @@ class OperatorPanel:
         self.step.value = view.step
         self.previous.disabled = view.step == 0
         self.next.disabled = view.step >= view.newest_step
+        if view.mode is not None:
+            self.mode.value = view.mode
+        if view.acquisition_function in ACQUISITION_FUNCTIONS:
+            self.acquisition.value = view.acquisition_function
         self.approve.disabled = self.skip.disabled = view.pending_gate is None
         self.notice.visible = False
         if view.retraction_plane is not None:

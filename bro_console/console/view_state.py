@@ -91,6 +91,8 @@ class ConsoleView:
         latest_step: the newest step that exists (the step slider's range); defaults to ``step``.
         auprc: AUPRC of the posterior mean against the attachment truth at this step (simulation only).
         discs_left: attachment discs still attached (simulation only).
+        mode: the loop's mode, "supervised" or "autonomous" (None: unknown; the panel keeps its choice).
+        acquisition_function: the loop's acquisition function name, e.g. "ei" (None: unknown).
         pending_gate: the gate waiting for the operator ("retraction": q* and the plane; "incision": the
             candidates), or None (nothing to approve: running, autonomous, or a stored step).
         status: one line of status text for every viewer ("step 3: waiting for approval").
@@ -114,6 +116,8 @@ class ConsoleView:
     latest_step: int | None = None
     auprc: float | None = None
     discs_left: int | None = None
+    mode: Literal["supervised", "autonomous"] | None = None
+    acquisition_function: str | None = None
     pending_gate: Gate | None = None
     status: str = ""
 
@@ -124,6 +128,8 @@ class ConsoleView:
             raise ValueError(f"auprc must lie in [0, 1], got {self.auprc}")
         if self.discs_left is not None and self.discs_left < 0:
             raise ValueError(f"discs_left must be >= 0, got {self.discs_left}")
+        if self.mode not in (None, "supervised", "autonomous"):
+            raise ValueError(f"mode must be 'supervised', 'autonomous' or None, got {self.mode!r}")
         if self.pending_gate is not None and self.pending_gate not in GATES:
             raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
         if self.latest_step is not None and self.latest_step < self.step:

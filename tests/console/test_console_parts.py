@@ -34,6 +34,8 @@ def test_console_view_rejects_bad_input_naming_the_argument() -> None:
     with pytest.raises(ValueError, match="latest_step"):
         dataclasses.replace(view, step=3, latest_step=2)
     assert view.newest_step == view.step == 0
+    with pytest.raises(ValueError, match="mode"):
+        dataclasses.replace(view, mode="manual")
     with pytest.raises(ValueError, match="auprc"):
         dataclasses.replace(view, auprc=1.5)
     half = dataclasses.replace(view, layers={vs.POSTERIOR_MEAN: np.full(900, 0.5)})
