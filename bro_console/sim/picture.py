@@ -59,6 +59,7 @@ def _frame_3d(ax: Any, points: np.ndarray, title: str) -> None:
 
 
 def _discs_and_hinge(ax: Any, sim: SimulatedDissection, result: RetractionResult, z: float | None = None) -> None:
+    """Draw the remaining discs (3D at height z, or 2D when z is None, with the hinge line and grid limits)."""
     theta = np.linspace(0, 2 * np.pi, 60)
     for i in sim.active_discs:
         disc = sim.scene.discs[i]
@@ -67,13 +68,13 @@ def _discs_and_hinge(ax: Any, sim: SimulatedDissection, result: RetractionResult
             ax.plot(xs, ys, color="#d62728", lw=1.2)
         else:
             ax.plot(xs, ys, np.full_like(xs, z), color="#d62728", lw=1.2)
-    extent = np.abs(sim.query_points[:, :2]).max() * 1.5
-    base, direction = result.plane.hinge_point(), result.plane.hinge_direction()
-    line = base[None, :] + np.linspace(-extent, extent, 2)[:, None] * direction[None, :]
-    q = sim.query_points
-    inside = (np.abs(line[:, 0]) < np.inf)
     if z is None:
-        ax.plot(line[inside, 0], line[inside, 1], "k--", lw=1.0, label="hinge line")
+        q = sim.query_points
+        extent = np.abs(q[:, :2]).max() * 1.5
+        for plane, style in ((result.plane, "k--"), (result.fold, "k:")):
+            base, direction = plane.hinge_point(), plane.hinge_direction()
+            line = base[None, :] + np.linspace(-extent, extent, 2)[:, None] * direction[None, :]
+            ax.plot(line[:, 0], line[:, 1], style, lw=1.0)
         ax.set_xlim(q[:, 0].min() - 0.005, q[:, 0].max() + 0.005)
         ax.set_ylim(q[:, 1].min() - 0.005, q[:, 1].max() + 0.005)
 
@@ -141,7 +142,7 @@ def draw_retraction(
     counts = summary["label_counts"]
     ax.set_title(
         f"labels: not attached {counts['not_attached']} (blue), attached {counts['attached']} (red), "
-        f"occluded {counts['occluded']} (grey)\nwhite dots: lifted side; red circles: discs",
+        f"occluded {counts['occluded']} (grey)\nwhite dots: lifted side; dashed: plane; dotted: fold line; red: discs",
         fontsize=9,
     )
 
