@@ -9,14 +9,24 @@ m_a = density * (sum of adjacent tet volumes) / 4, and a frictionless quadratic 
 above the resection surface z = 0. Pinned nodes (attachment-disc nodes at rest, the grasped patch on
 its commanded pose) are Dirichlet conditions and are returned exactly at their prescribed positions.
 
-Projected Newton: per-tet Hessians made positive semi-definite by clamping the analytic eigenvalues of
-dP/dF, assembled into a fixed CSR pattern with one ``np.bincount`` scatter, solved on the free
-dofs (reverse Cuthill-McKee ordering + LAPACK banded Cholesky, the ordering cached per pinned set).
-Each step's length is capped at 0.8 of the largest step keeping every J > 0 (roots of the cubic
-det(Ds + a dDs)), so no tet can invert; an Armijo backtracking line search requires the energy to drop.
-While pins still have to travel (a load step just moved them), the step carries the pins along the
-linearised response of the free nodes and is only limited by feasibility. Converged when the pins are in
-place and the largest free-node force norm is below ``tol_residual_n``.
+Newton's method on the free dofs, vectorised over all tets (numba kernels in
+:mod:`bro_console.sim.fem_material`):
+- Hessian: per-tet 12x12 blocks, either exact (closed form) or projected to positive semi-definite by
+  clamping the analytic eigenvalues of dP/dF. The projected one is used until full Newton steps shrink
+  the residual by at least half, then the exact one (quadratic convergence; if its free block is not
+  positive definite the projected one is used for that iteration).
+- Assembly: one ``np.bincount`` scatter into a CSR pattern fixed at construction; the free-free block is
+  solved by LAPACK banded Cholesky after a reverse Cuthill-McKee ordering cached per pinned set.
+- Line search: the step is capped at 0.8 of the largest step keeping every J > 0
+  (:mod:`bro_console.sim.fem_step`), so no tet can invert; Armijo backtracking requires the energy to
+  drop; a full step that gains far more than the quadratic model predicts is doubled while the energy
+  keeps falling (a soft mode such as a flap folding over needs long steps).
+- Moving pins: while pins still have to travel (a load step just moved them), the step carries them
+  along with the linearised response of the free nodes, limited only by feasibility.
+- Converged when the pins are in place and the largest free-node force norm is below ``tol_residual_n``.
+- Load stepping (:meth:`QuasiStaticSolver.solve_trajectory`) warm-starts each step from a secant
+  extrapolation of the previous two states; every settled step is returned (animation frames).
+BLAS runs single-threaded inside the solves (tiny factorisations, bit-reproducible results).
 
 API::
 
@@ -132,7 +142,10 @@ class _FreeSystem:
         marker.data = np.arange(1, marker.nnz + 1, dtype=np.float64)
         sub = marker[free_dofs][:, free_dofs].tocsr()
         source = sub.data.astype(np.int64) - 1  # position in the full pattern's data
-        order = reverse_cuthill_mckee(sub, symmetric_mode=True).astype(np.int64)
+        if free_dofs.size:
+            order = reverse_cuthill_mckee(sub, symmetric_mode=True).astype(np.int64)
+        else:
+            order = np.zeros(0, dtype=np.int64)
         rank = np.empty_like(order)
         rank[order] = np.arange(order.size)
         rows = rank[np.repeat(np.arange(sub.shape[0]), np.diff(sub.indptr))]

@@ -328,3 +328,17 @@ def test_max_feasible_step_finds_the_first_inversion():
     collapse = x[tets[:, :1]].repeat(4, axis=1).reshape(-1, 3) - x
     assert 1.0 - 1e-5 < max_feasible_step(x, collapse, tets, 4.0) <= 1.0
     assert max_feasible_step(x, np.ones_like(x), tets, 4.0) == np.inf
+
+
+def test_edge_cases_every_node_pinned_and_no_pin_at_all():
+    mesh = box_mesh(0.05, 0.04, 0.01, 200)
+    solver = QuasiStaticSolver(mesh, NeoHookeanMaterial(1000.0))
+    everything = np.arange(mesh.n_nodes)
+    result = solver.solve(everything, mesh.nodes * 1.01, mesh.nodes)
+    assert np.array_equal(result.positions, mesh.nodes * 1.01) and result.residual_n == 0.0
+    # A free slab settles on the floor under its own weight: frictionless, so only the floor holds it.
+    free = solver.solve(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), mesh.nodes)
+    assert free.residual_n < 1e-5 and free.inverted_elements == 0
+    assert -1e-5 < free.positions[:, 2].min() < 0.0
+    assert free.positions[:, 2].max() < mesh.nodes[:, 2].max()  # compressed by its weight
+    assert np.allclose(free.positions[:, :2].mean(axis=0), mesh.nodes[:, :2].mean(axis=0), atol=1e-9)
