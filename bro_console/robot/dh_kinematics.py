@@ -45,7 +45,7 @@ class DhKinematics(SerialKinematics):
 
     def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # joint i moves along / about the z axis of its own frame, through that frame's origin
-        frames = self._frames(self.limits._validate(q))
+        frames = self._frames(self.limits.validate(q))
         tip = frames[-1]
         jac = np.zeros((6, self.dof))
         for i, (frame, prismatic) in enumerate(zip(frames[:-1], self._prismatic)):

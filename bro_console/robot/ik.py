@@ -79,7 +79,7 @@ class JointLimits:
 
     def clamp(self, q: np.ndarray) -> LimitCheck:
         """Clamp ``q`` ((n,) float) into the limits and report which joints were out of range."""
-        q = self._validate(q)
+        q = self.validate(q)
         clamped = np.clip(q, self.lower, self.upper)
         violated = clamped != q
         lines = tuple(
@@ -95,7 +95,8 @@ class JointLimits:
             raise JointLimitError("joint limits exceeded: " + "; ".join(result.violations))
         return result.q
 
-    def _validate(self, q: np.ndarray) -> np.ndarray:
+    def validate(self, q: np.ndarray) -> np.ndarray:
+        """``q`` as a float64 (n,) array; ValueError if its shape is wrong or it is not finite."""
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (len(self.names),):
             raise ValueError(f"q must have shape ({len(self.names)},), got {q.shape}")
@@ -175,7 +176,7 @@ class SerialKinematics(ABC):
 
     def forward(self, q: np.ndarray) -> np.ndarray:
         """Tool-tip pose (4, 4) in the scene frame at joints ``q`` ((n,), not limit-checked)."""
-        return self.forward_batch(self.limits._validate(q)[None])[0]
+        return self.forward_batch(self.limits.validate(q)[None])[0]
 
     @abstractmethod
     def forward_batch(self, q: np.ndarray) -> np.ndarray:

@@ -61,7 +61,7 @@ class PsmKinematics(SerialKinematics):
         return self.scene_from_base @ base
 
     def jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        q = self.limits._validate(q)
+        q = self.limits.validate(q)
         with torch.no_grad():
             jac, pose = self.chain.jacobian(torch.from_numpy(q)[None], ret_eef_pose=True)
         rotation = self.scene_from_base[:3, :3]
