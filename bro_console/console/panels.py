@@ -226,6 +226,7 @@ class OperatorPanel:
         if view.acquisition_function in ACQUISITION_FUNCTIONS:
             self.acquisition.value = view.acquisition_function
         self.approve.disabled = self.skip.disabled = view.pending_gate is None
+        self.plane_angle.disabled = self.plane_offset.disabled = view.pending_gate != "retraction"
         self.notice.visible = False
         if view.retraction_plane is not None:
             a, b, c = view.retraction_plane

@@ -202,3 +202,32 @@ def test_console_animate_moves_tissue_and_arm_only() -> None:
             app.animate(lifted[:5])
     finally:
         app.stop()
+
+
+def test_console_operator_panel_follows_the_view() -> None:
+    """What the panel shows for a view, and that syncing it to a view emits no command. The panel is built on
+    the server-scoped GUI API (the same add_* calls as a client's), so no browser is needed here; the browser
+    tests drive the real per-client panel."""
+    import viser
+
+    from bro_console.console.panels import DisplayCallbacks, OperatorPanel
+
+    view = demo_view(2, latest_step=3)
+    emitted: list = []
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        host = type("GuiHost", (), {"gui": server.gui, "client_id": 5})()  # what the panel uses of a client
+        panel = OperatorPanel(host, emit=emitted.append, display=DisplayCallbacks(print, print),
+                              view=view, layer=vs.POSTERIOR_MEAN, history={2: view.layers})
+        assert not panel.approve.disabled and not panel.plane_angle.disabled
+        assert panel.step.value == 2 and panel.step.max == 3 and not panel.next.disabled
+        assert "Retraction" in panel.proposal.content and emitted == []  # syncing the view emits nothing
+        stored = dataclasses.replace(view, step=1, pending_gate=None, mode="autonomous")
+        panel.show(stored, vs.POSTERIOR_STD)
+        assert panel.approve.disabled and panel.skip.disabled and panel.plane_angle.disabled
+        assert panel.mode.value == "autonomous" and panel.layer.value == "Posterior std"
+        assert "Nothing waiting" in panel.proposal.content and emitted == []
+        panel.inspect(17)
+        assert "Query point 17" in panel.inspector.content and "| 2 |" in panel.inspector.content
+    finally:
+        server.stop()
