@@ -251,7 +251,7 @@ def test_gravity_and_floor_contact_of_a_slab_held_at_one_end():
     assert x[free, 2].min() >= -weight / solver.settings.contact_stiffness_n_per_m
     far = mesh.nodes[:, 0] > 0.04
     assert x[far, 2].min() < 1e-4  # the far end rests on the floor
-    assert x[held, 2].min() > x[far, 2].max() - 0.01 + 0.0  # and hangs below the held end
+    assert x[held, 2].min() > x[far, 2].max()  # and lies below the held end
     assert frames[-1].inverted_elements == 0 and frames[-1].residual_n < 1e-5
 
 
