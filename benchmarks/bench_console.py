@@ -6,7 +6,10 @@ browser connected and with one operator tab in headless Chromium (SwiftShader); 
 solver frame); a heat-map layer switch; and
 the latency from a Playwright click on Approve to the command reaching the ``on_command`` callback.
 
-    python benchmarks/bench_console.py [--repeats 20] [--cloud 20000] [--subdivisions 5]
+    python benchmarks/bench_console.py [--repeats 20] [--cloud 20000] [--subdivisions 5] [--screenshots docs]
+
+``--screenshots DIR`` also saves DIR/console_foundation.png (operator tab) and DIR/console_foundation_viewer.png
+(a tab without the token, posterior-std layer, metrics expanded) of the default demo step, 1280 x 800.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import queue
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -60,11 +64,40 @@ def time_layer_switch(app: Console, repeats: int) -> np.ndarray:
     return np.array(out)
 
 
+def save_screenshots(browser, folder: Path) -> None:
+    """The docs screenshots: an operator tab and a viewer tab on a fresh console with steps 0-3 shown."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+
+    folder.mkdir(parents=True, exist_ok=True)
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False, scene_options=SceneOptions(environment_map=None))
+    try:
+        for step in (0, 1, 2, 3, 2):
+            app.show(demo_view(step, latest_step=3))
+        for name, url in (("console_foundation", app.url), ("console_foundation_viewer", f"http://127.0.0.1:{app.port}/")):
+            context = browser.new_context(viewport={"width": 1280, "height": 800})
+            page = context.new_page()
+            page.goto(url)
+            page.get_by_role("button", name="Approve" if url == app.url else "Unlock controls").wait_for(timeout=60_000)
+            try:  # the "software WebGL" toast; cosmetic, so a slow page may keep it
+                page.locator(".mantine-Notification-closeButton").first.click(timeout=10_000)
+            except PlaywrightTimeoutError:
+                pass
+            if url != app.url:
+                app.set_layer(POSTERIOR_STD)
+                page.get_by_text("Metrics over steps").click()
+            time.sleep(3.0)
+            page.screenshot(path=str(folder / f"{name}.png"))
+            context.close()
+    finally:
+        app.stop()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--cloud", type=int, default=20000, help="observed-cloud points per step")
     parser.add_argument("--subdivisions", type=int, default=5, help="box surface: 12 * 4**k triangles")
+    parser.add_argument("--screenshots", type=Path, default=None, help="folder to save the docs screenshots in")
     args = parser.parse_args()
 
     views = [demo_view(s, latest_step=3, subdivisions=args.subdivisions, cloud_points=args.cloud) for s in (2, 3)]
@@ -99,6 +132,8 @@ def main() -> None:
                     while not isinstance(commands.get(timeout=10), oc.Approve):
                         pass
                     latencies.append(time.perf_counter() - t0)
+                if args.screenshots is not None:
+                    save_screenshots(browser, args.screenshots)
             finally:
                 browser.close()
     finally:
