@@ -90,7 +90,8 @@ class SBHM:
         gamma: RBF width gamma in m^-2 (1e4 = length scale of about 7 mm, SPEC section 2).
         prior_variance: sigma of the initial prior S_0 = sigma I (m_0 = 0). 1e4 as in public BHM code.
 
-    Learned state: ``mean`` (M+1,) and ``precision`` (M+1, M+1), bias weight first.
+    Learned state: ``mean`` (M+1,) and ``precision`` (M+1, M+1), bias weight first; ``xi_points`` and
+    ``xi_values``, the variational parameters of the last update (used only by ``warm_start``).
     """
 
     def __init__(self, hinge_points: np.ndarray, gamma: float = 1e4, prior_variance: float = 1e4) -> None:
@@ -111,6 +112,9 @@ class SBHM:
         self.precision = np.eye(d) / self.prior_variance
         self.n_updates = 0
         self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+        # xi at the distinct points of the last update (for warm starts).
+        self.xi_points = np.zeros((0, hinges.shape[1]))
+        self.xi_values = np.zeros(0)
 
     @property
     def dim(self) -> int:
@@ -159,7 +163,12 @@ class SBHM:
 
     # ------------------------------------------------------------------ update
     def update(
-        self, points: np.ndarray, labels: np.ndarray, n_iter: int = 20, tol: float | None = None
+        self,
+        points: np.ndarray,
+        labels: np.ndarray,
+        n_iter: int = 20,
+        tol: float | None = None,
+        warm_start: bool = False,
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -168,6 +177,9 @@ class SBHM:
             labels: (n,) values in {0, 1} (bool, int or float).
             n_iter: maximum number of EM iterations (the paper's method uses 20).
             tol: stop early once max |xi_new - xi_old| < tol (changes the posterior; see SPEC section 2).
+            warm_start: start xi at each point from its final value in the previous update (0 for points
+                not seen before) instead of 0. With ``tol`` this reaches the same fixed point in fewer
+                iterations; it is not the paper's 20-iteration method (which starts from 0).
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -198,21 +210,34 @@ class SBHM:
         inverse = inverse.reshape(-1)
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
-        mean, precision, chol, iterations, change, converged = self._em(
-            self._features(unique), counts, ones, n_iter, tol
+        xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
+        mean, precision, chol, iterations, change, converged, xi = self._em(
+            self._features(unique), counts, ones, n_iter, tol, xi_init
         )
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
+        self.xi_points, self.xi_values = unique, xi
         self.n_updates += 1
         return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged)
 
+    def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
+        """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
+        memory = {row.tobytes(): value for row, value in zip(self.xi_points, self.xi_values)}
+        return np.array([memory.get(row.tobytes(), 0.0) for row in points])
+
     def _em(
-        self, phi: np.ndarray, counts: np.ndarray, ones: np.ndarray, n_iter: int, tol: float | None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool]:
+        self,
+        phi: np.ndarray,
+        counts: np.ndarray,
+        ones: np.ndarray,
+        n_iter: int,
+        tol: float | None,
+        xi_init: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
         xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
-        xi = np.zeros(phi.shape[0])
+        xi = xi_init
         change, converged = np.inf, False
         for iteration in range(1, n_iter + 1):
             xi_new = xi_step(2.0 * counts * jaakkola_lambda(xi))
@@ -223,7 +248,7 @@ class SBHM:
                 break
         # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
         mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
-        return mean, precision, chol, iteration, change, converged
+        return mean, precision, chol, iteration, change, converged, xi
 
     def _posterior(
         self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray
@@ -336,6 +361,8 @@ class SBHM:
             "mean": self.mean.copy(),
             "precision": self.precision.copy(),
             "n_updates": self.n_updates,
+            "xi_points": self.xi_points.copy(),
+            "xi_values": self.xi_values.copy(),
         }
 
     @classmethod
@@ -353,5 +380,8 @@ class SBHM:
             )
         sbhm.mean, sbhm.precision = mean, precision
         sbhm.n_updates = int(state.get("n_updates", 0))
+        if "xi_points" in state:
+            sbhm.xi_points = np.array(state["xi_points"], dtype=np.float64).reshape(-1, sbhm.hinge_points.shape[1])
+            sbhm.xi_values = np.array(state["xi_values"], dtype=np.float64).reshape(-1)
         sbhm._cholesky = None
         return sbhm
