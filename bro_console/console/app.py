@@ -7,13 +7,20 @@ How the loop plugs in::
     console.show(view)                           # every change of state (new step, proposal, gate)
     console.animate(tissue_vertices, arm_links=links)  # every solver frame of a retraction (cheap)
     cmd = commands.get()                         # Approve / Skip / AdjustPlane / PickQueryPoint / ShowStep ...
+    console.refuse(cmd, "q* is not on the lifted side")   # the loop refused cmd: that tab shows why
 
 ``on_command`` is called from viser's worker threads, one call per operator action, so hand the command to
-the loop's own thread (a ``queue.Queue`` is enough) rather than acting inside the callback.
+the loop's own thread (a ``queue.Queue`` is enough) rather than acting inside the callback. Every command
+carries the client id and the step (and, for decisions, the gate) that was on screen: refuse it when that is
+no longer what is pending.
+
+From another machine: keep ``host="127.0.0.1"`` and tunnel, ``ssh -L 8080:127.0.0.1:8080 user@console-host``,
+then open the printed URL locally. viser's public share tunnel is disabled.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 
 import numpy as np
@@ -61,6 +68,9 @@ class Console:
         self.server.on_client_disconnect(self._remove_operator)
         self.host = host
         self.port = self.server.get_port()
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            print(f"bro-console: listening on {host}, reachable from other machines; the operator token is the only "
+                  "guard (prefer 127.0.0.1 and an SSH tunnel)", file=sys.stderr, flush=True)
         if print_url:
             print(f"bro-console operator URL (keep it private): {self.url}", flush=True)
 
