@@ -422,7 +422,8 @@ class DissectionLoop:
         self._set_state("updating")
         start = time.perf_counter()
         sbhm = SBHM.from_dict(self.sbhm.to_dict())
-        update = sbhm.update(obs.points, obs.labels, n_iter=settings.em_iterations, tol=settings.em_tol)
+        update = sbhm.update(obs.points, obs.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
+                             warm_start=settings.em_warm_start)
         timings["update"] = time.perf_counter() - start
 
         self._set_state("predicting")

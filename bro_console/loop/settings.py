@@ -23,6 +23,7 @@ class LoopSettings:
         prior_variance: SBHM prior variance sigma (1e4).
         em_iterations: EM iterations per update (the paper's method: 20).
         em_tol: optional EM stopping tolerance on xi (a different posterior; see SPEC section 2).
+        em_warm_start: start each update's xi from the previous update's values (see ``SBHM.update``).
         incision_preset: "simulation" (0.9, 50 %) or "real-world" (0.83, 41 %).
         classifier: "ensemble" (all members) or "single-noisy" (member 0 with Gaussian logit noise).
         logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).
@@ -39,6 +40,7 @@ class LoopSettings:
     prior_variance: float = 1e4
     em_iterations: int = 20
     em_tol: float | None = None
+    em_warm_start: bool = False
     incision_preset: str = "simulation"
     classifier: str = "ensemble"
     logit_noise_std: float = 2.0
