@@ -9,8 +9,8 @@ proposal, store write) and "computation" = everything but the physics and the ro
 1. the paper's method: 20 EM iterations from xi = 0;
 2. EM to a tolerance (1e-4 on xi), cold start;
 3. EM to the same tolerance, xi warm-started from the previous step.
-2 and 3 give a different posterior from 1 (SPEC section 2); the largest difference in mu_f from 1 and
-between 2 and 3 is printed.
+2 and 3 give a different posterior from 1 (SPEC section 2); printed: the largest difference in mu_f
+from 1 at step 0 (same data everywhere), and between 2 and 3 at every step.
 """
 
 from __future__ import annotations
@@ -70,12 +70,13 @@ def main() -> None:
     print(f"{'computation':<14}" + "".join(f"{computation[name]:>30.3f}" for name in results))
     iterations = {name: [int(r.extras["em_iterations"][0]) for r in recs] for name, (_, recs) in results.items()}
     print("EM iterations per step: " + "; ".join(f"{k}: {v}" for k, v in iterations.items()))
-    base = results["paper (20 EM iterations)"][1]
+    # Step 0 sees the same data in every configuration (later steps follow different q*).
+    base = results["paper (20 EM iterations)"][1][0].mu_f
     for name, (_, recs) in results.items():
-        diff = max(float(np.abs(a.mu_f - b.mu_f).max()) for a, b in zip(base, recs))
-        print(f"max |mu_f - paper's| over the steps, {name}: {diff:.2e}")
+        print(f"step 0, max |mu_f - paper's|, {name}: {float(np.abs(recs[0].mu_f - base).max()):.2e}")
     cold, warm = results["tolerance 1e-4"][1], results["tolerance 1e-4 + warm start"][1]
-    print(f"max |mu_f cold - warm| at tolerance 1e-4: {max(float(np.abs(a.mu_f - b.mu_f).max()) for a, b in zip(cold, warm)):.2e}")
+    same = [float(np.abs(a.mu_f - b.mu_f).max()) for a, b in zip(cold, warm)]
+    print(f"max |mu_f cold - warm| per step at tolerance 1e-4: {', '.join(f'{d:.1e}' for d in same)}")
 
 
 if __name__ == "__main__":
