@@ -141,6 +141,7 @@ def test_console_renders_non_blank_scene(console, operator) -> None:
 def test_console_operator_approves_and_steps(console, operator) -> None:
     app, commands = console
     page, client_id = operator
+    assert "token=" not in page.url  # the login snippet moved it out of the address bar
     _drain(commands)
     page.get_by_role("button", name="Approve").click()
     approve = _next_command(commands, oc.Approve)
@@ -251,7 +252,6 @@ def test_console_typed_token_unlocks_and_survives_reload(console, viewer_context
     page.get_by_role("textbox").fill(app.token)
     page.get_by_role("button", name="Unlock controls").click()
     page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
-    assert "token" not in page.url
     page.reload()
     page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
 
