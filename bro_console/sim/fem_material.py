@@ -16,8 +16,11 @@ isotropic distortion energies", ACM TOG 2019; Teran et al., SCA 2005) from the S
 - per pair (i, j) a twist mode (u_i v_j^T - u_j v_i^T)/sqrt2 with eigenvalue mu + c / (s_i s_j) and a
   flip mode (u_i v_j^T + u_j v_i^T)/sqrt2 with eigenvalue mu - c / (s_i s_j).
 Projected Newton clamps these nine eigenvalues at 0, so no 9x9 eigen-decomposition is needed: the SVD
-comes from a Jacobi eigen-solve of F^T F. The kernels are compiled with numba (cached on disk) and loop
-over all tets of a mesh in one call (single-threaded: the target machine's 2 cores are shared).
+comes from a Jacobi eigen-solve of F^T F. The exact Hessian needs no SVD at all:
+dP_ij/dF_kl = mu d_ik d_jl + (mu - lambda ln J) Finv_jk Finv_li + lambda Finv_ji Finv_lk.
+
+The kernels are compiled with numba (cached on disk) and loop over all tets of a mesh in one call,
+single-threaded (the target machine's 2 cores are shared; threads only contended).
 """
 
 from __future__ import annotations
