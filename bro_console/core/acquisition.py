@@ -9,12 +9,17 @@ mu+ = mu_{q+}:
     nEI(q) = the same with sigma_hat(q) = sqrt(Sigma_f(q,q) + Sigma_f(q+,q+) - 2 Sigma_f(q,q+))
                                                                           (Zhou et al. 2024)
     UCB(q) = mu(q) + eps sigma(q)                                         (Srinivas et al. 2009)
+    BALD(q) = I(y; w | q), the expected information gain about the map    (Houlsby et al. 2011)
 
 Phi and psi are the standard normal CDF and PDF. As sigma -> 0, EI -> max(mu - mu+ - eps, 0); the helper
 :func:`expected_improvement_from_moments` implements that limit and a cancellation-free form
 EI = sigma h(z), h(z) = psi(z) + z Phi(z). Because the paper's eps = 1 pushes z far into the left tail,
 the acquisition point is chosen on log EI (:func:`log_expected_improvement_from_moments`), which has the
 same argmax but does not underflow to a tie of zeros.
+
+"bald" (not in the paper, issue 7) is computed in :mod:`bro_console.core.information`: from the Monte-Carlo
+draws of f when the caller passes them (``samples``, (S, N)), otherwise from (mu_f, diag Sigma_f) by a Beta
+moment match; it has no eps.
 """
 
 from __future__ import annotations
@@ -24,7 +29,9 @@ from collections.abc import Callable
 import numpy as np
 from scipy.special import erfcx, ndtr
 
-ACQUISITION_FUNCTIONS = ("ei", "nei", "ucb", "random")
+from bro_console.core.information import bald_from_moments, bald_from_samples
+
+ACQUISITION_FUNCTIONS = ("ei", "nei", "ucb", "random", "bald")
 DEFAULT_EPS = {"ei": 1.0, "nei": 1.0, "ucb": 2.0}
 _SQRT_HALF_PI = np.sqrt(np.pi / 2.0)
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
@@ -146,13 +153,36 @@ _SCORES: dict[str, Callable[[np.ndarray, np.ndarray, float], np.ndarray]] = {
 }
 
 
-def acquisition_values(name: str, mu: np.ndarray, cov: np.ndarray, eps: float | None = None) -> np.ndarray:
-    """The named acquisition function on the grid: EI, nEI or UCB values (zeros for "random")."""
+def information_gain(mu: np.ndarray, cov: np.ndarray, samples: np.ndarray | None = None) -> np.ndarray:
+    """BALD(q) = I(y; w | q) in nats: from ``samples`` (S, N) when given, else from (mu, diag cov).
+
+    Args:
+        mu: (N,) predictive mean mu_f; cov: (N, N) predictive covariance Sigma_f.
+        samples: optional (S, N) Monte-Carlo draws of f (``information.posterior_samples``).
+    """
+    mu, cov = _check_moments(mu, cov)
+    if samples is None:
+        return bald_from_moments(np.clip(mu, 0.0, 1.0), np.diag(cov))
+    samples = np.asarray(samples, dtype=np.float64)
+    if samples.ndim != 2 or samples.shape[1] != mu.shape[0]:
+        raise ValueError(f"samples must have shape (n_samples, {mu.shape[0]}), got {samples.shape}")
+    return bald_from_samples(samples)
+
+
+def acquisition_values(
+    name: str, mu: np.ndarray, cov: np.ndarray, eps: float | None = None, samples: np.ndarray | None = None
+) -> np.ndarray:
+    """The named acquisition function on the grid: EI, nEI, UCB or BALD values (zeros for "random").
+
+    ``samples`` (S, N), optional, is used by "bald" only (see :func:`information_gain`).
+    """
     if name not in ACQUISITION_FUNCTIONS:
         raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
     mu, cov = _check_moments(mu, cov)
     if name == "random":
         return np.zeros_like(mu)
+    if name == "bald":
+        return information_gain(mu, cov, samples)
     eps = DEFAULT_EPS[name] if eps is None else float(eps)
     functions = {"ei": expected_improvement, "nei": noisy_expected_improvement, "ucb": upper_confidence_bound}
     return functions[name](mu, cov, eps)
@@ -165,6 +195,7 @@ def select_acquisition_point(
     rng: np.random.Generator,
     eps: float | None = None,
     allowed: np.ndarray | None = None,
+    samples: np.ndarray | None = None,
 ) -> int:
     """Index of q* = argmax over the grid of the named acquisition function (exhaustive search).
 
@@ -173,11 +204,12 @@ def select_acquisition_point(
     improvement) the highest mu breaks the tie. Ties resolve to the lowest index.
 
     Args:
-        name: one of "ei", "nei", "ucb", "random".
+        name: one of "ei", "nei", "ucb", "random", "bald".
         mu: (N,) predictive mean; cov: (N, N) predictive covariance.
         rng: random generator (used only by "random").
         eps: exploration parameter; default the paper's (EI 1.0, nEI 1.0, UCB 2.0).
         allowed: optional (N,) bool mask of eligible query points.
+        samples: optional (S, N) Monte-Carlo draws of f, used by "bald" only (else its moment form).
     """
     if name not in ACQUISITION_FUNCTIONS:
         raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
@@ -188,8 +220,11 @@ def select_acquisition_point(
     candidates = np.flatnonzero(mask)
     if name == "random":
         return int(rng.choice(candidates))
-    eps = DEFAULT_EPS[name] if eps is None else float(eps)
-    scores = _SCORES[name](mu, cov, eps)[candidates]
+    if name == "bald":
+        scores = information_gain(mu, cov, samples)[candidates]
+    else:
+        eps = DEFAULT_EPS[name] if eps is None else float(eps)
+        scores = _SCORES[name](mu, cov, eps)[candidates]
     if not np.isfinite(scores).any():
         scores = mu[candidates]
     return int(candidates[int(np.argmax(scores))])
