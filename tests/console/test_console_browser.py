@@ -9,7 +9,6 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-from conftest import CHROMIUM, CHROMIUM_ARGS, VIEWPORT
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console, ShareTunnelDisabledError
@@ -19,6 +18,10 @@ from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
 
 pytest.importorskip("playwright")
+CHROMIUM = "/usr/bin/chromium"  # Debian's; never `playwright install`
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+VIEWPORT = {"width": 1100, "height": 720}
 LOAD_TIMEOUT_MS = 45_000
 
 
