@@ -61,6 +61,7 @@ from bro_console.loop.records import Observations as AggregatedLabels
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import observations as build_observations
 from bro_console.robot.dh_kinematics import DhKinematics
+from bro_console.robot.driver import DriverFault
 from bro_console.robot.ik import SerialKinematics
 from bro_console.robot.trajectory import RetractionTrajectory, default_grasp_point, plan_retraction_trajectory
 
@@ -367,12 +368,16 @@ class DissectionLoop:
     def _abort(self, error: Exception) -> StepOutcome:
         reason = f"{type(error).__name__}: {error}"
         LOG.warning("step %d aborted: %s", self.step_index, reason)
-        if not self._estop.is_set():
+        if self._estop.is_set():
+            return StepOutcome(None, reason)
+        if not isinstance(error, DriverFault):
+            # After a driver fault the arm is held where it is (the driver did that); commanding it
+            # again would only wait for an arm that is not answering.
             try:
                 self.driver.release()
             except Exception as release_error:  # the driver may be the thing that failed
                 LOG.warning("release after an aborted step failed: %s", release_error)
-            self._set_state("fault")
+        self._set_state("fault")
         self._publish("fault", {"reason": reason})
         return StepOutcome(None, reason)
 
@@ -489,7 +494,7 @@ class DissectionLoop:
             rng_state=rng_state(_step_rng(settings.seed, t, "acquire")),
             decisions=tuple(decisions),
             timings_s=timings,
-            driver_state=self.driver.state_json(),
+            driver_state=self._driver_state(),
             metrics=metrics,
             extras={
                 "visible": obs.visible,
@@ -517,6 +522,18 @@ class DissectionLoop:
         return StepOutcome(record)
 
     # ------------------------------------------------------------------ helpers
+    def _driver_state(self) -> dict[str, Any]:
+        """The driver's joint state (protocol) plus whatever extra state it reports (``state_json``)."""
+        state: dict[str, Any] = {"driver": type(self.driver).__name__}
+        try:
+            joints = self.driver.joint_state()
+            state.update(joints=[float(v) for v in joints.positions], jaw_rad=float(joints.jaw_rad))
+        except Exception as error:  # the state is informative; a missing reading must not lose the step
+            state["joint_state_error"] = str(error)
+        if hasattr(self.driver, "state_json"):
+            state.update(self.driver.state_json())
+        return state
+
     def _operator_decision(self, decision: Decision, proposal: RetractionProposal | None = None) -> OperatorDecision:
         payload = decision.payload()
         if proposal is not None and decision.kind == "approve":
