@@ -23,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="member j uses seed + j")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--card-note", default="", help="how the data was made, for the model card's Data section")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     data = load_examples(args.data)
     result = train(data, cfg, device=args.device, progress=not args.no_progress)
     metrics = write_outputs(result, cfg, args.out, args.preset)
-    write_model_card(metrics, f"{args.out}/MODEL_CARD.md")
+    write_model_card(metrics, f"{args.out}/MODEL_CARD.md", args.card_note)
     print(f"trained {cfg.members} members for {cfg.epochs} epochs in {result.seconds:.0f} s -> {args.out}")
     for prim, ev in result.test.items():
         print(

@@ -18,8 +18,8 @@ def _row(name: str, t: dict) -> str:
     )
 
 
-def model_card(metrics: dict) -> str:
-    """The model card's Markdown text."""
+def model_card(metrics: dict, data_note: str = "") -> str:
+    """The model card's Markdown text; ``data_note`` (how the data was made) goes under "Data"."""
     cfg = metrics["config"]
     counts = metrics["counts"]
     prims = sorted({p for split in counts.values() for p in split})
@@ -34,6 +34,7 @@ def model_card(metrics: dict) -> str:
         "",
         "Load: `AttachmentEnsemble.load()` (needs the repository checkout: `pip install -e .`).",
         "",
+        *(["## Data", "", data_note, ""] if data_note else []),
         "## Training",
         "",
         f"- preset `{metrics['preset']}`: {cfg['note']}",
@@ -65,8 +66,8 @@ def model_card(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def write_model_card(metrics: dict, path: str | Path) -> Path:
+def write_model_card(metrics: dict, path: str | Path, data_note: str = "") -> Path:
     """Write :func:`model_card` to ``path``."""
     path = Path(path)
-    path.write_text(model_card(metrics))
+    path.write_text(model_card(metrics, data_note))
     return path

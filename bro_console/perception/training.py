@@ -72,14 +72,14 @@ PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(note="the paper's recipe: 20 members, 160 epochs, lr x0.1 every 80, attached x6"),
     "dev": TrainConfig(
         members=10,
-        epochs=24,
-        lr_step_epochs=16,
+        epochs=20,
+        lr_step_epochs=14,
         batch_size=8,
         queries_per_scene=256,
         val_every=4,
         model=ModelConfig(global_points=256),
         note=(
-            "scaled for 2 CPU cores: 10 members (paper 20), 24 epochs with lr x0.1 after 16 (paper 160 / 80), "
+            "scaled for 2 CPU cores: 10 members (paper 20), 20 epochs with lr x0.1 after 14 (paper 160 / 80), "
             "batch 8 scenes, 256 random query points per scene and step (paper: our full grid), global "
             "feature pooled over 256 random cloud points (paper preset: all 2048)"
         ),

@@ -98,16 +98,24 @@ def test_subsample_keeps_small_clouds_and_picks_a_subset_of_large_ones():
 
 
 @pytest.mark.skipif(not SHIPPED_PATH.is_file(), reason=f"no shipped weights at {SHIPPED_PATH} yet")
-def test_shipped_weights_predict_on_a_fresh_simulated_cloud():
+@pytest.mark.parametrize("primitive", ["box", "cylinder", "ellipsoid"])
+def test_shipped_weights_predict_on_a_fresh_simulated_cloud(primitive):
     from bro_console.sim.config import load_scene_config
+    from bro_console.sim.errors import SimulationError
     from bro_console.sim.examples import make_training_example
 
     ensemble = AttachmentEnsemble.load()
-    example = make_training_example(load_scene_config("ellipsoid"), 987_654_321)
+    for seed in range(987_654_321, 987_654_324):  # a scene no datagen run of seed 0 produced
+        try:
+            example = make_training_example(load_scene_config(primitive), seed)
+            break
+        except SimulationError:
+            continue
     p = ensemble.predict_proba(example.cloud, example.query_points)
     assert p.shape == (ensemble.n_members, example.query_points.shape[0], 3)
     np.testing.assert_allclose(p.sum(-1), 1.0, atol=1e-9)
-    # the trained members must at least find the occluded region better than chance
-    occluded = example.labels == 2
-    predicted = p.mean(0).argmax(-1) == 2
-    assert (predicted == occluded).mean() > max(occluded.mean(), 1 - occluded.mean())
+    # balanced accuracy of the ensemble-mean argmax over the classes present; chance is 1/3
+    # (measured 0.69-0.87 on these scenes)
+    pred, y = p.mean(0).argmax(-1), example.labels
+    balanced = np.mean([(pred[y == c] == c).mean() for c in range(3) if (y == c).any()])
+    assert balanced > 0.5, balanced

@@ -95,3 +95,17 @@ def test_datagen_then_train_learns_better_than_chance(tmp_path):
     # class-prior predictor's cross-entropy (measured 0.73 vs 0.66 and 0.73 vs 0.85)
     assert correct / total > majority / total + 0.03, (correct / total, majority / total)
     assert nll < prior_nll
+
+
+@pytest.mark.slow
+def test_ray_backend_writes_the_same_examples_as_local_processes(tmp_path):
+    pytest.importorskip("ray")
+    scene = tiny_scene(tmp_path)
+    generate(scene, 3, 5, tmp_path / "local", workers=1, n_points=256, progress=False)
+    generate(scene, 3, 5, tmp_path / "ray", ray_address="local", n_points=256, progress=False)
+    local = sorted((tmp_path / "local").glob("*.npz"))
+    assert [p.name for p in local] == sorted(p.name for p in (tmp_path / "ray").glob("*.npz"))
+    for p in local:
+        with np.load(p) as a, np.load(tmp_path / "ray" / p.name) as b:
+            np.testing.assert_array_equal(a["cloud"], b["cloud"])
+            np.testing.assert_array_equal(a["labels"], b["labels"])
