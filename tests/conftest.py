@@ -1,10 +1,10 @@
-"""Fixtures for loop tests: a tiny scene and a real (untrained, seeded) PointNet ensemble."""
+"""Fixtures shared by every area: a tiny scene and a real (untrained, seeded) PointNet ensemble."""
 
 from pathlib import Path
 
 import pytest
 
-TINY_SCENE = str(Path(__file__).with_name("tiny_box.toml"))
+TINY_SCENE = str(Path(__file__).parent / "loop" / "tiny_box.toml")
 
 
 @pytest.fixture(scope="session")

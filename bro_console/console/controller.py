@@ -1,0 +1,270 @@
+"""Connect the operator console to a dissection loop: loop events -> views, operator commands -> decisions.
+
+The loop runs in its own thread; the console's callbacks run on viser's worker threads. Commands are
+turned into :class:`~bro_console.loop.gates.Decision` objects and offered to the loop, which validates
+them (a refusal's reason goes back to the tab that sent the command); nothing reaches the robot until the
+loop accepts an approval. The emergency stop is handled directly in the callback, never queued.
+
+Step-through: ``ShowStep`` shows a stored step (from the session store, or the loop's own records when
+there is no store) without re-running anything; the next loop event brings the live view back.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from bro_console.console import operator_commands as oc
+from bro_console.console.app import Console
+from bro_console.console.from_record import view_from_record
+from bro_console.console.view_state import ACQUISITION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh, CameraPose, ConsoleView
+from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.events import LoopEvent
+from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
+from bro_console.loop.records import StepRecord
+
+LOG = logging.getLogger(__name__)
+
+
+def arm_link_meshes(arm: Any, joints: np.ndarray, jaw_rad: float) -> tuple[ArmLinkMesh, ...]:
+    """The arm's visual meshes at a joint state, one :class:`ArmLinkMesh` per geometry of the URDF scene.
+
+    Args:
+        arm: a :class:`bro_console.robot.arm_mesh.ArmMesh`.
+        joints: (6,) joint vector, rad / m.  jaw_rad: jaw angle, rad.
+    """
+    arm.urdf.update_cfg(arm.configuration(joints, jaw_rad))
+    scene = arm.urdf.scene
+    links = []
+    for node in scene.graph.nodes_geometry:
+        transform, geometry_name = scene.graph.get(node)
+        mesh = scene.geometry[geometry_name]
+        links.append(ArmLinkMesh(name=str(node), vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces),
+                                 link_to_scene=arm.scene_from_base @ transform))
+    return tuple(links)
+
+
+class ConsoleController:
+    """Drive ``loop`` from ``console`` and keep the console's view in step with the loop.
+
+    Args:
+        loop: the dissection loop (its driver's ``sim`` gives the tissue mesh and the camera in simulation).
+        console: the operator console.
+        store: the session store the loop records into (for step-through), or None.
+    """
+
+    def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None) -> None:
+        self.loop = loop
+        self.console = console
+        self.store = store
+        self.records: dict[int, StepRecord] = {}
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._unsubscribe = loop.subscribe(self._on_event)
+        self._camera = self._camera_pose()
+
+    # ------------------------------------------------------------------ geometry of the scene
+    def _sim(self) -> Any | None:
+        return getattr(self.loop.driver, "sim", None)
+
+    def _camera_pose(self) -> CameraPose | None:
+        sim = self._sim()
+        if sim is None:
+            return None
+        camera = sim.camera
+        return CameraPose(camera.intrinsics, camera.camera_to_scene)
+
+    def _tissue(self) -> tuple[np.ndarray, np.ndarray]:
+        sim = self._sim()
+        if sim is None:
+            raise ValueError("the console needs a tissue surface: only simulated scenes are drawn as meshes")
+        vertices, faces = sim.surface()
+        return np.asarray(vertices), np.asarray(faces)
+
+    def _arm(self) -> tuple[ArmLinkMesh, ...]:
+        arm = getattr(self.loop.driver, "arm", None)
+        if arm is None:
+            return ()
+        state = self.loop.driver.joint_state()
+        return arm_link_meshes(arm, state.positions, state.jaw_rad)
+
+    def _cut_discs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        sim = self._sim()
+        if sim is None:
+            return None, None
+        cut = [d for i, d in enumerate(sim.scene.discs) if i not in sim.active_discs]
+        if not cut:
+            return None, None
+        centres = np.array([[*d.centre[:2], 0.0] for d in cut])
+        return centres, np.array([d.radius_m for d in cut])
+
+    # ------------------------------------------------------------------ views
+    def _record_view(self, record: StepRecord, pending_gate: str | None, status: str) -> ConsoleView:
+        vertices, faces = self._tissue()
+        centres, radii = self._cut_discs()
+        return view_from_record(
+            record, query_points=self.loop.query_points, tissue_vertices=vertices, tissue_faces=faces,
+            acquisition=self.loop.acquisition, ground_truth=record.extras.get("truth"), pending_gate=pending_gate,
+            latest_step=max(self.records) if self.records else record.index, cut_disc_centres=centres,
+            cut_disc_radii=radii, arm_links=self._arm(), camera=self._camera, status=status)
+
+    def _prior_view(self, status: str) -> ConsoleView:
+        """The view before the first step: the prior map and the initial proposal."""
+        vertices, faces = self._tissue()
+        q = self.loop.query_points
+        mu, cov = self.loop.sbhm.predict(q, n_samples=100, rng=np.random.default_rng(0))
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        return ConsoleView(step=0, tissue_vertices=vertices, tissue_faces=faces, query_points=q,
+                           layers={POSTERIOR_MEAN: mu, POSTERIOR_STD: std, ACQUISITION: np.zeros(len(q))},
+                           arm_links=self._arm(), camera=self._camera, status=status, mode=self.loop.mode,
+                           acquisition_function=self.loop.acquisition)
+
+    def live_view(self) -> ConsoleView:
+        """What the loop is doing now: the last step's map with the pending proposal, if any."""
+        gate, proposal = self.loop.pending()
+        step = self.loop.step_index
+        status = self._status(gate, step)
+        last = self.loop.last_record
+        view = self._record_view(last, gate, status) if last is not None else self._prior_view(status)
+        view = replace(view, step=max(view.step, 0), mode=self.loop.mode, acquisition_function=self.loop.acquisition)
+        if isinstance(proposal, RetractionProposal):
+            view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
+                           lifted_mask=proposal.lifted_mask, pending_gate="retraction")
+        elif isinstance(proposal, IncisionProposal):
+            view = replace(view, incision_candidates=proposal.indices, pending_gate="incision")
+        elif last is None and self.loop.next_retraction is not None:
+            p = self.loop.next_retraction
+            view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
+                           lifted_mask=p.lifted_mask)
+        return view
+
+    def _status(self, gate: str | None, step: int) -> str:
+        if self.loop.emergency_stopped:
+            return f"step {step}: EMERGENCY STOP - the arm is halted"
+        if self.loop.finished:
+            return f"finished after {step} steps"
+        if gate is not None:
+            return f"step {step}: {gate} proposed, waiting for the operator's approval"
+        if self.loop.paused:
+            return f"step {step}: paused"
+        return f"step {step}: {self.loop.state}"
+
+    def refresh(self) -> None:
+        """Redraw the live view for every browser."""
+        with self._lock:
+            try:
+                self.console.show(self.live_view())
+            except Exception:  # drawing must never take the loop down
+                LOG.exception("console refresh failed")
+
+    def _on_event(self, event: LoopEvent) -> None:
+        if event.kind == "step":
+            record = event.data["record"]
+            with self._lock:
+                self.records[record.index] = record
+        if event.kind in ("step", "proposal", "state", "fault", "finished"):
+            self.refresh()
+
+    # ------------------------------------------------------------------ commands
+    def on_command(self, command: oc.OperatorCommand) -> None:
+        """Handle one operator command (called on a viser worker thread)."""
+        operator = f"console:{command.client_id}"
+        loop = self.loop
+        if isinstance(command, oc.EmergencyStop):
+            loop.emergency_stop()
+            self.refresh()
+            return
+        if isinstance(command, (oc.Approve, oc.Skip)):
+            kind = "approve" if isinstance(command, oc.Approve) else "skip"
+            self._submit(command, Decision(command.gate, kind, operator))
+        elif isinstance(command, oc.AdjustPlane):
+            plane = (float(np.cos(command.angle_rad)), float(np.sin(command.angle_rad)), float(command.offset_m))
+            self._submit(command, Decision("retraction", "override", operator, plane=plane))
+        elif isinstance(command, oc.PickQueryPoint):
+            self._pick(command, operator)
+        elif isinstance(command, oc.Pause):
+            loop.pause()
+        elif isinstance(command, oc.Resume):
+            loop.resume()
+        elif isinstance(command, oc.Stop):
+            gate, _ = loop.pending()
+            if gate is None:
+                self.console.refuse(command, "stop takes effect at a gate: wait for the next proposal")
+            else:
+                self._submit(command, Decision(gate, "stop", operator))
+        elif isinstance(command, oc.SetMode):
+            loop.set_mode(command.mode)
+        elif isinstance(command, oc.SetAcquisition):
+            try:
+                loop.set_acquisition(command.name)
+            except ValueError as error:
+                self.console.refuse(command, str(error))
+        elif isinstance(command, oc.ShowStep):
+            self._show_step(command)
+            return
+        self.refresh()
+
+    def _submit(self, command: oc.OperatorCommand, decision: Decision) -> None:
+        gate, _ = self.loop.pending()
+        if command.step != self.loop.step_index and gate is not None:
+            self.console.refuse(command, f"that was step {command.step}; step {self.loop.step_index} is pending now")
+            return
+        result = self.loop.submit(decision)
+        if not result.accepted:
+            self.console.refuse(command, result.reason)
+
+    def _pick(self, command: oc.PickQueryPoint, operator: str) -> None:
+        gate, proposal = self.loop.pending()
+        if command.gate is None or gate is None:
+            return  # inspection only
+        if gate == "retraction":
+            self._submit(command, Decision("retraction", "override", operator, q_star_index=int(command.index)))
+        elif isinstance(proposal, IncisionProposal):
+            chosen = set(int(i) for i in proposal.indices)
+            chosen ^= {int(command.index)}
+            self._submit(command, Decision("incision", "override", operator, incision_indices=tuple(sorted(chosen))))
+
+    def _show_step(self, command: oc.ShowStep) -> None:
+        record = self.records.get(command.target_step)
+        if record is None and self.store is not None and self.loop.session_id is not None:
+            try:
+                record = self.store.step(self.loop.session_id, command.target_step)
+            except LookupError:
+                record = None
+        if record is None:
+            self.console.refuse(command, f"there is no stored step {command.target_step}")
+            return
+        self.console.show(self._record_view(record, None, f"showing stored step {record.index} (nothing re-run)"))
+
+    # ------------------------------------------------------------------ running
+    def start(self) -> None:
+        """Show the first view and run the loop in a background thread."""
+        self.refresh()
+        self._thread = threading.Thread(target=self._run, name="dissection-loop", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self.loop.finished and not self.loop.emergency_stopped:
+            outcome = self.loop.step()
+            if outcome.record is None:
+                if self.loop.finished or self.loop.emergency_stopped:
+                    break
+                # A fault or refused observation: wait for the operator (resume) before trying again.
+                self.loop.pause()
+                self.refresh()
+                while self.loop.paused and not self.loop.emergency_stopped:
+                    threading.Event().wait(0.2)
+        self.refresh()
+
+    def join(self, timeout_s: float | None = None) -> None:
+        """Wait for the loop thread to end."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def close(self) -> None:
+        """Stop listening to the loop."""
+        self._unsubscribe()

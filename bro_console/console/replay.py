@@ -1,0 +1,61 @@
+"""Step through a stored session in the console (``bro-console serve --replay FILE``): nothing is re-run.
+
+The tissue is the session's simulated scene at rest (rebuilt from its scene name and seed); each step's
+map, cloud, proposals and decisions come from the store.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from bro_console.console import operator_commands as oc
+from bro_console.console.app import Console
+from bro_console.console.from_record import view_from_record
+from bro_console.console.view_state import CameraPose, ConsoleView
+from bro_console.store import Replay
+
+
+class ReplayController:
+    """Answer the console's step-through commands from a :class:`~bro_console.store.Replay`.
+
+    Args:
+        replay: the stored session, positioned at its first step.
+        console: the console to draw into.
+        query_points: (N, 3) the session's grid.
+        sim: the session's simulated scene (for the tissue mesh, the camera and the disc geometry).
+        acquisition: the session's acquisition function name.
+    """
+
+    def __init__(self, replay: Replay, console: Console, query_points: np.ndarray, sim: Any, acquisition: str) -> None:
+        self.replay, self.console, self.query_points, self.sim = replay, console, query_points, sim
+        self.acquisition = acquisition
+
+    def view(self, index: int) -> ConsoleView:
+        """The console view of stored step ``index``."""
+        record = self.replay.seek(index)
+        vertices, faces = self.sim.surface()
+        removed = record.driver_state.get("removed_discs", [])
+        discs = [self.sim.scene.discs[i] for i in removed]
+        centres = np.array([[*d.centre[:2], 0.0] for d in discs]) if discs else None
+        radii = np.array([d.radius_m for d in discs]) if discs else None
+        decisions = ", ".join(f"{d.gate} {d.kind} by {d.operator}" for d in record.decisions)
+        return view_from_record(
+            record, query_points=self.query_points, tissue_vertices=vertices, tissue_faces=faces,
+            acquisition=self.acquisition, ground_truth=record.extras.get("truth"), latest_step=len(self.replay) - 1,
+            cut_disc_centres=centres, cut_disc_radii=radii,
+            camera=CameraPose(self.sim.camera.intrinsics, self.sim.camera.camera_to_scene),
+            status=f"replay: step {record.index} of {len(self.replay) - 1} ({decisions or 'no decisions'})")
+
+    def on_command(self, command: oc.OperatorCommand) -> None:
+        """Show the requested step; refuse anything that would act (a replay changes nothing)."""
+        if isinstance(command, oc.ShowStep):
+            if not 0 <= command.target_step < len(self.replay):
+                self.console.refuse(command, f"the session has steps 0..{len(self.replay) - 1}")
+                return
+            self.console.show(self.view(command.target_step))
+        elif isinstance(command, oc.PickQueryPoint):
+            return
+        else:
+            self.console.refuse(command, "this is a replay of a stored session: nothing can be approved or changed")
