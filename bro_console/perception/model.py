@@ -164,6 +164,14 @@ def knn_xy(cloud: torch.Tensor, queries: torch.Tensor, k: int) -> torch.Tensor:
     return torch.from_numpy(idx.astype(np.int64)).to(cloud.device)
 
 
+def _running_max(rows: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """max_j rows[idx[:, j]] for rows (n, C), idx (N, k), in place over j (no autograd)."""
+    out = rows.index_select(0, idx[:, 0])
+    for j in range(1, idx.shape[1]):
+        torch.maximum(out, rows.index_select(0, idx[:, j]), out=out)
+    return out
+
+
 def _max_gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """out[e, b, i] = max_j values[e, b, idx[., i, j]].
 
@@ -176,8 +184,12 @@ def _max_gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     e, b, n, c = values.shape
     if idx.shape[0] == b:  # shared neighbours: gather rows holding every member's channels at once
         rows = values.permute(1, 2, 0, 3).reshape(b, n, e * c)
-        picked = rows[torch.arange(b, device=idx.device).reshape(b, 1, 1), idx]  # (B, N, k, E*C)
-        return picked.amax(dim=2).reshape(b, -1, e, c).permute(2, 0, 1, 3)
+        if torch.is_grad_enabled():
+            picked = rows[torch.arange(b, device=idx.device).reshape(b, 1, 1), idx]  # (B, N, k, E*C)
+            out = picked.amax(dim=2)
+        else:  # inference: a running maximum over neighbours, 2x faster than materialising all k
+            out = torch.stack([_running_max(rows[i], idx[i]) for i in range(b)])
+        return out.reshape(b, -1, e, c).permute(2, 0, 1, 3)
     base = torch.arange(e * b, device=idx.device).reshape(-1, 1, 1) * n
     picked = values.reshape(-1, c)[idx + base]  # (E*B, N, k, C)
     return picked.amax(dim=2).reshape(e, b, -1, c)
