@@ -1,0 +1,71 @@
+"""``bro-console experiment``: the paper's simulation study (issue 7), paired and resumable, on a local
+process pool or a Ray cluster; writes steps.csv, figures and report.md (see :mod:`bro_console.experiments`)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+HELP = "run the simulated-dissection study (acquisitions vs random, noise study); CSV, figures, report"
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return names
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=("quick", "paper"), default=None,
+                        help="quick: < 15 min on 2 cores (3 trials, 10 steps); paper: 30 trials, 20 steps. "
+                             "Flags below override the preset")
+    parser.add_argument("--scenes", type=_names, default=None, help="comma list of box,cylinder,ellipsoid or .toml paths")
+    parser.add_argument("--trials", type=int, default=None, help="trials per scene (paper 30)")
+    parser.add_argument("--steps", type=int, default=None, help="step limit per dissection (paper 20)")
+    parser.add_argument("--acq", type=_names, default=None, help="comma list of ei,nei,ucb,random,bald")
+    parser.add_argument("--seed", type=int, default=None, help="master seed (trial seeds derive from it)")
+    parser.add_argument("--noise-study", action=argparse.BooleanOptionalAction, default=None,
+                        help="also run the single-noisy-classifier study (on in the presets)")
+    parser.add_argument("--mc-samples", type=int, default=None, help="Monte-Carlo draws for Sigma_f")
+    parser.add_argument("--em-iterations", type=int, default=None, help="SBHM EM iterations per update (paper 20)")
+    parser.add_argument("--plane-samples", type=int, default=None, help="candidate retraction planes per step")
+    parser.add_argument("--out", default="results", help="results folder; an interrupted run there is resumed")
+    parser.add_argument("--ray-address", default=None,
+                        help="run trials as Ray tasks on this cluster (auto | HOST:PORT); default: local process pool")
+    parser.add_argument("--workers", type=int, default=None, help="process-pool size (default: one per core)")
+    parser.add_argument("--weights", default=None, help="ensemble weights (default: scenes/models/attachment_ensemble.pt)")
+    parser.add_argument("--untrained-members", type=int, default=None,
+                        help="development only: an untrained seeded ensemble of this many members instead of weights")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from bro_console.experiments.config import PAPER_METHODS, ClassifierSource, ExperimentConfig, preset
+    from bro_console.experiments.runner import run_experiment
+
+    overrides = {
+        "scenes": args.scenes, "trials": args.trials, "steps": args.steps, "methods": args.acq, "seed": args.seed,
+        "noise_study": args.noise_study, "mc_samples": args.mc_samples, "em_iterations": args.em_iterations,
+        "plane_samples": args.plane_samples,
+    }
+    try:
+        if args.preset is None:
+            defaults = {"methods": (*PAPER_METHODS, "bald"), "noise_study": False}
+            config = ExperimentConfig(**{**defaults, **{k: v for k, v in overrides.items() if v is not None}})
+        else:
+            config = preset(args.preset, **overrides)
+        source = ClassifierSource(args.weights, args.untrained_members)
+        outputs = run_experiment(
+            config, args.out, source,
+            backend="process" if args.ray_address is None else "ray",
+            workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress,
+            command=shlex.join(["bro-console", *sys.argv[1:]]),
+        )
+    except (ValueError, FileNotFoundError) as error:
+        print(f"bro-console experiment: {error}", file=sys.stderr)
+        return 2
+    print(f"{outputs.units_run} dissections run, {outputs.units_resumed} resumed, {len(outputs.failures)} failed "
+          f"in {outputs.wall_s:.0f} s -> {outputs.report}")
+    return 0 if not outputs.failures else 1

@@ -1,0 +1,174 @@
+"""Statistics of a study: per-step means with 95 % intervals, per-trial summaries, paired differences.
+
+Per-trial summaries (one number per (scene, trial, method)):
+
+* ``mean_auprc``: the mean of AUPRC over the ``steps`` steps (the normalised area under the
+  AUPRC-over-time curve of the paper's acquisition figure; finished trials padded with 1.0);
+* ``final_auprc``: AUPRC at the last step;
+* ``incision_accuracy``: candidates inside an expanded disc / all candidates, pooled over the trial's
+  steps (NaN when the trial proposed no candidate);
+* ``sbhm_visible`` / ``raw_visible``: mean over steps of the SBHM's and the raw classifier's AUPRC over
+  the visible points (the noise study).
+
+Only complete trials (status "ok", ``steps`` rows) enter the summaries. Paired differences (method minus
+baseline, same scene and trial seed) are reported with a 95 % Student-t interval and a 95 % paired
+bootstrap percentile interval (resampling trials, 10,000 resamples, seeded).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from bro_console.experiments.trial import StepRow
+
+BOOTSTRAP_RESAMPLES = 10_000
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A mean with a 95 % interval over n values (lo = hi = mean for n = 1; NaN for n = 0)."""
+
+    mean: float
+    lo: float
+    hi: float
+    n: int
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """method - baseline over trials where both are complete.
+
+    Attributes:
+        t: mean with the Student-t 95 % interval. bootstrap_lo / bootstrap_hi: paired bootstrap 95 %.
+        wins: trials where the method is strictly better; losses: strictly worse.
+    """
+
+    scene: str
+    method: str
+    baseline: str
+    metric: str
+    t: Interval
+    bootstrap_lo: float
+    bootstrap_hi: float
+    wins: int
+    losses: int
+
+
+def t_interval(values: Sequence[float] | np.ndarray) -> Interval:
+    """Mean and 95 % Student-t interval of the finite values."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return Interval(math.nan, math.nan, math.nan, 0)
+    mean = float(v.mean())
+    if v.size == 1:
+        return Interval(mean, mean, mean, 1)
+    half = float(stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    return Interval(mean, mean - half, mean + half, int(v.size))
+
+
+def bootstrap_interval(differences: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile interval of the mean of ``differences`` (n,) over trial resamples."""
+    d = np.asarray(differences, dtype=np.float64)
+    if d.size == 0:
+        return math.nan, math.nan
+    picks = np.random.default_rng(seed).integers(0, d.size, size=(BOOTSTRAP_RESAMPLES, d.size))
+    means = d[picks].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def paired_difference(
+    a: dict[int, float], b: dict[int, float], label: tuple[str, str, str, str], seed: int = 0
+) -> PairedDifference:
+    """a - b over the trials where both are finite; ``label`` = (scene, method, baseline, metric)."""
+    d = np.array([a[t] - b[t] for t in a if t in b and np.isfinite(a[t]) and np.isfinite(b[t])])
+    lo, hi = bootstrap_interval(d, seed)
+    return PairedDifference(*label, t_interval(d), lo, hi, int(np.sum(d > 0)), int(np.sum(d < 0)))
+
+
+class Study:
+    """The rows of one study, indexed by (scene, method, trial), with its summaries.
+
+    Args:
+        rows: every row of ``steps.csv``.
+        steps: the study's step count (a trial is complete when it has this many rows).
+        complete: keys ``(scene, trial, method)`` of the units that finished with status "ok".
+    """
+
+    def __init__(self, rows: Sequence[StepRow], steps: int, complete: set[tuple[str, int, str]]) -> None:
+        self.steps = steps
+        self.scenes = list(dict.fromkeys(r.scene for r in rows))
+        self.methods = list(dict.fromkeys(r.method for r in rows))
+        self._trials: dict[tuple[str, str, int], list[StepRow]] = {}
+        for row in rows:
+            self._trials.setdefault((row.scene, row.method, row.trial), []).append(row)
+        for key in list(self._trials):
+            trial_rows = sorted(self._trials[key], key=lambda r: r.step)
+            if (key[0], key[2], key[1]) not in complete or len(trial_rows) != steps:
+                del self._trials[key]
+            else:
+                self._trials[key] = trial_rows
+
+    def trials(self, scene: str, method: str) -> list[int]:
+        """Complete trials of (scene, method), sorted."""
+        return sorted(t for (s, m, t) in self._trials if s == scene and m == method)
+
+    def step_matrix(self, scene: str, method: str, column: str) -> np.ndarray:
+        """(n_trials, steps) values of ``column`` over the complete trials."""
+        return np.array(
+            [[getattr(r, column) for r in self._trials[(scene, method, t)]] for t in self.trials(scene, method)],
+            dtype=np.float64,
+        ).reshape(-1, self.steps)
+
+    def per_step(self, scene: str, method: str, column: str) -> list[Interval]:
+        """Mean and 95 % t-interval of ``column`` at each step, over trials."""
+        matrix = self.step_matrix(scene, method, column)
+        return [t_interval(matrix[:, step]) for step in range(self.steps)]
+
+    def trial_values(self, scene: str, method: str, metric: str) -> dict[int, float]:
+        """One summary value per complete trial (metrics in the module docstring)."""
+        return {t: _summary(self._trials[(scene, method, t)], metric) for t in self.trials(scene, method)}
+
+    def summary(self, scene: str, method: str, metric: str) -> Interval:
+        return t_interval(list(self.trial_values(scene, method, metric).values()))
+
+    def paired(self, scene: str, method: str, baseline: str, metric: str, seed: int = 0) -> PairedDifference:
+        """``metric`` of ``method`` minus ``baseline``, paired by trial."""
+        a = self.trial_values(scene, method, metric)
+        b = self.trial_values(scene, baseline, metric)
+        return paired_difference(a, b, (scene, method, baseline, metric), seed)
+
+    def member_precision_recall(self, methods: Sequence[str]) -> tuple[float, float]:
+        """Pooled precision and recall of the members' "attached" argmax over visible points."""
+        tp = fp = fn = 0
+        for (_, method, _), trial_rows in self._trials.items():
+            if method in methods:
+                tp += sum(r.member_tp for r in trial_rows)
+                fp += sum(r.member_fp for r in trial_rows)
+                fn += sum(r.member_fn for r in trial_rows)
+        precision = tp / (tp + fp) if tp + fp else math.nan
+        recall = tp / (tp + fn) if tp + fn else math.nan
+        return precision, recall
+
+
+def _summary(rows: list[StepRow], metric: str) -> float:
+    if metric == "mean_auprc":
+        return float(np.mean([r.auprc for r in rows]))
+    if metric == "final_auprc":
+        return rows[-1].auprc
+    if metric == "sbhm_visible":
+        return float(np.mean([r.auprc_visible for r in rows]))
+    if metric == "raw_visible":
+        return float(np.mean([r.auprc_raw for r in rows]))
+    if metric == "incision_accuracy":
+        cut = [(r.incision_accuracy, r.incision_candidates) for r in rows if r.incision_candidates > 0]
+        if not cut or any(not np.isfinite(a) for a, _ in cut):
+            return math.nan
+        return float(sum(a * n for a, n in cut) / sum(n for _, n in cut))
+    raise ValueError(f"metric must be mean_auprc, final_auprc, sbhm_visible, raw_visible or incision_accuracy, "
+                     f"got {metric!r}")

@@ -1,0 +1,112 @@
+"""The study's figures (matplotlib, Agg backend, PNG), laid out like the paper's.
+
+* ``auprc_per_step.png``: AUPRC of mu_f per step, mean and 95 % t-interval over trials, one panel per
+  primitive, methods overlaid (the paper's acquisition figure).
+* ``noise_study.png``: single noisy member, SBHM map vs the raw classifier over visible points (the
+  paper's classifier-noise figure).
+* ``incision_accuracy.png``: incision accuracy per primitive and method (mean, 95 % interval), with the
+  paper's value per primitive as a line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from bro_console.experiments.analysis import Interval, Study
+from bro_console.experiments.config import NOISE_METHOD
+
+PAPER_INCISION_ACCURACY = {"box": 0.549, "cylinder": 0.681, "ellipsoid": 0.760}
+_COLOURS = {"ei": "tab:blue", "nei": "tab:orange", "ucb": "tab:green", "random": "tab:gray", "bald": "tab:red"}
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, intervals: list[Interval], label: str, colour: str | None) -> None:
+    steps = np.arange(len(intervals))
+    mean = np.array([i.mean for i in intervals])
+    ax.plot(steps, mean, label=label, color=colour)
+    ax.fill_between(steps, [i.lo for i in intervals], [i.hi for i in intervals], color=colour, alpha=0.2, lw=0)
+
+
+def _panels(plt, n: int):
+    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False, sharey=True)
+    return fig, axes[0]
+
+
+def _scene_title(scene: str, study: Study, method: str) -> str:
+    return f"{Path(scene).stem.upper()} (n = {len(study.trials(scene, method))})"
+
+
+def auprc_figure(study: Study, methods: list[str], path: Path) -> Path:
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(study.scenes))
+    for ax, scene in zip(axes, study.scenes):
+        for method in methods:
+            if study.trials(scene, method):
+                _band(ax, study.per_step(scene, method, "auprc"), method.upper(), _COLOURS.get(method))
+        ax.set_title(_scene_title(scene, study, methods[0]))
+        ax.set_xlabel("step")
+        ax.set_ylim(0.0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("AUPRC of the SBHM map")
+    axes[-1].legend(loc="lower right", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def noise_figure(study: Study, path: Path) -> Path:
+    plt = _pyplot()
+    fig, axes = _panels(plt, len(study.scenes))
+    for ax, scene in zip(axes, study.scenes):
+        if study.trials(scene, NOISE_METHOD):
+            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_visible"), "SBHM map", "tab:blue")
+            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_raw"), "raw classifier", "tab:gray")
+        ax.set_title(_scene_title(scene, study, NOISE_METHOD))
+        ax.set_xlabel("step")
+        ax.set_ylim(0.0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("AUPRC over visible points")
+    axes[-1].legend(loc="lower right", fontsize="small")
+    fig.suptitle("single member, logit noise std 2", fontsize="medium")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def incision_figure(study: Study, methods: list[str], path: Path) -> Path:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(study.scenes) * len(methods) / 2, 3.4))
+    width = 0.8 / len(methods)
+    for k, method in enumerate(methods):
+        summaries = [study.summary(scene, method, "incision_accuracy") for scene in study.scenes]
+        x = np.arange(len(study.scenes)) + (k - (len(methods) - 1) / 2) * width
+        mean = np.array([s.mean for s in summaries])
+        err = np.array([[s.mean - s.lo for s in summaries], [s.hi - s.mean for s in summaries]])
+        ax.bar(x, np.nan_to_num(mean), width, yerr=np.nan_to_num(err), capsize=2, label=method.upper(),
+               color=_COLOURS.get(method, "tab:purple"))
+    for i, scene in enumerate(study.scenes):
+        paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem)
+        if paper is not None:
+            ax.hlines(paper, i - 0.45, i + 0.45, colors="black", linestyles="--",
+                      label="paper" if i == 0 else None)
+    ax.set_xticks(np.arange(len(study.scenes)), [Path(s).stem.upper() for s in study.scenes])
+    ax.set_ylim(0.0, 1.05)
+    ax.set_ylabel("incision accuracy")
+    ax.legend(fontsize="small", ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,170 @@
+"""Run a study end to end: units (resuming), ``steps.csv``, figures and the markdown report.
+
+Layout of ``out``::
+
+    experiment.json       the study (refuses to resume a different one)
+    trials/<key>.json     one file per finished unit, written as soon as it finishes
+    steps.csv             all rows, merged at the end
+    auprc_per_step.png, noise_study.png, incision_accuracy.png
+    report.md
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+from bro_console.experiments import figures as figs
+from bro_console.experiments.analysis import Study
+from bro_console.experiments.backends import default_workers, run_process_pool, run_ray
+from bro_console.experiments.config import ClassifierSource, ExperimentConfig
+from bro_console.experiments.report import Provenance, build_report
+from bro_console.experiments.results_io import (
+    STEPS_CSV,
+    load_trials,
+    pin_study,
+    save_trial,
+    trial_path,
+    write_atomic,
+    write_steps_csv,
+)
+
+BACKENDS = ("process", "ray")
+
+
+@dataclass(frozen=True)
+class ExperimentOutputs:
+    """What :func:`run_experiment` wrote.
+
+    Attributes:
+        steps_csv, report: paths. figures: PNG paths.
+        units_run: units run by this invocation; units_resumed: units found finished in ``out``.
+        failures: unit key -> reason, for units that did not finish ("fault" or "error").
+        wall_s: wall time of this invocation, seconds.
+    """
+
+    steps_csv: Path
+    report: Path
+    figures: tuple[Path, ...]
+    units_run: int
+    units_resumed: int
+    failures: dict[str, str]
+    wall_s: float
+
+
+def machine_description() -> str:
+    """CPU model, cores, OS (for the report)."""
+    model = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def git_commit() -> str:
+    """HEAD of the repository this package runs from ("-dirty" with uncommitted changes), or "unknown"."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return sha + ("-dirty" if dirty else "")
+
+
+def run_experiment(
+    config: ExperimentConfig,
+    out: str | Path,
+    source: ClassifierSource = ClassifierSource(),
+    backend: str = "process",
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+    command: str = "(python API)",
+) -> ExperimentOutputs:
+    """Run every unit of ``config`` not yet finished in ``out``, then merge, plot and report.
+
+    Args:
+        config: the study.
+        out: results folder (created; an existing one of the same study is resumed).
+        source: the classifier the workers load.
+        backend: "process" (local process pool) or "ray" (Ray tasks; ``ray_address`` None = local Ray or the
+            one already initialised in this process).
+        workers: process-pool size (default: one per core).
+        progress: show a tqdm bar.
+        command: the command line, for the report.
+
+    Raises:
+        ValueError: bad backend or workers, or ``out`` holds a different study.
+        FileNotFoundError: the ensemble weights do not exist.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    start = time.perf_counter()
+    source.check()
+    out = Path(out)
+    pin_study(out, config, source)
+    units = config.units()
+    pending = [u for u in units if not trial_path(out, u).is_file()]
+    resumed = len(units) - len(pending)
+    if backend == "ray":
+        results = run_ray(pending, source, ray_address)
+        backend_text = f"Ray tasks (address {ray_address or 'local'})"
+    else:
+        workers = default_workers() if workers is None else workers
+        results = run_process_pool(pending, source, workers)
+        backend_text = f"local process pool ({workers} workers)"
+    by_key = {u.key: u for u in pending}
+    from tqdm import tqdm
+
+    with tqdm(total=len(units), initial=resumed, desc="dissections", unit="unit", disable=not progress) as bar:
+        for result in results:
+            save_trial(out, by_key[result.key], result)
+            bar.update(1)
+            if result.status != "ok":
+                bar.write(f"{result.key}: {result.status}: {result.error.splitlines()[0] if result.error else ''}")
+    return _write_outputs(config, out, source, backend_text, command, start, len(pending), resumed)
+
+
+def _write_outputs(
+    config: ExperimentConfig, out: Path, source: ClassifierSource, backend_text: str, command: str,
+    start: float, units_run: int, resumed: int,
+) -> ExperimentOutputs:
+    units = config.units()
+    finished = load_trials(out, units)
+    rows = [row for unit in units if unit.key in finished for row in finished[unit.key].rows]
+    steps_csv = out / STEPS_CSV
+    write_steps_csv(steps_csv, rows)
+    complete = {(u.scene, u.trial, u.method) for u in units if u.key in finished and finished[u.key].status == "ok"}
+    failures = {k: r.error for k, r in finished.items() if r.status != "ok"}
+    study = Study(rows, config.steps, complete)
+    paths = {
+        "auprc": figs.auprc_figure(study, list(config.methods), out / "auprc_per_step.png"),
+        "incision": figs.incision_figure(study, list(config.methods), out / "incision_accuracy.png"),
+    }
+    if config.noise_study:
+        paths["noise"] = figs.noise_figure(study, out / "noise_study.png")
+    wall_s = time.perf_counter() - start
+    provenance = Provenance(
+        command=command, machine=machine_description(), backend=backend_text, wall_s=wall_s,
+        unit_seconds=sum(r.wall_s for r in finished.values()), resumed_units=resumed, git_commit=git_commit(),
+        date_utc=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    )
+    text = build_report(study, config, source, provenance, {k: p.name for k, p in paths.items()}, failures)
+    report = out / "report.md"
+    write_atomic(report, text)
+    return ExperimentOutputs(steps_csv, report, tuple(paths.values()), units_run, resumed, failures, wall_s)
+
