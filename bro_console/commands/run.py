@@ -25,6 +25,8 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-std", type=float, default=2.0, help="logit noise std for single-noisy (default 2)")
     parser.add_argument("--weights", default=None, help="ensemble weights file (default: the shipped ensemble)")
     parser.add_argument("--steps", type=int, default=20, help="step limit (default 20)")
+    parser.add_argument("--psm-urdf", default=None,
+                        help="arm model for rendering and occlusion (default: the generated scenes/psm/psm.urdf)")
 
 
 def settings_from_args(args: argparse.Namespace, mode: str):
@@ -90,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
         if args.resume is not None:
             loop = resume_simulated_loop(store, args.resume)
         else:
-            loop = simulated_loop(args.scene, args.seed, settings_from_args(args, "autonomous"), store=store)
+            loop = simulated_loop(args.scene, args.seed, settings_from_args(args, "autonomous"), store=store,
+                                  psm_urdf=args.psm_urdf)
     except (ValueError, FileNotFoundError, LookupError) as error:
         print(f"run: {error}", file=sys.stderr)
         return 2

@@ -85,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
 
             Path(args.session).parent.mkdir(parents=True, exist_ok=True)
             store = SessionStore(args.session)
-        loop = simulated_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store)
+        loop = simulated_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store,
+                              psm_urdf=args.psm_urdf)
     except (ValueError, FileNotFoundError, LookupError, OSError) as error:
         print(f"serve: {error}", file=sys.stderr)
         return 2

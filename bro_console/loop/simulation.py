@@ -26,6 +26,7 @@ def simulated_loop(
     settings: LoopSettings,
     store: Any | None = None,
     classifier: Any | None = None,
+    psm_urdf: str | Path | None = None,
 ) -> DissectionLoop:
     """A new loop on ``Scene.sample(load_scene_config(scene), seed)`` driven through a :class:`SimDriver`.
 
@@ -35,16 +36,21 @@ def simulated_loop(
         settings: loop settings.
         store: optional :class:`~bro_console.store.SessionStore` to record into (a new session).
         classifier: optional classifier (default :func:`load_classifier`).
+        psm_urdf: the arm's URDF for rendering and occlusion (default: the generated PSM model); its
+            six DH joints must carry the generated model's joint names.
     """
+    from bro_console.robot.arm_mesh import ArmMesh
     from bro_console.robot.sim_driver import SimDriver
     from bro_console.sim.config import load_scene_config
     from bro_console.sim.dissection import SimulatedDissection
 
+    arm = ArmMesh(psm_urdf)
     config = load_scene_config(scene)
     sim = SimulatedDissection.sample(config, seed)
     classifier = load_classifier(settings) if classifier is None else classifier
     info = SessionInfo(scene=str(scene), settings={"scene_seed": seed}, seed=settings.seed, robot_backend="sim")
-    return DissectionLoop(SimDriver(sim), classifier, sim.query_points, settings, store=store, session_info=info)
+    return DissectionLoop(SimDriver(sim, arm=arm), classifier, sim.query_points, settings, store=store,
+                          session_info=info)
 
 
 def resume_simulated_loop(store: Any, session_id: int, classifier: Any | None = None) -> DissectionLoop:

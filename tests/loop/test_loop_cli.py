@@ -1,0 +1,73 @@
+"""``bro-console run`` end to end: per-step JSON, a SIGKILLed run resumed from its session file gives
+exactly the uninterrupted result, and every run ends with a summary that says why it ended."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bro_console.store import SessionStore
+
+TINY = str(Path(__file__).with_name("tiny_box.toml"))
+
+
+def _run(*args: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "bro_console.cli", "run", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def _lines(out: str) -> list[dict]:
+    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    common = ("--scene", TINY, "--seed", "3", "--steps", "4", "--json")
+    full = _run(*common, "--session", str(tmp_path / "full.db"))
+    full_out, full_err = full.communicate(timeout=600)
+    assert full.returncode in (0, 1), full_err
+    steps = _lines(full_out)
+    assert steps[-1]["summary"] is True
+    assert {"step", "discs_left", "auprc", "incision_accuracy", "q_star", "seconds"} <= set(steps[0])
+
+    killed = _run(*common, "--session", str(tmp_path / "cut.db"))
+    seen = 0
+    while seen < 2:  # let two steps commit, then kill the process without warning
+        line = killed.stdout.readline()
+        assert line, killed.stderr.read()
+        seen += line.startswith('{"step"')
+    os.kill(killed.pid, signal.SIGKILL)
+    killed.wait(timeout=30)
+    store = SessionStore(tmp_path / "cut.db")
+    (session,) = store.sessions()
+    committed = session.n_steps
+    assert committed >= 2
+
+    resumed = _run("--session", str(tmp_path / "cut.db"), "--resume", str(session.id), "--json")
+    out, err = resumed.communicate(timeout=600)
+    assert resumed.returncode in (0, 1), err
+    assert _lines(out)[0]["step"] == committed
+    reference = SessionStore(tmp_path / "full.db")
+    (ref_session,) = reference.sessions()
+    assert store.session(session.id).n_steps == reference.session(ref_session.id).n_steps
+    for a, b in zip(reference.steps(ref_session.id), store.steps(session.id)):
+        np.testing.assert_array_equal(a.mu_f, b.mu_f)
+        assert a.proposal.acquisition_index == b.proposal.acquisition_index
+        assert a.metrics == b.metrics
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["box", "cylinder", "ellipsoid"])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_dissection_removes_every_disc_or_says_why(scene, seed):
+    process = _run("--scene", scene, "--seed", str(seed), "--json")
+    out, err = process.communicate(timeout=1800)
+    summary = _lines(out)[-1]
+    assert summary["summary"] is True
+    assert summary["complete"] == (summary["discs_left"] == 0)
+    assert summary["reason"] in ("all discs removed", "step limit"), err
+    assert process.returncode == 0
