@@ -19,7 +19,7 @@ def _names(text: str) -> tuple[str, ...]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=("quick", "paper"), default=None,
-                        help="quick: < 15 min on 2 cores (3 trials, 10 steps); paper: 30 trials, 20 steps. "
+                        help="quick: < 15 min on 2 cores (6 trials, 12 steps); paper: 30 trials, 20 steps. "
                              "Flags below override the preset")
     parser.add_argument("--scenes", type=_names, default=None, help="comma list of box,cylinder,ellipsoid or .toml paths")
     parser.add_argument("--trials", type=int, default=None, help="trials per scene (paper 30)")

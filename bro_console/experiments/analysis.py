@@ -8,7 +8,7 @@ Per-trial summaries (one number per (scene, trial, method)):
 * ``incision_accuracy``: candidates inside an expanded disc / all candidates, pooled over the trial's
   steps (NaN when the trial proposed no candidate);
 * ``sbhm_visible`` / ``raw_visible``: mean over steps of the SBHM's and the raw classifier's AUPRC over
-  the visible points (the noise study).
+  the visible points (the noise study), over the steps where it is defined.
 
 Only complete trials (status "ok", ``steps`` rows) enter the summaries. Paired differences (method minus
 baseline, same scene and trial seed) are reported with a 95 % Student-t interval and a 95 % paired
@@ -161,10 +161,10 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         return float(np.mean([r.auprc for r in rows]))
     if metric == "final_auprc":
         return rows[-1].auprc
-    if metric == "sbhm_visible":
-        return float(np.mean([r.auprc_visible for r in rows]))
-    if metric == "raw_visible":
-        return float(np.mean([r.auprc_raw for r in rows]))
+    if metric in ("sbhm_visible", "raw_visible"):
+        values = [r.auprc_visible if metric == "sbhm_visible" else r.auprc_raw for r in rows]
+        values = [v for v in values if np.isfinite(v)]
+        return float(np.mean(values)) if values else math.nan
     if metric == "incision_accuracy":
         cut = [(r.incision_accuracy, r.incision_candidates) for r in rows if r.incision_candidates > 0]
         if not cut or any(not np.isfinite(a) for a, _ in cut):

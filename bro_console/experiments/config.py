@@ -179,7 +179,7 @@ class TrialUnit:
 PRESETS: dict[str, ExperimentConfig] = {
     # Sized for the 2-core development machine (< 15 minutes); enough trials to see the ordering,
     # not to resolve small differences.
-    "quick": ExperimentConfig(trials=3, steps=10, mc_samples=200, plane_samples=1000),
+    "quick": ExperimentConfig(trials=6, steps=12, mc_samples=200, plane_samples=1000),
     "paper": ExperimentConfig(),
 }
 

@@ -136,7 +136,8 @@ def build_report(
                       *_paired_table(study, others, "mean_auprc")]
     lines += ["", "## Incision accuracy", "", f"![incision accuracy]({figures['incision']})", "",
               "Pooled over each trial's incision candidates (a candidate is correct within disc radius + 5 mm);",
-              "trials without any candidate are left out (n counts trials with candidates).", "",
+              "trials without any candidate are left out (n counts trials with candidates). Paper: "
+              + ", ".join(f"{k.upper()} {v:.3f}" for k, v in PAPER_INCISION_ACCURACY.items()) + ".", "",
               "| scene | paper | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
     for scene in study.scenes:
         paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem, math.nan)

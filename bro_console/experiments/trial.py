@@ -5,7 +5,8 @@ Per step t (SPEC section 6; the loop's metrics are taken against y_t before the 
 * ``auprc``: AUPRC of the SBHM's mu_f over all query points (the paper's metric);
 * ``auprc_visible``: the same over the points the classifier deemed visible at t;
 * ``auprc_raw``: AUPRC of the raw classifier over those visible points: the mean over members of
-  p(attached) (for the noise study's single member, that member's noisy p(attached));
+  p(attached) (for the noise study's single member, that member's noisy p(attached)); both visible
+  AUPRCs are NaN at a step where attachments exist but none is visible (no positive to rank);
 * ``member_tp`` / ``member_fp`` / ``member_fn``: each member's argmax == "attached" against y_t over the
   visible points, summed over members (an in-loop precision / recall of the ensemble);
 * ``incision_candidates``, ``incision_accuracy`` (NaN without candidates), ``discs_left``, ``seconds``
@@ -95,6 +96,13 @@ def _counts(probabilities: np.ndarray, truth: np.ndarray, visible: np.ndarray) -
             int(np.sum(~said_attached & attached)))
 
 
+def _visible_auprc(truth: np.ndarray, scores: np.ndarray, visible: np.ndarray) -> float:
+    """AUPRC over the visible points; NaN when attachments exist but none is visible (undefined there)."""
+    if truth.any() and not truth[visible].any():
+        return math.nan
+    return auprc(truth[visible], scores[visible])
+
+
 def step_row(unit: TrialUnit, record: Any) -> StepRow:
     """The CSV row of one committed :class:`~bro_console.loop.records.StepRecord`."""
     truth = np.asarray(record.extras["truth"]).astype(np.int64)
@@ -105,8 +113,8 @@ def step_row(unit: TrialUnit, record: Any) -> StepRow:
     return StepRow(
         scene=unit.scene, trial=unit.trial, method=unit.method, seed=unit.seed, step=record.index,
         auprc=float(record.metrics.auprc),
-        auprc_visible=auprc(truth[visible], record.mu_f[visible]),
-        auprc_raw=auprc(truth[visible], raw[visible]),
+        auprc_visible=_visible_auprc(truth, record.mu_f, visible),
+        auprc_raw=_visible_auprc(truth, raw, visible),
         discs_left=int(record.metrics.discs_left),
         incision_candidates=int(record.proposal.incision_indices.size),
         incision_accuracy=math.nan if accuracy is None else float(accuracy),
