@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="ensemble weights (default: scenes/models/attachment_ensemble.pt)")
     parser.add_argument("--untrained-members", type=int, default=None,
                         help="development only: an untrained seeded ensemble of this many members instead of weights")
+    parser.add_argument("--time-budget-s", type=float, default=None,
+                        help="stop after this many seconds and report on the finished units (resume later); "
+                             "0 = only re-merge and report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
             config, args.out, source,
             backend="process" if args.ray_address is None else "ray",
             workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress,
-            command=shlex.join(["bro-console", *sys.argv[1:]]),
+            command=shlex.join(["bro-console", *sys.argv[1:]]), time_budget_s=args.time_budget_s,
         )
     except (ValueError, FileNotFoundError) as error:
         print(f"bro-console experiment: {error}", file=sys.stderr)

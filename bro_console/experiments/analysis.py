@@ -5,6 +5,8 @@ Per-trial summaries (one number per (scene, trial, method)):
 * ``mean_auprc``: the mean of AUPRC over the ``steps`` steps (the normalised area under the
   AUPRC-over-time curve of the paper's acquisition figure; finished trials padded with 1.0);
 * ``final_auprc``: AUPRC at the last step;
+* ``steps_used``: steps the dissection ran (the step limit unless every disc was cut before it);
+* ``cleared``: 1 if every disc was cut within the step limit, else 0;
 * ``incision_accuracy``: candidates inside an expanded disc / all candidates, pooled over the trial's
   steps (NaN when the trial proposed no candidate);
 * ``sbhm_visible`` / ``raw_visible``: mean over steps of the SBHM's and the raw classifier's AUPRC over
@@ -161,6 +163,10 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         return float(np.mean([r.auprc for r in rows]))
     if metric == "final_auprc":
         return rows[-1].auprc
+    if metric == "steps_used":
+        return float(sum(1 for r in rows if not r.carried))
+    if metric == "cleared":
+        return float(rows[-1].discs_left == 0)
     if metric in ("sbhm_visible", "raw_visible"):
         values = [r.auprc_visible if metric == "sbhm_visible" else r.auprc_raw for r in rows]
         values = [v for v in values if np.isfinite(v)]
@@ -170,5 +176,5 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         if not cut or any(not np.isfinite(a) for a, _ in cut):
             return math.nan
         return float(sum(a * n for a, n in cut) / sum(n for _, n in cut))
-    raise ValueError(f"metric must be mean_auprc, final_auprc, sbhm_visible, raw_visible or incision_accuracy, "
-                     f"got {metric!r}")
+    raise ValueError(f"metric must be mean_auprc, final_auprc, steps_used, cleared, sbhm_visible, raw_visible or "
+                     f"incision_accuracy, got {metric!r}")

@@ -129,11 +129,12 @@ class ExperimentConfig:
         return int(np.random.SeedSequence([self.seed, key, trial]).generate_state(1, np.uint32)[0])
 
     def units(self) -> list["TrialUnit"]:
-        """Every (scene, trial, method) dissection, in a fixed order."""
+        """Every (scene, trial, method) dissection, trial-major (a study cut short by a time budget
+        still covers every scene and method with its first trials)."""
         return [
             TrialUnit(scene, trial, method, self.trial_seed(scene, trial), self)
-            for scene in self.scenes
             for trial in range(self.trials)
+            for scene in self.scenes
             for method in self.all_methods
         ]
 

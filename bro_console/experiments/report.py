@@ -25,6 +25,7 @@ class Provenance:
         wall_s: wall time of the invocation that wrote the report, seconds.
         unit_seconds: summed wall time of every unit (including units resumed from earlier runs).
         resumed_units: units read from earlier invocations' trial files.
+        units_finished / units_total: finished units of the study (fewer when a time budget cut it short).
         git_commit: the code's commit.
         date_utc: when the report was written.
     """
@@ -35,6 +36,8 @@ class Provenance:
     wall_s: float
     unit_seconds: float
     resumed_units: int
+    units_finished: int
+    units_total: int
     git_commit: str
     date_utc: str
 
@@ -95,6 +98,9 @@ def build_report(
         f"- Machine: {provenance.machine}; backend: {provenance.backend}",
         f"- Wall time of this invocation: {provenance.wall_s:.0f} s; summed unit time: {provenance.unit_seconds:.0f} s"
         + (f" ({provenance.resumed_units} units resumed from an earlier invocation)" if provenance.resumed_units else ""),
+        f"- Units: {provenance.units_finished} of {provenance.units_total} dissections finished"
+        + ("" if provenance.units_finished == provenance.units_total else
+           " (PARTIAL: the time budget ran out; n per table row says how many trials each number rests on)"),
         f"- Code: commit `{provenance.git_commit}`; written {provenance.date_utc}",
         f"- Classifier: {source.describe()}",
         f"- Study: scenes {', '.join(config.scenes)}; {config.trials} trials per scene; at most {config.steps} steps; "
@@ -116,14 +122,20 @@ def build_report(
         "",
         f"![AUPRC per step]({figures['auprc']})",
         "",
-        "| scene | method | n | mean AUPRC over steps | AUPRC at the last step |",
-        "|---|---|---|---|---|",
+        "| scene | method | n | mean AUPRC over steps | AUPRC at the last step | steps run | all discs cut |",
+        "|---|---|---|---|---|---|---|",
     ]
     for scene in study.scenes:
         for method in methods:
             lines.append(f"| {Path(scene).stem} | {method} | {len(study.trials(scene, method))} | "
                          f"{_ci(study.summary(scene, method, 'mean_auprc'))} | "
-                         f"{_ci(study.summary(scene, method, 'final_auprc'))} |")
+                         f"{_ci(study.summary(scene, method, 'final_auprc'))} | "
+                         f"{_f(study.summary(scene, method, 'steps_used').mean, 1)} | "
+                         f"{_f(study.summary(scene, method, 'cleared').mean, 2)} |")
+    lines += ["", "\"steps run\" is the mean number of steps before every disc was cut (the step limit when not);",
+              "\"all discs cut\" the fraction of trials that cut every disc within the limit. Because a finished",
+              "dissection scores AUPRC 1.0 from then on, the mean AUPRC over steps rewards finishing early as",
+              "much as mapping well."]
     against_random = [(m, BASELINE) for m in methods if m != BASELINE] if BASELINE in methods else []
     if against_random:
         lines += ["", "### Paired differences against random (mean AUPRC over steps)", "",

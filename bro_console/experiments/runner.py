@@ -15,6 +15,7 @@ import os
 import platform
 import subprocess
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -92,6 +93,7 @@ def run_experiment(
     ray_address: str | None = None,
     progress: bool = True,
     command: str = "(python API)",
+    time_budget_s: float | None = None,
 ) -> ExperimentOutputs:
     """Run every unit of ``config`` not yet finished in ``out``, then merge, plot and report.
 
@@ -104,6 +106,9 @@ def run_experiment(
         workers: process-pool size (default: one per core).
         progress: show a tqdm bar.
         command: the command line, for the report.
+        time_budget_s: stop collecting results after this many seconds (units in flight finish, the rest
+            are cancelled) and report on the finished units; a later call resumes. 0 = only re-merge and
+            report what ``out`` holds.
 
     Raises:
         ValueError: bad backend or workers, or ``out`` holds a different study.
@@ -113,6 +118,8 @@ def run_experiment(
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if time_budget_s is not None and not time_budget_s >= 0:
+        raise ValueError(f"time_budget_s must be None or >= 0, got {time_budget_s}")
     start = time.perf_counter()
     source.check()
     out = Path(out)
@@ -120,6 +127,8 @@ def run_experiment(
     units = config.units()
     pending = [u for u in units if not trial_path(out, u).is_file()]
     resumed = len(units) - len(pending)
+    if time_budget_s == 0:
+        pending = []
     if backend == "ray":
         results = run_ray(pending, source, ray_address)
         backend_text = f"Ray tasks (address {ray_address or 'local'})"
@@ -130,13 +139,19 @@ def run_experiment(
     by_key = {u.key: u for u in pending}
     from tqdm import tqdm
 
-    with tqdm(total=len(units), initial=resumed, desc="dissections", unit="unit", disable=not progress) as bar:
+    ran = 0
+    with closing(results), tqdm(total=len(units), initial=resumed, desc="dissections", unit="unit",
+                                disable=not progress) as bar:
         for result in results:
             save_trial(out, by_key[result.key], result)
+            ran += 1
             bar.update(1)
             if result.status != "ok":
                 bar.write(f"{result.key}: {result.status}: {result.error.splitlines()[0] if result.error else ''}")
-    return _write_outputs(config, out, source, backend_text, command, start, len(pending), resumed)
+            if time_budget_s is not None and time.perf_counter() - start > time_budget_s:
+                bar.write(f"time budget of {time_budget_s:.0f} s spent: reporting on the finished units")
+                break
+    return _write_outputs(config, out, source, backend_text, command, start, ran, resumed)
 
 
 def _write_outputs(
@@ -160,7 +175,8 @@ def _write_outputs(
     wall_s = time.perf_counter() - start
     provenance = Provenance(
         command=command, machine=machine_description(), backend=backend_text, wall_s=wall_s,
-        unit_seconds=sum(r.wall_s for r in finished.values()), resumed_units=resumed, git_commit=git_commit(),
+        unit_seconds=sum(r.wall_s for r in finished.values()), resumed_units=resumed,
+        units_finished=len(finished), units_total=len(units), git_commit=git_commit(),
         date_utc=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     )
     text = build_report(study, config, source, provenance, {k: p.name for k, p in paths.items()}, failures)

@@ -95,3 +95,14 @@ def test_presets_and_bad_input(untrained):
     config = ExperimentConfig(trials=3)
     seeds = {config.trial_seed(scene, trial) for scene in config.scenes for trial in range(3)}
     assert len(seeds) == 9  # distinct tissue per (scene, trial)
+
+
+def test_time_budget_reports_a_partial_study_and_a_later_call_completes_it(tmp_path, tiny_config, untrained):
+    config = replace(tiny_config, methods=("random",), noise_study=False)
+    partial = run_experiment(config, tmp_path, untrained, workers=1, progress=False, time_budget_s=1e-3)
+    assert partial.units_run == 1  # the first result spends the budget; the queued unit is cancelled
+    assert "1 of 2 dissections finished (PARTIAL" in partial.report.read_text()
+    only_report = run_experiment(config, tmp_path, untrained, progress=False, time_budget_s=0)
+    assert only_report.units_run == 0 and only_report.units_resumed == 1
+    rest = run_experiment(config, tmp_path, untrained, workers=1, progress=False)
+    assert rest.units_run == 1 and "2 of 2 dissections finished" in rest.report.read_text()
