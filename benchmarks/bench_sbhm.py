@@ -89,7 +89,13 @@ def main() -> None:
     parser.add_argument("--grids", default="30,40")
     parser.add_argument("--members", type=int, default=20)
     parser.add_argument("--naive-iters", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="BLAS threads (default: the library's); 1 is far steadier on a loaded machine")
     args = parser.parse_args()
+    if args.threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.threads)
     rate = matmul_rate()
     print(f"dense matmul rate on this machine: {rate / 1e9:.1f} GFLOP/s")
     for g in (int(v) for v in args.grids.split(",")):

@@ -32,6 +32,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.core.acquisition import acquisition_values, select_acquisition_point
@@ -424,17 +425,18 @@ class DissectionLoop:
         obs = build_observations(probs, q)
         timings["classify"] = time.perf_counter() - start
 
-        self._set_state("updating")
-        start = time.perf_counter()
-        sbhm = SBHM.from_dict(self.sbhm.to_dict())
-        update = sbhm.update(obs.points, obs.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
-                             warm_start=settings.em_warm_start)
-        timings["update"] = time.perf_counter() - start
+        with threadpool_limits(settings.blas_threads):
+            self._set_state("updating")
+            start = time.perf_counter()
+            sbhm = SBHM.from_dict(self.sbhm.to_dict())
+            update = sbhm.update(obs.points, obs.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
+                                 warm_start=settings.em_warm_start)
+            timings["update"] = time.perf_counter() - start
 
-        self._set_state("predicting")
-        start = time.perf_counter()
-        mu, cov = sbhm.predict(q, n_samples=settings.mc_samples, rng=_step_rng(settings.seed, t, "predict"))
-        timings["predict"] = time.perf_counter() - start
+            self._set_state("predicting")
+            start = time.perf_counter()
+            mu, cov = sbhm.predict(q, n_samples=settings.mc_samples, rng=_step_rng(settings.seed, t, "predict"))
+            timings["predict"] = time.perf_counter() - start
         self._publish("posterior", {"mu": mu, "cov_diag": np.diag(cov).copy(), "visible": obs.visible})
 
         truth = self.driver.ground_truth() if hasattr(self.driver, "ground_truth") else None

@@ -30,6 +30,9 @@ class LoopSettings:
         mc_samples: Monte-Carlo draws for Sigma_f.
         plane_samples: candidate planes for the retraction planner.
         max_steps: step limit (paper: 20).
+        blas_threads: BLAS threads for the SBHM update and prediction (None: the library's default).
+            One is the default: on a shared 2-core machine a 2-thread OpenBLAS Cholesky of the EM's
+            u x u systems ran 10-40x slower than one thread (benchmarks/bench_sbhm.py --threads).
         mode: "autonomous" (gates approve at once) or "supervised" (gates wait for the operator).
         seed: seed of every random choice of the run.
     """
@@ -47,6 +50,7 @@ class LoopSettings:
     mc_samples: int = 500
     plane_samples: int = 2000
     max_steps: int = 20
+    blas_threads: int | None = 1
     mode: str = "autonomous"
     seed: int = 0
 
@@ -61,6 +65,7 @@ class LoopSettings:
             (self.mc_samples >= 2 and self.plane_samples >= 1, "mc_samples >= 2 and plane_samples >= 1"),
             (self.em_tol is None or self.em_tol > 0, "em_tol must be None or positive"),
             (self.logit_noise_std >= 0, "logit_noise_std must be >= 0"),
+            (self.blas_threads is None or self.blas_threads >= 1, "blas_threads must be None or >= 1"),
             (0 <= self.seed < 2**63, "seed must be in [0, 2**63)"),
         ]
         for ok, message in checks:
