@@ -90,10 +90,15 @@ def log_expected_improvement_from_moments(improvement: np.ndarray, sigma: np.nda
     safe_sigma = np.where(positive, sigma, 1.0)
     z = improvement / safe_sigma
     tail = z < -1.0
-    z_tail = np.where(tail, z, -2.0)
+    far = z < -1e4
+    z_tail = np.where(tail & ~far, z, -2.0)
     log_tail = (
         -0.5 * z_tail**2 - _LOG_SQRT_2PI + np.log1p(z_tail * _SQRT_HALF_PI * erfcx(-z_tail / np.sqrt(2.0)))
     )
+    # Beyond z = -1e4, 1 + z R(z) = 1/z^2 - 3/z^4 + ... cancels to rounding: use the asymptotic series.
+    z_far = np.where(far, z, -2e4)
+    log_far = -0.5 * z_far**2 - _LOG_SQRT_2PI - 2.0 * np.log(-z_far) + np.log1p(-3.0 / z_far**2)
+    log_tail = np.where(far, log_far, log_tail)
     with np.errstate(divide="ignore"):
         log_body = np.log(_h(np.where(tail, 0.0, z)))
         log_zero_sigma = np.log(np.maximum(improvement, 0.0))

@@ -82,6 +82,16 @@ def test_log_ei_is_accurate_in_the_far_tail():
     np.testing.assert_allclose(np.exp(log_ei[:3]), expected_improvement_from_moments(improvement, sigma)[:3], rtol=1e-9)
 
 
+def test_log_ei_extreme_tail_is_finite_monotone_and_continuous():
+    sigma = np.logspace(-12, -3, 200)  # z from -1e12 to -1e3
+    with np.errstate(all="raise"):
+        log_ei = log_expected_improvement_from_moments(np.full(sigma.shape, -1.0), sigma)
+    assert np.all(np.isfinite(log_ei)) and np.all(np.diff(log_ei) > 0)
+    # The two tail forms agree where they meet (z = -1e4).
+    near = log_expected_improvement_from_moments(np.array([-1.0, -1.0]), np.array([1 / (1e4 - 1e-6), 1 / (1e4 + 1e-6)]))
+    assert abs(near[0] - near[1]) < 1e-6 * abs(near[0])
+
+
 def test_selector_picks_the_argmax_even_when_ei_underflows():
     mu = np.array([0.9, 0.5, 0.5, 0.5])
     cov = np.diag([1e-6, 1e-4, 4e-4, 2.5e-5])  # sigma 0.001 .. 0.02 -> EI = 0.0 in double everywhere
