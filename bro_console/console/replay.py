@@ -14,7 +14,31 @@ from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
 from bro_console.console.view_state import CameraPose, ConsoleView
+from bro_console.loop.records import StepRecord
 from bro_console.store import Replay
+
+
+def stored_step_view(record: StepRecord, query_points: np.ndarray, sim: Any, acquisition: str,
+                     n_steps: int) -> ConsoleView:
+    """The console view of a stored simulated step: its map, cloud, proposals, decisions and cut discs.
+
+    Args:
+        record: the stored step.  query_points: (N, 3) the session's grid.
+        sim: the session's simulated scene (tissue at rest, camera, disc geometry).
+        acquisition: the session's acquisition function.  n_steps: steps in the session.
+    """
+    vertices, faces = sim.surface()
+    removed = record.driver_state.get("removed_discs", [])
+    discs = [sim.scene.discs[i] for i in removed]
+    centres = np.array([[*d.centre[:2], 0.0] for d in discs]) if discs else None
+    radii = np.array([d.radius_m for d in discs]) if discs else None
+    decisions = ", ".join(f"{d.gate} {d.kind} by {d.operator}" for d in record.decisions)
+    return view_from_record(
+        record, query_points=query_points, tissue_vertices=vertices, tissue_faces=faces,
+        acquisition=acquisition, ground_truth=record.extras.get("truth"), latest_step=n_steps - 1,
+        cut_disc_centres=centres, cut_disc_radii=radii,
+        camera=CameraPose(sim.camera.intrinsics, sim.camera.camera_to_scene),
+        status=f"replay: step {record.index} of {n_steps - 1} ({decisions or 'no decisions'})")
 
 
 class ReplayController:
@@ -34,19 +58,8 @@ class ReplayController:
 
     def view(self, index: int) -> ConsoleView:
         """The console view of stored step ``index``."""
-        record = self.replay.seek(index)
-        vertices, faces = self.sim.surface()
-        removed = record.driver_state.get("removed_discs", [])
-        discs = [self.sim.scene.discs[i] for i in removed]
-        centres = np.array([[*d.centre[:2], 0.0] for d in discs]) if discs else None
-        radii = np.array([d.radius_m for d in discs]) if discs else None
-        decisions = ", ".join(f"{d.gate} {d.kind} by {d.operator}" for d in record.decisions)
-        return view_from_record(
-            record, query_points=self.query_points, tissue_vertices=vertices, tissue_faces=faces,
-            acquisition=self.acquisition, ground_truth=record.extras.get("truth"), latest_step=len(self.replay) - 1,
-            cut_disc_centres=centres, cut_disc_radii=radii,
-            camera=CameraPose(self.sim.camera.intrinsics, self.sim.camera.camera_to_scene),
-            status=f"replay: step {record.index} of {len(self.replay) - 1} ({decisions or 'no decisions'})")
+        return stored_step_view(self.replay.seek(index), self.query_points, self.sim, self.acquisition,
+                                len(self.replay))
 
     def on_command(self, command: oc.OperatorCommand) -> None:
         """Show the requested step; refuse anything that would act (a replay changes nothing)."""
