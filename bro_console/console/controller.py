@@ -166,8 +166,26 @@ class ConsoleController:
             record = event.data["record"]
             with self._lock:
                 self.records[record.index] = record
+        if event.kind == "state" and event.data.get("state") == "observing":
+            self._animate_retraction()
         if event.kind in ("step", "proposal", "state", "fault", "finished"):
             self.refresh()
+
+    def _animate_retraction(self, frame_s: float = 0.08) -> None:
+        """Play the solver's load steps of the retraction that just finished (simulation only).
+
+        The quasi-static solve returns all its load-step states at once, so the tissue is animated from
+        rest to the held shape right after the solve rather than while it runs.
+        """
+        retraction = getattr(self.loop.driver, "last_retraction", None)
+        if retraction is None or self.console.view is None:
+            return
+        for frame in retraction.frames:
+            try:
+                self.console.animate(frame)
+            except ValueError:  # the view on screen is not this tissue (e.g. a stored step)
+                return
+            threading.Event().wait(frame_s)
 
     # ------------------------------------------------------------------ commands
     def on_command(self, command: oc.OperatorCommand) -> None:
