@@ -35,6 +35,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
+from bro_console.camera.segmentation import segment_tissue
 from bro_console.core.acquisition import acquisition_values, select_acquisition_point
 from bro_console.core.incision import candidates_with_rule
 from bro_console.core.metrics import auprc
@@ -405,6 +406,11 @@ class DissectionLoop:
         cloud, colors = depth_to_cloud(frame)
         if cloud.shape[0] == 0:
             raise LoopError("observation: the point cloud is empty (no valid depth in range)")
+        if self.settings.segment_tissue:
+            segmented = segment_tissue(cloud, colors)
+            if segmented.points.shape[0] == 0:
+                raise LoopError("observation: no tissue found off the surface plane")
+            cloud, colors = segmented.points, segmented.colors
         return cloud, colors, frame
 
     def _after_retraction(

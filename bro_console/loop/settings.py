@@ -30,6 +30,9 @@ class LoopSettings:
         mc_samples: Monte-Carlo draws for Sigma_f.
         plane_samples: candidate planes for the retraction planner.
         max_steps: step limit (paper: 20).
+        segment_tissue: keep only the tissue of each observed cloud (remove the surface plane, keep the
+            largest cluster; :func:`bro_console.camera.segmentation.segment_tissue`): for real cameras,
+            whose clouds include the table. The simulator renders the tissue alone.
         blas_threads: BLAS threads for the SBHM update and prediction (None: the library's default).
             One is the default: on a shared 2-core machine a 2-thread OpenBLAS Cholesky of the EM's
             u x u systems ran 10-40x slower than one thread (benchmarks/bench_sbhm.py --threads).
@@ -51,6 +54,7 @@ class LoopSettings:
     plane_samples: int = 2000
     max_steps: int = 20
     blas_threads: int | None = 1
+    segment_tissue: bool = False
     mode: str = "autonomous"
     seed: int = 0
 

@@ -182,3 +182,32 @@ def test_resume_continues_exactly(tmp_path, tiny_scene, untrained_ensemble):
         np.testing.assert_array_equal(a.mu_f, b.mu_f)
         np.testing.assert_array_equal(a.sbhm_state["precision"], b.sbhm_state["precision"])
         assert a.proposal.acquisition_index == b.proposal.acquisition_index
+
+
+class _CameraWithTable:
+    """Wraps the real SimDriver; its frames also see the resection surface (a table), as a real camera does."""
+
+    def __init__(self, driver):
+        self.driver = driver
+
+    def observe(self):
+        frame = self.driver.observe()
+        k, pose = frame.intrinsics, frame.camera_to_scene
+        v, u = np.mgrid[0:k.height, 0:k.width]
+        rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, dtype=float)], -1) @ pose[:3, :3].T
+        table = -pose[2, 3] / rays[..., 2]  # depth along the optical axis where the ray meets z = 0
+        depth = np.where(frame.depth_m > 0, frame.depth_m, np.where(table > 0, table, 0.0)).astype(np.float32)
+        return RGBDFrame(depth, frame.color, k, pose)
+
+    def __getattr__(self, name):
+        return getattr(self.driver, name)
+
+
+def test_segmentation_removes_the_table_from_real_style_clouds(tiny_scene, untrained_ensemble):
+    plain = simulated_loop(tiny_scene, 3, settings(max_steps=1), classifier=untrained_ensemble)
+    tissue_only = plain.step().record.cloud
+    loop = simulated_loop(tiny_scene, 3, settings(max_steps=1, segment_tissue=True), classifier=untrained_ensemble)
+    loop.driver = _CameraWithTable(loop.driver)
+    cloud = loop.step().record.cloud
+    assert abs(len(cloud) - len(tissue_only)) < 0.1 * len(tissue_only)  # the table points are gone
+    assert np.percentile(cloud[:, 2], 5) > 0.002
