@@ -94,6 +94,7 @@ class SimDriver:
         self.sim.release()
         self.sim.occluders = ()
         self.last_retraction = None
+        self._joints = np.zeros(len(JOINT_NAMES))  # back at the home pose, tool retracted to the RCM side
         self._jaw = JAW_OPEN_RAD
 
     def execute_incision(self, points: np.ndarray) -> SimIncisionReport:
