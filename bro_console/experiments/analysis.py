@@ -10,7 +10,8 @@ Per-trial summaries (one number per (scene, trial, method)):
 * ``incision_accuracy``: candidates inside an expanded disc / all candidates, pooled over the trial's
   steps (NaN when the trial proposed no candidate);
 * ``sbhm_visible`` / ``raw_visible``: mean over steps of the SBHM's and the raw classifier's AUPRC over
-  the visible points (the noise study), over the steps where it is defined.
+  the visible points (the noise study), over the steps where it is defined and the dissection was
+  still running (carried-forward steps would add the same 1.0 to both);
 
 Only complete trials (status "ok", ``steps`` rows) enter the summaries. Paired differences (method minus
 baseline, same scene and trial seed) are reported with a 95 % Student-t interval and a 95 % paired
@@ -127,9 +128,12 @@ class Study:
             dtype=np.float64,
         ).reshape(-1, self.steps)
 
-    def per_step(self, scene: str, method: str, column: str) -> list[Interval]:
-        """Mean and 95 % t-interval of ``column`` at each step, over trials."""
+    def per_step(self, scene: str, method: str, column: str, running_only: bool = False) -> list[Interval]:
+        """Mean and 95 % t-interval of ``column`` at each step, over trials (``running_only``: leave out
+        the carried-forward steps of finished dissections, so n falls as trials finish)."""
         matrix = self.step_matrix(scene, method, column)
+        if running_only:
+            matrix = np.where(self.step_matrix(scene, method, "carried") > 0, np.nan, matrix)
         return [t_interval(matrix[:, step]) for step in range(self.steps)]
 
     def trial_values(self, scene: str, method: str, metric: str) -> dict[int, float]:
@@ -168,7 +172,7 @@ def _summary(rows: list[StepRow], metric: str) -> float:
     if metric == "cleared":
         return float(rows[-1].discs_left == 0)
     if metric in ("sbhm_visible", "raw_visible"):
-        values = [r.auprc_visible if metric == "sbhm_visible" else r.auprc_raw for r in rows]
+        values = [r.auprc_visible if metric == "sbhm_visible" else r.auprc_raw for r in rows if not r.carried]
         values = [v for v in values if np.isfinite(v)]
         return float(np.mean(values)) if values else math.nan
     if metric == "incision_accuracy":

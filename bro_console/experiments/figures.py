@@ -2,8 +2,8 @@
 
 * ``auprc_per_step.png``: AUPRC of mu_f per step, mean and 95 % t-interval over trials, one panel per
   primitive, methods overlaid (the paper's acquisition figure).
-* ``noise_study.png``: single noisy member, SBHM map vs the raw classifier over visible points (the
-  paper's classifier-noise figure).
+* ``noise_study.png``: single noisy member, SBHM map vs the raw classifier over visible points, over
+  the dissections still running at each step (the paper's classifier-noise figure).
 * ``incision_accuracy.png``: incision accuracy per primitive and method (mean, 95 % interval), with the
   paper's value per primitive as a line.
 """
@@ -70,8 +70,8 @@ def noise_figure(study: Study, path: Path) -> Path:
     fig, axes = _panels(plt, len(study.scenes))
     for ax, scene in zip(axes, study.scenes):
         if study.trials(scene, NOISE_METHOD):
-            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_visible"), "SBHM map", "tab:blue")
-            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_raw"), "raw classifier", "tab:gray")
+            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_visible", True), "SBHM map", "tab:blue")
+            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_raw", True), "raw classifier", "tab:gray")
         ax.set_title(_scene_title(scene, study, NOISE_METHOD))
         ax.set_xlabel("step")
         ax.set_ylim(0.0, 1.02)

@@ -83,8 +83,10 @@ def build_report(
     provenance: Provenance,
     figures: dict[str, str],
     failures: dict[str, str],
+    history: list[dict] | None = None,
 ) -> str:
-    """The report's markdown text (figures referenced by file name, relative to the report)."""
+    """The report's markdown text (figures referenced by file name, relative to the report; ``history``:
+    the folder's invocations from ``runs.json``, listed when there was more than one)."""
     methods = [m for m in config.methods if m in study.methods]
     lines = [
         "# BRO simulation study: results",
@@ -103,6 +105,10 @@ def build_report(
            " (PARTIAL: the time budget ran out; n per table row says how many trials each number rests on)"),
         f"- Code: commit `{provenance.git_commit}`; written {provenance.date_utc}",
         f"- Classifier: {source.describe()}",
+        *([] if not history or len(history) < 2 else [
+            "- Invocations on this folder (`runs.json`): " + "; ".join(
+                f"`{h['command']}` at {h['date_utc']}, {h['wall_s']:.0f} s, {h['units_run']} units, commit "
+                f"`{h['git_commit']}`" for h in history)]),
         f"- Study: scenes {', '.join(config.scenes)}; {config.trials} trials per scene; at most {config.steps} steps; "
         f"methods {', '.join(config.methods)}; master seed {config.seed}; noise study "
         f"{'on (logit noise std ' + str(config.logit_noise_std) + ')' if config.noise_study else 'off'}; "
@@ -161,7 +167,8 @@ def build_report(
                   "One ensemble member with Gaussian noise (std "
                   f"{config.logit_noise_std}) on its logits before every update, retractions by EI.",
                   "Both curves are AUPRC over the points the classifier deems visible at that step; the raw",
-                  "classifier's score is its noisy p(attached). Paper's claim: the SBHM wins.", "",
+                  "classifier's score is its noisy p(attached); only the steps of dissections still running count",
+                  "(a finished one would add 1.0 to both). Paper's claim: the SBHM wins.", "",
                   "| scene | n | SBHM map | raw classifier | SBHM - raw [95 % t] | 95 % paired bootstrap | verdict |",
                   "|---|---|---|---|---|---|---|"]
         for scene in study.scenes:

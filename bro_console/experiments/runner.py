@@ -3,6 +3,7 @@
 Layout of ``out``::
 
     experiment.json       the study (refuses to resume a different one)
+    runs.json             every invocation on this folder: command, date, wall time, units run, commit
     trials/<key>.json     one file per finished unit, written as soon as it finishes
     steps.csv             all rows, merged at the end
     auprc_per_step.png, noise_study.png, incision_accuracy.png
@@ -11,6 +12,7 @@ Layout of ``out``::
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -36,6 +38,7 @@ from bro_console.experiments.results_io import (
 )
 
 BACKENDS = ("process", "ray")
+RUNS_JSON = "runs.json"
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,17 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return sha + ("-dirty" if dirty else "")
+
+
+def record_invocation(out: Path, provenance: Provenance, units_run: int) -> list[dict]:
+    """Append this invocation to ``runs.json`` (every run that added units to ``out``, or re-reported it)."""
+    path = out / RUNS_JSON
+    history = json.loads(path.read_text()) if path.is_file() else []
+    history.append({"command": provenance.command, "date_utc": provenance.date_utc, "wall_s": round(provenance.wall_s, 1),
+                    "units_run": units_run, "git_commit": provenance.git_commit, "backend": provenance.backend,
+                    "machine": provenance.machine})
+    write_atomic(path, json.dumps(history, indent=1) + "\n")
+    return history
 
 
 def run_experiment(
@@ -179,7 +193,8 @@ def _write_outputs(
         units_finished=len(finished), units_total=len(units), git_commit=git_commit(),
         date_utc=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     )
-    text = build_report(study, config, source, provenance, {k: p.name for k, p in paths.items()}, failures)
+    history = record_invocation(out, provenance, units_run)
+    text = build_report(study, config, source, provenance, {k: p.name for k, p in paths.items()}, failures, history)
     report = out / "report.md"
     write_atomic(report, text)
     return ExperimentOutputs(steps_csv, report, tuple(paths.values()), units_run, resumed, failures, wall_s)

@@ -106,3 +106,12 @@ def test_time_budget_reports_a_partial_study_and_a_later_call_completes_it(tmp_p
     assert only_report.units_run == 0 and only_report.units_resumed == 1
     rest = run_experiment(config, tmp_path, untrained, workers=1, progress=False)
     assert rest.units_run == 1 and "2 of 2 dissections finished" in rest.report.read_text()
+
+
+def test_every_invocation_is_recorded_in_runs_json(tmp_path, tiny_config, untrained):
+    config = replace(tiny_config, trials=1, methods=("random",), noise_study=False)
+    run_experiment(config, tmp_path, untrained, workers=1, progress=False, command="first")
+    outputs = run_experiment(config, tmp_path, untrained, progress=False, command="second", time_budget_s=0)
+    history = json.loads((tmp_path / "runs.json").read_text())
+    assert [(h["command"], h["units_run"]) for h in history] == [("first", 1), ("second", 0)]
+    assert "`first` at" in outputs.report.read_text()
