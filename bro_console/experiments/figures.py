@@ -37,8 +37,13 @@ def _band(ax, intervals: list[Interval], label: str, colour: str | None) -> None
     ax.fill_between(steps, [i.lo for i in intervals], [i.hi for i in intervals], color=colour, alpha=0.2, lw=0)
 
 
-def _panels(plt, n: int):
+def _panels(plt, n: int, steps: int):
+    from matplotlib.ticker import MaxNLocator
+
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False, sharey=True)
+    for ax in axes[0]:
+        ax.set_xlim(0, max(steps - 1, 1))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     return fig, axes[0]
 
 
@@ -48,7 +53,7 @@ def _scene_title(scene: str, study: Study, method: str) -> str:
 
 def auprc_figure(study: Study, methods: list[str], path: Path) -> Path:
     plt = _pyplot()
-    fig, axes = _panels(plt, len(study.scenes))
+    fig, axes = _panels(plt, len(study.scenes), study.steps)
     for ax, scene in zip(axes, study.scenes):
         for method in methods:
             if study.trials(scene, method):
@@ -67,7 +72,7 @@ def auprc_figure(study: Study, methods: list[str], path: Path) -> Path:
 
 def noise_figure(study: Study, path: Path) -> Path:
     plt = _pyplot()
-    fig, axes = _panels(plt, len(study.scenes))
+    fig, axes = _panels(plt, len(study.scenes), study.steps)
     for ax, scene in zip(axes, study.scenes):
         if study.trials(scene, NOISE_METHOD):
             _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_visible", True), "SBHM map", "tab:blue")
