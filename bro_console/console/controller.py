@@ -64,6 +64,10 @@ class ConsoleController:
         self.records: dict[int, StepRecord] = {}
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
+        self._fault: str | None = None
+        self._browsing = False  # an operator is looking at a stored step: live updates wait
+        self._dirty = threading.Event()
+        self._closed = threading.Event()
         self._unsubscribe = loop.subscribe(self._on_event)
         self._camera = self._camera_pose()
 
@@ -109,7 +113,7 @@ class ConsoleController:
         return view_from_record(
             record, query_points=self.loop.query_points, tissue_vertices=vertices, tissue_faces=faces,
             acquisition=self.loop.acquisition, ground_truth=record.extras.get("truth"), pending_gate=pending_gate,
-            latest_step=max(self.records) if self.records else record.index, cut_disc_centres=centres,
+            latest_step=max(self.loop.step_index, record.index), cut_disc_centres=centres,
             cut_disc_radii=radii, arm_links=self._arm(), camera=self._camera, status=status)
 
     def _prior_view(self, status: str) -> ConsoleView:
@@ -130,7 +134,9 @@ class ConsoleController:
         status = self._status(gate, step)
         last = self.loop.last_record
         view = self._record_view(last, gate, status) if last is not None else self._prior_view(status)
-        view = replace(view, step=max(view.step, 0), mode=self.loop.mode, acquisition_function=self.loop.acquisition)
+        # The live step is the one in progress: its map is the last committed step's posterior.
+        view = replace(view, step=step, latest_step=step, mode=self.loop.mode,
+                       acquisition_function=self.loop.acquisition)
         if isinstance(proposal, RetractionProposal):
             view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
@@ -149,27 +155,44 @@ class ConsoleController:
             return f"finished after {step} steps"
         if gate is not None:
             return f"step {step}: {gate} proposed, waiting for the operator's approval"
+        if self._fault is not None:
+            return f"step {step}: not completed ({self._fault}); nothing was recorded. Resume to try again"
         if self.loop.paused:
             return f"step {step}: paused"
         return f"step {step}: {self.loop.state}"
 
     def refresh(self) -> None:
-        """Redraw the live view for every browser."""
+        """Redraw the live view for every browser (unless someone is stepping through stored steps)."""
         with self._lock:
+            if self._browsing:
+                return
             try:
                 self.console.show(self.live_view())
             except Exception:  # drawing must never take the loop down
                 LOG.exception("console refresh failed")
 
+    def _refresher(self) -> None:
+        # Events only mark the view dirty; this thread draws the newest state, so a burst of events
+        # costs one redraw, not a backlog that lags behind the loop.
+        while not self._closed.is_set():
+            if self._dirty.wait(timeout=0.5):
+                self._dirty.clear()
+                self.refresh()
+
     def _on_event(self, event: LoopEvent) -> None:
+        if event.kind == "fault":
+            self._fault = str(event.data.get("reason"))
+        elif event.kind in ("step", "proposal"):
+            self._fault = None
         if event.kind == "step":
             record = event.data["record"]
             with self._lock:
                 self.records[record.index] = record
-        if event.kind == "state" and event.data.get("state") == "observing":
+                self._browsing = False  # the loop moved on: show it
+        if event.kind == "state" and event.data.get("state") == "observing" and not self._browsing:
             self._animate_retraction()
         if event.kind in ("step", "proposal", "state", "fault", "finished"):
-            self.refresh()
+            self._dirty.set()
 
     def _animate_retraction(self, frame_s: float = 0.08) -> None:
         """Play the solver's load steps of the retraction that just finished (simulation only).
@@ -247,6 +270,11 @@ class ConsoleController:
             self._submit(command, Decision("incision", "override", operator, incision_indices=tuple(sorted(chosen))))
 
     def _show_step(self, command: oc.ShowStep) -> None:
+        if command.target_step == self.loop.step_index:
+            with self._lock:
+                self._browsing = False
+            self.refresh()  # back to the live step
+            return
         record = self.records.get(command.target_step)
         if record is None and self.store is not None and self.loop.session_id is not None:
             try:
@@ -256,12 +284,16 @@ class ConsoleController:
         if record is None:
             self.console.refuse(command, f"there is no stored step {command.target_step}")
             return
-        self.console.show(self._record_view(record, None, f"showing stored step {record.index} (nothing re-run)"))
+        with self._lock:
+            self._browsing = True
+            self.console.show(self._record_view(record, None, f"showing stored step {record.index} (nothing re-run); "
+                                                f"step {self.loop.step_index} is live"))
 
     # ------------------------------------------------------------------ running
     def start(self) -> None:
         """Show the first view and run the loop in a background thread."""
         self.refresh()
+        threading.Thread(target=self._refresher, name="console-refresh", daemon=True).start()
         self._thread = threading.Thread(target=self._run, name="dissection-loop", daemon=True)
         self._thread.start()
 
@@ -285,4 +317,5 @@ class ConsoleController:
 
     def close(self) -> None:
         """Stop listening to the loop."""
+        self._closed.set()
         self._unsubscribe()

@@ -371,6 +371,7 @@ class DissectionLoop:
         reason = f"{type(error).__name__}: {error}"
         LOG.warning("step %d aborted: %s", self.step_index, reason)
         if self._estop.is_set():
+            self._publish("fault", {"reason": reason})
             return StepOutcome(None, reason)
         if not isinstance(error, DriverFault):
             # After a driver fault the arm is held where it is (the driver did that); commanding it

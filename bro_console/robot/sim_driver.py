@@ -25,6 +25,7 @@ from bro_console.robot.driver import DriverFault, IncisionReport, JointState
 from bro_console.robot.psm_model import JOINT_NAMES
 from bro_console.robot.trajectory import JAW_OPEN_RAD, RetractionTrajectory
 from bro_console.sim.dissection import SimulatedDissection
+from bro_console.sim.errors import RetractionAborted
 from bro_console.sim.mechanics import RetractionResult, top_surface_nodes
 
 
@@ -76,10 +77,10 @@ class SimDriver:
         plane = trajectory.plane
         if not np.any(plane.lifted(self.sim.positions[self._top_nodes])):
             raise ValueError(f"the plane {plane.as_tuple()} lifts no tissue")
-        result = self.sim.retract(plane, trajectory.angle_rad)
-        if self._stopped.is_set():  # stopped while the solver ran: do not hold a half-finished pose
-            self.release()
-            raise DriverFault("emergency stop during the retraction; the tissue was released")
+        try:
+            result = self.sim.retract(plane, trajectory.angle_rad, should_abort=self._stopped.is_set)
+        except RetractionAborted as stop:
+            raise DriverFault(f"emergency stop during the retraction: {stop}") from None
         self.last_retraction = result
         self._joints = self.kinematics.wrist_straight_joints(trajectory.positions[-1])
         self._jaw = float(trajectory.jaw_rad[-1])

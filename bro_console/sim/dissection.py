@@ -15,7 +15,7 @@ camera in ``observe``, ``cloud``, ``visible`` and ``labels``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -74,9 +74,10 @@ class SimulatedDissection:
         """The current tissue surface: (vertices (V, 3), triangles (F, 3))."""
         return self.mechanics.positions, self._faces
 
-    def retract(self, plane: RetractionPlane, angle: float = np.pi / 2) -> RetractionResult:
+    def retract(self, plane: RetractionPlane, angle: float = np.pi / 2,
+                should_abort: Callable[[], bool] | None = None) -> RetractionResult:
         """Retract about ``plane`` (see :meth:`TissueMechanics.retract`); the tissue stays retracted."""
-        self.last_retraction = self.mechanics.retract(plane, angle)
+        self.last_retraction = self.mechanics.retract(plane, angle, should_abort)
         return self.last_retraction
 
     def release(self) -> None:

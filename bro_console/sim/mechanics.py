@@ -37,7 +37,7 @@ import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, goal_shape
 from bro_console.sim.config import MechanicsConfig
-from bro_console.sim.errors import SimulationError
+from bro_console.sim.errors import RetractionAborted, SimulationError
 from bro_console.sim.fem import NeoHookeanMaterial, QuasiStaticSolver, SolveResult, SolverSettings
 from bro_console.sim.mesh import TetMesh
 from bro_console.sim.scene import Scene
@@ -154,12 +154,19 @@ class TissueMechanics:
         removed = set(int(i) for i in discs)
         self.active_discs = tuple(i for i in self.active_discs if i not in removed)
 
-    def retract(self, plane: RetractionPlane, angle: float = np.pi / 2) -> RetractionResult:
+    def retract(
+        self, plane: RetractionPlane, angle: float = np.pi / 2, should_abort: Callable[[], bool] | None = None
+    ) -> RetractionResult:
         """Grasp the lifted side's far edge and carry it ``angle`` radians up the goal-shape arc.
+
+        Args:
+            should_abort: polled before every load step; when it returns True the retraction stops
+                there (an emergency stop) and the tissue keeps its previous state.
 
         Raises:
             ValueError: the plane lifts no tissue, or the angle is outside (0, pi].
             bro_console.sim.errors.SimulationError: a load step failed to converge, also on the retry.
+            bro_console.sim.errors.RetractionAborted: ``should_abort`` said stop.
         """
         if not (np.isfinite(angle) and 0.0 < angle <= np.pi):
             raise ValueError(f"angle must be in (0, pi], got {angle}")
@@ -172,6 +179,8 @@ class TissueMechanics:
         rest_discs, rest_grasp = self.rest[discs], self.rest[grasp]
 
         def path(s: float) -> np.ndarray:
+            if should_abort is not None and should_abort():
+                raise RetractionAborted(f"retraction stopped at {s:.0%} of the arc")
             return np.vstack([rest_discs, goal_shape(rest_grasp, fold, s * angle)])
 
         start = time.perf_counter()
