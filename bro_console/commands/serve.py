@@ -12,8 +12,9 @@ HELP = "Serve the browser console: supervise a dissection on the simulator, or s
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_loop_arguments(parser)
-    parser.add_argument("--robot", default="sim", choices=["sim"],
-                        help="backend (the dVRK drivers are used from Python; see README)")
+    parser.add_argument("--robot", default="sim", choices=["sim", "dvrk-emulator"],
+                        help="sim: the simulator; dvrk-emulator: DvrkDriver over ROS 1 and the emulated PSM "
+                             "(started here), with the simulator as camera and tissue")
     parser.add_argument("--mode", default="supervised", choices=["supervised", "autonomous"])
     parser.add_argument("--session", default=None, help="SQLite session file to record into")
     parser.add_argument("--replay", default=None, metavar="FILE", help="step through a stored session file instead")
@@ -57,6 +58,16 @@ def _serve_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interrupt_on_sigterm() -> None:
+    """Turn SIGTERM into KeyboardInterrupt so the clean-up (e-stop, child processes) always runs."""
+    import signal
+
+    def interrupt(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def _wait_forever() -> None:
     import threading
 
@@ -70,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    _interrupt_on_sigterm()
     try:
         if args.replay is not None:
             return _serve_replay(args)
@@ -85,14 +97,26 @@ def run(args: argparse.Namespace) -> int:
 
             Path(args.session).parent.mkdir(parents=True, exist_ok=True)
             store = SessionStore(args.session)
-        loop = simulated_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store,
-                              psm_urdf=args.psm_urdf)
-    except (ValueError, FileNotFoundError, LookupError, OSError) as error:
+        session = None
+        if args.robot == "dvrk-emulator":
+            from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
+
+            session = emulated_dvrk_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store)
+            loop = session.loop
+        else:
+            loop = simulated_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store,
+                                  psm_urdf=args.psm_urdf)
+    except (ValueError, FileNotFoundError, LookupError, OSError, RuntimeError) as error:
         print(f"serve: {error}", file=sys.stderr)
         return 2
     holder: dict = {}
     console = Console(on_command=lambda c: holder["controller"].on_command(c), host=args.host, port=args.port)
-    controller = ConsoleController(loop, console, store=store)
+    if session is not None:
+        controller = ConsoleController(loop, console, store=store, world=session.world,
+                                       confirmation=session.confirmation)
+        session.incision_listeners.append(lambda _points: controller.refresh_soon())
+    else:
+        controller = ConsoleController(loop, console, store=store)
     holder["controller"] = controller
     print(f"serving the {args.scene} scene (seed {args.seed}) in {args.mode} mode; Ctrl-C to stop", flush=True)
     controller.start()
@@ -107,4 +131,6 @@ def run(args: argparse.Namespace) -> int:
         if not loop.finished:
             loop.emergency_stop()  # never leave the arm moving when the console goes away
         console.stop()
+        if session is not None:
+            session.close()
     return 0

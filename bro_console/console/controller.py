@@ -52,15 +52,27 @@ class ConsoleController:
     """Drive ``loop`` from ``console`` and keep the console's view in step with the loop.
 
     Args:
-        loop: the dissection loop (its driver's ``sim`` gives the tissue mesh and the camera in simulation).
+        loop: the dissection loop.
         console: the operator console.
         store: the session store the loop records into (for step-through), or None.
+        world: the simulated scene that supplies the tissue mesh and the camera (default: the driver's
+            ``sim``, for the simulator backend).
+        arm: the arm model drawn at the driver's joint state (default: the driver's ``arm``, else the
+            generated PSM model).
+        confirmation: the dVRK driver's incision hand-off; while it waits, Approve means "cut made"
+            and Skip "not cut".
     """
 
-    def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None) -> None:
+    def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None, world: Any | None = None,
+                 arm: Any | None = None, confirmation: Any | None = None) -> None:
+        from bro_console.robot.arm_mesh import ArmMesh
+
         self.loop = loop
         self.console = console
         self.store = store
+        self.world = world if world is not None else getattr(loop.driver, "sim", None)
+        self.arm = arm if arm is not None else getattr(loop.driver, "arm", None) or ArmMesh()
+        self.confirmation = confirmation
         self.records: dict[int, StepRecord] = {}
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -73,7 +85,7 @@ class ConsoleController:
 
     # ------------------------------------------------------------------ geometry of the scene
     def _sim(self) -> Any | None:
-        return getattr(self.loop.driver, "sim", None)
+        return self.world
 
     def _camera_pose(self) -> CameraPose | None:
         sim = self._sim()
@@ -90,11 +102,11 @@ class ConsoleController:
         return np.asarray(vertices), np.asarray(faces)
 
     def _arm(self) -> tuple[ArmLinkMesh, ...]:
-        arm = getattr(self.loop.driver, "arm", None)
-        if arm is None:
+        try:
+            state = self.loop.driver.joint_state()
+        except Exception:  # no reading from the arm right now: draw none rather than a stale one
             return ()
-        state = self.loop.driver.joint_state()
-        return arm_link_meshes(arm, state.positions, state.jaw_rad)
+        return arm_link_meshes(self.arm, state.positions, state.jaw_rad)
 
     def _cut_discs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         sim = self._sim()
@@ -142,13 +154,26 @@ class ConsoleController:
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
         elif isinstance(proposal, IncisionProposal):
             view = replace(view, incision_candidates=proposal.indices, pending_gate="incision")
+        elif self._cut_requested() is not None:
+            view = replace(view, incision_candidates=self._cut_requested(), pending_gate="incision")
         elif last is None and self.loop.next_retraction is not None:
             p = self.loop.next_retraction
             view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
                            lifted_mask=p.lifted_mask)
         return view
 
+    def _cut_requested(self) -> np.ndarray | None:
+        """Query-point indices of an incision the driver handed to the operator, or None."""
+        points = None if self.confirmation is None else self.confirmation.pending
+        if points is None:
+            return None
+        q = self.loop.query_points
+        return np.unique(np.argmin(np.linalg.norm(q[None, :, :2] - points[:, None, :2], axis=2), axis=1))
+
     def _status(self, gate: str | None, step: int) -> str:
+        if self._cut_requested() is not None:
+            return (f"step {step}: cut at the {len(self._cut_requested())} pink points, then Approve "
+                    "(Skip if they were not cut)")
         if self.loop.emergency_stopped:
             return f"step {step}: EMERGENCY STOP - the arm is halted"
         if self.loop.finished:
@@ -194,6 +219,10 @@ class ConsoleController:
         if event.kind in ("step", "proposal", "state", "fault", "finished"):
             self._dirty.set()
 
+    def refresh_soon(self) -> None:
+        """Ask for a redraw from any thread (e.g. when the driver hands an incision to the operator)."""
+        self._dirty.set()
+
     def _animate_retraction(self, frame_s: float = 0.08) -> None:
         """Play the solver's load steps of the retraction that just finished (simulation only).
 
@@ -219,7 +248,12 @@ class ConsoleController:
             loop.emergency_stop()
             self.refresh()
             return
-        if isinstance(command, (oc.Approve, oc.Skip)):
+        if isinstance(command, (oc.Approve, oc.Skip)) and self._cut_requested() is not None:
+            if isinstance(command, oc.Approve):
+                self.confirmation.confirm(f"cut confirmed in the console by {operator}")
+            else:
+                self.confirmation.reject(f"not cut ({operator})")
+        elif isinstance(command, (oc.Approve, oc.Skip)):
             kind = "approve" if isinstance(command, oc.Approve) else "skip"
             self._submit(command, Decision(command.gate, kind, operator))
         elif isinstance(command, oc.AdjustPlane):

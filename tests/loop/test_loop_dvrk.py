@@ -8,6 +8,7 @@ import shutil
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from bro_console.loop.engine import DissectionLoop
@@ -66,3 +67,50 @@ def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, ma
         assert again.record.extras["executed_q_star"][0] == proposal.q_star_index
     finally:
         emulator.stop()
+
+
+def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_path, master, tiny_scene,
+                                                                           untrained_ensemble):
+    from bro_console.console import operator_commands as oc
+    from bro_console.console.app import Console
+    from bro_console.console.controller import ConsoleController
+    from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
+
+    store = SessionStore(tmp_path / "s.db")
+    settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1)
+    session = emulated_dvrk_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble,
+                                 master_uri=master.uri)
+    loop = session.loop
+    console = Console(on_command=lambda c: None, port=0, print_url=False)
+    controller = ConsoleController(loop, console, store=store, world=session.world,
+                                   confirmation=session.confirmation)
+    session.incision_listeners.append(lambda _points: controller.refresh_soon())
+
+    def wait(predicate, what, timeout_s=60.0):
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}"
+            time.sleep(0.02)
+
+    controller.start()
+    try:
+        wait(lambda: loop.pending()[0] == "retraction", "the retraction gate")
+        controller.on_command(oc.Approve(client_id=1, step=0, gate="retraction"))
+        wait(lambda: loop.pending()[0] == "incision", "the incision gate (after the CRTK retraction)")
+        visible = int(np.flatnonzero(loop.pending()[1].visible)[0])
+        controller.on_command(oc.PickQueryPoint(client_id=1, step=0, index=visible, gate="incision"))
+        wait(lambda: visible in loop.pending()[1].indices, "the incision override")
+        controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))
+        wait(lambda: session.confirmation.pending is not None, "the driver to hand the cut to the operator")
+        assert "cut at the" in controller.live_view().status
+        controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))  # "the cut is made"
+        wait(lambda: store.session(loop.session_id).n_steps == 1, "the step in the store")
+        record = store.step(loop.session_id, 0)
+        assert record.driver_state["driver"] == "DvrkDriver" and len(record.driver_state["joints"]) == 6
+        assert [(d.gate, d.kind) for d in record.decisions][-1] == ("incision", "approve")
+    finally:
+        loop.emergency_stop()
+        controller.join(timeout_s=10)
+        console.stop()
+        loop.events.close()
+        session.close()

@@ -1,0 +1,79 @@
+"""The loop on the dVRK path without hardware: DvrkDriver over a real ROS master and the emulated PSM.
+
+The arm is reached only through CRTK topics (the same code as for a real dVRK); the camera and the
+tissue are the simulator's, which plays the world the emulated arm moves in (the emulated arm moves no
+simulated tissue, so the camera sees the tissue at rest). Incisions go to the operator
+(:class:`~bro_console.robot.dvrk.OperatorConfirmation`), as on a real robot. Simulation truth (AUPRC)
+is not reported: a real robot has none.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.records import SessionInfo
+from bro_console.loop.settings import LoopSettings
+
+
+@dataclass
+class EmulatedDvrkSession:
+    """What :func:`emulated_dvrk_loop` started; :meth:`close` stops the processes it owns."""
+
+    loop: DissectionLoop
+    world: Any
+    confirmation: Any
+    emulator: Any
+    owned: list[Any] = field(default_factory=list)
+    incision_listeners: list[Callable[[np.ndarray], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        """Stop the emulator (and the ROS master if this session started it)."""
+        self.emulator.stop()
+        for process in self.owned:
+            process.stop()
+
+
+def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any | None = None,
+                       classifier: Any | None = None, master_uri: str | None = None) -> EmulatedDvrkSession:
+    """Start the emulated PSM (and a ROS master unless ``master_uri`` is given) and a loop on DvrkDriver.
+
+    Args:
+        scene, seed: the simulated world (camera and tissue) as for :func:`simulated_loop`.
+        settings, store, classifier: as for :func:`simulated_loop`.
+        master_uri: an already running ROS master (this process may host one rospy node only).
+    """
+    from bro_console.loop.simulation import load_classifier
+    from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
+    from bro_console.robot.ros_processes import EmulatorProcess, ros_environment, start_rosmaster
+    from bro_console.sim.config import load_scene_config
+    from bro_console.sim.dissection import SimulatedDissection
+
+    owned = []
+    if master_uri is None:
+        master = start_rosmaster()
+        owned.append(master)
+        master_uri = master.uri
+    os.environ.update(ros_environment(master_uri))
+    emulator = EmulatorProcess(master_uri, "PSM1")
+    try:
+        emulator.start()
+        world = SimulatedDissection.sample(load_scene_config(scene), seed)
+        listeners: list[Callable[[np.ndarray], None]] = []
+        confirmation = OperatorConfirmation(on_request=lambda points: [notify(points) for notify in listeners])
+        driver = DvrkDriver.over_ros1("PSM1", observe_frame=world.observe, confirmation=confirmation)
+        classifier = load_classifier(settings) if classifier is None else classifier
+        info = SessionInfo(scene=str(scene), settings={"world_seed": seed}, seed=settings.seed,
+                           robot_backend="dvrk-emulator")
+        loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info)
+    except BaseException:
+        emulator.stop()
+        for process in owned:
+            process.stop()
+        raise
+    return EmulatedDvrkSession(loop, world, confirmation, emulator, owned, listeners)
