@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -28,12 +29,11 @@ def _wait(predicate, timeout_s=60.0, what="condition"):
         time.sleep(0.05)
 
 
-def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble):
+@contextlib.contextmanager
+def _operated(loop, store):
+    """The console serving ``loop`` and one operator tab opened with the token URL; yields (page, controller)."""
     from playwright.sync_api import sync_playwright
 
-    store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=2)
-    loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
     holder = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
@@ -42,93 +42,86 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
-            page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
-            page.goto(console.url)
-            approve = page.get_by_role("button", name="Approve")
-            approve.wait_for(timeout=TIMEOUT_MS)
-            _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
-            assert store.session(loop.session_id).n_steps == 0  # nothing happens before approval
-            approve.click()
-            _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
-            approve.click()
-            _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
-            record = store.step(loop.session_id, 0)
-            assert {d.operator for d in record.decisions} == {f"console:{next(iter(console.gate.operator_ids))}"}
-            # Step-through shows the stored step (nothing re-run).
-            _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
-            page.get_by_role("button", name="EMERGENCY STOP").click()
-            _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-            controller.join(timeout_s=30)
-            assert loop.driver._stopped.is_set() and loop.state == "stopped"
-            assert store.session(loop.session_id).n_steps == 1
-            page.get_by_text("EMERGENCY STOP - the arm is halted").first.wait_for(timeout=TIMEOUT_MS)
-            browser.close()
+            try:
+                page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
+                page.goto(console.url)
+                page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
+                yield page, controller
+            finally:
+                browser.close()
     finally:
         if not loop.emergency_stopped:
             loop.emergency_stop()
         console.stop()
         loop.events.close()
+
+
+def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
+    with _operated(loop, store) as (page, controller):
+        console = controller.console
+        approve = page.get_by_role("button", name="Approve")
+        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        assert store.session(loop.session_id).n_steps == 0  # nothing happens before approval
+        approve.click()
+        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        approve.click()
+        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+        record = store.step(loop.session_id, 0)
+        assert {d.operator for d in record.decisions} == {f"console:{next(iter(console.gate.operator_ids))}"}
+        # Step-through shows the stored step (nothing re-run).
+        _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
+        page.get_by_role("button", name="EMERGENCY STOP").click()
+        _wait(lambda: loop.emergency_stopped, what="the emergency stop")
+        controller.join(timeout_s=30)
+        assert loop.driver._stopped.is_set() and loop.state == "stopped"
+        assert store.session(loop.session_id).n_steps == 1
+        page.get_by_text("EMERGENCY STOP - the arm is halted").first.wait_for(timeout=TIMEOUT_MS)
 
 
 def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_path, untrained_ensemble):
     """On the box scene: a plane that does not lift q* is refused with its reason shown; a valid plane
     moves the proposal; after a committed step the step-through shows it; an e-stop during the
     retraction motion aborts the step with nothing committed."""
-    from playwright.sync_api import sync_playwright
-
     store = SessionStore(tmp_path / "s.db")
     settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=4)
     # The box preset with a finer mesh and many load steps: a retraction slow enough to stop mid-way.
     scene = tmp_path / "slow_box.toml"
-    scene.write_text(Path("scenes/box.toml").read_text().replace("target_tets = 500", "target_tets = 2000")
+    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text().replace("target_tets = 500", "target_tets = 2000")
                      .replace("load_steps = 10", "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, settings, store=store, classifier=untrained_ensemble)
-    holder = {}
-    console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
-                      scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console, store=store)
-    controller.start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
-            page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
-            page.goto(console.url)
-            page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
-            _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
-            proposal = loop.pending()[1]
-            # Half a millimetre lower offset: q* stays lifted; accepted, the pending plane moves.
-            offset = page.get_by_role("slider").nth(1)
-            offset.focus()
-            offset.press("ArrowLeft")
-            _wait(lambda: loop.pending()[1] is not proposal, what="an accepted plane override")
-            overridden = loop.pending()[1]
-            assert overridden.overridden and overridden.plane.offset < proposal.plane.offset
-            # Offset +150 mm: the lifted side a x + b y >= 0.15 m holds no query point, q* included.
-            offset.press("End")
-            page.get_by_text("does not lift q*").first.wait_for(timeout=TIMEOUT_MS)
-            assert loop.pending()[1] is overridden  # refused: the proposal is unchanged
-            page.get_by_role("button", name="Approve").click()
-            _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
-            page.get_by_role("button", name="Approve").click()
-            _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
-            _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
-            page.get_by_role("button", name="Previous step").click()
-            page.get_by_text("showing stored step 0").first.wait_for(timeout=TIMEOUT_MS)
-            assert loop.step_index == 1 and store.session(loop.session_id).n_steps == 1  # nothing re-run
-            page.get_by_role("button", name="Next step").click()  # back to the live step
-            page.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
-            # E-stop while the arm is moving.
-            page.get_by_role("button", name="Approve").click()
-            _wait(lambda: loop.state == "retracting" or controller._fault is not None, what="the retraction to start")
-            assert controller._fault is None, controller._fault
-            page.get_by_role("button", name="EMERGENCY STOP").click()
-            _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-            controller.join(timeout_s=60)
-            assert store.session(loop.session_id).n_steps == 1  # the interrupted step left nothing
-            assert "emergency stop during the retraction" in (controller._fault or "")  # stopped mid-motion
-            browser.close()
-    finally:
-        if not loop.emergency_stopped:
-            loop.emergency_stop()
-        console.stop()
-        loop.events.close()
+    with _operated(loop, store) as (page, controller):
+        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        proposal = loop.pending()[1]
+        # Half a millimetre lower offset: q* stays lifted; accepted, the pending plane moves.
+        offset = page.get_by_role("slider").nth(1)
+        offset.focus()
+        offset.press("ArrowLeft")
+        _wait(lambda: loop.pending()[1] is not proposal, what="an accepted plane override")
+        overridden = loop.pending()[1]
+        assert overridden.overridden and overridden.plane.offset < proposal.plane.offset
+        # Offset +150 mm: the lifted side a x + b y >= 0.15 m holds no query point, q* included.
+        offset.press("End")
+        page.get_by_text("does not lift q*").first.wait_for(timeout=TIMEOUT_MS)
+        assert loop.pending()[1] is overridden  # refused: the proposal is unchanged
+        page.get_by_role("button", name="Approve").click()
+        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        page.get_by_role("button", name="Approve").click()
+        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+        _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
+        page.get_by_role("button", name="Previous step").click()
+        page.get_by_text("showing stored step 0").first.wait_for(timeout=TIMEOUT_MS)
+        assert loop.step_index == 1 and store.session(loop.session_id).n_steps == 1  # nothing re-run
+        page.get_by_role("button", name="Next step").click()  # back to the live step
+        page.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
+        # E-stop while the arm is moving.
+        page.get_by_role("button", name="Approve").click()
+        _wait(lambda: loop.state == "retracting" or controller._fault is not None, what="the retraction to start")
+        assert controller._fault is None, controller._fault
+        page.get_by_role("button", name="EMERGENCY STOP").click()
+        _wait(lambda: loop.emergency_stopped, what="the emergency stop")
+        controller.join(timeout_s=60)
+        assert store.session(loop.session_id).n_steps == 1  # the interrupted step left nothing
+        assert "emergency stop during the retraction" in (controller._fault or "")  # stopped mid-motion
