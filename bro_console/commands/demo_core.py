@@ -11,7 +11,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", type=int, default=20, help="query grid is GRID x GRID at 5 mm (default 20)")
     parser.add_argument("--steps", type=int, default=3, help="number of sequential updates (default 3)")
     parser.add_argument("--members", type=int, default=20, help="ensemble members voting per point (default 20)")
-    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "random"], help="acquisition function")
+    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "bald", "random"], help="acquisition function")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
 
 

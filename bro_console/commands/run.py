@@ -13,7 +13,7 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``run`` and ``serve``: the loop's settings."""
     parser.add_argument("--scene", default="box", help="box, cylinder, ellipsoid or a scene TOML path (default box)")
     parser.add_argument("--seed", type=int, default=7, help="scene and run seed (default 7)")
-    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "random"], help="acquisition function")
+    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "bald", "random"], help="acquisition function")
     parser.add_argument("--eps", type=float, default=None, help="acquisition eps (default: paper's per function)")
     parser.add_argument("--gamma", type=float, default=1e4, help="SBHM RBF gamma, m^-2 (default 1e4)")
     parser.add_argument("--prior-variance", type=float, default=1e4, help="SBHM prior variance (default 1e4)")
