@@ -36,7 +36,7 @@ from threadpoolctl import threadpool_limits
 
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
-from bro_console.core.acquisition import acquisition_values, select_acquisition_point
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, acquisition_values, select_acquisition_point
 from bro_console.core.incision import candidates_with_rule
 from bro_console.core.metrics import auprc
 from bro_console.core.retraction import plan_retraction
@@ -50,6 +50,7 @@ from bro_console.loop.gates import (
     RetractionProposal,
     apply_incision_override,
     apply_retraction_override,
+    normalised_plane,
 )
 from bro_console.loop.records import (
     OperatorDecision,
@@ -197,8 +198,6 @@ class DissectionLoop:
         return loop
 
     def _proposal_from_record(self, record: StepRecord) -> RetractionProposal:
-        from bro_console.loop.gates import normalised_plane
-
         plane = normalised_plane(tuple(record.proposal.plane))
         lifted = plane.lifted(self.query_points)
         return RetractionProposal(record.proposal.acquisition_index, plane, lifted, float(record.mu_f[lifted].sum()))
@@ -279,8 +278,6 @@ class DissectionLoop:
 
     def set_acquisition(self, name: str) -> None:
         """Change the acquisition function used for the next proposals."""
-        from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
-
         if name not in ACQUISITION_FUNCTIONS:
             raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
         self.acquisition = name
@@ -426,6 +423,9 @@ class DissectionLoop:
 
         self._set_state("classifying")
         start = time.perf_counter()
+        reseed = getattr(self.classifier, "reseed_noise", None)
+        if reseed is not None:  # logit noise (the noise study) drawn per step, like every other random choice
+            reseed([settings.seed, t, _PURPOSE["classify"]])
         probs = np.asarray(self.classifier.predict_proba(cloud, q), dtype=np.float64)
         if probs.ndim != 3 or probs.shape[1:] != (q.shape[0], 3) or not np.all(np.isfinite(probs)):
             raise LoopError(f"classifier returned probabilities of shape {probs.shape} (or non-finite)")
@@ -550,6 +550,7 @@ class DissectionLoop:
         return OperatorDecision(decision.gate, decision.kind, decision.operator, payload)
 
     def _set_state(self, state: str) -> None:
+        assert state in STATES, state
         self.state = state
         self._publish("state", {"state": state})
 

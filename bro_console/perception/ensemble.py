@@ -103,6 +103,11 @@ class AttachmentEnsemble:
         self.device = torch.device(device)
         self._noise_rng = np.random.default_rng(noise_seed)
 
+    def reseed_noise(self, seed: int | list[int]) -> None:
+        """Restart the logit-noise generator from ``seed`` (the loop does so every step, so a resumed
+        run draws the same noise as an uninterrupted one)."""
+        self._noise_rng = np.random.default_rng(seed)
+
     @property
     def n_members(self) -> int:
         return self.net.n_members

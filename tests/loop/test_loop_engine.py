@@ -167,14 +167,28 @@ def test_emergency_stop_during_retraction(tmp_path, tiny_scene, untrained_ensemb
     loop.events.close()
 
 
+def test_logit_noise_is_drawn_per_step_not_from_history(tiny_scene, untrained_ensemble):
+    """The noise study's single noisy member: the loop reseeds its noise every step, so a run's noise does
+    not depend on what the classifier was asked before (which is what makes a resumed run exact)."""
+    from bro_console.perception.ensemble import AttachmentEnsemble
+
+    noisy = AttachmentEnsemble(untrained_ensemble.net, logit_noise_std=2.0).member(0)
+    first = simulated_loop(tiny_scene, 4, settings(max_steps=2), classifier=noisy).run()
+    noisy.predict_proba(first[0].cloud, first[0].cloud * [1, 1, 0])  # advance the noise generator
+    second = simulated_loop(tiny_scene, 4, settings(max_steps=2), classifier=noisy).run()
+    for a, b in zip(first, second, strict=True):
+        np.testing.assert_array_equal(a.probabilities, b.probabilities)
+
+
 def test_resume_continues_exactly(tmp_path, tiny_scene, untrained_ensemble):
+    classifier = untrained_ensemble
     path = tmp_path / "s.db"
-    full = simulated_loop(tiny_scene, 4, settings(max_steps=4), classifier=untrained_ensemble).run()
-    first = simulated_loop(tiny_scene, 4, settings(max_steps=4), store=SessionStore(path), classifier=untrained_ensemble)
+    full = simulated_loop(tiny_scene, 4, settings(max_steps=4), classifier=classifier).run()
+    first = simulated_loop(tiny_scene, 4, settings(max_steps=4), store=SessionStore(path), classifier=classifier)
     first.run(max_steps=2)
     session = first.session_id
     del first  # the process "dies" between steps; only the file survives
-    resumed = resume_simulated_loop(SessionStore(path), session, classifier=untrained_ensemble)
+    resumed = resume_simulated_loop(SessionStore(path), session, classifier=classifier)
     assert resumed.step_index == 2
     rest = resumed.run()
     assert len(rest) == len(full) - 2
