@@ -18,3 +18,15 @@ def test_cli_help_lists_every_command():
     text = build_parser().format_help()
     for name in _command_modules():
         assert name.replace("_", "-") in text
+
+
+def test_every_command_has_help(capsys):
+    import pytest
+
+    from bro_console.cli import _command_modules, main
+
+    for name in _command_modules():
+        with pytest.raises(SystemExit) as exit_info:
+            main([name.replace("_", "-"), "--help"])
+        assert exit_info.value.code == 0
+        assert "usage: bro-console" in capsys.readouterr().out
