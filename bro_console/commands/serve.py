@@ -12,9 +12,17 @@ HELP = "Serve the browser console: supervise a dissection on the simulator, or s
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_loop_arguments(parser)
-    parser.add_argument("--robot", default="sim", choices=["sim", "dvrk-emulator"],
+    parser.add_argument("--robot", default="sim", choices=["sim", "dvrk-emulator", "dvrk"],
                         help="sim: the simulator; dvrk-emulator: DvrkDriver over ROS 1 and the emulated PSM "
-                             "(started here), with the simulator as camera and tissue")
+                             "(started here), with the simulator as camera and tissue; dvrk: a dVRK arm on the "
+                             "ROS master of ROS_MASTER_URI with a RealSense (--camera-calibration) or a "
+                             "recording (--recorded)")
+    parser.add_argument("--arm", default="PSM1", help="dVRK arm namespace (--robot dvrk)")
+    parser.add_argument("--camera-calibration", default=None,
+                        help="camera -> scene 4x4 transform (.npy or JSON) for a RealSense (--robot dvrk)")
+    parser.add_argument("--camera-serial", default=None, help="RealSense serial number (default: the first)")
+    parser.add_argument("--recorded", default=None, metavar="DIR",
+                        help="replay a folder of recorded depth frames as the camera (--robot dvrk), cycling")
     parser.add_argument("--mode", default="supervised", choices=["supervised", "autonomous"])
     parser.add_argument("--session", default=None, help="SQLite session file to record into")
     parser.add_argument("--replay", default=None, metavar="FILE", help="step through a stored session file instead")
@@ -58,6 +66,23 @@ def _serve_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _camera(args: argparse.Namespace):
+    """The frame source of ``--robot dvrk``: a recording (cycled) or a RealSense."""
+    if args.recorded is not None:
+        import itertools
+
+        from bro_console.camera.recorded import RecordedFrames
+
+        frames = RecordedFrames(args.recorded)
+        order = itertools.cycle(range(len(frames)))
+        return lambda: frames[next(order)]
+    if args.camera_calibration is None:
+        raise ValueError("--robot dvrk needs --camera-calibration FILE (RealSense) or --recorded DIR")
+    from bro_console.camera.realsense import RealSenseCamera
+
+    return RealSenseCamera.open(args.camera_calibration, serial=args.camera_serial).read
+
+
 def _interrupt_on_sigterm() -> None:
     """Turn SIGTERM into KeyboardInterrupt so the clean-up (e-stop, child processes) always runs."""
     import signal
@@ -98,7 +123,12 @@ def run(args: argparse.Namespace) -> int:
             Path(args.session).parent.mkdir(parents=True, exist_ok=True)
             store = SessionStore(args.session)
         session = None
-        if args.robot == "dvrk-emulator":
+        if args.robot == "dvrk":
+            from bro_console.loop.real_dvrk import dvrk_loop
+
+            session = dvrk_loop(_camera(args), settings_from_args(args, args.mode), store=store, arm=args.arm)
+            loop = session.loop
+        elif args.robot == "dvrk-emulator":
             from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
 
             session = emulated_dvrk_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store)
@@ -111,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     holder: dict = {}
     console = Console(on_command=lambda c: holder["controller"].on_command(c), host=args.host, port=args.port)
-    if session is not None:
+    if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
         controller = ConsoleController(loop, console, store=store, world=session.world,
                                        confirmation=session.confirmation)
         session.incision_listeners.append(lambda _points: controller.refresh_soon())
@@ -131,6 +161,6 @@ def run(args: argparse.Namespace) -> int:
         if not loop.finished:
             loop.emergency_stop()  # never leave the arm moving when the console goes away
         console.stop()
-        if session is not None:
+        if session is not None and hasattr(session, "close"):
             session.close()
     return 0

@@ -110,7 +110,7 @@ class ConsoleController:
 
     def _cut_discs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         sim = self._sim()
-        if sim is None:
+        if getattr(sim, "scene", None) is None:  # an observed world has no known discs
             return None, None
         cut = [d for i, d in enumerate(sim.scene.discs) if i not in sim.active_discs]
         if not cut:
@@ -214,6 +214,9 @@ class ConsoleController:
             with self._lock:
                 self.records[record.index] = record
                 self._browsing = False  # the loop moved on: show it
+                update = getattr(self.world, "update", None)
+                if update is not None:  # an observed (not simulated) world: show what the camera saw
+                    update(record.cloud)
         if event.kind == "state" and event.data.get("state") == "observing" and not self._browsing:
             self._animate_retraction()
         if event.kind in ("step", "proposal", "state", "fault", "finished"):

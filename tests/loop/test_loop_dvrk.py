@@ -114,3 +114,75 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
         console.stop()
         loop.events.close()
         session.close()
+
+
+def _record_with_table(sim, folder, n_frames=2):
+    """Write the simulated camera's frames, with the resection surface (a table) in view as a real camera
+    has it, as a recording (depth_NNNN.npy in metres + camera.json)."""
+    import json
+
+    frame = sim.observe()
+    k, pose = frame.intrinsics, frame.camera_to_scene
+    v, u = np.mgrid[0:k.height, 0:k.width]
+    rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones(u.shape)], -1) @ pose[:3, :3].T
+    table = -pose[2, 3] / rays[..., 2]
+    depth = np.where(frame.depth_m > 0, frame.depth_m, np.where(table > 0, table, 0.0)).astype(np.float32)
+    folder.mkdir()
+    for i in range(n_frames):
+        np.save(folder / f"depth_{i:04d}.npy", depth)
+    (folder / "camera.json").write_text(json.dumps({
+        "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
+        "camera_to_scene": pose.tolist()}))
+
+
+def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, untrained_ensemble):
+    """``serve --robot dvrk``'s loop: query grid from the segmented first frame, the arm over CRTK."""
+    import itertools
+
+    from bro_console.camera.recorded import RecordedFrames
+    from bro_console.console.app import Console
+    from bro_console.console.controller import ConsoleController
+    from bro_console.loop.gates import Decision
+    from bro_console.loop.real_dvrk import dvrk_loop
+    from bro_console.robot.ros_processes import EmulatorProcess
+
+    sim = SimulatedDissection.sample(load_scene_config(tiny_scene), 3)
+    _record_with_table(sim, tmp_path / "rec")
+    frames = RecordedFrames(tmp_path / "rec")
+    order = itertools.cycle(range(len(frames)))
+    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.1"))
+    emulator.start()
+    try:
+        store = SessionStore(tmp_path / "s.db")
+        settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1)
+        session = dvrk_loop(lambda: frames[next(order)], settings, store=store, classifier=untrained_ensemble)
+        loop = session.loop
+        # The grid covers the tissue's footprint (the simulated grid's extent) to within a grid cell.
+        lo, hi = loop.query_points[:, :2].min(axis=0), loop.query_points[:, :2].max(axis=0)
+        s_lo, s_hi = sim.query_points[:, :2].min(axis=0), sim.query_points[:, :2].max(axis=0)
+        assert np.all(lo <= s_lo + 0.011) and np.all(hi >= s_hi - 0.011)
+        console = Console(on_command=lambda c: None, port=0, print_url=False)
+        controller = ConsoleController(loop, console, store=store, world=session.world,
+                                       confirmation=session.confirmation)
+        assert controller.live_view().tissue_vertices.shape[0] == len(loop.query_points)
+        worker = threading.Thread(target=loop.step)
+        worker.start()
+        try:
+            for gate, kind in (("retraction", "approve"), ("incision", "skip")):
+                deadline = time.monotonic() + 60
+                while loop.pending()[0] != gate:
+                    assert time.monotonic() < deadline and worker.is_alive(), f"no {gate} gate"
+                    time.sleep(0.02)
+                assert loop.submit(Decision(gate, kind, "test")).accepted
+            worker.join(timeout=60)
+            assert store.session(loop.session_id).n_steps == 1
+            record = store.step(loop.session_id, 0)
+            assert record.driver_state["driver"] == "DvrkDriver" and record.metrics.auprc is None
+            assert record.cloud[:, 2].min() > 0.0  # segmented: no table points reach the classifier
+        finally:
+            loop.emergency_stop()
+            worker.join(timeout=10)
+            console.stop()
+            loop.events.close()
+    finally:
+        emulator.stop()

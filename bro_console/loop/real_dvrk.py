@@ -1,0 +1,81 @@
+"""The loop on a real dVRK: DvrkDriver on the CRTK topics, a real camera, a query grid from what it sees.
+
+The query grid Q (SPEC section 1) is laid over the tissue's footprint as the first observation shows
+it: the cloud is segmented (surface plane removed, largest cluster kept), and Q is a regular grid at
+``spacing_m`` on z = 0 over the footprint's bounding box plus ``margin_m``. Every later cloud is
+segmented the same way (``LoopSettings.segment_tissue``). Incisions go to the operator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from bro_console.camera.frames import RGBDFrame, depth_to_cloud
+from bro_console.camera.segmentation import segment_tissue
+from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.records import SessionInfo
+from bro_console.loop.settings import LoopSettings
+
+
+def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: float = 0.01) -> np.ndarray:
+    """A regular grid on z = 0 covering the (x, y) bounding box of ``points`` plus a margin.
+
+    Args:
+        points: (n, 3) tissue points, metres, scene frame.
+
+    Returns:
+        (N, 3) float64 query points, metres, scene frame, z = 0.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0 or not np.all(np.isfinite(points)):
+        raise ValueError(f"points must be a finite (n, 3) array with n >= 1, got shape {points.shape}")
+    if not (spacing_m > 0 and margin_m >= 0):
+        raise ValueError(f"need spacing_m > 0 and margin_m >= 0, got {spacing_m}, {margin_m}")
+    lower, upper = points[:, :2].min(axis=0) - margin_m, points[:, :2].max(axis=0) + margin_m
+    axes = [np.arange(lo, hi + 0.5 * spacing_m, spacing_m) for lo, hi in zip(lower, upper)]
+    x, y = np.meshgrid(*axes, indexing="ij")
+    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+@dataclass
+class RealDvrkSession:
+    """A loop on a dVRK with its observed world (for the console) and the incision hand-off."""
+
+    loop: DissectionLoop
+    world: Any
+    confirmation: Any
+    incision_listeners: list[Callable[[np.ndarray], None]] = field(default_factory=list)
+
+
+def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: Any | None = None,
+              classifier: Any | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
+              margin_m: float = 0.01) -> RealDvrkSession:
+    """A loop on the dVRK arm ``arm`` (ROS_MASTER_URI from the environment) and the camera ``read_frame``.
+
+    Raises:
+        ValueError: the first frame shows no tissue.
+    """
+    from bro_console.console.observed_world import ObservedWorld
+    from bro_console.loop.simulation import load_classifier
+    from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
+
+    frame = read_frame()
+    cloud, colors = depth_to_cloud(frame)
+    if len(cloud) < 3:
+        raise ValueError("the camera's first frame holds no valid depth")
+    tissue = segment_tissue(cloud, colors).points
+    if len(tissue) == 0:
+        raise ValueError("no tissue found off the surface plane in the camera's first frame")
+    query_points = query_grid_over(tissue, spacing_m, margin_m)
+    listeners: list[Callable[[np.ndarray], None]] = []
+    confirmation = OperatorConfirmation(on_request=lambda points: [notify(points) for notify in listeners])
+    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation)
+    settings = replace(settings, segment_tissue=True)
+    classifier = load_classifier(settings) if classifier is None else classifier
+    info = SessionInfo(scene="dvrk", settings={"arm": arm}, seed=settings.seed, robot_backend="dvrk")
+    loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info)
+    return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue), confirmation, listeners)
