@@ -200,9 +200,20 @@ class ConsoleController:
         # Events only mark the view dirty; this thread draws the newest state, so a burst of events
         # costs one redraw, not a backlog that lags behind the loop.
         while not self._closed.is_set():
-            if self._dirty.wait(timeout=0.5):
+            if self._dirty.wait(timeout=0.2):
                 self._dirty.clear()
                 self.refresh()
+            elif self.loop.state == "retracting" and not hasattr(self.loop.driver, "sim"):
+                self._move_arm()  # a real (or emulated) arm: follow its measured joints while it moves
+
+    def _move_arm(self) -> None:
+        view = self.console.view
+        if view is None or self._browsing:
+            return
+        try:
+            self.console.animate(view.tissue_vertices, arm_links=self._arm())
+        except ValueError:
+            pass
 
     def _on_event(self, event: LoopEvent) -> None:
         if event.kind == "fault":
@@ -227,17 +238,29 @@ class ConsoleController:
         self._dirty.set()
 
     def _animate_retraction(self, frame_s: float = 0.08) -> None:
-        """Play the solver's load steps of the retraction that just finished (simulation only).
+        """Play the solver's load steps of the retraction that just finished (simulation only), with the
+        arm following the trajectory's carry waypoints.
 
         The quasi-static solve returns all its load-step states at once, so the tissue is animated from
         rest to the held shape right after the solve rather than while it runs.
         """
-        retraction = getattr(self.loop.driver, "last_retraction", None)
+        driver = self.loop.driver
+        retraction = getattr(driver, "last_retraction", None)
         if retraction is None or self.console.view is None:
             return
-        for frame in retraction.frames:
+        trajectory = getattr(driver, "last_trajectory", None)
+        carry = None if trajectory is None else trajectory.carry_positions
+        for k, frame in enumerate(retraction.frames, start=1):
+            arm = None
+            if carry is not None:
+                waypoint = carry[round(k / len(retraction.frames) * (len(carry) - 1))]
+                try:
+                    joints = driver.kinematics.wrist_straight_joints(waypoint)
+                    arm = arm_link_meshes(self.arm, joints, float(trajectory.jaw_rad[-1]))
+                except ValueError:  # a waypoint off the wrist-straight model: keep the arm where it is
+                    arm = None
             try:
-                self.console.animate(frame)
+                self.console.animate(frame, arm_links=arm)
             except ValueError:  # the view on screen is not this tissue (e.g. a stored step)
                 return
             threading.Event().wait(frame_s)

@@ -59,6 +59,7 @@ class SimDriver:
         self.arm = ArmMesh() if arm is None else arm
         self.kinematics = DhKinematics() if kinematics is None else kinematics
         self.last_retraction: RetractionResult | None = None
+        self.last_trajectory: RetractionTrajectory | None = None
         self.removed_discs: list[int] = []
         self._joints = np.zeros(len(JOINT_NAMES))
         self._jaw = JAW_OPEN_RAD
@@ -82,6 +83,7 @@ class SimDriver:
         except RetractionAborted as stop:
             raise DriverFault(f"emergency stop during the retraction: {stop}") from None
         self.last_retraction = result
+        self.last_trajectory = trajectory
         self._joints = self.kinematics.wrist_straight_joints(trajectory.positions[-1])
         self._jaw = float(trajectory.jaw_rad[-1])
         self.sim.occluders = (self.arm.triangles(self._joints, self._jaw),)

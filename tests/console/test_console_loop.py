@@ -30,8 +30,8 @@ def _wait(predicate, timeout_s=60.0, what="condition"):
 
 
 @contextlib.contextmanager
-def _operated(loop, store):
-    """The console serving ``loop`` and one operator tab opened with the token URL; yields (page, controller)."""
+def _serving(loop, store):
+    """The console serving ``loop`` (controller started) and a headless Chromium; yields (controller, browser)."""
     from playwright.sync_api import sync_playwright
 
     holder = {}
@@ -43,10 +43,7 @@ def _operated(loop, store):
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
             try:
-                page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
-                page.goto(console.url)
-                page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
-                yield page, controller
+                yield controller, browser
             finally:
                 browser.close()
     finally:
@@ -54,6 +51,16 @@ def _operated(loop, store):
             loop.emergency_stop()
         console.stop()
         loop.events.close()
+
+
+@contextlib.contextmanager
+def _operated(loop, store):
+    """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
+    with _serving(loop, store) as (controller, browser):
+        page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
+        page.goto(controller.console.url)
+        page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
+        yield page, controller
 
 
 def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble):
@@ -125,3 +132,33 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
         controller.join(timeout_s=60)
         assert store.session(loop.session_id).n_steps == 1  # the interrupted step left nothing
         assert "emergency stop during the retraction" in (controller._fault or "")  # stopped mid-motion
+
+
+def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
+    with _serving(loop, store) as (controller, browser):
+        console = controller.console
+        first = browser.new_context()
+        page = first.new_page()
+        page.goto(console.url)
+        page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
+        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        proposal = loop.pending()[1]
+        first.close()  # the operator's browser goes away mid-proposal
+        time.sleep(1.0)
+        assert loop.pending() == ("retraction", proposal) and store.session(loop.session_id).n_steps == 0
+        viewer = browser.new_context().new_page()
+        viewer.goto(f"http://127.0.0.1:{console.port}/")
+        viewer.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
+        again = browser.new_context().new_page()  # the operator comes back
+        again.goto(console.url)
+        approve = again.get_by_role("button", name="Approve")
+        approve.wait_for(timeout=TIMEOUT_MS)
+        approve.click()
+        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        approve.click()
+        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
+        assert store.step(loop.session_id, 0).extras["executed_q_star"][0] == proposal.q_star_index
+        assert viewer.get_by_role("button", name="Approve").count() == 0  # the viewer still cannot act
