@@ -221,7 +221,7 @@ class DissectionLoop:
     def pending(self) -> tuple[str | None, RetractionProposal | IncisionProposal | None]:
         """The gate waiting for a decision ("retraction" / "incision" / None) and its proposal."""
         with self._cond:
-            return self._pending_gate, self._pending
+            return (self._pending_gate, self._pending) if self._pending_gate is not None else (None, None)
 
     def submit(self, decision: Decision) -> DecisionResult:
         """Offer a decision to the pending gate (thread-safe). Invalid decisions are refused with a reason."""
@@ -247,7 +247,8 @@ class DissectionLoop:
                 self.paused = True
                 self._publish("state", {"state": "paused"})
                 return DecisionResult(True)
-            self._decision = decision
+            # The gate closes now: a second click (or a script racing the loop thread) cannot decide twice.
+            self._decision, self._pending_gate = decision, None
             self._cond.notify_all()
             return DecisionResult(True)
 
