@@ -19,7 +19,7 @@ import numpy as np
 
 from bro_console.core.sbhm import SBHM
 from bro_console.loop.records import (
-    Observations,
+    LabelCounts,
     OperatorDecision,
     Proposal,
     SessionInfo,
@@ -48,7 +48,7 @@ def paper_scale_step(rng: np.random.Generator) -> tuple[SessionInfo, StepRecord]
     record = StepRecord(
         index=0, cloud=rng.uniform(-0.1, 0.1, size=(20_000, 3)),
         cloud_colors=rng.integers(0, 256, size=(20_000, 3), dtype=np.uint8), probabilities=probabilities,
-        observations=Observations.from_labels(np.tile(query[visible], (n_members, 1)), labels.reshape(-1)),
+        observations=LabelCounts.from_labels(np.tile(query[visible], (n_members, 1)), labels.reshape(-1)),
         sbhm_state=sbhm.to_dict(), mu_f=np.clip(mu_f, 0.0, 1.0), sigma_f=sigma_f,
         proposal=Proposal(int(np.argmax(mu_f)), np.array([0.6, 0.8, 0.07]), np.flatnonzero(mu_f > 0.9)),
         rng_state=rng_state(rng), decisions=(OperatorDecision("retraction", "approve", "autonomous"),),

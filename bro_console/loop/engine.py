@@ -60,7 +60,7 @@ from bro_console.loop.records import (
     StepRecord,
     rng_state,
 )
-from bro_console.loop.records import Observations as AggregatedLabels
+from bro_console.loop.records import LabelCounts
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import observations as build_observations
 from bro_console.robot.dh_kinematics import DhKinematics
@@ -496,7 +496,7 @@ class DissectionLoop:
             cloud=cloud,
             cloud_colors=colors,
             probabilities=probs,
-            observations=AggregatedLabels(q[obs.votes > 0], obs.attached_votes[obs.votes > 0], obs.votes[obs.votes > 0]),
+            observations=LabelCounts(q[obs.votes > 0], obs.attached_votes[obs.votes > 0], obs.votes[obs.votes > 0]),
             sbhm_state=sbhm.to_dict(),
             mu_f=mu,
             sigma_f=cov,

@@ -101,7 +101,7 @@ class SessionInfo:
 
 
 @dataclass(frozen=True, eq=False)
-class Observations:
+class LabelCounts:
     """The data set D_t fed to the SBHM update, aggregated per location (SPEC section 2).
 
     Row i says: ``total[i]`` labels were observed at ``points[i]``, ``ones[i]`` of them "attached".
@@ -119,23 +119,23 @@ class Observations:
     total: np.ndarray
 
     def __post_init__(self) -> None:
-        points = _array(self.points, "Observations.points", ndim=2, kind="f")
+        points = _array(self.points, "LabelCounts.points", ndim=2, kind="f")
         if points.shape[1] not in (2, 3):
-            raise ValueError(f"Observations.points must have shape (m, 2) or (m, 3), got {points.shape}")
-        ones = _array(self.ones, "Observations.ones", ndim=1, kind="iu")
-        total = _array(self.total, "Observations.total", ndim=1, kind="iu")
+            raise ValueError(f"LabelCounts.points must have shape (m, 2) or (m, 3), got {points.shape}")
+        ones = _array(self.ones, "LabelCounts.ones", ndim=1, kind="iu")
+        total = _array(self.total, "LabelCounts.total", ndim=1, kind="iu")
         if ones.shape != (len(points),) or total.shape != (len(points),):
             raise ValueError(
-                f"Observations.ones and .total must have shape ({len(points)},), got {ones.shape} and {total.shape}"
+                f"LabelCounts.ones and .total must have shape ({len(points)},), got {ones.shape} and {total.shape}"
             )
         if np.any(total < 1) or np.any(ones < 0) or np.any(ones > total):
-            raise ValueError("Observations must have total >= 1 and 0 <= ones <= total in every row")
+            raise ValueError("LabelCounts must have total >= 1 and 0 <= ones <= total in every row")
         object.__setattr__(self, "points", points)
         object.__setattr__(self, "ones", ones)
         object.__setattr__(self, "total", total)
 
     @classmethod
-    def from_labels(cls, points: np.ndarray, labels: np.ndarray) -> "Observations":
+    def from_labels(cls, points: np.ndarray, labels: np.ndarray) -> "LabelCounts":
         """Raw D: points (m, 2|3) metres with labels (m,) in {0, 1}, one observation per row."""
         labels = np.asarray(labels)
         if labels.ndim != 1 or not np.isin(labels, (0, 1)).all():
@@ -290,7 +290,7 @@ class StepRecord:
     index: int
     cloud: np.ndarray
     probabilities: np.ndarray
-    observations: Observations
+    observations: LabelCounts
     sbhm_state: dict[str, np.ndarray | float | int]
     mu_f: np.ndarray
     sigma_f: np.ndarray
@@ -324,8 +324,8 @@ class StepRecord:
             raise ValueError("StepRecord.probabilities must lie in [0, 1]")
         if not np.allclose(probabilities.sum(axis=2), 1.0, atol=1e-3):
             raise ValueError("StepRecord.probabilities must sum to 1 over the class axis")
-        if not isinstance(self.observations, Observations):
-            raise ValueError("StepRecord.observations must be an Observations")
+        if not isinstance(self.observations, LabelCounts):
+            raise ValueError("StepRecord.observations must be a LabelCounts")
         self._check_sbhm_state()
         mu_f = _array(self.mu_f, "StepRecord.mu_f", ndim=1, kind="f")
         if mu_f.shape != (n_query,) or mu_f.min() < 0.0 or mu_f.max() > 1.0:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.loop.records import (
-    Observations,
+    LabelCounts,
     OperatorDecision,
     Proposal,
     StepMetrics,
@@ -133,7 +133,7 @@ def record_from_row(row: dict[str, Any]) -> StepRecord:
         index=row["step_index"],
         cloud=arrays["cloud"],
         probabilities=arrays["probabilities"],
-        observations=Observations(
+        observations=LabelCounts(
             arrays["observations.points"], arrays["observations.ones"], arrays["observations.total"]
         ),
         sbhm_state=state_from_arrays(unpack_arrays(row["sbhm"])),

@@ -148,7 +148,7 @@ def test_console_scene_updates_in_place() -> None:
 
 def test_console_view_from_step_record() -> None:
     from bro_console.console.from_record import view_from_record
-    from bro_console.loop.records import Observations, Proposal, StepRecord, rng_state
+    from bro_console.loop.records import LabelCounts, Proposal, StepRecord, rng_state
 
     rng = np.random.default_rng(3)
     g = np.arange(10) * 0.005
@@ -161,7 +161,7 @@ def test_console_view_from_step_record() -> None:
     cov = np.diag(np.full(n, 0.04))
     record = StepRecord(
         index=4, cloud=rng.uniform(0, 0.05, (50, 3)), probabilities=probabilities,
-        observations=Observations.from_labels(query[:3], np.array([0, 1, 0])),
+        observations=LabelCounts.from_labels(query[:3], np.array([0, 1, 0])),
         sbhm_state={"mean": np.zeros(n + 1), "precision": np.eye(n + 1)}, mu_f=mu, sigma_f=cov,
         proposal=Proposal(12, np.array([0.0, 2.0, 0.05]), np.array([1, 2])), rng_state=rng_state(rng))
     verts, faces = box_mesh((0.04, 0.04, 0.01), subdivisions=0)

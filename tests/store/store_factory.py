@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bro_console.loop.records import (
-    Observations,
+    LabelCounts,
     OperatorDecision,
     Proposal,
     SessionInfo,
@@ -43,7 +43,7 @@ def make_record(index: int, n_side: int = 5, n_members: int = 4, seed: int = 0) 
         cloud=rng.normal(size=(200, 3)),
         cloud_colors=rng.integers(0, 256, size=(200, 3), dtype=np.uint8),
         probabilities=probabilities,
-        observations=Observations.from_labels(points, labels),
+        observations=LabelCounts.from_labels(points, labels),
         sbhm_state={"hinge_points": points, "gamma": 1e4, "prior_variance": 1e4,
                     "mean": rng.normal(size=n_query + 1), "precision": precision, "n_updates": index + 1},
         mu_f=rng.uniform(size=n_query),

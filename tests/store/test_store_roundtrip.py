@@ -9,7 +9,7 @@ import pytest
 from store_factory import make_info, make_record
 
 from bro_console.core.sbhm import SBHM
-from bro_console.loop.records import Observations, Proposal, StepRecord, restore_rng, rng_state
+from bro_console.loop.records import LabelCounts, Proposal, StepRecord, restore_rng, rng_state
 from bro_console.store import (
     Replay,
     SessionNotFoundError,
@@ -100,7 +100,7 @@ def test_real_sbhm_state_restores_the_same_map(tmp_path):
     sbhm.update(info.query_points, labels, n_iter=5)
     base = make_record(0, n_side=6)
     record = StepRecord(**{**base.__dict__, "sbhm_state": sbhm.to_dict(),
-                           "observations": Observations.from_labels(info.query_points, labels),
+                           "observations": LabelCounts.from_labels(info.query_points, labels),
                            "rng_state": rng_state(rng)})
     store = SessionStore(tmp_path / "sbhm.db")
     session_id = store.create_session(info)
@@ -191,7 +191,7 @@ def test_bad_sbhm_state_and_proposal_are_refused():
     with pytest.raises(ValueError, match="distinct"):
         Proposal(None, None, np.array([1, 1]))
     with pytest.raises(ValueError, match="0 <= ones <= total"):
-        Observations(np.zeros((2, 2)), np.array([2, 0]), np.array([1, 1]))
+        LabelCounts(np.zeros((2, 2)), np.array([2, 0]), np.array([1, 1]))
 
 
 def test_corrupt_file_is_reported(tmp_path):
