@@ -4,7 +4,10 @@ The paper segmented the tissue with Segment Anything, whose weights are not avai
 sample lying on the resection surface is, geometrically, a blob on a plane, so: (1) fit the dominant
 plane by RANSAC (open3d ``segment_plane``) and remove its inliers (the surface, within
 ``plane_distance_m``); (2) cluster what is left by DBSCAN (open3d ``cluster_dbscan``) and keep the largest
-cluster (the tissue), dropping instruments' stray points, speckle and outliers. Cost: DBSCAN is the
+cluster (the tissue) together with every cluster at least ``min_cluster_fraction`` of its size, dropping
+instruments' stray points, speckle and outliers. A retracted tissue is often two clusters: the camera
+does not see the fold, so the lifted half and the half at rest are apart by more than ``cluster_eps_m``
+(measured: a half-plane retraction of a 8 cm BOX gave clusters of 604 and 335 points). Cost: DBSCAN is the
 dominant term; subsample a full-resolution frame (``depth_to_cloud(..., stride=2)``) for speed.
 """
 
@@ -24,6 +27,8 @@ class SegmentationConfig:
         ransac_iterations: RANSAC iterations of the plane fit.
         cluster_eps_m: DBSCAN neighbourhood radius, metres (about 2-3 point spacings).
         cluster_min_points: DBSCAN core-point neighbour count.
+        min_cluster_fraction: a cluster is tissue when it has at least this fraction of the largest
+            cluster's points (1.0: the largest cluster only).
         seed: seed of open3d's RANSAC sampling (with the least-squares refit, results are reproducible).
     """
 
@@ -31,9 +36,12 @@ class SegmentationConfig:
     ransac_iterations: int = 1000
     cluster_eps_m: float = 0.006
     cluster_min_points: int = 10
+    min_cluster_fraction: float = 0.2
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.min_cluster_fraction <= 1.0:
+            raise ValueError(f"SegmentationConfig.min_cluster_fraction must be in (0, 1], got {self.min_cluster_fraction}")
         for name in ("plane_distance_m", "cluster_eps_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SegmentationConfig.{name} must be > 0, got {getattr(self, name)}")
@@ -47,7 +55,7 @@ class TissueSegmentation:
     """Result of :func:`segment_tissue`.
 
     Attributes:
-        mask: (n,) bool over the input points: True for the tissue (the largest cluster off the plane).
+        mask: (n,) bool over the input points: True for the tissue (the large clusters off the plane).
         points: (k, 3) float64, the tissue points (``input[mask]``), same frame and units as the input.
         colors: (k, 3) uint8 of those points, or None if no colours were given.
         plane: (4,) float64 (a, b, c, d) of the removed plane a x + b y + c z + d = 0, unit (a, b, c),
@@ -131,8 +139,9 @@ def segment_tissue(
         )
         n_clusters = int(labels.max()) + 1 if len(labels) else 0
         if n_clusters:
-            largest = np.bincount(labels[labels >= 0]).argmax()
-            mask[remaining[labels == largest]] = True
+            sizes = np.bincount(labels[labels >= 0])
+            kept = np.flatnonzero(sizes >= config.min_cluster_fraction * sizes.max())
+            mask[remaining[np.isin(labels, kept)]] = True
     return TissueSegmentation(
         mask=mask, points=points[mask].astype(np.float64), colors=None if colors is None else colors[mask],
         plane=plane, n_plane_inliers=int(on_plane.sum()), n_clusters=n_clusters,

@@ -10,8 +10,14 @@ HELP = "Simulate attachment-classifier training examples (random tissue, discs, 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", required=True, help="box | cylinder | ellipsoid, or a scene TOML path")
-    parser.add_argument("--n", type=int, required=True, help="number of examples (indices 0..n-1)")
-    parser.add_argument("--seed", type=int, default=0, help="base seed; example i uses a hash of (seed, i)")
+    parser.add_argument("--n", type=int, required=True,
+                        help="number of tissues (indices 0..n-1); each gives --retractions examples")
+    parser.add_argument("--seed", type=int, default=0, help="base seed; tissue i uses a hash of (seed, i)")
+    parser.add_argument("--plane-family", choices=("centre", "free", "mix"), default="centre",
+                        help="retraction planes: the paper's half-planes through the tissue centre (default, what "
+                             "the loop uses), free offsets, or a 50/50 mix")
+    parser.add_argument("--retractions", type=int, default=1,
+                        help="retractions per sampled tissue, each from rest (reuses the mesh; default 1)")
     parser.add_argument("--out", required=True, help="output folder, e.g. data/box")
     parser.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     parser.add_argument("--ray-address", default=None,
@@ -25,10 +31,12 @@ def run(args: argparse.Namespace) -> int:
 
     result = generate(
         args.scene, args.n, args.seed, args.out,
-        workers=args.workers, ray_address=args.ray_address, n_points=args.points, progress=not args.no_progress,
+        workers=args.workers, ray_address=args.ray_address, n_points=args.points,
+        plane_family=args.plane_family, retractions=args.retractions, progress=not args.no_progress,
     )
     print(
-        f"{result.examples} examples in {result.out_dir} ({result.written} simulated now, "
-        f"{result.skipped} already there, {len(result.failed)} failed: {result.failed[:10]})"
+        f"{result.examples} examples in {result.out_dir} ({result.written} tissues simulated now, "
+        f"{result.skipped} already there, {len(result.failed)} retractions failed: {result.failed[:10]}; "
+        f"{result.examples_per_hour:.0f} examples per hour)"
     )
     return 0

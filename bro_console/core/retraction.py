@@ -4,14 +4,24 @@ A retraction is a vertical plane a x + b y = c through the resection surface S (
 normal. Points with a x + b y >= c (the lifted side) are rotated up by ``angle`` (90 degrees in the
 paper) about the plane's line on S; the rest stay. The plane is chosen by random sampling to solve
 
-    minimise_{a, b, c}  sum_{x in Q_0} p(y = 1 | x)   s.t.  q* in Q_0,   Q_0 = {x in Q : a x + b y >= c},
+    minimise  sum_{x in Q_0} p(y = 1 | x)   s.t.  q* in Q_0,   Q_0 = {x in Q : a x + b y >= c},
 
 i.e. lift as little probably-attached tissue as possible while exposing the acquisition point q*.
 
-Candidate planes: the normal angle theta ~ U[0, 2 pi), (a, b) = (cos theta, sin theta); the offset
-c ~ U[c_min, n . q* - clearance], c_min = min_j n . q_j - clearance, so q* lies at least ``clearance``
-(default 5 mm) strictly inside the lifted side: a point on the hinge line would not be exposed. The
-paper's "= 0" form is the same plane in tissue-centred coordinates.
+Two plane families (:data:`PLANE_FAMILIES`):
+
+- ``"centre"`` (the paper's, the default): a x1 + b x2 = 0 in tissue-centred coordinates, i.e. the plane
+  passes through the tissue's centre x_c (c = n . x_c) and only the direction theta is optimised. It lifts
+  about half of the tissue. With d = q* - x_c, q* is lifted with ``clearance`` to spare iff
+  n . d >= clearance, i.e. theta within arccos(clearance / |d|) of atan2(d); candidates are drawn
+  uniformly on that arc. When |d| <= clearance no direction gives the clearance and the constraint is
+  relaxed to n . d >= 0 (a half circle; the whole circle when q* is the centre).
+- ``"free"`` (an extension, not the paper's method): the offset c is free as well. Candidates: theta ~
+  U[0, 2 pi), c ~ U[c_min, n . q* - clearance], c_min = min_j n . q_j - clearance. Its minimiser tends to
+  lift thin strips along the tissue's edge.
+
+The clearance (default 5 mm) keeps q* strictly inside the lifted side: a point on the hinge line would
+not be exposed.
 """
 
 from __future__ import annotations
@@ -106,19 +116,69 @@ def _check_inputs(query_points: np.ndarray, p_attached: np.ndarray, q_star_index
     return q[:, :2], p
 
 
+PLANE_FAMILIES = ("centre", "free")
+
+
+def _check_family(family: str, centre: np.ndarray | None, query_points: np.ndarray) -> np.ndarray | None:
+    if family not in PLANE_FAMILIES:
+        raise ValueError(f"plane family must be one of {PLANE_FAMILIES}, got {family!r}")
+    if family == "free":
+        return None
+    if centre is None:
+        return query_points.mean(axis=0)
+    c = np.asarray(centre, dtype=np.float64).reshape(-1)[:2]
+    if c.shape != (2,) or not np.all(np.isfinite(c)):
+        raise ValueError(f"centre must be a finite (x, y), got {centre!r}")
+    return c
+
+
+def centre_plane_angles(direction: np.ndarray, n_samples: int, rng: np.random.Generator, clearance_m: float) -> np.ndarray:
+    """Normal angles theta uniform on the arc where n(theta) . d >= clearance (module docstring).
+
+    Args:
+        direction: d = q* - x_c, (2,) metres.
+        n_samples: number of angles; rng: the generator; clearance_m: the clearance.
+
+    Returns:
+        (n_samples,) angles in radians.
+    """
+    distance = float(np.hypot(direction[0], direction[1]))
+    phi = float(np.arctan2(direction[1], direction[0]))
+    if distance == 0.0:
+        half_width = np.pi
+    elif distance <= clearance_m:
+        half_width = np.pi / 2
+    else:
+        half_width = float(np.arccos(clearance_m / distance))
+    return phi + rng.uniform(-half_width, half_width, n_samples)
+
+
 def sample_retraction_planes(
     query_points: np.ndarray,
     q_star_index: int,
     n_samples: int,
     rng: np.random.Generator,
     clearance_m: float = 0.005,
+    family: str = "centre",
+    centre: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Draw candidate planes that lift q* with at least ``clearance_m`` to spare (see module docstring).
+    """Draw candidate planes of ``family`` that lift q* with ``clearance_m`` to spare (module docstring).
+
+    Args:
+        query_points: (N, 2|3) metres; q_star_index: the acquisition point; n_samples: how many.
+        rng: the generator; clearance_m: the clearance.
+        family: "centre" (through ``centre``, the tissue centre (x, y); default: the centroid of
+            ``query_points``) or "free".
 
     Returns:
         normals: (n_samples, 2) unit vectors; offsets: (n_samples,) metres.
     """
     q = np.asarray(query_points, dtype=np.float64)[:, :2]
+    c = _check_family(family, centre, q)
+    if c is not None:
+        theta = centre_plane_angles(q[q_star_index] - c, n_samples, rng, clearance_m)
+        normals = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        return normals, normals @ c
     theta = rng.uniform(0.0, 2.0 * np.pi, n_samples)
     normals = np.stack([np.cos(theta), np.sin(theta)], axis=1)
     projections = normals @ q.T  # (S, N)
@@ -135,6 +195,8 @@ def plan_retraction(
     n_samples: int = 2000,
     rng: np.random.Generator | None = None,
     clearance_m: float = 0.005,
+    family: str = "centre",
+    centre: np.ndarray | None = None,
 ) -> RetractionPlan:
     """Solve the paper's plane problem by random sampling: the sampled plane of least lifted p(y=1).
 
@@ -144,7 +206,12 @@ def plan_retraction(
         q_star_index: index of the acquisition point q* (must end up lifted).
         n_samples: number of candidate planes.
         rng: random generator (default ``np.random.default_rng(0)``).
-        clearance_m: minimum signed distance of q* inside the lifted side.
+        clearance_m: minimum signed distance of q* inside the lifted side (relaxed for "centre" planes
+            when q* is closer than that to the centre, see the module docstring).
+        family: "centre" (the paper's planes through ``centre``) or "free" (offset optimised too).
+        centre: the tissue centre (x, y), metres, for "centre" (default: the centroid of the query points;
+            pass the centroid of the points under the tissue when the grid has a margin that is not
+            symmetric).
 
     Returns:
         A :class:`RetractionPlan`; ties go to the first sampled minimum.
@@ -153,7 +220,7 @@ def plan_retraction(
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
     rng = np.random.default_rng(0) if rng is None else rng
-    normals, offsets = sample_retraction_planes(q, int(q_star_index), n_samples, rng, clearance_m)
+    normals, offsets = sample_retraction_planes(q, int(q_star_index), n_samples, rng, clearance_m, family, centre)
     lifted = (normals @ q.T) >= offsets[:, None]
     costs = lifted.astype(np.float64) @ p
     best = int(np.argmin(costs))

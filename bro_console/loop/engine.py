@@ -95,10 +95,12 @@ class GroundTruth:
     Attributes:
         attached: (N,) int64 y_t in {0, 1}.
         discs_left: attachment discs still attached.
+        visible: (N,) bool, query points the camera sees now (ray cast, the arm occluding), or None.
     """
 
     attached: np.ndarray
     discs_left: int
+    visible: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,6 +141,7 @@ class DissectionLoop:
         session_id: int | None = None,
         session_info: SessionInfo | None = None,
         kinematics: SerialKinematics | None = None,
+        tissue_centre: np.ndarray | None = None,
     ) -> None:
         q = np.asarray(query_points, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
@@ -147,6 +150,7 @@ class DissectionLoop:
         self.kinematics = kinematics or getattr(driver, "kinematics", None) or DhKinematics()
         self.classifier = classifier
         self.query_points = q
+        self.tissue_centre = q[:, :2].mean(axis=0) if tissue_centre is None else np.asarray(tissue_centre, np.float64)[:2]
         self.settings = settings
         self.store = store
         self.events = EventBus()
@@ -168,7 +172,9 @@ class DissectionLoop:
         self.session_id = session_id
         if store is not None and session_id is None:
             info = session_info or SessionInfo(scene="unknown", settings={}, seed=settings.seed, robot_backend="unknown")
-            info = replace(info, settings={**info.settings, "loop": settings.to_json()}, seed=settings.seed, query_points=q)
+            info = replace(info, settings={**info.settings, "loop": settings.to_json(),
+                                           "tissue_centre": [float(v) for v in self.tissue_centre]},
+                           seed=settings.seed, query_points=q)
             self.session_id = store.create_session(info)
         self.next_retraction = self._initial_proposal()
 
@@ -180,7 +186,9 @@ class DissectionLoop:
         settings = LoopSettings.from_json(stored.info.settings["loop"])
         if stored.info.query_points is None:
             raise ValueError(f"session {session_id} has no query points; it cannot be resumed")
-        loop = cls(driver, classifier, stored.info.query_points, settings, store=store, session_id=session_id)
+        centre = stored.info.settings.get("tissue_centre")
+        loop = cls(driver, classifier, stored.info.query_points, settings, store=store, session_id=session_id,
+                   tissue_centre=None if centre is None else np.asarray(centre, np.float64))
         last = store.last_step(session_id)
         if last is None:
             return loop
@@ -210,7 +218,8 @@ class DissectionLoop:
 
     def _plan(self, q_star: int, p_attached: np.ndarray, step: int) -> RetractionProposal:
         rng = _step_rng(self.settings.seed, step, "plan")
-        plan = plan_retraction(self.query_points, p_attached, q_star, self.settings.plane_samples, rng)
+        plan = plan_retraction(self.query_points, p_attached, q_star, self.settings.plane_samples, rng,
+                               family=self.settings.plane_family, centre=self.tissue_centre)
         return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost)
 
     # ------------------------------------------------------------------ operator interface
@@ -343,7 +352,8 @@ class DissectionLoop:
         timings: dict[str, float] = {}
         decisions: list[OperatorDecision] = []
         mu_prev = self.last_record.mu_f if self.last_record is not None else self.sbhm.predict_mean(self.query_points)
-        context = GateContext(self.query_points, mu_prev, settings.plane_samples, [settings.seed, t, _PURPOSE["override"]])
+        context = GateContext(self.query_points, mu_prev, settings.plane_samples, [settings.seed, t, _PURPOSE["override"]],
+                              settings.plane_family, self.tissue_centre)
         decision, retraction, overrides = self._gate("retraction", self.next_retraction, context)
         decisions += [self._operator_decision(d) for d in overrides]
         decisions.append(self._operator_decision(decision, retraction))
@@ -457,7 +467,7 @@ class DissectionLoop:
         if self._estop.is_set():
             raise LoopError("emergency stop")
         cut_now = np.zeros(q.shape[0], dtype=bool)
-        incision_accuracy = None
+        incision_accuracy = incision_accuracy_any_disc = None
         if decision.kind == "approve" and incision.indices.size:
             self._set_state("incising")
             start = time.perf_counter()
@@ -466,6 +476,8 @@ class DissectionLoop:
             cut_now[incision.indices] = True
             accuracy = getattr(report, "accuracy", None)
             incision_accuracy = None if accuracy is None or not np.isfinite(accuracy) else float(accuracy)
+            any_disc = getattr(report, "accuracy_any_disc", None)
+            incision_accuracy_any_disc = None if any_disc is None or not np.isfinite(any_disc) else float(any_disc)
 
         self._set_state("releasing")
         start = time.perf_counter()
@@ -477,6 +489,7 @@ class DissectionLoop:
             auprc=None if truth is None else auprc(truth.attached, mu),
             discs_left=None if after is None else after.discs_left,
             incision_accuracy=incision_accuracy,
+            incision_accuracy_any_disc=incision_accuracy_any_disc,
         )
         finished = stop_after or (after is not None and after.discs_left == 0) or t + 1 >= settings.max_steps
 
@@ -514,6 +527,7 @@ class DissectionLoop:
                 "acquisition_values": acquisition_values(self.acquisition, mu, cov, settings.eps) if not finished else np.zeros(q.shape[0]),
                 "em_iterations": np.array([update.iterations]),
                 **({"truth": truth.attached} if truth is not None else {}),
+                **({"truth_visible": truth.visible} if truth is not None and truth.visible is not None else {}),
             },
         )
         self._set_state("recording")

@@ -96,12 +96,15 @@ class DecisionResult:
 
 @dataclass
 class GateContext:
-    """What validation of a retraction override needs: the grid, the current map, the planner's rng seed."""
+    """What validation of a retraction override needs: the grid, the current map, the planner's rng seed
+    and plane family (a re-planned q* uses the loop's own planner)."""
 
     query_points: np.ndarray
     p_attached: np.ndarray
     plane_samples: int
     planner_seed: list[int] = field(default_factory=list)
+    plane_family: str = "centre"
+    tissue_centre: np.ndarray | None = None
 
 
 def normalised_plane(plane: tuple[float, float, float]) -> RetractionPlane:
@@ -130,7 +133,8 @@ def apply_retraction_override(
         if decision.q_star_index is None:
             raise ValueError("an override needs a new q* or a new plane")
         rng = np.random.default_rng(context.planner_seed + [q_star])
-        plan = plan_retraction(context.query_points, context.p_attached, q_star, context.plane_samples, rng)
+        plan = plan_retraction(context.query_points, context.p_attached, q_star, context.plane_samples, rng,
+                               family=context.plane_family, centre=context.tissue_centre)
         return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost, overridden=True)
     plane = normalised_plane(decision.plane)
     if plane.signed_distance(context.query_points[q_star : q_star + 1])[0] < 0.0:

@@ -228,18 +228,20 @@ class StepMetrics:
     Attributes:
         auprc: AUPRC of mu_f against y_t, in [0, 1].
         discs_left: attachment discs still attached.
-        incision_accuracy: fraction of incision candidates inside an (expanded) disc, in [0, 1].
+        incision_accuracy: fraction of incision candidates inside a disc attached at this step, radius
+            expanded by 5 mm, in [0, 1].
+        incision_accuracy_any_disc: the same against every original disc of the scene (cut or not).
     """
 
     auprc: float | None = None
     discs_left: int | None = None
     incision_accuracy: float | None = None
+    incision_accuracy_any_disc: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "auprc", _optional_fraction(self.auprc, "StepMetrics.auprc"))
-        object.__setattr__(
-            self, "incision_accuracy", _optional_fraction(self.incision_accuracy, "StepMetrics.incision_accuracy")
-        )
+        for name in ("incision_accuracy", "incision_accuracy_any_disc"):
+            object.__setattr__(self, name, _optional_fraction(getattr(self, name), f"StepMetrics.{name}"))
         if self.discs_left is not None:
             if not isinstance(self.discs_left, (int, np.integer)) or self.discs_left < 0:
                 raise ValueError(f"StepMetrics.discs_left must be None or an int >= 0, got {self.discs_left!r}")

@@ -7,6 +7,7 @@ from typing import Any
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.core.incision import PRESETS, IncisionRule
+from bro_console.core.retraction import PLANE_FAMILIES
 
 GATE_MODES = ("autonomous", "supervised")
 CLASSIFIERS = ("ensemble", "single-noisy")
@@ -29,6 +30,9 @@ class LoopSettings:
         logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).
         mc_samples: Monte-Carlo draws for Sigma_f.
         plane_samples: candidate planes for the retraction planner.
+        plane_family: "centre" (the paper's planes through the tissue centre, optimising the direction
+            only) or "free" (the offset is optimised too; an extension); see
+            :mod:`bro_console.core.retraction`.
         max_steps: step limit (paper: 20).
         segment_tissue: keep only the tissue of each observed cloud (remove the surface plane, keep the
             largest cluster; :func:`bro_console.camera.segmentation.segment_tissue`): for real cameras,
@@ -52,6 +56,7 @@ class LoopSettings:
     logit_noise_std: float = 2.0
     mc_samples: int = 500
     plane_samples: int = 2000
+    plane_family: str = "centre"
     max_steps: int = 20
     blas_threads: int | None = 1
     segment_tissue: bool = False
@@ -62,6 +67,7 @@ class LoopSettings:
         checks = [
             (self.acquisition in ACQUISITION_FUNCTIONS, f"acquisition must be one of {ACQUISITION_FUNCTIONS}"),
             (self.incision_preset in PRESETS, f"incision_preset must be one of {tuple(PRESETS)}"),
+            (self.plane_family in PLANE_FAMILIES, f"plane_family must be one of {PLANE_FAMILIES}"),
             (self.classifier in CLASSIFIERS, f"classifier must be one of {CLASSIFIERS}"),
             (self.mode in GATE_MODES, f"mode must be one of {GATE_MODES}"),
             (self.gamma > 0 and self.prior_variance > 0, "gamma and prior_variance must be positive"),
@@ -87,9 +93,13 @@ class LoopSettings:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "LoopSettings":
-        """Inverse of :meth:`to_json`; unknown keys are refused with their names."""
+        """Inverse of :meth:`to_json`; unknown keys are refused with their names.
+
+        Settings stored before ``plane_family`` existed were run with free-offset planes, so a missing
+        ``plane_family`` reads as "free" (a resumed old session plans as it did).
+        """
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"LoopSettings: unknown settings {unknown}")
-        return cls(**data)
+        return cls(**{"plane_family": "free", **data})

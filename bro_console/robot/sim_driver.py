@@ -36,10 +36,12 @@ class SimIncisionReport(IncisionReport):
     Attributes:
         removed_discs: indices of the discs the cut removed.
         accuracy: fraction of the cut points inside an attached disc (radius + 5 mm); NaN for no points.
+        accuracy_any_disc: the same against every original disc, cut or not; NaN for no points.
     """
 
     removed_discs: tuple[int, ...] = ()
     accuracy: float = float("nan")
+    accuracy_any_disc: float = float("nan")
 
 
 class SimDriver:
@@ -110,6 +112,7 @@ class SimDriver:
             points=np.asarray(points, dtype=np.float64), performed=True, performed_by="simulator",
             note=f"removed discs {list(result.removed)}", seconds=time.perf_counter() - start,
             removed_discs=result.removed, accuracy=float(result.accuracy),
+            accuracy_any_disc=float(result.accuracy_any_disc),
         )
 
     def stop(self) -> None:
@@ -125,8 +128,8 @@ class SimDriver:
         return JointState(JOINT_NAMES, self._joints.copy(), self._jaw, time.monotonic())
 
     def ground_truth(self) -> GroundTruth:
-        """The simulator's attachment truth y_t and the number of discs left."""
-        return GroundTruth(self.sim.truth(), self.sim.discs_left)
+        """The simulator's attachment truth y_t, the number of discs left and the ray-cast visibility."""
+        return GroundTruth(self.sim.truth(), self.sim.discs_left, self.sim.visible())
 
     def state_json(self) -> dict[str, Any]:
         """Driver state stored with each step (what :meth:`restore` needs to rebuild it)."""

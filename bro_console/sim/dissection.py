@@ -55,6 +55,12 @@ class SimulatedDissection:
         """(N, 3) float64 query grid, metres, scene frame (z = 0)."""
         return self.scene.query_points
 
+    def tissue_centre(self) -> np.ndarray:
+        """(2,) the centre of the query points under the tissue's rest footprint, metres: the point the
+        paper's "centre" retraction planes pass through (SPEC section 5)."""
+        points = self.query_points[self.scene.in_footprint(self.query_points)]
+        return (points if points.shape[0] else self.query_points)[:, :2].mean(axis=0)
+
     @property
     def active_discs(self) -> tuple[int, ...]:
         """Indices of the discs still attached."""

@@ -99,14 +99,12 @@ def test_incision_removes_exactly_the_hit_discs() -> None:
         sim.incise(np.ones((2, 4)))
     no_cut = sim.incise(np.zeros((0, 3)))
     assert no_cut.removed == () and np.isnan(no_cut.accuracy) and sim.discs_left == 4
-    # Candidate 4 mm outside disc 1's radius (inside the 5 mm margin) hits disc 1 only if no other disc is
-    # that close; a candidate far outside the tissue hits nothing.
+    # A candidate 1 mm inside disc 1's radius removes disc 1 (and any other disc whose plain radius holds
+    # it); a candidate far outside the tissue hits nothing.
     direction = np.array([1.0, 0.0])
-    near = discs[1].centre + (discs[1].radius_m + 0.004) * direction
+    near = discs[1].centre + (discs[1].radius_m - 0.001) * direction
     far = np.array([1.0, 1.0])
-    expected = {
-        i for i, d in enumerate(discs) if np.linalg.norm(near - d.centre) <= d.radius_m + 0.005
-    }
+    expected = {i for i, d in enumerate(discs) if np.linalg.norm(near - d.centre) <= d.radius_m}
     assert 1 in expected
     before = set(sim.mechanics.pinned_disc_nodes().tolist())
     cut = sim.incise(np.array([near, far]))
@@ -120,12 +118,19 @@ def test_incision_removes_exactly_the_hit_discs() -> None:
     for i in expected:
         if not any(np.isin(discs[i].point_indices, discs[j].point_indices).any() for j in cut.remaining):
             assert truth[discs[i].point_indices].sum() == 0
-    # A candidate 6 mm outside a remaining disc (beyond the margin) removes nothing.
+    # A candidate 4 mm outside a remaining disc (inside the 5 mm reporting margin) removes nothing, yet
+    # counts as accurate: the margin is for reporting only.
     if cut.remaining:
         j = cut.remaining[0]
-        miss = discs[j].centre + (discs[j].radius_m + 0.006) * np.array([0.0, 1.0])
-        if all(np.linalg.norm(miss - discs[i].centre) > discs[i].radius_m + 0.005 for i in cut.remaining):
-            assert sim.incise(miss[None]).removed == ()
+        miss = discs[j].centre + (discs[j].radius_m + 0.004) * np.array([0.0, 1.0])
+        if all(np.linalg.norm(miss - discs[i].centre) > discs[i].radius_m for i in cut.remaining):
+            graze = sim.incise(miss[None])
+            assert graze.removed == () and graze.accuracy == 1.0 and graze.accuracy_any_disc == 1.0
+    # A candidate on a disc already cut is accurate against the original discs only.
+    gone = sorted(expected)[0]
+    late = sim.incise(discs[gone].centre[None])
+    if not any(np.linalg.norm(discs[gone].centre - discs[i].centre) <= discs[i].radius_m + 0.005 for i in sim.active_discs):
+        assert late.accuracy == 0.0 and late.accuracy_any_disc == 1.0 and late.removed == ()
     # Cutting every disc centre ends the dissection.
     sim.incise(np.array([d.centre for d in discs]))
     assert sim.discs_left == 0 and sim.truth().sum() == 0
