@@ -7,6 +7,8 @@ import argparse
 import shlex
 import sys
 
+from bro_console.core.retraction import PLANE_FAMILIES
+
 HELP = "run the simulated-dissection study (acquisitions vs random, noise study); CSV, figures, report"
 
 
@@ -31,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mc-samples", type=int, default=None, help="Monte-Carlo draws for Sigma_f")
     parser.add_argument("--em-iterations", type=int, default=None, help="SBHM EM iterations per update (paper 20)")
     parser.add_argument("--plane-samples", type=int, default=None, help="candidate retraction planes per step")
+    parser.add_argument("--plane-family", choices=PLANE_FAMILIES, default=None,
+                        help="retraction planes: centre (the paper's, through the tissue centre; default) or "
+                             "free (offset optimised too)")
     parser.add_argument("--out", default="results", help="results folder; an interrupted run there is resumed")
     parser.add_argument("--ray-address", default=None,
                         help="run trials as Ray tasks on this cluster (auto | HOST:PORT); default: local process pool")
@@ -42,16 +47,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop after this many seconds and report on the finished units (resume later); "
                              "0 = only re-merge and report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--compare", nargs=2, metavar=("A", "B"), default=None,
+                        help="run nothing: print the paired comparison A - B of two finished results folders "
+                             "of the same trials (same --seed and --steps), as markdown")
 
 
 def run(args: argparse.Namespace) -> int:
+    from bro_console.experiments.compare import comparison_report
     from bro_console.experiments.config import PAPER_METHODS, ClassifierSource, ExperimentConfig, preset
     from bro_console.experiments.runner import run_experiment
+
+    if args.compare is not None:
+        try:
+            print(comparison_report(*args.compare), end="")
+        except (ValueError, FileNotFoundError) as error:
+            print(f"bro-console experiment: {error}", file=sys.stderr)
+            return 2
+        return 0
 
     overrides = {
         "scenes": args.scenes, "trials": args.trials, "steps": args.steps, "methods": args.acq, "seed": args.seed,
         "noise_study": args.noise_study, "mc_samples": args.mc_samples, "em_iterations": args.em_iterations,
-        "plane_samples": args.plane_samples,
+        "plane_samples": args.plane_samples, "plane_family": args.plane_family,
     }
     try:
         if args.preset is None:

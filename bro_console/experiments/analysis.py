@@ -7,11 +7,13 @@ Per-trial summaries (one number per (scene, trial, method)):
 * ``final_auprc``: AUPRC at the last step;
 * ``steps_used``: steps the dissection ran (the step limit unless every disc was cut before it);
 * ``cleared``: 1 if every disc was cut within the step limit, else 0;
-* ``incision_accuracy``: candidates inside an expanded disc / all candidates, pooled over the trial's
-  steps (NaN when the trial proposed no candidate);
-* ``sbhm_visible`` / ``raw_visible``: mean over steps of the SBHM's and the raw classifier's AUPRC over
-  the visible points (the noise study), over the steps where it is defined and the dissection was
-  still running (carried-forward steps would add the same 1.0 to both);
+* ``incision_accuracy`` / ``incision_accuracy_any_disc``: candidates inside an expanded disc (attached
+  at that step / any original disc) over all candidates, pooled over the trial's steps,
+  sum_t a_t k_t / sum_t k_t with k_t candidates and accuracy a_t at step t (NaN when the trial proposed
+  no candidate);
+* the noise study's :data:`NOISE_SCORES` (e.g. ``sbhm_visible``, ``raw_visible``): the mean over steps of
+  one AUPRC column (``steps.csv``, see :mod:`bro_console.experiments.trial`), over the steps where it is
+  defined and the dissection was still running (carried-forward steps would add the same 1.0 to both);
 
 Only complete trials (status "ok", ``steps`` rows) enter the summaries. Paired differences (method minus
 baseline, same scene and trial seed) are reported with a 95 % Student-t interval and a 95 % paired
@@ -30,6 +32,18 @@ from scipy import stats
 from bro_console.experiments.trial import StepRow
 
 BOOTSTRAP_RESAMPLES = 10_000
+
+NOISE_SCORES = {
+    "sbhm_visible": "auprc_visible",
+    "raw_visible": "auprc_raw",
+    "raw_soft_visible": "auprc_raw_soft",
+    "sbhm_truth": "auprc_visible_truth",
+    "raw_truth": "auprc_raw_truth",
+    "raw_soft_truth": "auprc_raw_soft_truth",
+}
+"""Per-trial noise-study summaries: summary name -> the ``steps.csv`` AUPRC column it averages."""
+
+ACCURACY_COLUMNS = ("incision_accuracy", "incision_accuracy_any_disc")
 
 
 @dataclass(frozen=True)
@@ -143,6 +157,14 @@ class Study:
     def summary(self, scene: str, method: str, metric: str) -> Interval:
         return t_interval(list(self.trial_values(scene, method, metric).values()))
 
+    def mean_over_methods(self, scene: str, methods: Sequence[str], metric: str) -> dict[int, float]:
+        """Per trial, the mean of ``metric`` over ``methods`` (those where it is finite), for the trials
+        complete for every method: one value per tissue, so the values stay independent across trials."""
+        values = [self.trial_values(scene, m, metric) for m in methods]
+        trials = set.intersection(*(set(v) for v in values)) if values else set()
+        means = {t: [v[t] for v in values if np.isfinite(v[t])] for t in sorted(trials)}
+        return {t: float(np.mean(m)) for t, m in means.items() if m}
+
     def paired(self, scene: str, method: str, baseline: str, metric: str, seed: int = 0) -> PairedDifference:
         """``metric`` of ``method`` minus ``baseline``, paired by trial."""
         a = self.trial_values(scene, method, metric)
@@ -171,14 +193,14 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         return float(sum(1 for r in rows if not r.carried))
     if metric == "cleared":
         return float(rows[-1].discs_left == 0)
-    if metric in ("sbhm_visible", "raw_visible"):
-        values = [r.auprc_visible if metric == "sbhm_visible" else r.auprc_raw for r in rows if not r.carried]
+    if metric in NOISE_SCORES:
+        values = [getattr(r, NOISE_SCORES[metric]) for r in rows if not r.carried]
         values = [v for v in values if np.isfinite(v)]
         return float(np.mean(values)) if values else math.nan
-    if metric == "incision_accuracy":
-        cut = [(r.incision_accuracy, r.incision_candidates) for r in rows if r.incision_candidates > 0]
+    if metric in ACCURACY_COLUMNS:
+        cut = [(getattr(r, metric), r.incision_candidates) for r in rows if r.incision_candidates > 0]
         if not cut or any(not np.isfinite(a) for a, _ in cut):
             return math.nan
         return float(sum(a * n for a, n in cut) / sum(n for _, n in cut))
-    raise ValueError(f"metric must be mean_auprc, final_auprc, steps_used, cleared, sbhm_visible, raw_visible or "
-                     f"incision_accuracy, got {metric!r}")
+    raise ValueError(f"metric must be mean_auprc, final_auprc, steps_used, cleared, one of {ACCURACY_COLUMNS} or "
+                     f"one of {tuple(NOISE_SCORES)}, got {metric!r}")

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.core.retraction import PLANE_FAMILIES
 
 NOISE_METHOD = "noise"
 """Method name of the noise-study dissections (single member, logit noise, EI)."""
@@ -88,6 +89,8 @@ class ExperimentConfig:
         mc_samples: Monte-Carlo draws for Sigma_f (loop default 500).
         em_iterations: SBHM EM iterations per update (paper: 20).
         plane_samples: candidate retraction planes per step (loop default 2000).
+        plane_family: retraction planes, "centre" (the paper's half-planes through the tissue centre) or
+            "free" (the offset optimised too); see :mod:`bro_console.core.retraction`.
     """
 
     scenes: tuple[str, ...] = PAPER_SCENES
@@ -100,6 +103,7 @@ class ExperimentConfig:
     mc_samples: int = 500
     em_iterations: int = 20
     plane_samples: int = 2000
+    plane_family: str = "centre"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "scenes", tuple(self.scenes))
@@ -117,6 +121,8 @@ class ExperimentConfig:
             raise ValueError(f"seed must be in [0, 2**32), got {self.seed}")
         if self.mc_samples < 2 or self.em_iterations < 1 or self.plane_samples < 1:
             raise ValueError("mc_samples must be >= 2, em_iterations and plane_samples >= 1")
+        if self.plane_family not in PLANE_FAMILIES:
+            raise ValueError(f"plane_family must be one of {PLANE_FAMILIES}, got {self.plane_family!r}")
 
     @property
     def all_methods(self) -> tuple[str, ...]:
@@ -143,7 +149,9 @@ class ExperimentConfig:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "ExperimentConfig":
-        return cls(**data)
+        """Inverse of :meth:`to_json`. Studies stored before ``plane_family`` existed were run with
+        free-offset planes, so a missing ``plane_family`` reads as "free"."""
+        return cls(**{"plane_family": "free", **data})
 
 
 @dataclass(frozen=True)
@@ -172,6 +180,7 @@ class TrialUnit:
             mc_samples=self.config.mc_samples,
             em_iterations=self.config.em_iterations,
             plane_samples=self.config.plane_samples,
+            plane_family=self.config.plane_family,
             max_steps=self.config.steps,
             seed=self.seed,
         )

@@ -2,10 +2,12 @@
 
 * ``auprc_per_step.png``: AUPRC of mu_f per step, mean and 95 % t-interval over trials, one panel per
   primitive, methods overlaid (the paper's acquisition figure).
-* ``noise_study.png``: single noisy member, SBHM map vs the raw classifier over visible points, over
-  the dissections still running at each step (the paper's classifier-noise figure).
-* ``incision_accuracy.png``: incision accuracy per primitive and method (mean, 95 % interval), with the
-  paper's value per primitive as a line.
+* ``noise_study.png``: single noisy member, SBHM map vs the raw classifier (hard class and soft
+  p(attached)) over the classifier's non-occluded points (top) and the ray-cast visible points (bottom),
+  over the dissections still running at each step (the paper's classifier-noise figure).
+* ``incision_accuracy.png``: incision accuracy per primitive and method (mean, 95 % interval), against
+  the discs attached at each step (left) and every original disc (right), with the paper's value per
+  primitive as a line.
 """
 
 from __future__ import annotations
@@ -71,18 +73,30 @@ def auprc_figure(study: Study, methods: list[str], path: Path) -> Path:
 
 
 def noise_figure(study: Study, path: Path) -> Path:
+    """Top row over the classifier's non-occluded points, bottom row over the ray-cast visible points:
+    the SBHM map, the hard raw label and the soft raw p(attached), per step over the running dissections."""
+    from matplotlib.ticker import MaxNLocator
+
     plt = _pyplot()
-    fig, axes = _panels(plt, len(study.scenes), study.steps)
-    for ax, scene in zip(axes, study.scenes):
-        if study.trials(scene, NOISE_METHOD):
-            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_visible", True), "SBHM map", "tab:blue")
-            _band(ax, study.per_step(scene, NOISE_METHOD, "auprc_raw", True), "raw classifier", "tab:gray")
-        ax.set_title(_scene_title(scene, study, NOISE_METHOD))
+    n = len(study.scenes)
+    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 6.4), squeeze=False, sharey=True)
+    curves = (("SBHM map", "tab:blue"), ("raw class (hard)", "tab:gray"), ("raw p(attached) (soft)", "tab:orange"))
+    rows = (("classifier's non-occluded points", ("auprc_visible", "auprc_raw", "auprc_raw_soft")),
+            ("ray-cast visible points", ("auprc_visible_truth", "auprc_raw_truth", "auprc_raw_soft_truth")))
+    for (points, columns), row in zip(rows, axes):
+        for ax, scene in zip(row, study.scenes):
+            if study.trials(scene, NOISE_METHOD):
+                for column, (label, colour) in zip(columns, curves):
+                    _band(ax, study.per_step(scene, NOISE_METHOD, column, True), label, colour)
+            ax.set_title(f"{_scene_title(scene, study, NOISE_METHOD)}, {points}", fontsize="small")
+            ax.set_xlim(0, max(study.steps - 1, 1))
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.set_ylim(0.0, 1.02)
+            ax.grid(alpha=0.3)
+        row[0].set_ylabel("AUPRC")
+    for ax in axes[1]:
         ax.set_xlabel("step")
-        ax.set_ylim(0.0, 1.02)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel("AUPRC over visible points")
-    axes[-1].legend(loc="lower right", fontsize="small")
+    axes[0][-1].legend(loc="upper right", fontsize="small")
     fig.suptitle("single member, logit noise std 2", fontsize="medium")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -91,26 +105,32 @@ def noise_figure(study: Study, path: Path) -> Path:
 
 
 def incision_figure(study: Study, methods: list[str], path: Path) -> Path:
+    """Two panels: accuracy against the discs attached at each step, and against every original disc."""
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(study.scenes) * len(methods) / 2, 3.4))
+    width_in = 1.2 + 1.1 * len(study.scenes) * len(methods) / 2
+    fig, axes = plt.subplots(1, 2, figsize=(2 * width_in, 3.4), squeeze=False, sharey=True)
     width = 0.8 / len(methods)
-    for k, method in enumerate(methods):
-        summaries = [study.summary(scene, method, "incision_accuracy") for scene in study.scenes]
-        x = np.arange(len(study.scenes)) + (k - (len(methods) - 1) / 2) * width
-        mean = np.array([s.mean for s in summaries])
-        err = np.array([[s.mean - s.lo for s in summaries], [s.hi - s.mean for s in summaries]])
-        ax.bar(x, np.nan_to_num(mean), width, yerr=np.nan_to_num(err), capsize=2, label=method.upper(),
-               color=_COLOURS.get(method, "tab:purple"))
-    for i, scene in enumerate(study.scenes):
-        paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem)
-        if paper is not None:
-            ax.hlines(paper, i - 0.45, i + 0.45, colors="black", linestyles="--",
-                      label="paper" if i == 0 else None)
-    ax.set_xticks(np.arange(len(study.scenes)), [Path(s).stem.upper() for s in study.scenes])
-    ax.set_ylim(0.0, 1.05)
-    ax.set_ylabel("incision accuracy")
-    ax.legend(fontsize="small", ncol=2)
-    ax.grid(axis="y", alpha=0.3)
+    panels = (("incision_accuracy", "against discs attached at the step"),
+              ("incision_accuracy_any_disc", "against any original disc"))
+    for ax, (column, title) in zip(axes[0], panels):
+        for k, method in enumerate(methods):
+            summaries = [study.summary(scene, method, column) for scene in study.scenes]
+            x = np.arange(len(study.scenes)) + (k - (len(methods) - 1) / 2) * width
+            mean = np.array([s.mean for s in summaries])
+            err = np.array([[s.mean - s.lo for s in summaries], [s.hi - s.mean for s in summaries]])
+            ax.bar(x, np.nan_to_num(mean), width, yerr=np.nan_to_num(err), capsize=2, label=method.upper(),
+                   color=_COLOURS.get(method, "tab:purple"))
+        for i, scene in enumerate(study.scenes):
+            paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem)
+            if paper is not None:
+                ax.hlines(paper, i - 0.45, i + 0.45, colors="black", linestyles="--",
+                          label="paper" if i == 0 else None)
+        ax.set_xticks(np.arange(len(study.scenes)), [Path(s).stem.upper() for s in study.scenes])
+        ax.set_ylim(0.0, 1.05)
+        ax.set_title(title, fontsize="small")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("incision accuracy (radius + 5 mm)")
+    axes[0][-1].legend(fontsize="small", ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

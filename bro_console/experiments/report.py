@@ -6,12 +6,28 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from bro_console.experiments.analysis import Interval, PairedDifference, Study, paired_difference
+import numpy as np
+
+from bro_console.experiments.analysis import (
+    ACCURACY_COLUMNS,
+    Interval,
+    PairedDifference,
+    Study,
+    bootstrap_interval,
+    paired_difference,
+    t_interval,
+)
 from bro_console.experiments.config import NOISE_METHOD, ClassifierSource, ExperimentConfig
 from bro_console.experiments.figures import PAPER_INCISION_ACCURACY
 
 PAPER_ENSEMBLE = {"precision": 0.343, "recall": 0.584}
 BASELINE = "random"
+BRO_METHODS = ("ei", "nei", "ucb")
+NOISE_COMPARISONS = (
+    ("classifier", "sbhm_visible", "raw_visible", "raw_soft_visible"),
+    ("ray cast", "sbhm_truth", "raw_truth", "raw_soft_truth"),
+)
+"""Noise-study rows: (points, SBHM summary, hard-raw summary, soft-raw summary) of ``analysis.NOISE_SCORES``."""
 
 
 @dataclass(frozen=True)
@@ -42,19 +58,22 @@ class Provenance:
     date_utc: str
 
 
-def _f(value: float, digits: int = 3) -> str:
+def format_number(value: float, digits: int = 3) -> str:
+    """``value`` with ``digits`` decimals, "n/a" when None or not finite."""
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def _ci(interval: Interval) -> str:
+def format_interval(interval: Interval) -> str:
+    """"mean [lo, hi]" ("mean (n = 1)" for one value, "n/a" for none)."""
     if interval.n == 0:
         return "n/a"
     if interval.n == 1:
-        return f"{_f(interval.mean)} (n = 1)"
-    return f"{_f(interval.mean)} [{_f(interval.lo)}, {_f(interval.hi)}]"
+        return f"{format_number(interval.mean)} (n = 1)"
+    return f"{format_number(interval.mean)} [{format_number(interval.lo)}, {format_number(interval.hi)}]"
 
 
-def _verdict(d: PairedDifference) -> str:
+def verdict(d: PairedDifference) -> str:
+    """"better" / "worse" when both 95 % intervals of the paired difference exclude 0 on that side."""
     if d.t.n < 2:
         return "too few trials"
     if d.t.lo > 0 and d.bootstrap_lo > 0:
@@ -71,8 +90,8 @@ def _paired_table(study: Study, pairs: list[tuple[str, str]], metric: str) -> li
         for method, baseline in pairs:
             if study.trials(scene, method) and study.trials(scene, baseline):
                 d = study.paired(scene, method, baseline, metric)
-                lines.append(f"| {Path(scene).stem} | {method} - {baseline} | {d.t.n} | {_ci(d.t)} | "
-                             f"[{_f(d.bootstrap_lo)}, {_f(d.bootstrap_hi)}] | {d.wins} / {d.losses} | {_verdict(d)} |")
+                lines.append(f"| {Path(scene).stem} | {method} - {baseline} | {d.t.n} | {format_interval(d.t)} | "
+                             f"[{format_number(d.bootstrap_lo)}, {format_number(d.bootstrap_hi)}] | {d.wins} / {d.losses} | {verdict(d)} |")
     return lines
 
 
@@ -113,13 +132,16 @@ def build_report(
         f"methods {', '.join(config.methods)}; master seed {config.seed}; noise study "
         f"{'on (logit noise std ' + str(config.logit_noise_std) + ')' if config.noise_study else 'off'}; "
         f"Monte-Carlo draws {config.mc_samples}; EM iterations {config.em_iterations}; "
-        f"candidate planes {config.plane_samples}.",
+        f"candidate planes {config.plane_samples}; retraction planes {config.plane_family}"
+        + (" (the paper's: half-planes through the tissue centre)." if config.plane_family == "centre" else
+           " (free offset: an extension, not the paper's method)."),
         "",
         "Conventions: every method of a (scene, trial) runs on the same tissue with the same first (random)",
         "acquisition point (paired trials). AUPRC is that of the SBHM map mu_f against the attachment labels",
         "before the step's incision; it is 1 once nothing is attached, and a dissection that finishes early",
         "is carried forward at AUPRC 1.0 to the step limit, so every trial averages over the same number of",
-        "steps. Intervals are 95 % Student-t over trials; paired differences also give a 95 % paired",
+        "steps (this matches the paper's text; the mean over steps is our one-number summary of its per-step",
+        "curve, the paper plots the curve). Intervals are 95 % Student-t over trials; paired differences also give a 95 % paired",
         "bootstrap interval. A verdict is \"better\"/\"worse\" only when both intervals exclude 0.",
         "\"bald\" (not in the paper) picks the point of largest mutual information between its label and the",
         "SBHM weights (`bro_console.core.information`, moment form from (mu_f, diag Sigma_f)).",
@@ -134,10 +156,10 @@ def build_report(
     for scene in study.scenes:
         for method in methods:
             lines.append(f"| {Path(scene).stem} | {method} | {len(study.trials(scene, method))} | "
-                         f"{_ci(study.summary(scene, method, 'mean_auprc'))} | "
-                         f"{_ci(study.summary(scene, method, 'final_auprc'))} | "
-                         f"{_f(study.summary(scene, method, 'steps_used').mean, 1)} | "
-                         f"{_f(study.summary(scene, method, 'cleared').mean, 2)} |")
+                         f"{format_interval(study.summary(scene, method, 'mean_auprc'))} | "
+                         f"{format_interval(study.summary(scene, method, 'final_auprc'))} | "
+                         f"{format_number(study.summary(scene, method, 'steps_used').mean, 1)} | "
+                         f"{format_number(study.summary(scene, method, 'cleared').mean, 2)} |")
     lines += ["", "\"steps run\" is the mean number of steps before every disc was cut (the step limit when not);",
               "\"all discs cut\" the fraction of trials that cut every disc within the limit. Because a finished",
               "dissection scores AUPRC 1.0 from then on, the mean AUPRC over steps rewards finishing early as",
@@ -152,39 +174,14 @@ def build_report(
         if others:
             lines += ["", "### Information gain (BALD) against the paper's acquisitions (mean AUPRC over steps)", "",
                       *_paired_table(study, others, "mean_auprc")]
-    lines += ["", "## Incision accuracy", "", f"![incision accuracy]({figures['incision']})", "",
-              "Pooled over each trial's incision candidates (a candidate is correct within disc radius + 5 mm);",
-              "trials without any candidate are left out (n counts trials with candidates). Paper: "
-              + ", ".join(f"{k.upper()} {v:.3f}" for k, v in PAPER_INCISION_ACCURACY.items()) + ".", "",
-              "| scene | paper | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
-    for scene in study.scenes:
-        paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem, math.nan)
-        cells = [f"{_ci(study.summary(scene, m, 'incision_accuracy'))}" for m in methods]
-        lines.append(f"| {Path(scene).stem} | {_f(paper)} | " + " | ".join(cells) + " |")
+    lines += _incision_section(study, methods, figures["incision"])
     if NOISE_METHOD in study.methods:
-        lines += ["", "## Noise study (paper: classifier-noise figure)", "",
-                  f"![noise study]({figures['noise']})", "",
-                  "One ensemble member with Gaussian noise (std "
-                  f"{config.logit_noise_std}) on its logits before every update, retractions by EI.",
-                  "Both curves are AUPRC over the points the classifier deems visible at that step; the raw",
-                  "classifier's score is its noisy p(attached); only the steps of dissections still running count",
-                  "(a finished one would add 1.0 to both). Paper's claim: the SBHM wins.", "",
-                  "| scene | n | SBHM map | raw classifier | SBHM - raw [95 % t] | 95 % paired bootstrap | verdict |",
-                  "|---|---|---|---|---|---|---|"]
-        for scene in study.scenes:
-            if not study.trials(scene, NOISE_METHOD):
-                continue
-            sbhm = study.trial_values(scene, NOISE_METHOD, "sbhm_visible")
-            raw = study.trial_values(scene, NOISE_METHOD, "raw_visible")
-            d = paired_difference(sbhm, raw, (scene, "sbhm", "raw", "visible auprc"))
-            lines.append(f"| {Path(scene).stem} | {len(sbhm)} | {_ci(study.summary(scene, NOISE_METHOD, 'sbhm_visible'))} | "
-                         f"{_ci(study.summary(scene, NOISE_METHOD, 'raw_visible'))} | {_ci(d.t)} | "
-                         f"[{_f(d.bootstrap_lo)}, {_f(d.bootstrap_hi)}] | {_verdict(d)} |")
+        lines += _noise_section(study, config, figures["noise"])
     precision, recall = study.member_precision_recall(methods)
     lines += ["", "## Classifier", "",
               "| | precision (attached) | recall (attached) |", "|---|---|---|",
-              f"| paper, ensemble test set | {_f(PAPER_ENSEMBLE['precision'])} | {_f(PAPER_ENSEMBLE['recall'])} |",
-              f"| ours, in the loop | {_f(precision)} | {_f(recall)} |", "",
+              f"| paper, ensemble test set | {format_number(PAPER_ENSEMBLE['precision'])} | {format_number(PAPER_ENSEMBLE['recall'])} |",
+              f"| ours, in the loop | {format_number(precision)} | {format_number(recall)} |", "",
               "Ours is measured inside these dissections: every member's argmax \"attached\" against the attachment",
               "labels y_t over the points the ensemble deems visible, pooled over all steps of the compared methods.",
               "The paper's is on a held-out test set whose labels mark a whole disc attached once any of it is",
@@ -194,3 +191,81 @@ def build_report(
         lines += [f"| {key} | {reason.splitlines()[0] if reason else ''} |" for key, reason in sorted(failures.items())]
     return "\n".join(lines) + "\n"
 
+
+def _against_paper(values: dict[int, float], paper: float) -> tuple[Interval, tuple[float, float], str]:
+    """Mean with its t and bootstrap 95 % intervals over trials, and where ``paper`` lies: "below" / "above"
+    when both intervals lie below / above it, "includes" when either contains it."""
+    v = np.array([x for x in values.values() if np.isfinite(x)])
+    interval = t_interval(v)
+    lo, hi = bootstrap_interval(v)
+    if interval.n < 2 or not math.isfinite(paper):
+        return interval, (lo, hi), "n/a"
+    if interval.hi < paper and hi < paper:
+        return interval, (lo, hi), "below"
+    if interval.lo > paper and lo > paper:
+        return interval, (lo, hi), "above"
+    return interval, (lo, hi), "includes"
+
+
+def _incision_section(study: Study, methods: list[str], figure: str) -> list[str]:
+    bro = [m for m in methods if m in BRO_METHODS]
+    lines = ["", "## Incision accuracy", "", f"![incision accuracy]({figure})", "",
+             "Measured: at each step the incision candidates (SPEC section 4: a non-occluded point whose 15 nearest",
+             "query points have p(attached) > 0.9 for at least half) are scored against the discs with each radius",
+             "expanded by 5 mm: **attached** counts a candidate correct inside a disc still attached at that step",
+             "(`incision_accuracy`), **any disc** inside any of the scene's original discs, cut or not",
+             "(`incision_accuracy_any_disc`). The simulated incision removes a disc when a candidate lies within its",
+             "plain radius. Per trial the steps are pooled (correct candidates / all candidates); trials without any",
+             "candidate are left out (n counts trials with candidates). Against the paper's text: the 5 mm expansion",
+             "for reporting and the plain-radius removal match it; its \"an attachment disk\" reads as either",
+             "column, so both are given. Paper: "
+             + ", ".join(f"{k.upper()} {v:.3f}" for k, v in PAPER_INCISION_ACCURACY.items())
+             + f". \"BRO mean\" averages {', '.join(bro) or 'no method'} per trial (one value per tissue). "
+             "\"vs paper\": where the paper's value lies against both 95 % intervals (\"below\" / \"above\": both",
+             "intervals exclude it on that side).", "",
+             "| scene | paper | method | n | attached [95 % t] | 95 % bootstrap | vs paper | "
+             "any disc [95 % t] | 95 % bootstrap | vs paper |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [(m, lambda scene, metric, m=m: study.trial_values(scene, m, metric)) for m in methods]
+    if bro:
+        rows.append(("BRO mean", lambda scene, metric: study.mean_over_methods(scene, bro, metric)))
+    for scene in study.scenes:
+        paper = PAPER_INCISION_ACCURACY.get(Path(scene).stem, math.nan)
+        for name, values in rows:
+            cells = []
+            for metric in ACCURACY_COLUMNS:
+                interval, (lo, hi), where = _against_paper(values(scene, metric), paper)
+                cells += [format_interval(interval), f"[{format_number(lo)}, {format_number(hi)}]", where]
+            n = _against_paper(values(scene, ACCURACY_COLUMNS[0]), paper)[0].n
+            lines.append(f"| {Path(scene).stem} | {format_number(paper)} | {name} | {n} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _noise_section(study: Study, config: ExperimentConfig, figure: str) -> list[str]:
+    lines = ["", "## Noise study (paper: classifier-noise figure)", "", f"![noise study]({figure})", "",
+             f"One ensemble member with Gaussian noise (std {config.logit_noise_std}) on its logits before every",
+             "update, retractions by EI. Each number is a trial's mean AUPRC over the steps where the dissection",
+             "was still running (a finished one would add 1.0 to every curve) and the AUPRC is defined. Points:",
+             "**classifier** = the member's non-occluded points (p(occluded) <= 0.5), the paper's \"non-occluded",
+             "points\"; **ray cast** = the points the camera's rays reach at observation time (arm occluding), the",
+             "simulator's truth. Scores: **SBHM** = mu_f; **hard raw** = the member's class (argmax = attached, 0 / 1),",
+             "the label the SBHM is fed and the paper's \"raw classifier outputs\"; **soft raw** = its noisy",
+             "p(attached), a stronger baseline the paper does not use (it keeps the logit ranking the SBHM never",
+             "sees). Paper's claim: the SBHM beats the raw classifier. The hard-raw rows over the classifier's",
+             "points follow the paper's text; the ray-cast and soft rows are ours.", "",
+             "| scene | points | n | SBHM | hard raw | soft raw | SBHM - hard [95 % t] | 95 % bootstrap | verdict | "
+             "SBHM - soft [95 % t] | 95 % bootstrap | verdict |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for scene in study.scenes:
+        if not study.trials(scene, NOISE_METHOD):
+            continue
+        for points, sbhm_name, hard_name, soft_name in NOISE_COMPARISONS:
+            sbhm, hard, soft = (study.trial_values(scene, NOISE_METHOD, name) for name in (sbhm_name, hard_name, soft_name))
+            cells = []
+            for baseline_name, baseline in ((hard_name, hard), (soft_name, soft)):
+                d = paired_difference(sbhm, baseline, (scene, sbhm_name, baseline_name, "visible auprc"))
+                cells += [format_interval(d.t), f"[{format_number(d.bootstrap_lo)}, {format_number(d.bootstrap_hi)}]", verdict(d)]
+            means = [format_interval(study.summary(scene, NOISE_METHOD, name)) for name in (sbhm_name, hard_name, soft_name)]
+            n = sum(1 for v in sbhm.values() if np.isfinite(v))
+            lines.append(f"| {Path(scene).stem} | {points} | {n} | " + " | ".join(means + cells) + " |")
+    return lines

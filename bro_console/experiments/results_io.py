@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from bro_console.experiments.config import ClassifierSource, ExperimentConfig, TrialUnit
-from bro_console.experiments.trial import COLUMNS, StepRow, TrialResult
+from bro_console.experiments.trial import COLUMNS, StepRow, TrialResult, upgrade_row
 
 TRIALS_DIR = "trials"
 STEPS_CSV = "steps.csv"
@@ -49,15 +49,29 @@ def pin_study(out: Path, config: ExperimentConfig, source: ClassifierSource) -> 
     Raises:
         ValueError: ``out`` holds results of a different study (other settings or classifier).
     """
-    study = {"config": config.to_json(), "classifier": {"weights": source.weights,
-                                                        "untrained_members": source.untrained_members}}
+    classifier = {"weights": source.weights, "untrained_members": source.untrained_members}
+    study = {"config": config.to_json(), "classifier": classifier}
     path = out / STUDY_JSON
     if path.is_file():
         stored = json.loads(path.read_text())
-        if stored != json.loads(json.dumps(study)):
+        # Compared as configs, so that a study stored before a field existed reads with that field's
+        # meaning then (ExperimentConfig.from_json).
+        if ExperimentConfig.from_json(stored["config"]) != config or stored["classifier"] != classifier:
             raise ValueError(f"out: {out} holds a different study ({path}); use another --out to start a new one")
         return
     write_atomic(path, json.dumps(study, indent=2, sort_keys=True) + "\n")
+
+
+def read_study_config(out: Path) -> ExperimentConfig:
+    """The study pinned in ``out/experiment.json``.
+
+    Raises:
+        FileNotFoundError: ``out`` holds no study.
+    """
+    path = out / STUDY_JSON
+    if not path.is_file():
+        raise FileNotFoundError(f"no study in {out} (no {STUDY_JSON})")
+    return ExperimentConfig.from_json(json.loads(path.read_text())["config"])
 
 
 def trial_path(out: Path, unit: TrialUnit) -> Path:
@@ -95,11 +109,12 @@ def write_steps_csv(path: Path, rows: Sequence[StepRow]) -> None:
 
 
 def read_steps_csv(path: Path) -> list[StepRow]:
-    """Inverse of :func:`write_steps_csv`."""
+    """Inverse of :func:`write_steps_csv` (a CSV written before issue 16 is read through
+    :func:`~bro_console.experiments.trial.upgrade_row`)."""
     parse = {"int": int, "float": float, "str": str}
     types = {f.name: parse[f.type] for f in fields(StepRow)}
     with path.open(newline="") as file:
         return [
-            StepRow(**{k: (math.nan if v == "" else types[k](v)) for k, v in record.items()})
+            StepRow(**upgrade_row({k: (math.nan if v == "" else types[k](v)) for k, v in record.items()}))
             for record in csv.DictReader(file)
         ]

@@ -27,6 +27,7 @@ from bro_console.experiments.analysis import Study
 from bro_console.experiments.backends import default_workers, run_process_pool, run_ray
 from bro_console.experiments.config import ClassifierSource, ExperimentConfig
 from bro_console.experiments.report import Provenance, build_report
+from bro_console.experiments.trial import TrialResult
 from bro_console.experiments.results_io import (
     STEPS_CSV,
     load_trials,
@@ -96,6 +97,15 @@ def record_invocation(out: Path, provenance: Provenance, units_run: int) -> list
                     "machine": provenance.machine})
     write_atomic(path, json.dumps(history, indent=1) + "\n")
     return history
+
+
+def folder_study(config: ExperimentConfig, out: Path, finished: dict[str, TrialResult] | None = None) -> Study:
+    """The :class:`Study` of the units of ``config`` finished in ``out`` (``finished``: already loaded)."""
+    units = config.units()
+    finished = load_trials(out, units) if finished is None else finished
+    rows = [row for unit in units if unit.key in finished for row in finished[unit.key].rows]
+    complete = {(u.scene, u.trial, u.method) for u in units if u.key in finished and finished[u.key].status == "ok"}
+    return Study(rows, config.steps, complete)
 
 
 def run_experiment(
@@ -177,9 +187,8 @@ def _write_outputs(
     rows = [row for unit in units if unit.key in finished for row in finished[unit.key].rows]
     steps_csv = out / STEPS_CSV
     write_steps_csv(steps_csv, rows)
-    complete = {(u.scene, u.trial, u.method) for u in units if u.key in finished and finished[u.key].status == "ok"}
     failures = {k: r.error for k, r in finished.items() if r.status != "ok"}
-    study = Study(rows, config.steps, complete)
+    study = folder_study(config, out, finished)
     paths = {
         "auprc": figs.auprc_figure(study, list(config.methods), out / "auprc_per_step.png"),
         "incision": figs.incision_figure(study, list(config.methods), out / "incision_accuracy.png"),

@@ -1,18 +1,38 @@
 """Run one unit (scene, trial, method) headless and turn its step records into CSV rows.
 
-Per step t (SPEC section 6; the loop's metrics are taken against y_t before the step's incision):
+Per step t (SPEC sections 4 and 6; the loop's metrics are taken against y_t before the step's incision).
+Notation: y_t (N,) in {0, 1} the attachment truth; p_e(c | q) member e's class probabilities (classes
+0 not attached, 1 attached, 2 occluded), N_e members; V_c = {q : mean_e p_e(2 | q) <= 0.5} the points the
+classifier deems visible (non-occluded); V_r the points a ray cast from the camera reaches at
+observation time (the arm occludes too). AUPRC(S) is the average precision of a score over the points
+of S (:func:`bro_console.core.metrics.auprc`, equal to ``sklearn.metrics.average_precision_score``;
+1 when no point of S is attached). Every AUPRC over a subset S is NaN at a step where attachments
+exist but none lies in S (no positive to rank).
 
 * ``auprc``: AUPRC of the SBHM's mu_f over all query points (the paper's metric);
-* ``auprc_visible``: the same over the points the classifier deemed visible at t;
-* ``auprc_raw``: AUPRC of the raw classifier over those visible points: the mean over members of
-  p(attached) (for the noise study's single member, that member's noisy p(attached)); both visible
-  AUPRCs are NaN at a step where attachments exist but none is visible (no positive to rank);
-* ``member_tp`` / ``member_fp`` / ``member_fn``: each member's argmax == "attached" against y_t over the
-  visible points, summed over members (an in-loop precision / recall of the ensemble);
-* ``incision_candidates``, ``incision_accuracy`` (NaN without candidates), ``discs_left``, ``seconds``
-  (the step's summed stage timings).
+* ``auprc_visible``: AUPRC of mu_f over V_c;
+* ``auprc_visible_truth``: AUPRC of mu_f over V_r;
+* ``auprc_raw``: AUPRC over V_c of the raw classifier's hard label
+  h(q) = 1[argmax_c pbar(c | q) = 1], pbar = (1 / N_e) sum_e p_e, scored 0 / 1 (ties broken as
+  average precision does: all points of one score enter at one threshold). For the noise study's single
+  noisy member (N_e = 1) h is that member's class, the label the SBHM is fed, which is the paper's raw
+  baseline ("the raw classifier outputs ... over non-occluded points"). For an ensemble we take the
+  argmax of the mean probabilities (the ensemble's predicted class), not a majority of member votes;
+* ``auprc_raw_truth``: AUPRC of h over V_r;
+* ``auprc_raw_soft``: AUPRC over V_c of the continuous pbar(1 | q) (for the single member its noisy
+  p(attached)): a stronger baseline than the paper's, since it keeps the logit ranking the SBHM never sees;
+  ``auprc_raw_soft_truth``: the same over V_r;
+* ``member_tp`` / ``member_fp`` / ``member_fn``: each member's argmax == "attached" against y_t over V_c,
+  summed over members (an in-loop precision / recall of the ensemble);
+* ``incision_candidates``; ``incision_accuracy``: fraction of the candidates within 5 mm of the radius of
+  a disc still attached at t; ``incision_accuracy_any_disc``: the same against every original disc of the
+  scene, cut or not (SPEC section 4: the paper's "an attachment disk" reads either way); both NaN without
+  candidates;
+* ``q_star``: index of the query point q* the acquisition chose at t from the updated map (the next
+  retraction's), -1 at the last step (nothing proposed);
+* ``discs_left``, ``seconds`` (the step's summed stage timings), ``visible_points`` (|V_c|).
 
-A dissection that ends early because nothing is attached is padded to ``steps`` rows with AUPRC 1.0
+A dissection that ends early because nothing is attached is padded to ``steps`` rows with every AUPRC 1.0
 (the paper's convention for "nothing attached") and ``carried = 1``, so trials average over equal lengths.
 """
 
@@ -32,6 +52,18 @@ from bro_console.experiments.config import NOISE_METHOD, ClassifierSource, Trial
 ATTACHED = 1
 
 
+def record_masks(record: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The per-point ground truth a simulated step record carries (the only place that reads them).
+
+    Returns:
+        (y_t (N,) int64, V_c (N,) bool: the classifier's non-occluded points, V_r (N,) bool: the ray-cast
+        visible points), notation of the module docstring.
+    """
+    extras = record.extras
+    return (np.asarray(extras["truth"]).astype(np.int64), np.asarray(extras["visible"], dtype=bool),
+            np.asarray(extras["truth_visible"], dtype=bool))
+
+
 @dataclass(frozen=True)
 class StepRow:
     """One row of ``steps.csv`` (column meanings in the module docstring)."""
@@ -44,9 +76,15 @@ class StepRow:
     auprc: float
     auprc_visible: float
     auprc_raw: float
+    auprc_raw_soft: float
+    auprc_visible_truth: float
+    auprc_raw_truth: float
+    auprc_raw_soft_truth: float
     discs_left: int
     incision_candidates: int
     incision_accuracy: float
+    incision_accuracy_any_disc: float
+    q_star: int
     seconds: float
     visible_points: int
     member_tp: int
@@ -56,6 +94,17 @@ class StepRow:
 
 
 COLUMNS = tuple(f.name for f in fields(StepRow))
+
+_ADDED_IN_ISSUE_16 = ("auprc_visible_truth", "auprc_raw_truth", "auprc_raw_soft_truth", "incision_accuracy_any_disc")
+
+
+def upgrade_row(data: dict[str, Any]) -> dict[str, Any]:
+    """A row stored before issue 16 in today's columns: its ``auprc_raw`` was the soft score, so it moves
+    to ``auprc_raw_soft``; the columns it never measured are NaN (``q_star`` -1). Newer rows pass unchanged."""
+    if "auprc_raw_soft" in data:
+        return data
+    return {**data, **{name: math.nan for name in _ADDED_IN_ISSUE_16}, "auprc_raw_soft": data["auprc_raw"],
+            "auprc_raw": math.nan, "q_star": -1}
 
 
 @dataclass(frozen=True)
@@ -85,7 +134,8 @@ class TrialResult:
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "TrialResult":
-        rows = [StepRow(**{k: (math.nan if v is None else v) for k, v in r.items()}) for r in data["rows"]]
+        """Inverse of :meth:`to_json`; rows written before issue 16 are read through :func:`upgrade_row`."""
+        rows = [StepRow(**upgrade_row({k: (math.nan if v is None else v) for k, v in r.items()})) for r in data["rows"]]
         return cls(data["key"], rows, data["status"], data["error"], float(data["wall_s"]))
 
 
@@ -96,37 +146,57 @@ def _counts(probabilities: np.ndarray, truth: np.ndarray, visible: np.ndarray) -
             int(np.sum(~said_attached & attached)))
 
 
-def _visible_auprc(truth: np.ndarray, scores: np.ndarray, visible: np.ndarray) -> float:
-    """AUPRC over the visible points; NaN when attachments exist but none is visible (undefined there)."""
-    if truth.any() and not truth[visible].any():
+def subset_auprc(truth: np.ndarray, scores: np.ndarray, subset: np.ndarray) -> float:
+    """AUPRC of ``scores`` over the points of ``subset``; NaN when attachments exist but none lies in it."""
+    if truth.any() and not truth[subset].any():
         return math.nan
-    return auprc(truth[visible], scores[visible])
+    return auprc(truth[subset], scores[subset])
+
+
+def hard_label(probabilities: np.ndarray) -> np.ndarray:
+    """(N,) float 0 / 1: 1 where the argmax of the members' mean probabilities (N_e, N, 3) is "attached"."""
+    return (probabilities.mean(axis=0).argmax(axis=1) == ATTACHED).astype(np.float64)
+
+
+def _fraction(value: float | None) -> float:
+    return math.nan if value is None else float(value)
 
 
 def step_row(unit: TrialUnit, record: Any) -> StepRow:
     """The CSV row of one committed :class:`~bro_console.loop.records.StepRecord`."""
-    truth = np.asarray(record.extras["truth"]).astype(np.int64)
-    visible = np.asarray(record.extras["visible"], dtype=bool)
-    raw = record.probabilities[:, :, ATTACHED].mean(axis=0)
+    truth, visible, truth_visible = record_masks(record)
+    soft = record.probabilities[:, :, ATTACHED].mean(axis=0)
+    hard = hard_label(record.probabilities)
     tp, fp, fn = _counts(record.probabilities, truth, visible)
-    accuracy = record.metrics.incision_accuracy
+    q_star = record.proposal.acquisition_index
     return StepRow(
         scene=unit.scene, trial=unit.trial, method=unit.method, seed=unit.seed, step=record.index,
         auprc=float(record.metrics.auprc),
-        auprc_visible=_visible_auprc(truth, record.mu_f, visible),
-        auprc_raw=_visible_auprc(truth, raw, visible),
+        auprc_visible=subset_auprc(truth, record.mu_f, visible),
+        auprc_raw=subset_auprc(truth, hard, visible),
+        auprc_raw_soft=subset_auprc(truth, soft, visible),
+        auprc_visible_truth=subset_auprc(truth, record.mu_f, truth_visible),
+        auprc_raw_truth=subset_auprc(truth, hard, truth_visible),
+        auprc_raw_soft_truth=subset_auprc(truth, soft, truth_visible),
         discs_left=int(record.metrics.discs_left),
         incision_candidates=int(record.proposal.incision_indices.size),
-        incision_accuracy=math.nan if accuracy is None else float(accuracy),
+        incision_accuracy=_fraction(record.metrics.incision_accuracy),
+        incision_accuracy_any_disc=_fraction(record.metrics.incision_accuracy_any_disc),
+        q_star=-1 if q_star is None else int(q_star),
         seconds=record.total_seconds, visible_points=int(visible.sum()),
         member_tp=tp, member_fp=fp, member_fn=fn, carried=0,
     )
 
 
 def carried_row(unit: TrialUnit, step: int) -> StepRow:
-    """A padding row after the dissection finished (nothing attached: AUPRC 1.0 by convention)."""
-    return StepRow(unit.scene, unit.trial, unit.method, unit.seed, step, 1.0, 1.0, 1.0, 0, 0, math.nan, 0.0,
-                   0, 0, 0, 0, 1)
+    """A padding row after the dissection finished (nothing attached: every AUPRC 1.0 by convention)."""
+    return StepRow(
+        scene=unit.scene, trial=unit.trial, method=unit.method, seed=unit.seed, step=step,
+        auprc=1.0, auprc_visible=1.0, auprc_raw=1.0, auprc_raw_soft=1.0, auprc_visible_truth=1.0,
+        auprc_raw_truth=1.0, auprc_raw_soft_truth=1.0, discs_left=0, incision_candidates=0, incision_accuracy=math.nan,
+        incision_accuracy_any_disc=math.nan, q_star=-1, seconds=0.0, visible_points=0,
+        member_tp=0, member_fp=0, member_fn=0, carried=1,
+    )
 
 
 _ENSEMBLES: dict[ClassifierSource, Any] = {}

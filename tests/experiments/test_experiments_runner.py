@@ -39,7 +39,8 @@ def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config,
     assert {p.name for p in outputs.figures} == {"auprc_per_step.png", "noise_study.png", "incision_accuracy.png"}
     report = outputs.report.read_text()
     for needle in ("0.549", "0.681", "0.760", "0.343", "0.584", "ei - random", "bald - random", "bald - ei",
-                   "Noise study", "UNTRAINED", "Command: `pytest`"):
+                   "Noise study", "UNTRAINED", "Command: `pytest`", "SBHM - hard", "SBHM - soft", "any disc",
+                   "retraction planes centre"):
         assert needle in report, needle
     assert "![AUPRC per step](auprc_per_step.png)" in report
 
@@ -86,6 +87,10 @@ def test_presets_and_bad_input(untrained):
     assert quick.scenes == ("box", "cylinder", "ellipsoid") and "bald" in quick.methods and quick.noise_study
     assert preset("paper").trials == 30 and preset("paper").steps == 20
     assert preset("quick", trials=5).trials == 5
+    assert preset("quick").units()[0].loop_settings().plane_family == "centre"
+    assert preset("quick", plane_family="free").units()[0].loop_settings().plane_family == "free"
+    with pytest.raises(ValueError, match="plane_family"):
+        ExperimentConfig(plane_family="diagonal")
     with pytest.raises(ValueError, match="preset"):
         preset("huge")
     with pytest.raises(ValueError, match="methods"):
