@@ -68,7 +68,7 @@ def main() -> None:
         print(f"{stage:<14}" + "".join(f"{means.get(stage, 0.0):>30.3f}" for means, _ in results.values()))
     computation = {name: sum(v for s, v in means.items() if s not in PHYSICS) for name, (means, _) in results.items()}
     print(f"{'computation':<14}" + "".join(f"{computation[name]:>30.3f}" for name in results))
-    iterations = {name: [int(r.extras["em_iterations"][0]) for r in recs] for name, (_, recs) in results.items()}
+    iterations = {name: [int(r.em_iterations) for r in recs] for name, (_, recs) in results.items()}
     print("EM iterations per step: " + "; ".join(f"{k}: {v}" for k, v in iterations.items()))
     # Step 0 sees the same data in every configuration (later steps follow different q*).
     base = results["paper (20 EM iterations)"][1][0].mu_f

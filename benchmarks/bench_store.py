@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from bro_console.core.sbhm import SBHM
-from bro_console.loop.records import (
+from bro_console.records import (
     LabelCounts,
     OperatorDecision,
     Proposal,

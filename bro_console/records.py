@@ -7,6 +7,9 @@ plane, incision candidates), the operator's decisions, per-stage timings, the dr
 metrics and the random generator's state. Every array is validated here, once, at construction, so the
 store and the console can trust a record.
 
+This module sits at the bottom of the package (it imports nothing of bro_console but its version), so
+the loop that writes records and the store that keeps them both depend on it, not on each other.
+
 Index conventions: N query points (indices into the session's ``query_points``), N_e ensemble members,
 classes (0 not attached, 1 attached, 2 occluded) as in SPEC section 3.
 """
@@ -17,7 +20,7 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -26,8 +29,9 @@ from bro_console import __version__
 DECISION_KINDS = ("approve", "override", "skip", "pause", "stop")
 """Operator decisions at a gate (issue 5); an autonomous run records ``approve`` by ``"autonomous"``."""
 
-GATES = ("incision", "retraction")
-"""The two approval gates of a step: incise the candidates, then retract to reveal the next q*."""
+GATES = ("retraction", "incision")
+"""The two approval gates of a step, in the order a step reaches them: retract to expose q*, then incise
+the candidates the updated map proposes."""
 
 
 def _json_text(value: Any, name: str) -> str:
@@ -265,6 +269,42 @@ def restore_rng(state: dict[str, Any]) -> np.random.Generator:
 
 
 @dataclass(frozen=True, eq=False)
+class ExecutedRetraction:
+    """The retraction step t carried out (after any operator override), as opposed to the proposal for
+    step t + 1 that the record's :class:`Proposal` holds.
+
+    Attributes:
+        q_star_index: index of the exposed acquisition point q*_t.
+        plane: (3,) float64 (a, b, c), unit (a, b), the retraction plane a x + b y = c that was used.
+        performed: False when the arm did not move (the operator skipped the retraction, or the plane
+            lifted no observed tissue so q* was already in view).
+    """
+
+    q_star_index: int
+    plane: np.ndarray
+    performed: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.q_star_index, (int, np.integer)) or self.q_star_index < 0:
+            raise ValueError(f"ExecutedRetraction.q_star_index must be an int >= 0, got {self.q_star_index!r}")
+        plane = _array(self.plane, "ExecutedRetraction.plane", ndim=1, kind="f").astype(np.float64, copy=False)
+        if plane.shape != (3,) or (plane[0] == 0.0 and plane[1] == 0.0):
+            raise ValueError(f"ExecutedRetraction.plane must be (a, b, c) with (a, b) != 0, got {plane}")
+        object.__setattr__(self, "q_star_index", int(self.q_star_index))
+        object.__setattr__(self, "plane", plane)
+        object.__setattr__(self, "performed", bool(self.performed))
+
+
+def _optional_mask(value: np.ndarray | None, name: str, n: int, kind: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    array = _array(value, name, ndim=1, kind=kind)
+    if array.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {array.shape}")
+    return array
+
+
+@dataclass(frozen=True, eq=False)
 class StepRecord:
     """Everything step t of the loop produced (Algorithm 1), after the SBHM update.
 
@@ -278,14 +318,25 @@ class StepRecord:
             ``precision`` (d, d) (d = M + 1), all finite.
         mu_f: (N,) float in [0, 1], predictive p(y = 1 | q) at the query points.
         sigma_f: (N, N) float, Monte-Carlo covariance of f at the query points.
-        proposal: q*, retraction plane and incision candidates proposed at this step.
-        rng_state: the run's Generator state at the end of the step (:func:`rng_state`).
+        proposal: what this step proposed: its incision candidates, and q*_{t+1} and the plane of the
+            NEXT step's retraction (None at the last step); what this step executed is ``executed``.
+        rng_state: state of the step's acquisition generator, seeded by (seed, t, "acquire") before any
+            draw (:func:`rng_state`). Every random choice of a step comes from generators seeded by
+            (seed, step, purpose), so a resumed run needs no stored generator state; this one is kept
+            so that the random baseline's draw can be checked.
         decisions: the operator's decisions at this step's gates, in order.
         timings_s: seconds per stage (``"classify"``, ``"update"``, ...), finite and >= 0.
         driver_state: JSON-serialisable driver state (pose, jaw, faults, ...).
         metrics: AUPRC, discs left, incision accuracy where known.
         cloud_colors: (n, 3) uint8 RGB of the cloud's points, or None.
-        extras: further named arrays (numeric or bool), e.g. a visibility mask or EM xi for a warm start.
+        executed: the retraction this step carried out (q*_t and its plane), or None (old sessions).
+        visible: (N,) bool, the query points the ensemble saw (ensemble-mean p(occluded) <= 0.5).
+        cut: (N,) bool, every query point cut so far, this step's incision included.
+        acquisition: the acquisition function that chose ``proposal``'s q* ("" when unknown).
+        acquisition_values: (N,) float, that function's values on the grid (zeros at the last step).
+        em_iterations: EM iterations the SBHM update ran.
+        truth: (N,) int {0, 1}, the simulator's attachment map y_t before the incision (None on a robot).
+        truth_visible: (N,) bool, the query points the camera saw (ray cast, arm occluding; None on a robot).
         created_s: when the step finished, seconds since the epoch.
     """
 
@@ -303,7 +354,14 @@ class StepRecord:
     driver_state: dict[str, Any] = field(default_factory=dict)
     metrics: StepMetrics = field(default_factory=StepMetrics)
     cloud_colors: np.ndarray | None = None
-    extras: dict[str, np.ndarray] = field(default_factory=dict)
+    executed: ExecutedRetraction | None = None
+    visible: np.ndarray | None = None
+    cut: np.ndarray | None = None
+    acquisition: str = ""
+    acquisition_values: np.ndarray | None = None
+    em_iterations: int | None = None
+    truth: np.ndarray | None = None
+    truth_visible: np.ndarray | None = None
     created_s: float = field(default_factory=time.time)
 
     def __post_init__(self) -> None:
@@ -350,14 +408,28 @@ class StepRecord:
         _json_text(self.driver_state, "StepRecord.driver_state")
         if not isinstance(self.metrics, StepMetrics):
             raise ValueError("StepRecord.metrics must be a StepMetrics")
-        for name, value in self.extras.items():
-            if not isinstance(name, str) or not name.isidentifier():
-                raise ValueError(f"StepRecord.extras keys must be identifiers, got {name!r}")
-            _array(value, f"StepRecord.extras[{name!r}]", ndim=np.ndim(value), kind="biuf")
+        self._check_step_details(n_query)
         if not math.isfinite(self.created_s):
             raise ValueError("StepRecord.created_s must be finite")
         for name, value in (("cloud", cloud), ("probabilities", probabilities), ("mu_f", mu_f), ("sigma_f", sigma_f)):
             object.__setattr__(self, name, value)
+
+    def _check_step_details(self, n_query: int) -> None:
+        if self.executed is not None and not isinstance(self.executed, ExecutedRetraction):
+            raise ValueError("StepRecord.executed must be an ExecutedRetraction or None")
+        if self.executed is not None and self.executed.q_star_index >= n_query:
+            raise ValueError(f"StepRecord.executed.q_star_index {self.executed.q_star_index} is not in [0, {n_query})")
+        for name, kind in (("visible", "b"), ("cut", "b"), ("truth_visible", "b"), ("truth", "iu"),
+                           ("acquisition_values", "f")):
+            object.__setattr__(self, name, _optional_mask(getattr(self, name), f"StepRecord.{name}", n_query, kind))
+        if self.truth is not None and not np.isin(self.truth, (0, 1)).all():
+            raise ValueError("StepRecord.truth must hold only 0 and 1")
+        if not isinstance(self.acquisition, str):
+            raise ValueError(f"StepRecord.acquisition must be a string, got {self.acquisition!r}")
+        if self.em_iterations is not None:
+            if not isinstance(self.em_iterations, (int, np.integer)) or self.em_iterations < 0:
+                raise ValueError(f"StepRecord.em_iterations must be None or an int >= 0, got {self.em_iterations!r}")
+            object.__setattr__(self, "em_iterations", int(self.em_iterations))
 
     def _check_sbhm_state(self) -> None:
         state = self.sbhm_state
@@ -375,3 +447,33 @@ class StepRecord:
     def total_seconds(self) -> float:
         """Sum of the per-stage timings."""
         return float(sum(self.timings_s.values()))
+
+
+@dataclass(frozen=True)
+class StoredSession:
+    """A session row as a store lists it: its id, what was run, how many steps are committed."""
+
+    id: int
+    info: SessionInfo
+    n_steps: int
+    updated_s: float
+
+
+class StepStore(Protocol):
+    """What the loop needs of a session store (:class:`bro_console.store.SessionStore` implements it)."""
+
+    def create_session(self, info: SessionInfo) -> int:
+        """Insert a session row; its id."""
+        ...
+
+    def session(self, session_id: int) -> StoredSession:
+        """The session row (LookupError if there is none)."""
+        ...
+
+    def append_step(self, session_id: int, record: StepRecord) -> None:
+        """Write ``record`` as the session's next step, atomically."""
+        ...
+
+    def last_step(self, session_id: int) -> StepRecord | None:
+        """The last committed step, or None."""
+        ...

@@ -45,6 +45,24 @@ class CameraIntrinsics:
 
 
 @dataclass(frozen=True)
+class CameraPose:
+    """A depth camera's intrinsics and where it is.
+
+    Attributes:
+        intrinsics: pinhole intrinsics of the depth image.
+        camera_to_scene: (4, 4) float64 rigid transform, camera frame (OpenCV: x right, y down,
+            z forward) -> scene frame.
+    """
+
+    intrinsics: CameraIntrinsics
+    camera_to_scene: np.ndarray
+
+    def __post_init__(self) -> None:
+        if np.shape(self.camera_to_scene) != (4, 4):
+            raise ValueError(f"camera_to_scene must have shape (4, 4), got {np.shape(self.camera_to_scene)}")
+
+
+@dataclass(frozen=True)
 class RGBDFrame:
     """One aligned colour + depth frame.
 

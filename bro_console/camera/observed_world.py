@@ -7,19 +7,9 @@ observation; it shows what was seen, not a model of the tissue.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
-
-
-@dataclass(frozen=True)
-class ObservedCamera:
-    """The camera pose and intrinsics of the frames."""
-
-    intrinsics: CameraIntrinsics
-    camera_to_scene: np.ndarray
+from bro_console.camera.frames import CameraPose, RGBDFrame
 
 
 class ObservedWorld:
@@ -32,7 +22,7 @@ class ObservedWorld:
     """
 
     def __init__(self, frame: RGBDFrame, query_points: np.ndarray, tissue: np.ndarray) -> None:
-        self.camera = ObservedCamera(frame.intrinsics, frame.camera_to_scene)
+        self.camera = CameraPose(frame.intrinsics, frame.camera_to_scene)
         q = np.asarray(query_points, dtype=np.float64)
         self._xs, self._ys = np.unique(q[:, 0]), np.unique(q[:, 1])
         if len(self._xs) * len(self._ys) != len(q):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+
 HELP = "Print a worked example of the core: SBHM updates, posterior, incision candidates, next retraction."
 
 
@@ -11,7 +13,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", type=int, default=20, help="query grid is GRID x GRID at 5 mm (default 20)")
     parser.add_argument("--steps", type=int, default=3, help="number of sequential updates (default 3)")
     parser.add_argument("--members", type=int, default=20, help="ensemble members voting per point (default 20)")
-    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "bald", "random"], help="acquisition function")
+    parser.add_argument("--acq", default="ei", choices=ACQUISITION_FUNCTIONS, help="acquisition function")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
 
 

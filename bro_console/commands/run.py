@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+
 HELP = "Run a headless simulated dissection (Algorithm 1), printing per-step metrics; resumable."
 
 
@@ -13,7 +15,7 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``run`` and ``serve``: the loop's settings."""
     parser.add_argument("--scene", default="box", help="box, cylinder, ellipsoid or a scene TOML path (default box)")
     parser.add_argument("--seed", type=int, default=7, help="scene and run seed (default 7)")
-    parser.add_argument("--acq", default="ei", choices=["ei", "nei", "ucb", "bald", "random"], help="acquisition function")
+    parser.add_argument("--acq", default="ei", choices=ACQUISITION_FUNCTIONS, help="acquisition function")
     parser.add_argument("--eps", type=float, default=None, help="acquisition eps (default: paper's per function)")
     parser.add_argument("--gamma", type=float, default=1e4, help="SBHM RBF gamma, m^-2 (default 1e4)")
     parser.add_argument("--prior-variance", type=float, default=1e4, help="SBHM prior variance (default 1e4)")
@@ -62,7 +64,7 @@ def _step_line(record) -> str:
 
 def _step_json(record, query_points) -> dict:
     m = record.metrics
-    q_star = record.extras["executed_q_star"][0]
+    q_star = record.executed.q_star_index
     return {
         "step": record.index, "discs_left": m.discs_left, "auprc": m.auprc, "incision_accuracy": m.incision_accuracy,
         "q_star": [float(v) for v in query_points[q_star][:2]], "q_star_index": int(q_star),

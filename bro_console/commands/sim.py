@@ -31,12 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _parse_plane(text: str) -> RetractionPlane:
     try:
         a, b, c = (float(v) for v in text.split(","))
+        return RetractionPlane.from_coefficients(a, b, c)
     except ValueError as err:
-        raise ValueError(f"--plane: expected 'a,b,c', got {text!r}") from err
-    norm = float(np.hypot(a, b))
-    if not norm > 0.0:
-        raise ValueError(f"--plane: (a, b) must not be zero, got {text!r}")
-    return RetractionPlane((a / norm, b / norm), c / norm)
+        raise ValueError(f"--plane: expected 'a,b,c' with (a, b) not zero, got {text!r}") from err
 
 
 def run(args: argparse.Namespace) -> int:

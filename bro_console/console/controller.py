@@ -1,9 +1,14 @@
 """Connect the operator console to a dissection loop: loop events -> views, operator commands -> decisions.
 
-The loop runs in its own thread; the console's callbacks run on viser's worker threads. Commands are
-turned into :class:`~bro_console.loop.gates.Decision` objects and offered to the loop, which validates
-them (a refusal's reason goes back to the tab that sent the command); nothing reaches the robot until the
-loop accepts an approval. The emergency stop is handled directly in the callback, never queued.
+Threads: the loop runs in its own thread (``dissection-loop``), the only one that changes the loop; the
+console's callbacks run on viser's worker threads and only put commands into the loop's queue
+(:mod:`bro_console.loop.shared_state`) and read its snapshots: a decision is validated by the loop thread
+and a refusal's reason goes back to the tab that sent it; nothing reaches the robot until the loop thread
+accepts an approval. The emergency stop is handled directly in the callback, never queued. Loop events
+arrive on the event bus's thread and only mark the view dirty; the ``console-refresh`` thread redraws;
+the ``console-animation`` thread replays a retraction's frames on its own timer. The controller's own
+shared fields (the fault text, the records seen, whether an operator is browsing) are touched under its
+lock only.
 
 Step-through: ``ShowStep`` shows a stored step (from the session store, or the loop's own records when
 there is no store) without re-running anything; the next loop event brings the live view back.
@@ -12,6 +17,7 @@ there is no store) without re-running anything; the next loop event brings the l
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 from dataclasses import replace
 from typing import Any
@@ -21,16 +27,22 @@ import numpy as np
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
-from bro_console.console.view_state import ACQUISITION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh, CameraPose, ConsoleView
+from bro_console.camera.frames import CameraPose
+from bro_console.console.view_state import ACQUISITION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh, ConsoleView
+from bro_console.camera.observed_world import ObservedWorld
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.events import LoopEvent
 from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
-from bro_console.loop.records import StepRecord
+from bro_console.records import StepRecord
+from bro_console.robot.arm_mesh import ArmMesh
+from bro_console.robot.driver import RetractionMotion, SimulatedBackend
+from bro_console.robot.sim_driver import SimDriver
+from bro_console.sim.dissection import SimulatedDissection
 
 LOG = logging.getLogger(__name__)
 
 
-def arm_link_meshes(arm: Any, joints: np.ndarray, jaw_rad: float) -> tuple[ArmLinkMesh, ...]:
+def arm_link_meshes(arm: ArmMesh, joints: np.ndarray, jaw_rad: float) -> tuple[ArmLinkMesh, ...]:
     """The arm's visual meshes at a joint state, one :class:`ArmLinkMesh` per geometry of the URDF scene.
 
     Args:
@@ -55,50 +67,61 @@ class ConsoleController:
         loop: the dissection loop.
         console: the operator console.
         store: the session store the loop records into (for step-through), or None.
-        world: the simulated scene that supplies the tissue mesh and the camera (default: the driver's
-            ``sim``, for the simulator backend).
-        arm: the arm model drawn at the driver's joint state (default: the driver's ``arm``, else the
-            generated PSM model).
+        world: the scene that supplies the tissue mesh and the camera: a simulated one, or the surface as
+            the camera saw it (default: the driver's world when it is a simulated backend).
+        arm: the arm model drawn at the driver's joint state (default: a :class:`SimDriver`'s own, else
+            the generated PSM model).
         confirmation: the dVRK driver's incision hand-off; while it waits, Approve means "cut made"
             and Skip "not cut".
     """
 
-    def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None, world: Any | None = None,
-                 arm: Any | None = None, confirmation: Any | None = None) -> None:
-        from bro_console.robot.arm_mesh import ArmMesh
-
+    def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None,
+                 world: SimulatedDissection | ObservedWorld | None = None, arm: ArmMesh | None = None,
+                 confirmation: Any | None = None) -> None:
         self.loop = loop
         self.console = console
         self.store = store
-        self.world = world if world is not None else getattr(loop.driver, "sim", None)
-        self.arm = arm if arm is not None else getattr(loop.driver, "arm", None) or ArmMesh()
+        if world is None and isinstance(loop.driver, SimulatedBackend):
+            world = loop.driver.world
+        self.world = world
+        if arm is None:
+            arm = loop.driver.arm if isinstance(loop.driver, SimDriver) else ArmMesh()
+        self.arm = arm
         self.confirmation = confirmation
-        self.records: dict[int, StepRecord] = {}
         self._lock = threading.RLock()
-        self._thread: threading.Thread | None = None
+        self._records: dict[int, StepRecord] = {}
         self._fault: str | None = None
         self._browsing = False  # an operator is looking at a stored step: live updates wait
+        self._thread: threading.Thread | None = None
         self._dirty = threading.Event()
         self._closed = threading.Event()
+        self._motions: queue.Queue[RetractionMotion] = queue.Queue(maxsize=1)
         self._unsubscribe = loop.subscribe(self._on_event)
         self._camera = self._camera_pose()
 
-    # ------------------------------------------------------------------ geometry of the scene
-    def _sim(self) -> Any | None:
-        return self.world
+    @property
+    def fault(self) -> str | None:
+        """Why the last step was not completed (None once the loop moves on)."""
+        with self._lock:
+            return self._fault
 
+    @property
+    def records(self) -> dict[int, StepRecord]:
+        """A copy of the step records this controller has seen, by index."""
+        with self._lock:
+            return dict(self._records)
+
+    # ------------------------------------------------------------------ geometry of the scene
     def _camera_pose(self) -> CameraPose | None:
-        sim = self._sim()
-        if sim is None:
+        if self.world is None:
             return None
-        camera = sim.camera
+        camera = self.world.camera
         return CameraPose(camera.intrinsics, camera.camera_to_scene)
 
     def _tissue(self) -> tuple[np.ndarray, np.ndarray]:
-        sim = self._sim()
-        if sim is None:
-            raise ValueError("the console needs a tissue surface: only simulated scenes are drawn as meshes")
-        vertices, faces = sim.surface()
+        if self.world is None:
+            raise ValueError("the console needs a tissue surface: a simulated scene or an observed one")
+        vertices, faces = self.world.surface()
         return np.asarray(vertices), np.asarray(faces)
 
     def _arm(self) -> tuple[ArmLinkMesh, ...]:
@@ -109,14 +132,11 @@ class ConsoleController:
         return arm_link_meshes(self.arm, state.positions, state.jaw_rad)
 
     def _cut_discs(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        sim = self._sim()
-        if getattr(sim, "scene", None) is None:  # an observed world has no known discs
+        sim = self.world
+        if not isinstance(sim, SimulatedDissection):  # an observed world has no known discs
             return None, None
-        cut = [d for i, d in enumerate(sim.scene.discs) if i not in sim.active_discs]
-        if not cut:
-            return None, None
-        centres = np.array([[*d.centre[:2], 0.0] for d in cut])
-        return centres, np.array([d.radius_m for d in cut])
+        cut = sim.cut_discs()
+        return sim.disc_geometry(cut) if cut else (None, None)
 
     # ------------------------------------------------------------------ views
     def _record_view(self, record: StepRecord, pending_gate: str | None, status: str) -> ConsoleView:
@@ -124,7 +144,7 @@ class ConsoleController:
         centres, radii = self._cut_discs()
         return view_from_record(
             record, query_points=self.loop.query_points, tissue_vertices=vertices, tissue_faces=faces,
-            acquisition=self.loop.acquisition, ground_truth=record.extras.get("truth"), pending_gate=pending_gate,
+            acquisition=record.acquisition or self.loop.acquisition, ground_truth=record.truth, pending_gate=pending_gate,
             latest_step=max(self.loop.step_index, record.index), cut_disc_centres=centres,
             cut_disc_radii=radii, arm_links=self._arm(), camera=self._camera, status=status)
 
@@ -141,14 +161,13 @@ class ConsoleController:
 
     def live_view(self) -> ConsoleView:
         """What the loop is doing now: the last step's map with the pending proposal, if any."""
-        gate, proposal = self.loop.pending()
-        step = self.loop.step_index
-        status = self._status(gate, step)
+        snap = self.loop.snapshot()
+        gate, proposal, step = snap.gate, snap.proposal, snap.step_index
+        status = self._status(snap)
         last = self.loop.last_record
         view = self._record_view(last, gate, status) if last is not None else self._prior_view(status)
         # The live step is the one in progress: its map is the last committed step's posterior.
-        view = replace(view, step=step, latest_step=step, mode=self.loop.mode,
-                       acquisition_function=self.loop.acquisition)
+        view = replace(view, step=step, latest_step=step, mode=snap.mode, acquisition_function=snap.acquisition)
         if isinstance(proposal, RetractionProposal):
             view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
@@ -170,21 +189,23 @@ class ConsoleController:
         q = self.loop.query_points
         return np.unique(np.argmin(np.linalg.norm(q[None, :, :2] - points[:, None, :2], axis=2), axis=1))
 
-    def _status(self, gate: str | None, step: int) -> str:
-        if self._cut_requested() is not None:
-            return (f"step {step}: cut at the {len(self._cut_requested())} pink points, then Approve "
+    def _status(self, snap: Any) -> str:
+        step, requested = snap.step_index, self._cut_requested()
+        if requested is not None:
+            return (f"step {step}: cut at the {len(requested)} pink points, then Approve "
                     "(Skip if they were not cut)")
-        if self.loop.emergency_stopped:
+        if snap.emergency_stopped:
             return f"step {step}: EMERGENCY STOP - the arm is halted"
-        if self.loop.finished:
+        if snap.finished:
             return f"finished after {step} steps"
-        if gate is not None:
-            return f"step {step}: {gate} proposed, waiting for the operator's approval"
-        if self._fault is not None:
-            return f"step {step}: not completed ({self._fault}); nothing was recorded. Resume to try again"
-        if self.loop.paused:
+        if snap.gate is not None:
+            return f"step {step}: {snap.gate} proposed, waiting for the operator's approval"
+        fault = self.fault
+        if fault is not None:
+            return f"step {step}: not completed ({fault}); nothing was recorded. Resume to try again"
+        if snap.paused:
             return f"step {step}: paused"
-        return f"step {step}: {self.loop.state}"
+        return f"step {step}: {snap.state}"
 
     def refresh(self) -> None:
         """Redraw the live view for every browser (unless someone is stepping through stored steps)."""
@@ -203,7 +224,7 @@ class ConsoleController:
             if self._dirty.wait(timeout=0.2):
                 self._dirty.clear()
                 self.refresh()
-            elif self.loop.state == "retracting" and not hasattr(self.loop.driver, "sim"):
+            elif self.loop.state == "retracting" and not isinstance(self.loop.driver, SimulatedBackend):
                 self._move_arm()  # a real (or emulated) arm: follow its measured joints while it moves
 
     def _move_arm(self) -> None:
@@ -216,20 +237,20 @@ class ConsoleController:
             pass
 
     def _on_event(self, event: LoopEvent) -> None:
-        if event.kind == "fault":
-            self._fault = str(event.data.get("reason"))
-        elif event.kind in ("step", "proposal"):
-            self._fault = None
-        if event.kind == "step":
-            record = event.data["record"]
-            with self._lock:
-                self.records[record.index] = record
+        with self._lock:
+            if event.kind == "fault":
+                self._fault = str(event.data.get("reason"))
+            elif event.kind in ("step", "proposal"):
+                self._fault = None
+            if event.kind == "step":
+                record = event.data["record"]
+                self._records[record.index] = record
                 self._browsing = False  # the loop moved on: show it
-                update = getattr(self.world, "update", None)
-                if update is not None:  # an observed (not simulated) world: show what the camera saw
-                    update(record.cloud)
-        if event.kind == "state" and event.data.get("state") == "observing" and not self._browsing:
-            self._animate_retraction()
+                if isinstance(self.world, ObservedWorld):  # not simulated: show what the camera saw
+                    self.world.update(record.cloud)
+            browsing = self._browsing
+        if event.kind == "state" and event.data.get("state") == "observing" and not browsing:
+            self._queue_animation()
         if event.kind in ("step", "proposal", "state", "fault", "finished"):
             self._dirty.set()
 
@@ -237,33 +258,38 @@ class ConsoleController:
         """Ask for a redraw from any thread (e.g. when the driver hands an incision to the operator)."""
         self._dirty.set()
 
-    def _animate_retraction(self, frame_s: float = 0.08) -> None:
-        """Play the solver's load steps of the retraction that just finished (simulation only), with the
-        arm following the trajectory's carry waypoints.
+    def _queue_animation(self) -> None:
+        """Hand the retraction that just finished (simulation only) to the animation thread; a newer one
+        replaces one still waiting."""
+        motion = self.loop.driver.last_motion() if isinstance(self.loop.driver, SimulatedBackend) else None
+        if motion is None:
+            return
+        try:
+            self._motions.get_nowait()
+        except queue.Empty:
+            pass
+        self._motions.put_nowait(motion)
+
+    def _animator(self, frame_s: float = 0.08) -> None:
+        """Play each queued retraction's load steps, the arm following the carry waypoints.
 
         The quasi-static solve returns all its load-step states at once, so the tissue is animated from
         rest to the held shape right after the solve rather than while it runs.
         """
-        driver = self.loop.driver
-        retraction = getattr(driver, "last_retraction", None)
-        if retraction is None or self.console.view is None:
-            return
-        trajectory = getattr(driver, "last_trajectory", None)
-        carry = None if trajectory is None else trajectory.carry_positions
-        for k, frame in enumerate(retraction.frames, start=1):
-            arm = None
-            if carry is not None:
-                waypoint = carry[round(k / len(retraction.frames) * (len(carry) - 1))]
-                try:
-                    joints = driver.kinematics.wrist_straight_joints(waypoint)
-                    arm = arm_link_meshes(self.arm, joints, float(trajectory.jaw_rad[-1]))
-                except ValueError:  # a waypoint off the wrist-straight model: keep the arm where it is
-                    arm = None
+        while not self._closed.is_set():
             try:
-                self.console.animate(frame, arm_links=arm)
-            except ValueError:  # the view on screen is not this tissue (e.g. a stored step)
-                return
-            threading.Event().wait(frame_s)
+                motion = self._motions.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            for frame, joints in zip(motion.tissue_frames, motion.arm_joints):
+                if self._closed.is_set() or self._motions.qsize():
+                    break
+                arm = None if joints is None else arm_link_meshes(self.arm, joints, motion.jaw_rad)
+                try:
+                    self.console.animate(frame, arm_links=arm)
+                except ValueError:  # the view on screen is not this tissue (e.g. a stored step)
+                    break
+                self._closed.wait(frame_s)
 
     # ------------------------------------------------------------------ commands
     def on_command(self, command: oc.OperatorCommand) -> None:
@@ -301,7 +327,7 @@ class ConsoleController:
             loop.set_mode(command.mode)
         elif isinstance(command, oc.SetAcquisition):
             try:
-                loop.set_acquisition(command.name)
+                loop.set_acquisition(command.name)  # queued: applied by the loop thread at its next stage boundary
             except ValueError as error:
                 self.console.refuse(command, str(error))
         elif isinstance(command, oc.ShowStep):
@@ -310,9 +336,9 @@ class ConsoleController:
         self.refresh()
 
     def _submit(self, command: oc.OperatorCommand, decision: Decision) -> None:
-        gate, _ = self.loop.pending()
-        if command.step != self.loop.step_index and gate is not None:
-            self.console.refuse(command, f"that was step {command.step}; step {self.loop.step_index} is pending now")
+        snap = self.loop.snapshot()
+        if command.step != snap.step_index and snap.gate is not None:
+            self.console.refuse(command, f"that was step {command.step}; step {snap.step_index} is pending now")
             return
         result = self.loop.submit(decision)
         if not result.accepted:
@@ -354,6 +380,7 @@ class ConsoleController:
         """Show the first view and run the loop in a background thread."""
         self.refresh()
         threading.Thread(target=self._refresher, name="console-refresh", daemon=True).start()
+        threading.Thread(target=self._animator, name="console-animation", daemon=True).start()
         self._thread = threading.Thread(target=self._run, name="dissection-loop", daemon=True)
         self._thread.start()
 
@@ -364,10 +391,9 @@ class ConsoleController:
                 if self.loop.finished or self.loop.emergency_stopped:
                     break
                 # A fault or refused observation: wait for the operator (resume) before trying again.
-                self.loop.pause()
-                self.refresh()
-                while self.loop.paused and not self.loop.emergency_stopped:
-                    threading.Event().wait(0.2)
+                self.refresh_soon()
+                if not self.loop.hold():
+                    break
         self.refresh()
 
     def join(self, timeout_s: float | None = None) -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bro_console.camera.frames import CameraIntrinsics, look_at
+from bro_console.camera.frames import CameraIntrinsics, CameraPose, look_at
 from bro_console.console import view_state as vs
 
 
@@ -69,6 +69,6 @@ def demo_view(step: int = 0, *, latest_step: int | None = None, seed: int = 7, s
                 vs.CLASSIFIER_VOTES: votes, vs.OCCLUSION: occluded, vs.GROUND_TRUTH: truth},
         cloud_points=cloud, acquisition_index=q_star, retraction_plane=(a, b, c), lifted_mask=lifted,
         incision_candidates=candidates, cut_disc_centres=np.array([[-0.035, -0.02, 0.0]]),
-        cut_disc_radii=np.array([0.012]), camera=vs.CameraPose(cam, camera_to_scene),
+        cut_disc_radii=np.array([0.012]), camera=CameraPose(cam, camera_to_scene),
         latest_step=latest_step, auprc=min(1.0, 0.45 + 0.12 * step), discs_left=max(0, 2 - step // 2),
         mode="supervised", acquisition_function="ei", pending_gate="retraction", status="waiting for approval")

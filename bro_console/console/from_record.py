@@ -1,4 +1,4 @@
-"""A stored step (:class:`~bro_console.loop.records.StepRecord`) as a :class:`ConsoleView`.
+"""A stored step (:class:`~bro_console.records.StepRecord`) as a :class:`ConsoleView`.
 
 The record holds the map and the decision; the scene around it (tissue surface, arm, camera, cut discs) comes
 from the simulator or the robot and is passed in. Used for live steps and for step-through of a stored
@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from bro_console.camera.frames import CameraPose
 from bro_console.console import view_state as vs
 from bro_console.core.acquisition import acquisition_values
-from bro_console.loop.records import StepRecord
+from bro_console.core.retraction import RetractionPlane
+from bro_console.records import StepRecord
 
 
 def record_layers(record: StepRecord, *, acquisition: str = "ei",
@@ -50,7 +52,7 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
                      pending_gate: vs.Gate | None = None, mode: str | None = None,
                      latest_step: int | None = None,
                      cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
-                     arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: vs.CameraPose | None = None,
+                     arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: CameraPose | None = None,
                      status: str = "") -> vs.ConsoleView:
     """Everything the console shows for ``record``.
 
@@ -73,10 +75,9 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         q = np.column_stack([q, np.zeros(len(q))])
     plane = lifted = None
     if record.proposal.plane is not None:
-        a, b, c = record.proposal.plane
-        norm = float(np.hypot(a, b))
-        plane = (float(a) / norm, float(b) / norm, float(c) / norm)
-        lifted = q[:, :2] @ np.array(plane[:2]) >= plane[2]
+        retraction = RetractionPlane.from_coefficients(*record.proposal.plane)
+        plane = retraction.as_tuple()
+        lifted = retraction.lifted(q)
     centres = np.zeros((0, 3)) if cut_disc_centres is None else np.asarray(cut_disc_centres, dtype=np.float64)
     radii = np.zeros(0) if cut_disc_radii is None else np.asarray(cut_disc_radii, dtype=np.float64)
     return vs.ConsoleView(

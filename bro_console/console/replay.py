@@ -13,8 +13,9 @@ import numpy as np
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
-from bro_console.console.view_state import CameraPose, ConsoleView
-from bro_console.loop.records import StepRecord
+from bro_console.camera.frames import CameraPose
+from bro_console.console.view_state import ConsoleView
+from bro_console.records import StepRecord
 from bro_console.store import Replay
 
 
@@ -29,13 +30,11 @@ def stored_step_view(record: StepRecord, query_points: np.ndarray, sim: Any, acq
     """
     vertices, faces = sim.surface()
     removed = record.driver_state.get("removed_discs", [])
-    discs = [sim.scene.discs[i] for i in removed]
-    centres = np.array([[*d.centre[:2], 0.0] for d in discs]) if discs else None
-    radii = np.array([d.radius_m for d in discs]) if discs else None
+    centres, radii = sim.disc_geometry(removed) if removed else (None, None)
     decisions = ", ".join(f"{d.gate} {d.kind} by {d.operator}" for d in record.decisions)
     return view_from_record(
         record, query_points=query_points, tissue_vertices=vertices, tissue_faces=faces,
-        acquisition=acquisition, ground_truth=record.extras.get("truth"), latest_step=n_steps - 1,
+        acquisition=acquisition, ground_truth=record.truth, latest_step=n_steps - 1,
         cut_disc_centres=centres, cut_disc_radii=radii,
         camera=CameraPose(sim.camera.intrinsics, sim.camera.camera_to_scene),
         status=f"replay: step {record.index} of {n_steps - 1} ({decisions or 'no decisions'})")

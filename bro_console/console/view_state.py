@@ -12,7 +12,7 @@ from typing import Literal
 
 import numpy as np
 
-from bro_console.camera.frames import CameraIntrinsics
+from bro_console.camera.frames import CameraPose
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
 POSTERIOR_MEAN = "posterior_mean"
@@ -46,24 +46,6 @@ class ArmLinkMesh:
         _check_mesh(f"arm link {self.name!r}", self.vertices, self.faces)
         if np.shape(self.link_to_scene) != (4, 4):
             raise ValueError(f"link_to_scene of {self.name!r} must have shape (4, 4), got {np.shape(self.link_to_scene)}")
-
-
-@dataclass(frozen=True)
-class CameraPose:
-    """The depth camera that observes the tissue.
-
-    Attributes:
-        intrinsics: pinhole intrinsics of the depth image.
-        camera_to_scene: (4, 4) float64 rigid transform, camera frame (OpenCV: x right, y down,
-            z forward) -> scene frame.
-    """
-
-    intrinsics: CameraIntrinsics
-    camera_to_scene: np.ndarray
-
-    def __post_init__(self) -> None:
-        if np.shape(self.camera_to_scene) != (4, 4):
-            raise ValueError(f"camera_to_scene must have shape (4, 4), got {np.shape(self.camera_to_scene)}")
 
 
 @dataclass(frozen=True)

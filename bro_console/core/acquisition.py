@@ -25,14 +25,13 @@ moment match; it has no eps.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import erfcx, ndtr
 
 from bro_console.core.information import bald_from_moments, bald_from_samples
 
-ACQUISITION_FUNCTIONS = ("ei", "nei", "ucb", "random", "bald")
-DEFAULT_EPS = {"ei": 1.0, "nei": 1.0, "ucb": 2.0}
 _SQRT_HALF_PI = np.sqrt(np.pi / 2.0)
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 
@@ -145,19 +144,6 @@ def upper_confidence_bound(mu: np.ndarray, cov: np.ndarray, eps: float = 2.0) ->
     return mu + eps * _std(np.diag(cov))
 
 
-def _log_ei_scores(mu: np.ndarray, cov: np.ndarray, eps: float, noisy: bool) -> np.ndarray:
-    best = int(np.argmax(mu))
-    sigma = noisy_sigma(cov, best) if noisy else _std(np.diag(cov))
-    return log_expected_improvement_from_moments(mu - mu[best] - eps, sigma)
-
-
-_SCORES: dict[str, Callable[[np.ndarray, np.ndarray, float], np.ndarray]] = {
-    "ei": lambda mu, cov, eps: _log_ei_scores(mu, cov, eps, noisy=False),
-    "nei": lambda mu, cov, eps: _log_ei_scores(mu, cov, eps, noisy=True),
-    "ucb": upper_confidence_bound,
-}
-
-
 def information_gain(mu: np.ndarray, cov: np.ndarray, samples: np.ndarray | None = None) -> np.ndarray:
     """BALD(q) = I(y; w | q) in nats: from ``samples`` (S, N) when given, else from (mu, diag cov).
 
@@ -174,6 +160,81 @@ def information_gain(mu: np.ndarray, cov: np.ndarray, samples: np.ndarray | None
     return bald_from_samples(samples)
 
 
+Scores = Callable[[np.ndarray, np.ndarray, float, "np.ndarray | None"], np.ndarray]
+"""(mu, cov, eps, samples) -> (N,) values; eps is ignored by functions without one."""
+
+
+def _log_ei_scores(noisy: bool) -> Scores:
+    def scores(mu: np.ndarray, cov: np.ndarray, eps: float, samples: np.ndarray | None) -> np.ndarray:
+        best = int(np.argmax(mu))
+        sigma = noisy_sigma(cov, best) if noisy else _std(np.diag(cov))
+        return log_expected_improvement_from_moments(mu - mu[best] - eps, sigma)
+
+    return scores
+
+
+@dataclass(frozen=True)
+class AcquisitionSpec:
+    """One acquisition function, everything every part of the package needs to know about it.
+
+    Attributes:
+        name: the name used in settings, the CLI, the store and the study ("ei", ...).
+        label: how people read it ("EI", "noisy EI", ...).
+        default_eps: the paper's eps (EI 1.0, nEI 1.0, UCB 2.0); None for functions without one.
+        values: (mu, cov, eps, samples) -> the function's value on the grid (what the console draws).
+        ranking: (mu, cov, eps, samples) -> the score q* maximises (log EI for EI and nEI: the same
+            argmax without underflow); None for the random baseline (q* uniform over the grid).
+        in_paper: whether the paper evaluates it (BALD is our addition).
+        colour: matplotlib colour of its curves in the study's figures.
+    """
+
+    name: str
+    label: str
+    default_eps: float | None
+    values: Scores
+    ranking: Scores | None
+    in_paper: bool
+    colour: str
+
+    def eps_or_default(self, eps: float | None) -> float:
+        """``eps`` if given, else the paper's; 0.0 for functions without one."""
+        if eps is not None:
+            return float(eps)
+        return 0.0 if self.default_eps is None else self.default_eps
+
+
+def _zeros(mu: np.ndarray, cov: np.ndarray, eps: float, samples: np.ndarray | None) -> np.ndarray:
+    return np.zeros_like(mu)
+
+
+ACQUISITIONS: dict[str, AcquisitionSpec] = {
+    spec.name: spec
+    for spec in (
+        AcquisitionSpec("ei", "EI", 1.0, lambda mu, cov, eps, _: expected_improvement(mu, cov, eps),
+                        _log_ei_scores(noisy=False), True, "tab:blue"),
+        AcquisitionSpec("nei", "noisy EI", 1.0, lambda mu, cov, eps, _: noisy_expected_improvement(mu, cov, eps),
+                        _log_ei_scores(noisy=True), True, "tab:orange"),
+        AcquisitionSpec("ucb", "UCB", 2.0, lambda mu, cov, eps, _: upper_confidence_bound(mu, cov, eps),
+                        lambda mu, cov, eps, _: upper_confidence_bound(mu, cov, eps), True, "tab:green"),
+        AcquisitionSpec("random", "random (no acquisition)", None, _zeros, None, True, "tab:gray"),
+        AcquisitionSpec("bald", "BALD (information gain)", None,
+                        lambda mu, cov, _, samples: information_gain(mu, cov, samples),
+                        lambda mu, cov, _, samples: information_gain(mu, cov, samples), False, "tab:red"),
+    )
+}
+"""The acquisition registry: the one place an acquisition function is named and described."""
+
+ACQUISITION_FUNCTIONS: tuple[str, ...] = tuple(ACQUISITIONS)
+PAPER_ACQUISITIONS: tuple[str, ...] = tuple(name for name, spec in ACQUISITIONS.items() if spec.in_paper)
+
+
+def acquisition_spec(name: str) -> AcquisitionSpec:
+    """The registry entry of ``name``; ValueError naming the known ones otherwise."""
+    if name not in ACQUISITIONS:
+        raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
+    return ACQUISITIONS[name]
+
+
 def acquisition_values(
     name: str, mu: np.ndarray, cov: np.ndarray, eps: float | None = None, samples: np.ndarray | None = None
 ) -> np.ndarray:
@@ -181,16 +242,9 @@ def acquisition_values(
 
     ``samples`` (S, N), optional, is used by "bald" only (see :func:`information_gain`).
     """
-    if name not in ACQUISITION_FUNCTIONS:
-        raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
+    spec = acquisition_spec(name)
     mu, cov = _check_moments(mu, cov)
-    if name == "random":
-        return np.zeros_like(mu)
-    if name == "bald":
-        return information_gain(mu, cov, samples)
-    eps = DEFAULT_EPS[name] if eps is None else float(eps)
-    functions = {"ei": expected_improvement, "nei": noisy_expected_improvement, "ucb": upper_confidence_bound}
-    return functions[name](mu, cov, eps)
+    return spec.values(mu, cov, spec.eps_or_default(eps), samples)
 
 
 def select_acquisition_point(
@@ -205,31 +259,27 @@ def select_acquisition_point(
     """Index of q* = argmax over the grid of the named acquisition function (exhaustive search).
 
     "random" is the paper's no-acquisition baseline: q* uniform over the (allowed) grid. EI and nEI are
-    ranked on log EI (same argmax, no underflow); if EI is exactly zero everywhere (all sigma = 0 and no
-    improvement) the highest mu breaks the tie. Ties resolve to the lowest index.
+    ranked on log EI (same argmax, no underflow); if the ranking score is nowhere finite (EI exactly zero
+    everywhere: all sigma = 0 and no improvement) the highest mu breaks the tie. Ties resolve to the
+    lowest index.
 
     Args:
-        name: one of "ei", "nei", "ucb", "random", "bald".
+        name: a registry name (:data:`ACQUISITION_FUNCTIONS`).
         mu: (N,) predictive mean; cov: (N, N) predictive covariance.
         rng: random generator (used only by "random").
         eps: exploration parameter; default the paper's (EI 1.0, nEI 1.0, UCB 2.0).
         allowed: optional (N,) bool mask of eligible query points.
         samples: optional (S, N) Monte-Carlo draws of f, used by "bald" only (else its moment form).
     """
-    if name not in ACQUISITION_FUNCTIONS:
-        raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
+    spec = acquisition_spec(name)
     mu, cov = _check_moments(mu, cov)
     mask = np.ones(mu.shape[0], dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
     if mask.shape != mu.shape or not mask.any():
         raise ValueError(f"allowed must be a (N,) bool mask with at least one True, got shape {mask.shape}")
     candidates = np.flatnonzero(mask)
-    if name == "random":
+    if spec.ranking is None:
         return int(rng.choice(candidates))
-    if name == "bald":
-        scores = information_gain(mu, cov, samples)[candidates]
-    else:
-        eps = DEFAULT_EPS[name] if eps is None else float(eps)
-        scores = _SCORES[name](mu, cov, eps)[candidates]
+    scores = spec.ranking(mu, cov, spec.eps_or_default(eps), samples)[candidates]
     if not np.isfinite(scores).any():
         scores = mu[candidates]
     return int(candidates[int(np.argmax(scores))])

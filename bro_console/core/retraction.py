@@ -54,6 +54,19 @@ class RetractionPlane:
         object.__setattr__(self, "offset", float(self.offset))
 
     @classmethod
+    def from_coefficients(cls, a: float, b: float, c: float) -> "RetractionPlane":
+        """The plane a x + b y = c given at any scale: (a, b, c) / ||(a, b)||.
+
+        Raises:
+            ValueError: a coefficient is not finite or (a, b) = 0.
+        """
+        a, b, c = float(a), float(b), float(c)
+        norm = float(np.hypot(a, b))
+        if not (np.isfinite(norm) and np.isfinite(c)) or norm < 1e-12:
+            raise ValueError(f"plane must be finite (a, b, c) with (a, b) != 0, got {(a, b, c)}")
+        return cls((a / norm, b / norm), c / norm)
+
+    @classmethod
     def from_angle(cls, theta: float, offset: float) -> "RetractionPlane":
         """Plane with normal (cos theta, sin theta) and offset c."""
         return cls((float(np.cos(theta)), float(np.sin(theta))), offset)

@@ -346,10 +346,7 @@ class SBHM:
             self.cholesky_factor(), z, lower=True, trans="T", check_finite=False
         )
         f = sigmoid(phi @ weights)
-        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
-        s2 = np.einsum("ij,ij->j", projected, projected)
-        mu_f = sigmoid((phi @ self.mean) / np.sqrt(1.0 + np.pi * s2 / 8.0))
-        return mu_f, np.cov(f)
+        return self.predict_mean(points), np.cov(f)
 
     # ------------------------------------------------------------------ persistence
     def to_dict(self) -> dict[str, np.ndarray | float | int]:

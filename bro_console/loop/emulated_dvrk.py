@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.loop.engine import DissectionLoop
-from bro_console.loop.records import SessionInfo
+from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 
 

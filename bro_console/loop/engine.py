@@ -1,18 +1,23 @@
-"""The dissection loop (paper Algorithm 1) as an explicit step machine with approval gates.
+"""The dissection loop (paper Algorithm 1) as a thin sequencer of pure stages, with approval gates.
 
-One step t:
+One step t (each arrow a stage of :mod:`bro_console.loop.stages` or a driver command):
 
-    retraction gate (q*_t, plane_t)  ->  retract  ->  observe (RGB-D -> cloud)  ->  classify
+    retraction gate (q*_t, plane_t)  ->  plan trajectory  ->  retract  ->  observe  ->  classify
     ->  update SBHM  ->  predict (mu_f, Sigma_f)  ->  propose incision  ->  incision gate  ->  incise
-    ->  release  ->  propose q*_{t+1} (acquisition) and plane_{t+1} (planner)  ->  record
+    ->  release  ->  measure  ->  propose q*_{t+1} and plane_{t+1}  ->  record  ->  commit
 
 The run ends when nothing is attached (simulation), the operator stops it, or after ``max_steps``.
 Step 0's q* is drawn uniformly at random (Algorithm 1, "initialize") and planned on the prior map.
 
-State safety: every quantity a step changes (the SBHM, the pending proposal, the cut points, the step
-counter) is computed on copies and committed only after the step's record is in the session store, so a
-driver fault, bad observation (NaN or empty cloud) or crash mid-step leaves the loop exactly at the
-last committed step: it can simply run the step again, or be resumed from the store.
+State safety: the loop's state (the SBHM, the cut points, the pending proposal, the step counter, the
+acquisition function) is one frozen :class:`CommittedState`. Stages compute on copies; the step's record
+is stored, and only then does :meth:`DissectionLoop._commit` replace the committed state, in one
+assignment. A driver fault, bad observation (NaN or empty cloud), a crash or an e-stop anywhere before
+that leaves the loop exactly at the last committed step: it can run the step again, or be resumed from
+the store.
+
+Threads: see :mod:`bro_console.loop.shared_state`. The thread that calls :meth:`DissectionLoop.step`
+is the loop thread; operator commands reach it through one queue; other threads read snapshots.
 
 Randomness: each step draws from generators seeded by (seed, step, purpose), so a resumed run makes
 exactly the choices an uninterrupted one would.
@@ -25,22 +30,21 @@ Points already cut are not proposed again.
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bro_console.camera.frames import RGBDFrame, depth_to_cloud
-from bro_console.camera.segmentation import segment_tissue
-from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, acquisition_values, select_acquisition_point
-from bro_console.core.incision import candidates_with_rule
-from bro_console.core.metrics import auprc
-from bro_console.core.retraction import plan_retraction
+from bro_console.core.acquisition import acquisition_spec
+from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM
+from bro_console.loop import stages
 from bro_console.loop.events import EventBus, LoopEvent
 from bro_console.loop.gates import (
     Decision,
@@ -50,23 +54,36 @@ from bro_console.loop.gates import (
     RetractionProposal,
     apply_incision_override,
     apply_retraction_override,
-    normalised_plane,
 )
-from bro_console.loop.records import (
+from bro_console.loop.settings import LoopSettings
+from bro_console.loop.shared_state import (
+    Command,
+    CommandResult,
+    Decide,
+    LoopSnapshot,
+    Pause,
+    Resume,
+    SetAcquisition,
+    SetMode,
+    SharedLoopState,
+)
+from bro_console.loop.stages import Classifier, LoopError
+from bro_console.records import (
+    DECISION_KINDS,
+    ExecutedRetraction,
+    LabelCounts,
     OperatorDecision,
     Proposal,
     SessionInfo,
-    StepMetrics,
     StepRecord,
+    StepStore,
     rng_state,
 )
-from bro_console.loop.records import LabelCounts
-from bro_console.loop.settings import LoopSettings
-from bro_console.perception.observations import observations as build_observations
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault
+from bro_console.robot.driver import DriverFault, GroundTruth, RobotDriver, SimulatedBackend
+
+__all__ = ["STATES", "CommittedState", "DissectionLoop", "LoopError", "StageTimer", "StepOutcome"]
 from bro_console.robot.ik import SerialKinematics
-from bro_console.robot.trajectory import RetractionTrajectory, default_grasp_point, plan_retraction_trajectory
 
 LOG = logging.getLogger(__name__)
 
@@ -77,30 +94,29 @@ STATES = (
     "awaiting-incision", "incising", "releasing", "recording", "paused", "fault", "stopped", "done",
 )
 
-
-class LoopError(RuntimeError):
-    """A step could not be completed (bad observation, classifier failure); nothing was committed."""
-
-
-class Classifier(Protocol):
-    """What the loop needs of the attachment classifier (see :mod:`bro_console.perception.ensemble`)."""
-
-    def predict_proba(self, cloud: np.ndarray, query_points: np.ndarray) -> np.ndarray: ...
+DECISION_TIMEOUT_S = 10.0
+"""How long :meth:`DissectionLoop.submit` waits for the loop thread to take a decision."""
 
 
-@dataclass(frozen=True)
-class GroundTruth:
-    """Simulation truth at one moment.
+@dataclass(frozen=True, eq=False)
+class CommittedState:
+    """Everything that moves the loop from step t to t + 1, replaced as a whole by the commit.
 
     Attributes:
-        attached: (N,) int64 y_t in {0, 1}.
-        discs_left: attachment discs still attached.
-        visible: (N,) bool, query points the camera sees now (ray cast, the arm occluding), or None.
+        step_index: the next step to run.
+        sbhm: the map after the last committed step.
+        cut: (N,) bool, query points cut so far.
+        last_record: the last committed step's record, or None.
+        next_retraction: the proposal of the next step, or None when finished.
+        finished: nothing attached, stopped by the operator, or the step limit reached.
     """
 
-    attached: np.ndarray
-    discs_left: int
-    visible: np.ndarray | None = None
+    step_index: int
+    sbhm: SBHM
+    cut: np.ndarray
+    last_record: StepRecord | None
+    next_retraction: RetractionProposal | None
+    finished: bool
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,6 +127,29 @@ class StepOutcome:
     reason: str = ""
 
 
+class _StepStopped(Exception):
+    """The operator stopped the run at a gate (nothing of this step is committed)."""
+
+
+class StageTimer:
+    """Times the stages of one step and announces each stage's state (``with timer.stage(name):``)."""
+
+    def __init__(self, announce: Callable[[str], None]) -> None:
+        self.seconds: dict[str, float] = {}
+        self._announce = announce
+
+    @contextmanager
+    def stage(self, name: str, state: str | None = None) -> Iterator[None]:
+        """Time the block as ``name``; announce ``state`` (a :data:`STATES` entry) first, if given."""
+        if state is not None:
+            self._announce(state)
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - start
+
+
 def _step_rng(seed: int, step: int, purpose: str) -> np.random.Generator:
     return np.random.default_rng([seed, step, _PURPOSE[purpose]])
 
@@ -119,25 +158,27 @@ class DissectionLoop:
     """Algorithm 1 against any driver (simulator or dVRK), with gates, events and a session store.
 
     Args:
-        driver: a robot driver (``observe``, ``execute_retraction``, ``release``, ``execute_incision``,
-            ``stop``, ``state_json``; simulation drivers also ``ground_truth``).
+        driver: the robot driver; a :class:`~bro_console.robot.driver.SimulatedBackend` also gives the
+            ground truth (metrics), the tissue centre and a state to resume from.
         classifier: the attachment classifier (``predict_proba(cloud, query_points)`` -> (N_e, N, 3)).
         query_points: (N, 3) float64, metres, scene frame, z = 0: the grid Q (also the SBHM hinges).
         settings: the run's :class:`LoopSettings`.
         store: optional session store; with it every step is committed in one transaction.
         session_id: the session to append to (created from ``session_info`` when None).
         session_info: the session row to create (scene, backend); settings and seed are filled in.
-        kinematics: the arm's kinematics for trajectory planning (default: the driver's, else the DH
-            model of the PSM at the default placement).
+        kinematics: the arm's kinematics for trajectory planning (default: the DH model of the PSM at the
+            default placement).
+        tissue_centre: (2,) the point the "centre" planes pass through, metres (default: the driver's
+            when it is simulated, else the centroid of the query points).
     """
 
     def __init__(
         self,
-        driver: Any,
+        driver: RobotDriver,
         classifier: Classifier,
         query_points: np.ndarray,
         settings: LoopSettings,
-        store: Any | None = None,
+        store: StepStore | None = None,
         session_id: int | None = None,
         session_info: SessionInfo | None = None,
         kinematics: SerialKinematics | None = None,
@@ -146,29 +187,17 @@ class DissectionLoop:
         q = np.asarray(query_points, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
             raise ValueError(f"query_points must be a finite (N, 3) array, got shape {q.shape}")
+        if tissue_centre is None:
+            tissue_centre = driver.tissue_centre() if isinstance(driver, SimulatedBackend) else q[:, :2].mean(axis=0)
         self.driver = driver
-        self.kinematics = kinematics or getattr(driver, "kinematics", None) or DhKinematics()
+        self.kinematics: SerialKinematics = kinematics or DhKinematics()
         self.classifier = classifier
         self.query_points = q
-        self.tissue_centre = q[:, :2].mean(axis=0) if tissue_centre is None else np.asarray(tissue_centre, np.float64)[:2]
+        self.tissue_centre = np.asarray(tissue_centre, dtype=np.float64).reshape(-1)[:2]
         self.settings = settings
         self.store = store
         self.events = EventBus()
-        self.sbhm = SBHM(q, gamma=settings.gamma, prior_variance=settings.prior_variance)
-        self.step_index = 0
-        self.cut = np.zeros(q.shape[0], dtype=bool)
-        self.last_record: StepRecord | None = None
-        self.state = "idle"
-        self.paused = False
-        self._estop = threading.Event()
-        self._cond = threading.Condition()
-        self._pending_gate: str | None = None
-        self._pending: RetractionProposal | IncisionProposal | None = None
-        self._decision: Decision | None = None
-        self._gate_context: GateContext | None = None
-        self.mode = settings.mode
-        self.acquisition = settings.acquisition
-        self.finished = False
+        self._shared = SharedLoopState(LoopSnapshot(mode=settings.mode, acquisition=settings.acquisition))
         self.session_id = session_id
         if store is not None and session_id is None:
             info = session_info or SessionInfo(scene="unknown", settings={}, seed=settings.seed, robot_backend="unknown")
@@ -176,209 +205,441 @@ class DissectionLoop:
                                            "tissue_centre": [float(v) for v in self.tissue_centre]},
                            seed=settings.seed, query_points=q)
             self.session_id = store.create_session(info)
-        self.next_retraction = self._initial_proposal()
+        sbhm = SBHM(q, gamma=settings.gamma, prior_variance=settings.prior_variance)
+        self._committed = CommittedState(0, sbhm, np.zeros(q.shape[0], dtype=bool), None,
+                                         self._initial_proposal(sbhm), False)
 
     # ------------------------------------------------------------------ resume
     @classmethod
-    def from_store(cls, store: Any, session_id: int, driver: Any, classifier: Classifier) -> "DissectionLoop":
-        """Continue a stored session from its last committed step with exactly the same state."""
+    def from_store(cls, store: StepStore, session_id: int, driver: RobotDriver,
+                   classifier: Classifier) -> "DissectionLoop":
+        """Continue a stored session from its last committed step with exactly the same state.
+
+        The acquisition function is the one the last step used (an operator may have changed it mid-run).
+        """
         stored = store.session(session_id)
         settings = LoopSettings.from_json(stored.info.settings["loop"])
         if stored.info.query_points is None:
             raise ValueError(f"session {session_id} has no query points; it cannot be resumed")
         centre = stored.info.settings.get("tissue_centre")
-        loop = cls(driver, classifier, stored.info.query_points, settings, store=store, session_id=session_id,
-                   tissue_centre=None if centre is None else np.asarray(centre, np.float64))
+        query_points = np.asarray(stored.info.query_points, dtype=np.float64)
+        if query_points.shape[1] == 2:
+            query_points = np.column_stack([query_points, np.zeros(len(query_points))])
         last = store.last_step(session_id)
+        if last is not None and last.acquisition:
+            settings = replace(settings, acquisition=last.acquisition)
+        loop = cls(driver, classifier, query_points, settings, store=store, session_id=session_id,
+                   tissue_centre=None if centre is None else np.asarray(centre, np.float64))
         if last is None:
             return loop
-        loop.sbhm = SBHM.from_dict(last.sbhm_state)
-        loop.step_index = last.index + 1
-        loop.cut = np.asarray(last.extras["cut"], dtype=bool)
-        loop.last_record = last
-        if hasattr(driver, "restore"):
+        if last.cut is None:
+            raise ValueError(f"session {session_id} step {last.index} has no cut mask; it cannot be resumed")
+        if isinstance(driver, SimulatedBackend):
             driver.restore(last.driver_state)
-        if last.proposal.acquisition_index is None:
-            loop.finished = True
-            loop.next_retraction = None
-        else:
-            loop.next_retraction = loop._proposal_from_record(last)
+        finished = last.proposal.acquisition_index is None
+        loop._committed = CommittedState(
+            last.index + 1, SBHM.from_dict(last.sbhm_state), np.asarray(last.cut, dtype=bool), last,
+            None if finished else loop._proposal_from_record(last), finished)
+        loop._shared.update(step_index=last.index + 1, finished=finished)
         return loop
 
     def _proposal_from_record(self, record: StepRecord) -> RetractionProposal:
-        plane = normalised_plane(tuple(record.proposal.plane))
+        assert record.proposal.plane is not None and record.proposal.acquisition_index is not None
+        plane = RetractionPlane.from_coefficients(*record.proposal.plane)
         lifted = plane.lifted(self.query_points)
         return RetractionProposal(record.proposal.acquisition_index, plane, lifted, float(record.mu_f[lifted].sum()))
 
-    # ------------------------------------------------------------------ proposals
-    def _initial_proposal(self) -> RetractionProposal:
+    def _initial_proposal(self, sbhm: SBHM) -> RetractionProposal:
         rng = _step_rng(self.settings.seed, 0, "init")
         q_star = int(rng.integers(self.query_points.shape[0]))
-        return self._plan(q_star, self.sbhm.predict_mean(self.query_points), 0)
+        return stages.plan(self.query_points, sbhm.predict_mean(self.query_points), q_star, self.settings,
+                           self.tissue_centre, _step_rng(self.settings.seed, 0, "plan"))
 
-    def _plan(self, q_star: int, p_attached: np.ndarray, step: int) -> RetractionProposal:
-        rng = _step_rng(self.settings.seed, step, "plan")
-        plan = plan_retraction(self.query_points, p_attached, q_star, self.settings.plane_samples, rng,
-                               family=self.settings.plane_family, centre=self.tissue_centre)
-        return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost)
+    # ------------------------------------------------------------------ committed state (read-only)
+    @property
+    def committed(self) -> CommittedState:
+        """The state after the last committed step."""
+        return self._committed
 
-    # ------------------------------------------------------------------ operator interface
-    def subscribe(self, callback: Callable[[LoopEvent], None]) -> Callable[[], None]:
-        """Receive every later :class:`LoopEvent` on a thread of its own; returns an unsubscribe function."""
-        return self.events.subscribe(callback)
+    @property
+    def step_index(self) -> int:
+        """The next step to run."""
+        return self._committed.step_index
 
-    def pending(self) -> tuple[str | None, RetractionProposal | IncisionProposal | None]:
-        """The gate waiting for a decision ("retraction" / "incision" / None) and its proposal."""
-        with self._cond:
-            return (self._pending_gate, self._pending) if self._pending_gate is not None else (None, None)
+    @property
+    def sbhm(self) -> SBHM:
+        """The map after the last committed step."""
+        return self._committed.sbhm
 
-    def submit(self, decision: Decision) -> DecisionResult:
-        """Offer a decision to the pending gate (thread-safe). Invalid decisions are refused with a reason."""
-        with self._cond:
-            if self._pending_gate is None:
-                return self._refuse(decision, "no proposal is waiting for a decision")
-            if decision.gate != self._pending_gate:
-                return self._refuse(decision, f"the pending proposal is a {self._pending_gate}, not a {decision.gate}")
-            if decision.kind not in ("approve", "override", "skip", "pause", "stop"):
-                return self._refuse(decision, f"unknown decision kind {decision.kind!r}")
-            if decision.kind == "override":
-                try:
-                    if isinstance(self._pending, RetractionProposal):
-                        self._pending = apply_retraction_override(self._pending, decision, self._gate_context)
-                    else:
-                        self._pending = apply_incision_override(self._pending, decision)
-                except (ValueError, TypeError) as error:
-                    return self._refuse(decision, str(error))
-                self._overrides.append(decision)
-                self._publish("proposal", {"gate": self._pending_gate, "proposal": self._pending, "overridden": True})
-                return DecisionResult(True)
-            if decision.kind == "pause":
-                self.paused = True
-                self._publish("state", {"state": "paused"})
-                return DecisionResult(True)
-            # The gate closes now: a second click (or a script racing the loop thread) cannot decide twice.
-            self._decision, self._pending_gate = decision, None
-            self._cond.notify_all()
-            return DecisionResult(True)
+    @property
+    def cut(self) -> np.ndarray:
+        """(N,) bool, query points cut so far."""
+        return self._committed.cut
 
-    def _refuse(self, decision: Decision, reason: str) -> DecisionResult:
-        self._publish("refused", {"decision": decision, "reason": reason})
-        return DecisionResult(False, reason)
+    @property
+    def last_record(self) -> StepRecord | None:
+        """The last committed record, or None."""
+        return self._committed.last_record
 
-    def pause(self) -> None:
-        """Hold at the next gate (in any mode) until :meth:`resume`."""
-        with self._cond:
-            self.paused = True
-        self._publish("state", {"state": "paused"})
+    @property
+    def next_retraction(self) -> RetractionProposal | None:
+        """The next step's retraction proposal (None when finished)."""
+        return self._committed.next_retraction
 
-    def resume(self) -> None:
-        """Release a pause; in autonomous mode a waiting gate then approves."""
-        with self._cond:
-            self.paused = False
-            self._cond.notify_all()
-        self._publish("state", {"state": self.state})
+    @property
+    def finished(self) -> bool:
+        """The dissection is over."""
+        return self._committed.finished
 
-    def set_mode(self, mode: str) -> None:
-        """Switch between "autonomous" and "supervised" (takes effect at the next gate)."""
-        if mode not in ("autonomous", "supervised"):
-            raise ValueError(f"mode must be 'autonomous' or 'supervised', got {mode!r}")
-        with self._cond:
-            self.mode = mode
-            self._cond.notify_all()
+    # ------------------------------------------------------------------ shared state (any thread)
+    def snapshot(self) -> LoopSnapshot:
+        """The loop as other threads may see it (immutable)."""
+        return self._shared.snapshot()
 
-    def set_acquisition(self, name: str) -> None:
-        """Change the acquisition function used for the next proposals."""
-        if name not in ACQUISITION_FUNCTIONS:
-            raise ValueError(f"acquisition must be one of {ACQUISITION_FUNCTIONS}, got {name!r}")
-        self.acquisition = name
+    @property
+    def state(self) -> str:
+        """The current stage's state (one of :data:`STATES`)."""
+        return self._shared.snapshot().state
 
-    def emergency_stop(self) -> None:
-        """Halt the driver at once, from any thread and in any state; the run stops (the store is intact)."""
-        self._estop.set()
-        try:
-            self.driver.stop()
-        finally:
-            with self._cond:
-                self._cond.notify_all()
-            self._set_state("stopped")
+    @property
+    def paused(self) -> bool:
+        """Whether the loop holds at gates."""
+        return self._shared.snapshot().paused
+
+    @property
+    def mode(self) -> str:
+        """"autonomous" or "supervised", as the loop thread last applied it."""
+        return self._shared.snapshot().mode
+
+    @property
+    def acquisition(self) -> str:
+        """The acquisition function for the next proposals, as the loop thread last applied it."""
+        return self._shared.snapshot().acquisition
 
     @property
     def emergency_stopped(self) -> bool:
         """True after :meth:`emergency_stop`."""
-        return self._estop.is_set()
+        return self._shared.emergency_stopped
+
+    def pending(self) -> tuple[str | None, RetractionProposal | IncisionProposal | None]:
+        """The gate waiting for a decision ("retraction" / "incision" / None) and its proposal."""
+        snap = self._shared.snapshot()
+        return (snap.gate, snap.proposal) if snap.gate is not None else (None, None)
+
+    def command_log(self) -> tuple:
+        """The audit trail of applied operator commands (:class:`~bro_console.loop.shared_state.AppliedCommand`)."""
+        return self._shared.audit()
+
+    def subscribe(self, callback: Callable[[LoopEvent], None]) -> Callable[[], None]:
+        """Receive every later :class:`LoopEvent` on a thread of its own; returns an unsubscribe function."""
+        return self.events.subscribe(callback)
+
+    # ------------------------------------------------------------------ operator commands (any thread)
+    def put(self, command: Command) -> Future[CommandResult]:
+        """Queue an operator command for the loop thread; the future says what it did with it."""
+        return self._shared.put(command)
+
+    def submit(self, decision: Decision, timeout_s: float = DECISION_TIMEOUT_S) -> DecisionResult:
+        """Offer a decision to the gate it names and wait for the loop thread's answer.
+
+        Refused at once when no gate is open; refused (and withdrawn from the queue) when the loop thread
+        does not take it within ``timeout_s``.
+        """
+        if self._shared.snapshot().gate is None:
+            result = DecisionResult(False, "no proposal is waiting for a decision")
+            self._publish("refused", {"decision": decision, "reason": result.reason})
+            return result
+        future = self._shared.put(Decide(decision))
+        try:
+            answer = future.result(timeout=timeout_s)
+        except FutureTimeout:
+            if future.cancel():
+                return DecisionResult(False, f"the loop did not take the decision within {timeout_s:g} s")
+            answer = future.result()
+        return DecisionResult(answer.accepted, answer.reason)
+
+    def pause(self) -> Future[CommandResult]:
+        """Hold at the next gate (in any mode) until :meth:`resume` (queued for the loop thread)."""
+        return self.put(Pause())
+
+    def resume(self) -> Future[CommandResult]:
+        """Release a pause; in autonomous mode a waiting gate then approves (queued)."""
+        return self.put(Resume())
+
+    def set_mode(self, mode: str) -> Future[CommandResult]:
+        """Switch between "autonomous" and "supervised" (queued; ValueError at once for another mode)."""
+        if mode not in ("autonomous", "supervised"):
+            raise ValueError(f"mode must be 'autonomous' or 'supervised', got {mode!r}")
+        return self.put(SetMode(mode))
+
+    def set_acquisition(self, name: str) -> Future[CommandResult]:
+        """Use ``name`` for the next proposals (queued; ValueError at once for an unknown name)."""
+        acquisition_spec(name)
+        return self.put(SetAcquisition(name))
+
+    def emergency_stop(self) -> None:
+        """Halt the driver at once, from any thread and in any state; the run stops (the store is intact).
+
+        Never queued: the flag is latched and the driver stopped on the calling thread.
+        """
+        self._shared.latch_emergency_stop()
+        try:
+            self.driver.stop()
+        finally:
+            self._publish("state", {"state": "stopped"})
+
+    # ------------------------------------------------------------------ commands (the loop thread)
+    def _service(self, gate: "_OpenGate | None" = None) -> None:
+        """Apply every queued command, oldest first (on the loop thread only)."""
+        for sequence, command, future in self._shared.take():
+            result = self._apply(command, gate, sequence)
+            self._shared.record(sequence, command, result)
+            future.set_result(result)
+
+    def _apply(self, command: Command, gate: "_OpenGate | None", sequence: int) -> CommandResult:
+        if isinstance(command, Pause):
+            self._shared.update(paused=True)
+            self._publish("state", {"state": "paused"})
+        elif isinstance(command, Resume):
+            self._shared.update(paused=False)
+            self._publish("state", {"state": self.state})
+        elif isinstance(command, SetMode):
+            self._shared.update(mode=command.mode)
+        elif isinstance(command, SetAcquisition):
+            self._shared.update(acquisition=command.name)
+        else:
+            reason = self._decide(command.decision, gate)
+            if reason:
+                self._publish("refused", {"decision": command.decision, "reason": reason})
+                return CommandResult(False, reason, sequence)
+        return CommandResult(True, "", sequence)
+
+    def _decide(self, decision: Decision, gate: "_OpenGate | None") -> str:
+        """Apply ``decision`` to the open gate; the refusal's reason, or "" when accepted."""
+        if gate is None:
+            return "no proposal is waiting for a decision"
+        if decision.gate_id is not None and decision.gate_id != gate.gate_id:
+            return (f"that decision was for proposal {decision.gate_id}; proposal {gate.gate_id} "
+                    f"({gate.name}) is pending now")
+        if decision.gate != gate.name:
+            return f"the pending proposal is a {gate.name}, not a {decision.gate}"
+        if decision.kind not in DECISION_KINDS:
+            return f"unknown decision kind {decision.kind!r}"
+        if decision.kind == "override":
+            try:
+                if isinstance(gate.proposal, RetractionProposal):
+                    assert gate.context is not None
+                    gate.proposal = apply_retraction_override(gate.proposal, decision, gate.context)
+                else:
+                    gate.proposal = apply_incision_override(gate.proposal, decision)
+            except (ValueError, TypeError) as error:
+                return str(error)
+            gate.overrides.append(decision)
+            self._shared.update(proposal=gate.proposal)
+            self._publish("proposal", {"gate": gate.name, "proposal": gate.proposal, "overridden": True})
+        elif decision.kind == "pause":
+            self._shared.update(paused=True)
+            self._publish("state", {"state": "paused"})
+        else:
+            gate.decision = decision
+        return ""
 
     # ------------------------------------------------------------------ gates
-    def _gate(self, gate: str, proposal: RetractionProposal | IncisionProposal, context: GateContext | None) -> tuple[Decision, RetractionProposal | IncisionProposal, list[Decision]]:
-        with self._cond:
-            self._pending_gate, self._pending, self._decision = gate, proposal, None
-            self._gate_context, self._overrides = context, []
-            self._set_state(f"awaiting-{gate}")
-            self._publish("proposal", {"gate": gate, "proposal": proposal, "overridden": False})
-            while True:
-                if self._estop.is_set():
-                    decision = Decision(gate, "stop", "emergency-stop")
-                    break
-                if self._decision is not None:
-                    decision = self._decision
-                    break
-                if self.mode == "autonomous" and not self.paused:
-                    decision = Decision(gate, "approve", "autonomous")
-                    break
-                self._cond.wait(timeout=0.25)
-            final, overrides = self._pending, self._overrides
-            self._pending_gate, self._pending, self._decision = None, None, None
-        self._publish("decision", {"gate": gate, "decision": decision})
-        return decision, final, overrides
+    def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal,
+              context: GateContext | None) -> "_OpenGate":
+        gate = _OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
+        self._shared.update(gate=name, gate_id=gate.gate_id, proposal=proposal, state=f"awaiting-{name}")
+        self._publish("state", {"state": f"awaiting-{name}"})
+        self._publish("proposal", {"gate": name, "proposal": proposal, "overridden": False, "gate_id": gate.gate_id})
+        while True:
+            self._service(gate)
+            snap = self._shared.snapshot()
+            if self._shared.emergency_stopped:
+                gate.decision = Decision(name, "stop", "emergency-stop")
+            elif gate.decision is None and snap.mode == "autonomous" and not snap.paused:
+                gate.decision = Decision(name, "approve", "autonomous")
+            if gate.decision is not None:
+                break
+            self._shared.wait(0.25)
+        self._shared.update(gate=None, proposal=None)
+        self._publish("decision", {"gate": name, "decision": gate.decision})
+        return gate
 
     # ------------------------------------------------------------------ the step
     def run(self, max_steps: int | None = None) -> list[StepRecord]:
         """Run steps until done, stopped or ``max_steps`` more steps; returns the committed records."""
         records: list[StepRecord] = []
         limit = self.settings.max_steps if max_steps is None else min(self.settings.max_steps, self.step_index + max_steps)
-        while not self.finished and self.step_index < limit and not self._estop.is_set():
+        while not self.finished and self.step_index < limit and not self.emergency_stopped:
             outcome = self.step()
             if outcome.record is None:
                 break
             records.append(outcome.record)
         return records
 
+    def hold(self) -> bool:
+        """On the loop thread, after a step was not completed: pause and apply operator commands until
+        Resume (True) or the emergency stop (False)."""
+        self._shared.update(paused=True)
+        self._publish("state", {"state": "paused"})
+        while self.paused and not self.emergency_stopped:
+            self._service()
+            self._shared.wait(0.25)
+        return not self.emergency_stopped
+
     def step(self) -> StepOutcome:
         """Run one step of Algorithm 1. Returns the committed record, or a reason nothing was committed."""
-        if self.finished or self.next_retraction is None:
+        self._service()
+        committed = self._committed
+        if committed.finished or committed.next_retraction is None:
             return StepOutcome(None, "the dissection is finished")
-        if self._estop.is_set():
+        if self.emergency_stopped:
             return StepOutcome(None, "emergency stop")
-        t, settings = self.step_index, self.settings
-        timings: dict[str, float] = {}
-        decisions: list[OperatorDecision] = []
-        mu_prev = self.last_record.mu_f if self.last_record is not None else self.sbhm.predict_mean(self.query_points)
-        context = GateContext(self.query_points, mu_prev, settings.plane_samples, [settings.seed, t, _PURPOSE["override"]],
-                              settings.plane_family, self.tissue_centre)
-        decision, retraction, overrides = self._gate("retraction", self.next_retraction, context)
-        decisions += [self._operator_decision(d) for d in overrides]
-        decisions.append(self._operator_decision(decision, retraction))
-        if decision.kind == "stop":
-            self.finished = decision.operator != "emergency-stop"
-            self._set_state("stopped")
-            return StepOutcome(None, "stopped by " + decision.operator)
+        self._shared.update(step_index=committed.step_index, fault=None)
         try:
-            if decision.kind == "approve":
-                start = time.perf_counter()
-                trajectory = self._trajectory(retraction)
-                timings["trajectory"] = time.perf_counter() - start
-                if trajectory is not None:
-                    self._set_state("retracting")
-                    start = time.perf_counter()
-                    self.driver.execute_retraction(trajectory)
-                    timings["retract"] = time.perf_counter() - start
-            return self._after_retraction(t, retraction, decisions, timings)
+            record, next_state = self._run_step(committed)
+        except _StepStopped as stop:
+            if not self.emergency_stopped:  # the operator ended the run: the only change besides a commit
+                self._committed = replace(committed, finished=True)
+                self._shared.update(finished=True)
+            self._set_state("stopped")
+            return StepOutcome(None, str(stop))
         except Exception as error:  # a fault, a bad observation, an e-stop: nothing is committed
             return self._abort(error)
+        return self._commit(record, next_state)
+
+    def _run_step(self, committed: CommittedState) -> tuple[StepRecord, CommittedState]:
+        """Every stage of step t on copies; returns the record and the state to commit. Changes nothing."""
+        t, settings, q = committed.step_index, self.settings, self.query_points
+        assert committed.next_retraction is not None
+        timer = StageTimer(self._set_state)
+        decisions: list[OperatorDecision] = []
+        mu_prev = committed.last_record.mu_f if committed.last_record is not None else committed.sbhm.predict_mean(q)
+        context = GateContext(q, mu_prev, settings.plane_samples, [settings.seed, t, _PURPOSE["override"]],
+                              settings.plane_family, self.tissue_centre)
+        gate = self._gate("retraction", committed.next_retraction, context)
+        retraction = gate.proposal
+        assert isinstance(retraction, RetractionProposal) and gate.decision is not None
+        decisions += [self._operator_decision(d) for d in gate.overrides]
+        decisions.append(self._operator_decision(gate.decision, retraction))
+        if gate.decision.kind == "stop":
+            raise _StepStopped("stopped by " + gate.decision.operator)
+
+        performed = False
+        if gate.decision.kind == "approve":
+            with timer.stage("trajectory"):
+                trajectory = stages.plan_trajectory(stages.observe(self.driver, settings.segment_tissue).cloud,
+                                                    retraction, self.kinematics)
+            if trajectory is None:
+                LOG.info("step %d: the plane lifts no observed tissue; q* is in view without a retraction", t)
+            else:
+                with timer.stage("retract", "retracting"):
+                    self.driver.execute_retraction(trajectory)
+                performed = True
+
+        with timer.stage("observe", "observing"):
+            observation = stages.observe(self.driver, settings.segment_tissue)
+        with timer.stage("classify", "classifying"):
+            classification = stages.classify(self.classifier, observation.cloud, q,
+                                             [settings.seed, t, _PURPOSE["classify"]])
+        data = classification.data
+        with threadpool_limits(settings.blas_threads):
+            with timer.stage("update", "updating"):
+                update = stages.update_map(committed.sbhm, data, settings)
+            with timer.stage("predict", "predicting"):
+                posterior = stages.predict(update.sbhm, q, settings, _step_rng(settings.seed, t, "predict"))
+        self._publish("posterior", {"mu": posterior.mu, "cov_diag": np.diag(posterior.cov).copy(), "visible": data.visible})
+
+        truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
+        gate = self._gate("incision", stages.propose_incision(q, posterior, data.visible, committed.cut,
+                                                             settings.incision_rule), None)
+        incision = gate.proposal
+        assert isinstance(incision, IncisionProposal) and gate.decision is not None
+        decisions += [self._operator_decision(d) for d in gate.overrides]
+        decisions.append(self._operator_decision(gate.decision))
+        if self.emergency_stopped:
+            raise LoopError("emergency stop")
+        outcome = None
+        if gate.decision.kind == "approve" and incision.indices.size:
+            with timer.stage("incise", "incising"):
+                outcome = stages.incise(self.driver, q, incision)
+        cut = committed.cut | (outcome.cut_now if outcome is not None else False)
+        with timer.stage("release", "releasing"):
+            self.driver.release()
+
+        after = self.driver.ground_truth() if truth is not None else None
+        metrics = stages.measure(truth, after, posterior, outcome)
+        finished = (gate.decision.kind == "stop" or (after is not None and after.discs_left == 0)
+                    or t + 1 >= settings.max_steps)
+        acquisition = self.acquisition
+        with timer.stage("plan"):
+            if finished:
+                proposed = stages.NextProposal(None, np.zeros(q.shape[0]))
+            else:
+                proposed = stages.propose_next(acquisition, posterior, q, settings, self.tissue_centre,
+                                               _step_rng(settings.seed, t, "acquire"),
+                                               _step_rng(settings.seed, t + 1, "plan"))
+        record = self._record(t, observation, classification, update, posterior, incision, proposed, retraction,
+                              performed, decisions, timer.seconds, metrics, cut, acquisition, truth)
+        return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
+
+    def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
+                update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,
+                proposed: stages.NextProposal, retraction: RetractionProposal, performed: bool,
+                decisions: list[OperatorDecision], timings: dict[str, float], metrics: Any, cut: np.ndarray,
+                acquisition: str, truth: GroundTruth | None) -> StepRecord:
+        q, data = self.query_points, classification.data
+        seen = data.votes > 0
+        next_plane = None if proposed.retraction is None else np.array(proposed.retraction.plane.as_tuple())
+        return StepRecord(
+            index=t,
+            cloud=observation.cloud,
+            cloud_colors=observation.colors,
+            probabilities=classification.probabilities,
+            observations=LabelCounts(q[seen], data.attached_votes[seen], data.votes[seen]),
+            sbhm_state=update.sbhm.to_dict(),
+            mu_f=posterior.mu,
+            sigma_f=posterior.cov,
+            proposal=Proposal(None if proposed.retraction is None else proposed.retraction.q_star_index,
+                              next_plane, incision.indices),
+            rng_state=rng_state(_step_rng(self.settings.seed, t, "acquire")),
+            decisions=tuple(decisions),
+            timings_s=dict(timings),
+            driver_state=self._driver_state(),
+            metrics=metrics,
+            executed=ExecutedRetraction(retraction.q_star_index, np.array(retraction.plane.as_tuple()), performed),
+            visible=data.visible,
+            cut=cut,
+            acquisition=acquisition,
+            acquisition_values=proposed.acquisition_values,
+            em_iterations=update.iterations,
+            truth=None if truth is None else truth.attached,
+            truth_visible=None if truth is None else truth.visible,
+        )
+
+    def _commit(self, record: StepRecord, next_state: CommittedState) -> StepOutcome:
+        """Store the record, then move the loop to step t + 1: the only place the loop's state changes."""
+        self._set_state("recording")
+        start = time.perf_counter()
+        if self.store is not None:
+            assert self.session_id is not None
+            try:
+                self.store.append_step(self.session_id, record)
+            except Exception as error:
+                return self._abort(error)
+        store_seconds = time.perf_counter() - start
+        self._committed = next_state
+        self._shared.update(step_index=next_state.step_index, finished=next_state.finished)
+        self._publish("step", {"record": record, "store_seconds": store_seconds})
+        self._set_state("done" if next_state.finished else "idle")
+        if next_state.finished:
+            self._publish("finished", {"discs_left": record.metrics.discs_left})
+        return StepOutcome(record)
 
     def _abort(self, error: Exception) -> StepOutcome:
         reason = f"{type(error).__name__}: {error}"
         LOG.warning("step %d aborted: %s", self.step_index, reason)
-        if self._estop.is_set():
+        if self.emergency_stopped:
             self._publish("fault", {"reason": reason})
             return StepOutcome(None, reason)
         if not isinstance(error, DriverFault):
@@ -388,173 +649,21 @@ class DissectionLoop:
                 self.driver.release()
             except Exception as release_error:  # the driver may be the thing that failed
                 LOG.warning("release after an aborted step failed: %s", release_error)
+        self._shared.update(fault=reason)
         self._set_state("fault")
         self._publish("fault", {"reason": reason})
         return StepOutcome(None, reason)
 
-    def _trajectory(self, retraction: RetractionProposal) -> RetractionTrajectory | None:
-        """Tool waypoints for the approved retraction, planned on the tissue as the camera sees it now.
-
-        Returns None when the lifted side holds no observed tissue (q* is already in view: nothing to
-        move). Raises ValueError when the arm cannot reach a waypoint (the step is aborted, not half-done).
-        """
-        cloud, _, _ = self._observe()
-        try:
-            grasp = default_grasp_point(cloud, retraction.plane)
-        except ValueError:
-            LOG.info("step %d: the plane lifts no observed tissue; q* is in view without a retraction", self.step_index)
-            return None
-        return plan_retraction_trajectory(grasp, retraction.plane, self.kinematics)
-
-    def _observe(self) -> tuple[np.ndarray, np.ndarray | None, RGBDFrame]:
-        frame = self.driver.observe()
-        if not isinstance(frame, RGBDFrame):
-            raise LoopError(f"the driver returned {type(frame).__name__}, not an RGBDFrame")
-        if np.isnan(frame.depth_m).all():
-            raise LoopError("observation: the depth image is all NaN (camera fault)")
-        cloud, colors = depth_to_cloud(frame)
-        if cloud.shape[0] == 0:
-            raise LoopError("observation: the point cloud is empty (no valid depth in range)")
-        if self.settings.segment_tissue:
-            segmented = segment_tissue(cloud, colors)
-            if segmented.points.shape[0] == 0:
-                raise LoopError("observation: no tissue found off the surface plane")
-            cloud, colors = segmented.points, segmented.colors
-        return cloud, colors, frame
-
-    def _after_retraction(
-        self, t: int, retraction: RetractionProposal, decisions: list[OperatorDecision], timings: dict[str, float]
-    ) -> StepOutcome:
-        settings = self.settings
-        q = self.query_points
-        self._set_state("observing")
-        start = time.perf_counter()
-        cloud, colors, _frame = self._observe()
-        timings["observe"] = time.perf_counter() - start
-
-        self._set_state("classifying")
-        start = time.perf_counter()
-        reseed = getattr(self.classifier, "reseed_noise", None)
-        if reseed is not None:  # logit noise (the noise study) drawn per step, like every other random choice
-            reseed([settings.seed, t, _PURPOSE["classify"]])
-        probs = np.asarray(self.classifier.predict_proba(cloud, q), dtype=np.float64)
-        if probs.ndim != 3 or probs.shape[1:] != (q.shape[0], 3) or not np.all(np.isfinite(probs)):
-            raise LoopError(f"classifier returned probabilities of shape {probs.shape} (or non-finite)")
-        obs = build_observations(probs, q)
-        timings["classify"] = time.perf_counter() - start
-
-        with threadpool_limits(settings.blas_threads):
-            self._set_state("updating")
-            start = time.perf_counter()
-            sbhm = SBHM.from_dict(self.sbhm.to_dict())
-            update = sbhm.update(obs.points, obs.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
-                                 warm_start=settings.em_warm_start)
-            timings["update"] = time.perf_counter() - start
-
-            self._set_state("predicting")
-            start = time.perf_counter()
-            mu, cov = sbhm.predict(q, n_samples=settings.mc_samples, rng=_step_rng(settings.seed, t, "predict"))
-            timings["predict"] = time.perf_counter() - start
-        self._publish("posterior", {"mu": mu, "cov_diag": np.diag(cov).copy(), "visible": obs.visible})
-
-        truth = self.driver.ground_truth() if hasattr(self.driver, "ground_truth") else None
-        candidates = candidates_with_rule(q, mu, obs.visible, settings.incision_rule) & ~self.cut
-        incision = IncisionProposal(np.flatnonzero(candidates).astype(np.int64), obs.visible)
-        decision, incision, overrides = self._gate("incision", incision, None)
-        decisions += [self._operator_decision(d) for d in overrides]
-        decisions.append(self._operator_decision(decision))
-        stop_after = decision.kind == "stop"
-        if self._estop.is_set():
-            raise LoopError("emergency stop")
-        cut_now = np.zeros(q.shape[0], dtype=bool)
-        incision_accuracy = incision_accuracy_any_disc = None
-        if decision.kind == "approve" and incision.indices.size:
-            self._set_state("incising")
-            start = time.perf_counter()
-            report = self.driver.execute_incision(q[incision.indices])
-            timings["incise"] = time.perf_counter() - start
-            cut_now[incision.indices] = True
-            accuracy = getattr(report, "accuracy", None)
-            incision_accuracy = None if accuracy is None or not np.isfinite(accuracy) else float(accuracy)
-            any_disc = getattr(report, "accuracy_any_disc", None)
-            incision_accuracy_any_disc = None if any_disc is None or not np.isfinite(any_disc) else float(any_disc)
-
-        self._set_state("releasing")
-        start = time.perf_counter()
-        self.driver.release()
-        timings["release"] = time.perf_counter() - start
-
-        after = self.driver.ground_truth() if truth is not None else None
-        metrics = StepMetrics(
-            auprc=None if truth is None else auprc(truth.attached, mu),
-            discs_left=None if after is None else after.discs_left,
-            incision_accuracy=incision_accuracy,
-            incision_accuracy_any_disc=incision_accuracy_any_disc,
-        )
-        finished = stop_after or (after is not None and after.discs_left == 0) or t + 1 >= settings.max_steps
-
-        start = time.perf_counter()
-        if finished:
-            next_retraction = None
-            proposal = Proposal(None, None, incision.indices)
-        else:
-            acq_rng = _step_rng(settings.seed, t, "acquire")
-            q_star = select_acquisition_point(self.acquisition, mu, cov, acq_rng, eps=settings.eps)
-            next_retraction = self._plan(q_star, mu, t + 1)
-            proposal = Proposal(q_star, np.array(next_retraction.plane.as_tuple()), incision.indices)
-        timings["plan"] = time.perf_counter() - start
-
-        record = StepRecord(
-            index=t,
-            cloud=cloud,
-            cloud_colors=colors,
-            probabilities=probs,
-            observations=LabelCounts(q[obs.votes > 0], obs.attached_votes[obs.votes > 0], obs.votes[obs.votes > 0]),
-            sbhm_state=sbhm.to_dict(),
-            mu_f=mu,
-            sigma_f=cov,
-            proposal=proposal,
-            rng_state=rng_state(_step_rng(settings.seed, t, "acquire")),
-            decisions=tuple(decisions),
-            timings_s=timings,
-            driver_state=self._driver_state(),
-            metrics=metrics,
-            extras={
-                "visible": obs.visible,
-                "cut": self.cut | cut_now,
-                "executed_q_star": np.array([retraction.q_star_index]),
-                "executed_plane": np.array(retraction.plane.as_tuple()),
-                "acquisition_values": acquisition_values(self.acquisition, mu, cov, settings.eps) if not finished else np.zeros(q.shape[0]),
-                "em_iterations": np.array([update.iterations]),
-                **({"truth": truth.attached} if truth is not None else {}),
-                **({"truth_visible": truth.visible} if truth is not None and truth.visible is not None else {}),
-            },
-        )
-        self._set_state("recording")
-        start = time.perf_counter()
-        if self.store is not None:
-            self.store.append_step(self.session_id, record)
-        store_seconds = time.perf_counter() - start
-
-        # Commit: only now does the loop's state move to step t + 1.
-        self.sbhm, self.cut, self.last_record = sbhm, self.cut | cut_now, record
-        self.next_retraction, self.step_index, self.finished = next_retraction, t + 1, finished
-        self._publish("step", {"record": record, "store_seconds": store_seconds})
-        self._set_state("done" if finished else "idle")
-        if finished:
-            self._publish("finished", {"discs_left": metrics.discs_left})
-        return StepOutcome(record)
-
     # ------------------------------------------------------------------ helpers
     def _driver_state(self) -> dict[str, Any]:
-        """The driver's joint state (protocol) plus whatever extra state it reports (``state_json``)."""
+        """The driver's joint state (protocol) plus a simulated backend's own state."""
         state: dict[str, Any] = {"driver": type(self.driver).__name__}
         try:
             joints = self.driver.joint_state()
             state.update(joints=[float(v) for v in joints.positions], jaw_rad=float(joints.jaw_rad))
         except Exception as error:  # the state is informative; a missing reading must not lose the step
             state["joint_state_error"] = str(error)
-        if hasattr(self.driver, "state_json"):
+        if isinstance(self.driver, SimulatedBackend):
             state.update(self.driver.state_json())
         return state
 
@@ -566,8 +675,22 @@ class DissectionLoop:
 
     def _set_state(self, state: str) -> None:
         assert state in STATES, state
-        self.state = state
+        self._shared.update(state=state)
         self._publish("state", {"state": state})
 
     def _publish(self, kind: str, data: dict[str, Any]) -> None:
         self.events.publish(LoopEvent(kind, self.step_index, data))
+
+
+class _OpenGate:
+    """A gate while it waits (owned by the loop thread): its proposal, overrides and final decision."""
+
+    def __init__(self, name: str, gate_id: int, proposal: RetractionProposal | IncisionProposal,
+                 context: GateContext | None) -> None:
+        self.name = name
+        self.gate_id = gate_id
+        self.proposal = proposal
+        self.context = context
+        self.overrides: list[Decision] = []
+        self.decision: Decision | None = None
+

@@ -15,8 +15,6 @@ import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, plan_retraction
 
-DECISION_KINDS = ("approve", "override", "skip", "pause", "stop")
-
 
 @dataclass(frozen=True)
 class Decision:
@@ -31,6 +29,8 @@ class Decision:
         q_star_index: override of the acquisition point (index into the query points).
         plane: override of the plane, (a, b, c) with the lifted side a x + b y >= c; (a, b) is normalised.
         incision_indices: override of the points to cut (indices into the query points).
+        gate_id: the proposal this decision was made for (``LoopSnapshot.gate_id`` when it was shown);
+            a decision for another proposal is refused. None: whichever proposal of ``gate`` is pending.
     """
 
     gate: str
@@ -39,6 +39,7 @@ class Decision:
     q_star_index: int | None = None
     plane: tuple[float, float, float] | None = None
     incision_indices: tuple[int, ...] | None = None
+    gate_id: int | None = None
 
     def payload(self) -> dict:
         """The override's details as JSON (stored with the step)."""
@@ -107,15 +108,6 @@ class GateContext:
     tissue_centre: np.ndarray | None = None
 
 
-def normalised_plane(plane: tuple[float, float, float]) -> RetractionPlane:
-    """A RetractionPlane from (a, b, c) of any scale: (a, b, c) / ||(a, b)||."""
-    a, b, c = (float(v) for v in plane)
-    norm = float(np.hypot(a, b))
-    if not (np.isfinite(norm) and np.isfinite(c)) or norm < 1e-12:
-        raise ValueError(f"plane must be finite (a, b, c) with (a, b) != 0, got {plane}")
-    return RetractionPlane((a / norm, b / norm), c / norm)
-
-
 def apply_retraction_override(
     proposal: RetractionProposal, decision: Decision, context: GateContext
 ) -> RetractionProposal:
@@ -136,7 +128,7 @@ def apply_retraction_override(
         plan = plan_retraction(context.query_points, context.p_attached, q_star, context.plane_samples, rng,
                                family=context.plane_family, centre=context.tissue_centre)
         return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost, overridden=True)
-    plane = normalised_plane(decision.plane)
+    plane = RetractionPlane.from_coefficients(*decision.plane)
     if plane.signed_distance(context.query_points[q_star : q_star + 1])[0] < 0.0:
         raise ValueError(f"the plane {plane.as_tuple()} does not lift q* (query point {q_star})")
     lifted = plane.lifted(context.query_points)

@@ -17,7 +17,7 @@ import numpy as np
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
 from bro_console.loop.engine import DissectionLoop
-from bro_console.loop.records import SessionInfo
+from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 
 
@@ -59,7 +59,7 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     Raises:
         ValueError: the first frame shows no tissue.
     """
-    from bro_console.console.observed_world import ObservedWorld
+    from bro_console.camera.observed_world import ObservedWorld
     from bro_console.loop.simulation import load_classifier
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
 

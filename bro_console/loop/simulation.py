@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from bro_console.loop.engine import DissectionLoop
-from bro_console.loop.records import SessionInfo
+from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 
 

@@ -4,17 +4,25 @@ The dissection loop talks to a :class:`RobotDriver` only: it observes, carries o
 (grasp, carry along the waypoints, hold), releases, has an incision carried out, and can stop the arm at
 once from any thread. Any failure of the arm or its link is a :class:`DriverFault`; the loop pauses on it,
 keeps its state, and retries the command once the operator says the arm is back.
+
+A driver backed by a simulator also implements :class:`SimulatedBackend` (checked with ``isinstance``):
+it knows the ground truth (:class:`GroundTruth`), the tissue's centre, can replay its last retraction
+(:class:`RetractionMotion`) and can report and restore its state for a resumed session. Nothing else in
+the package asks a driver what it is.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
 from bro_console.robot.trajectory import RetractionTrajectory
+
+if TYPE_CHECKING:  # the simulator (numba, open3d) is imported only by simulated backends
+    from bro_console.sim.dissection import SimulatedDissection
 
 
 class DriverFault(RuntimeError):
@@ -100,4 +108,65 @@ class RobotDriver(Protocol):
 
     def joint_state(self) -> JointState:
         """The arm's current joint state (for rendering)."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """Simulation truth at one moment.
+
+    Attributes:
+        attached: (N,) int64 y_t in {0, 1}.
+        discs_left: attachment discs still attached.
+        visible: (N,) bool, query points the camera sees now (ray cast, the arm occluding).
+    """
+
+    attached: np.ndarray
+    discs_left: int
+    visible: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class RetractionMotion:
+    """The last retraction as frames a viewer can replay.
+
+    Attributes:
+        tissue_frames: the tissue's node positions, (V, 3) each, metres, scene frame, one per load step.
+        arm_joints: the arm's joints (6,) at each frame, None where its carry waypoint is off the arm's
+            wrist-straight model (the viewer keeps the arm where it was).
+        jaw_rad: the jaw angle while holding, rad.
+    """
+
+    tissue_frames: tuple[np.ndarray, ...]
+    arm_joints: tuple[np.ndarray | None, ...]
+    jaw_rad: float
+
+
+@runtime_checkable
+class SimulatedBackend(Protocol):
+    """What a simulator-backed driver adds to :class:`RobotDriver` (see the module docstring)."""
+
+    @property
+    def world(self) -> SimulatedDissection:
+        """The simulated scene: tissue surface, camera, discs."""
+        ...
+
+    def ground_truth(self) -> GroundTruth:
+        """The attachment truth y_t, the discs left and the camera's ray-cast visibility, now."""
+        ...
+
+    def tissue_centre(self) -> np.ndarray:
+        """(2,) the centre of the query points under the tissue, metres (the paper's plane centre)."""
+        ...
+
+    def last_motion(self) -> RetractionMotion | None:
+        """The retraction being held, as replayable frames, or None when nothing is held."""
+        ...
+
+    def state_json(self) -> dict[str, Any]:
+        """JSON state stored with each step (what :meth:`restore` needs)."""
+        ...
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Bring a freshly built backend to a stored state (the same discs cut, tissue at rest)."""
         ...

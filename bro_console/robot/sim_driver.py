@@ -18,10 +18,9 @@ from typing import Any
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
-from bro_console.loop.engine import GroundTruth
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, IncisionReport, JointState
+from bro_console.robot.driver import DriverFault, GroundTruth, IncisionReport, JointState, RetractionMotion
 from bro_console.robot.psm_model import JOINT_NAMES
 from bro_console.robot.trajectory import JAW_OPEN_RAD, RetractionTrajectory
 from bro_console.sim.dissection import SimulatedDissection
@@ -45,7 +44,8 @@ class SimIncisionReport(IncisionReport):
 
 
 class SimDriver:
-    """Drive a :class:`SimulatedDissection` like the robot.
+    """Drive a :class:`SimulatedDissection` like the robot (a :class:`RobotDriver` and a
+    :class:`~bro_console.robot.driver.SimulatedBackend`).
 
     Args:
         sim: the simulated scene.
@@ -57,16 +57,39 @@ class SimDriver:
 
     def __init__(self, sim: SimulatedDissection, arm: ArmMesh | None = None,
                  kinematics: DhKinematics | None = None) -> None:
-        self.sim = sim
+        self._sim = sim
         self.arm = ArmMesh() if arm is None else arm
         self.kinematics = DhKinematics() if kinematics is None else kinematics
-        self.last_retraction: RetractionResult | None = None
-        self.last_trajectory: RetractionTrajectory | None = None
+        self._held: tuple[RetractionResult, RetractionTrajectory] | None = None
         self.removed_discs: list[int] = []
         self._joints = np.zeros(len(JOINT_NAMES))
         self._jaw = JAW_OPEN_RAD
         self._stopped = threading.Event()
         self._top_nodes = top_surface_nodes(sim.scene.mesh)
+
+    @property
+    def world(self) -> SimulatedDissection:
+        """The simulated scene this driver moves."""
+        return self._sim
+
+    def tissue_centre(self) -> np.ndarray:
+        """(2,) the centre of the query points under the tissue's rest footprint, metres."""
+        return self._sim.tissue_centre()
+
+    def last_motion(self) -> RetractionMotion | None:
+        """The held retraction's load-step frames with the arm following the carry waypoints."""
+        if self._held is None:
+            return None
+        result, trajectory = self._held
+        carry = trajectory.carry_positions
+        joints: list[np.ndarray | None] = []
+        for k in range(1, len(result.frames) + 1):
+            waypoint = carry[round(k / len(result.frames) * (len(carry) - 1))]
+            try:
+                joints.append(self.kinematics.wrist_straight_joints(waypoint))
+            except ValueError:  # off the wrist-straight model: the viewer keeps the arm where it was
+                joints.append(None)
+        return RetractionMotion(tuple(result.frames), tuple(joints), float(trajectory.jaw_rad[-1]))
 
     def _check_running(self) -> None:
         if self._stopped.is_set():
@@ -78,27 +101,26 @@ class SimDriver:
             raise ValueError(f"trajectory must be a RetractionTrajectory, got {type(trajectory).__name__}")
         self._check_running()
         plane = trajectory.plane
-        if not np.any(plane.lifted(self.sim.positions[self._top_nodes])):
+        if not np.any(plane.lifted(self._sim.positions[self._top_nodes])):
             raise ValueError(f"the plane {plane.as_tuple()} lifts no tissue")
         try:
-            result = self.sim.retract(plane, trajectory.angle_rad, should_abort=self._stopped.is_set)
+            result = self._sim.retract(plane, trajectory.angle_rad, should_abort=self._stopped.is_set)
         except RetractionAborted as stop:
             raise DriverFault(f"emergency stop during the retraction: {stop}") from None
-        self.last_retraction = result
-        self.last_trajectory = trajectory
+        self._held = (result, trajectory)
         self._joints = self.kinematics.wrist_straight_joints(trajectory.positions[-1])
         self._jaw = float(trajectory.jaw_rad[-1])
-        self.sim.occluders = (self.arm.triangles(self._joints, self._jaw),)
+        self._sim.occluders = (self.arm.triangles(self._joints, self._jaw),)
 
     def observe(self) -> RGBDFrame:
         """The fixed camera's RGB-D frame of the current state (the holding arm occludes)."""
-        return self.sim.observe(timestamp_s=time.monotonic())
+        return self._sim.observe(timestamp_s=time.monotonic())
 
     def release(self) -> None:
         """Open the jaw and back off: the tissue lies back at rest, the arm leaves the camera's view."""
-        self.sim.release()
-        self.sim.occluders = ()
-        self.last_retraction = None
+        self._sim.release()
+        self._sim.occluders = ()
+        self._held = None
         self._joints = np.zeros(len(JOINT_NAMES))  # back at the home pose, tool retracted to the RCM side
         self._jaw = JAW_OPEN_RAD
 
@@ -106,7 +128,7 @@ class SimDriver:
         """Cut at ``points`` ((k, 3) metres, scene frame); the discs hit are removed."""
         self._check_running()
         start = time.perf_counter()
-        result = self.sim.incise(points)
+        result = self._sim.incise(points)
         self.removed_discs.extend(result.removed)
         return SimIncisionReport(
             points=np.asarray(points, dtype=np.float64), performed=True, performed_by="simulator",
@@ -129,19 +151,19 @@ class SimDriver:
 
     def ground_truth(self) -> GroundTruth:
         """The simulator's attachment truth y_t, the number of discs left and the ray-cast visibility."""
-        return GroundTruth(self.sim.truth(), self.sim.discs_left, self.sim.visible())
+        return GroundTruth(self._sim.truth(), self._sim.discs_left, self._sim.visible())
 
     def state_json(self) -> dict[str, Any]:
         """Driver state stored with each step (what :meth:`restore` needs to rebuild it)."""
         state: dict[str, Any] = {
             "backend": self.backend,
             "removed_discs": sorted(int(i) for i in self.removed_discs),
-            "discs_left": self.sim.discs_left,
+            "discs_left": self._sim.discs_left,
             "stopped": self._stopped.is_set(),
             "joints": [float(v) for v in self._joints],
         }
-        if self.last_retraction is not None:
-            r = self.last_retraction
+        if self._held is not None:
+            r = self._held[0]
             state["last_retraction"] = {
                 "seconds": r.seconds, "residual_n": r.residual_n, "inverted_elements": r.inverted_elements,
                 "max_pin_drift_m": r.max_pin_drift_m, "grasp_error_m": r.grasp_error_m,
@@ -152,5 +174,5 @@ class SimDriver:
         """Bring a freshly sampled scene to a stored state: the same discs cut, tissue at rest."""
         removed = [int(i) for i in state.get("removed_discs", [])]
         self.release()
-        self.sim.mechanics.detach(removed)
+        self._sim.mechanics.detach(removed)
         self.removed_discs = removed

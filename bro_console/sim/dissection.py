@@ -76,6 +76,16 @@ class SimulatedDissection:
         """(V, 3) float64 current node positions, metres, scene frame."""
         return self.mechanics.positions
 
+    def disc_geometry(self, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (k, 3) on z = 0 and radii (k,) of the scene's discs ``indices``, metres."""
+        discs = [self.scene.discs[int(i)] for i in indices]
+        centres = np.array([[*d.centre[:2], 0.0] for d in discs]).reshape(-1, 3)
+        return centres, np.array([d.radius_m for d in discs], dtype=np.float64)
+
+    def cut_discs(self) -> tuple[int, ...]:
+        """Indices of the discs no longer attached (cut)."""
+        return tuple(i for i in range(len(self.scene.discs)) if i not in self.active_discs)
+
     def surface(self) -> TriangleMesh:
         """The current tissue surface: (vertices (V, 3), triangles (F, 3))."""
         return self.mechanics.positions, self._faces

@@ -5,6 +5,7 @@
 continues from; :class:`Replay` steps through a stored run.
 """
 
+from bro_console.records import StoredSession
 from bro_console.store.codec import CorruptBlobError
 from bro_console.store.replay import Replay
 from bro_console.store.session_store import (
@@ -13,7 +14,6 @@ from bro_console.store.session_store import (
     StepNotFoundError,
     StepOrderError,
     StepSummary,
-    StoredSession,
 )
 
 __all__ = [

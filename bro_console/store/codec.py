@@ -3,6 +3,11 @@
 Arrays keep dtype, shape and every bit. An exactly symmetric square matrix named in ``symmetric``
 (the SBHM precision, Sigma_f) is stored as its upper triangle and mirrored back on load, which halves
 the largest blobs; "exactly" is tested on the raw bits, so -0.0 and 0.0 are never confused.
+
+A record's typed per-step details (``executed``, ``visible``, ``cut``, ``truth``, ...) are stored as npz
+members of the step's array blob. Sessions written before these fields were typed stored the same arrays
+as ``extras.<name>`` members (``extras.executed_q_star`` / ``extras.executed_plane`` for ``executed``);
+:func:`record_from_row` reads both names.
 """
 
 from __future__ import annotations
@@ -14,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from bro_console.loop.records import (
+from bro_console.records import (
+    ExecutedRetraction,
     LabelCounts,
     OperatorDecision,
     Proposal,
@@ -96,8 +102,36 @@ def step_arrays(record: StepRecord) -> dict[str, np.ndarray]:
     }
     if record.cloud_colors is not None:
         arrays["cloud_colors"] = record.cloud_colors
-    arrays.update({f"extras.{name}": np.asarray(value) for name, value in record.extras.items()})
+    for name in _DETAIL_ARRAYS:
+        value = getattr(record, name)
+        if value is not None:
+            arrays[name] = value
+    if record.executed is not None:
+        arrays["executed.q_star"] = np.array([record.executed.q_star_index], np.int64)
+        arrays["executed.plane"] = record.executed.plane
+        arrays["executed.performed"] = np.array([record.executed.performed])
+    if record.em_iterations is not None:
+        arrays["em_iterations"] = np.array([record.em_iterations], np.int64)
     return arrays
+
+
+_DETAIL_ARRAYS = ("visible", "cut", "acquisition_values", "truth", "truth_visible")
+
+
+def _detail(arrays: dict[str, np.ndarray], name: str, legacy: str | None = None) -> np.ndarray | None:
+    """The array ``name``, or its pre-typed-record name ``extras.<legacy or name>``, or None."""
+    if name in arrays:
+        return arrays[name]
+    return arrays.get(f"extras.{legacy or name}")
+
+
+def _executed(arrays: dict[str, np.ndarray]) -> ExecutedRetraction | None:
+    q_star = _detail(arrays, "executed.q_star", "executed_q_star")
+    plane = _detail(arrays, "executed.plane", "executed_plane")
+    if q_star is None or plane is None:
+        return None
+    performed = arrays.get("executed.performed")
+    return ExecutedRetraction(int(q_star[0]), plane, True if performed is None else bool(performed[0]))
 
 
 def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
@@ -120,6 +154,8 @@ def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
         "auprc": metrics.auprc,
         "discs_left": metrics.discs_left,
         "incision_accuracy": metrics.incision_accuracy,
+        "incision_accuracy_any_disc": metrics.incision_accuracy_any_disc,
+        "acquisition": record.acquisition,
         "arrays": pack_arrays(step_arrays(record), compress=compress),
         "sbhm": pack_arrays(state_arrays(record.sbhm_state), compress=compress),
     }
@@ -144,8 +180,16 @@ def record_from_row(row: dict[str, Any]) -> StepRecord:
         decisions=tuple(OperatorDecision(**d) for d in json.loads(row["decisions"])),
         timings_s=json.loads(row["timings"]),
         driver_state=json.loads(row["driver_state"]),
-        metrics=StepMetrics(row["auprc"], row["discs_left"], row["incision_accuracy"]),
+        metrics=StepMetrics(row["auprc"], row["discs_left"], row["incision_accuracy"],
+                            row.get("incision_accuracy_any_disc")),
         cloud_colors=arrays.get("cloud_colors"),
-        extras={key[len("extras."):]: value for key, value in arrays.items() if key.startswith("extras.")},
+        executed=_executed(arrays),
+        visible=_detail(arrays, "visible"),
+        cut=_detail(arrays, "cut"),
+        acquisition=row.get("acquisition") or "",
+        acquisition_values=_detail(arrays, "acquisition_values"),
+        em_iterations=None if (em := _detail(arrays, "em_iterations")) is None else int(em[0]),
+        truth=_detail(arrays, "truth"),
+        truth_visible=_detail(arrays, "truth_visible"),
         created_s=row["created_s"],
     )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 
-from bro_console.loop.records import StepRecord
+from bro_console.records import StepRecord
 from bro_console.store.session_store import SessionStore
 
 

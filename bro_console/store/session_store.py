@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import sqlite3
-import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from bro_console.loop.records import SessionInfo, StepRecord
+from bro_console.provenance import code_git_commit
+from bro_console.records import SessionInfo, StepRecord, StoredSession
 from bro_console.store.codec import (
     pack_arrays,
     record_from_row,
@@ -32,7 +32,13 @@ from bro_console.store.codec import (
     unpack_arrays,
 )
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""1: the first schema. 2: ``steps.incision_accuracy_any_disc`` and ``steps.acquisition`` (added in place to
+a version-1 file when it is opened; its old rows read NULL there)."""
+
+_MIGRATIONS = {
+    1: "ALTER TABLE steps ADD COLUMN incision_accuracy_any_disc REAL; ALTER TABLE steps ADD COLUMN acquisition TEXT;",
+}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
@@ -67,6 +73,8 @@ CREATE TABLE IF NOT EXISTS steps (
     incision_accuracy REAL,
     arrays            BLOB    NOT NULL,
     sbhm              BLOB    NOT NULL,
+    incision_accuracy_any_disc REAL,
+    acquisition       TEXT,
     UNIQUE (session_id, step_index)
 );
 """
@@ -74,7 +82,7 @@ CREATE TABLE IF NOT EXISTS steps (
 _STEP_COLUMNS = (
     "step_index", "created_s", "acquisition_index", "plane_a", "plane_b", "plane_c", "n_points",
     "n_candidates", "decisions", "timings", "driver_state", "rng_state", "auprc", "discs_left",
-    "incision_accuracy", "arrays", "sbhm",
+    "incision_accuracy", "arrays", "sbhm", "incision_accuracy_any_disc", "acquisition",
 )
 _SUMMARY_COLUMNS = (
     "step_index", "created_s", "acquisition_index", "n_points", "n_candidates", "decisions", "timings",
@@ -92,16 +100,6 @@ class StepNotFoundError(LookupError):
 
 class StepOrderError(ValueError):
     """A step was appended out of order or twice; nothing was written."""
-
-
-@dataclass(frozen=True)
-class StoredSession:
-    """A session row as listed by :meth:`SessionStore.sessions`."""
-
-    id: int
-    info: SessionInfo
-    n_steps: int
-    updated_s: float
 
 
 @dataclass(frozen=True)
@@ -128,22 +126,6 @@ class StepSummary:
             "seconds": self.seconds, "auprc": self.auprc, "discs_left": self.discs_left,
             "incision_accuracy": self.incision_accuracy, "stored_bytes": self.stored_bytes,
         }
-
-
-def code_git_commit() -> str | None:
-    """Commit of the checkout this package runs from (``-dirty`` if tracked files changed), or None."""
-    package_dir = Path(__file__).resolve().parent
-    try:
-        # the package must be a tracked file of the checkout (not an installed copy inside some repo)
-        subprocess.run(["git", "ls-files", "--error-unmatch", Path(__file__).name], cwd=package_dir,
-                       capture_output=True, timeout=5, check=True)
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=package_dir, capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "diff", "--quiet", "HEAD", "--"], cwd=package_dir, capture_output=True,
-                               timeout=5).returncode != 0
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return f"{sha}-dirty" if dirty else sha
 
 
 class SessionStore:
@@ -190,6 +172,9 @@ class SessionStore:
             self._conn.execute("PRAGMA foreign_keys=ON")
             if version == 0:
                 self._conn.executescript(f"BEGIN; {_SCHEMA} PRAGMA user_version={SCHEMA_VERSION}; COMMIT;")
+            else:
+                for old in range(version, SCHEMA_VERSION):
+                    self._conn.executescript(f"BEGIN; {_MIGRATIONS[old]} PRAGMA user_version={old + 1}; COMMIT;")
         except sqlite3.DatabaseError as error:
             self._conn.close()
             raise ValueError(f"{self.path} is not a usable session store: {error}") from None
@@ -381,6 +366,11 @@ def step_json(record: StepRecord) -> dict[str, Any]:
         "decisions": [d.to_json() for d in record.decisions], "timings_s": record.timings_s,
         "seconds": record.total_seconds, "driver_state": record.driver_state,
         "metrics": {"auprc": record.metrics.auprc, "discs_left": record.metrics.discs_left,
-                    "incision_accuracy": record.metrics.incision_accuracy},
+                    "incision_accuracy": record.metrics.incision_accuracy,
+                    "incision_accuracy_any_disc": record.metrics.incision_accuracy_any_disc},
+        "acquisition": record.acquisition,
+        "executed": None if record.executed is None else {
+            "q_star": record.executed.q_star_index, "plane": record.executed.plane.tolist(),
+            "performed": record.executed.performed},
         "rng_state": record.rng_state,
     }

@@ -160,5 +160,5 @@ def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_pa
         _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
         approve.click()
         _wait(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
-        assert store.step(loop.session_id, 0).extras["executed_q_star"][0] == proposal.q_star_index
+        assert store.step(loop.session_id, 0).executed.q_star_index == proposal.q_star_index
         assert viewer.get_by_role("button", name="Approve").count() == 0  # the viewer still cannot act

@@ -148,7 +148,7 @@ def test_console_scene_updates_in_place() -> None:
 
 def test_console_view_from_step_record() -> None:
     from bro_console.console.from_record import view_from_record
-    from bro_console.loop.records import LabelCounts, Proposal, StepRecord, rng_state
+    from bro_console.records import LabelCounts, Proposal, StepRecord, rng_state
 
     rng = np.random.default_rng(3)
     g = np.arange(10) * 0.005

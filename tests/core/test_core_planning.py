@@ -62,13 +62,13 @@ def test_incision_bad_input():
 
 
 # ------------------------------------------------------------------ planner
-def test_planner_always_lifts_q_star_strictly():
+def test_free_planner_always_lifts_q_star_strictly():
     q = grid(20)
     rng = np.random.default_rng(0)
     p = rng.uniform(size=400)
     for seed in range(20):
         q_star = int(np.random.default_rng(seed).integers(400))
-        plan = plan_retraction(q, p, q_star, n_samples=300, rng=np.random.default_rng(seed))
+        plan = plan_retraction(q, p, q_star, n_samples=300, rng=np.random.default_rng(seed), family="free")
         assert plan.lifted_mask[q_star]
         assert plan.plane.signed_distance(q[q_star : q_star + 1])[0] >= 0.005 - 1e-12
         np.testing.assert_array_equal(plan.lifted_mask, plan.plane.lifted(q))
@@ -78,12 +78,61 @@ def test_planner_always_lifts_q_star_strictly():
 def test_planner_is_the_best_sampled_plane_and_deterministic():
     q = grid(15)
     p = np.random.default_rng(1).uniform(size=225)
-    plan = plan_retraction(q, p, 100, n_samples=500, rng=np.random.default_rng(3))
-    normals, offsets = sample_retraction_planes(q, 100, 500, np.random.default_rng(3))
-    costs = [retraction_cost(q, p, RetractionPlane(tuple(n), c)) for n, c in zip(normals, offsets)]
-    assert plan.cost == pytest.approx(min(costs))
-    again = plan_retraction(q, p, 100, n_samples=500, rng=np.random.default_rng(3))
-    assert again.plane == plan.plane
+    for family in ("centre", "free"):
+        plan = plan_retraction(q, p, 100, n_samples=500, rng=np.random.default_rng(3), family=family)
+        normals, offsets = sample_retraction_planes(q, 100, 500, np.random.default_rng(3), family=family)
+        costs = [retraction_cost(q, p, RetractionPlane(tuple(n), c)) for n, c in zip(normals, offsets)]
+        assert plan.cost == pytest.approx(min(costs))
+        again = plan_retraction(q, p, 100, n_samples=500, rng=np.random.default_rng(3), family=family)
+        assert again.plane == plan.plane
+
+
+def test_centre_planes_pass_through_the_centre_and_lift_q_star():
+    q = grid(20) - 0.03  # a grid whose centroid is not the origin
+    p = np.random.default_rng(4).uniform(size=400)
+    centre = np.array([0.012, -0.004])
+    for seed in range(30):
+        q_star = int(np.random.default_rng(seed).integers(400))
+        plan = plan_retraction(q, p, q_star, n_samples=200, rng=np.random.default_rng(seed), centre=centre)
+        assert plan.plane.signed_distance(centre[None])[0] == pytest.approx(0.0, abs=1e-15)
+        distance = np.linalg.norm(q[q_star] - centre)
+        clearance = 0.005 if distance > 0.005 else 0.0  # relaxed only when q* is that close to the centre
+        assert plan.plane.signed_distance(q[q_star : q_star + 1])[0] >= clearance - 1e-12
+        assert plan.lifted_mask[q_star]
+    # Default centre: the centroid of the query points; every candidate goes through it.
+    normals, offsets = sample_retraction_planes(q, 7, 100, np.random.default_rng(0))
+    np.testing.assert_allclose(offsets, normals @ q.mean(axis=0), atol=1e-15)
+
+
+def test_centre_plane_directions_fill_the_feasible_arc():
+    q = grid(20)
+    centre = q.mean(axis=0)
+    q_star = int(np.argmin(np.linalg.norm(q - (centre + [0.02, 0.0]), axis=1)))
+    d = q[q_star] - centre
+    normals, _ = sample_retraction_planes(q, q_star, 20000, np.random.default_rng(1), centre=centre)
+    projection = normals @ d
+    half_width = np.arccos(0.005 / np.linalg.norm(d))
+    angles = np.arctan2(normals[:, 1], normals[:, 0]) - np.arctan2(d[1], d[0])
+    angles = (angles + np.pi) % (2 * np.pi) - np.pi
+    assert projection.min() >= 0.005 - 1e-12  # every candidate lifts q* with the clearance ...
+    assert abs(angles).max() == pytest.approx(half_width, abs=1e-3)  # ... and the whole arc is used
+    counts, _ = np.histogram(angles, bins=10, range=(-half_width, half_width))
+    assert counts.min() > 0.8 * counts.mean()  # uniform on it
+
+
+def test_centre_plane_lifts_about_half_the_tissue():
+    q = grid(30)
+    p = np.zeros(900)
+    fractions = [plan_retraction(q, p, int(s * 29), n_samples=50, rng=np.random.default_rng(s)).lifted_mask.mean()
+                 for s in range(1, 30)]
+    assert 0.4 < np.mean(fractions) < 0.6
+
+
+def test_unknown_plane_family_is_refused():
+    with pytest.raises(ValueError, match="plane family"):
+        plan_retraction(grid(5), np.zeros(25), 3, family="offset")
+    with pytest.raises(ValueError, match="centre"):
+        plan_retraction(grid(5), np.zeros(25), 3, centre=np.array([np.nan, 0.0]))
 
 
 def test_planner_avoids_attached_tissue():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bro_console.loop.engine import DissectionLoop
-from bro_console.loop.records import SessionInfo
+from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 from bro_console.sim.config import load_scene_config
 from bro_console.sim.dissection import SimulatedDissection
@@ -64,7 +64,7 @@ def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, ma
         again = loop.step()
         assert again.record is not None, again.reason
         assert store.session(loop.session_id).n_steps == 1
-        assert again.record.extras["executed_q_star"][0] == proposal.q_star_index
+        assert again.record.executed.q_star_index == proposal.q_star_index
     finally:
         emulator.stop()
 

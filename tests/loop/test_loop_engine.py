@@ -30,8 +30,8 @@ def test_autonomous_run_commits_every_step_and_is_deterministic(tmp_path, tiny_s
     assert records[-1].proposal.acquisition_index is None or loop.step_index < 3
     # Each executed q* is lifted by its plane, as proposed at the step before.
     for r in records:
-        a, b, c = r.extras["executed_plane"]
-        q = loop.query_points[r.extras["executed_q_star"][0]]
+        a, b, c = r.executed.plane
+        q = loop.query_points[r.executed.q_star_index]
         assert a * q[0] + b * q[1] >= c
     again = simulated_loop(tiny_scene, 3, settings(), classifier=untrained_ensemble).run()
     for r1, r2 in zip(records, again):
@@ -81,8 +81,8 @@ def test_supervised_run_with_scripted_decisions(tmp_path, tiny_scene, untrained_
     assert any("query point index" in reason for reason in refusals)
     record = outcome.record
     assert record is not None and store.session(loop.session_id).n_steps == 1
-    assert record.extras["executed_q_star"][0] == target
-    a, b, c = record.extras["executed_plane"]
+    assert record.executed.q_star_index == target
+    a, b, c = record.executed.plane
     q = loop.query_points[target]
     assert a * q[0] + b * q[1] >= c
     operators = {d.operator for d in record.decisions}
@@ -90,7 +90,7 @@ def test_supervised_run_with_scripted_decisions(tmp_path, tiny_scene, untrained_
     kinds = [(d.gate, d.kind) for d in record.decisions]
     assert ("retraction", "override") in kinds and ("retraction", "approve") in kinds
     # The incision override was valid only if point 0 was visible; otherwise it was refused with a reason.
-    visible0 = bool(record.extras["visible"][0])
+    visible0 = bool(record.visible[0])
     incision_override = [r for d, r, _ in results if d.gate == "incision" and d.kind == "override"][0]
     assert incision_override.accepted == visible0
     if not visible0:
@@ -142,7 +142,7 @@ def test_bad_observation_changes_nothing(tmp_path, tiny_scene, untrained_ensembl
     np.testing.assert_array_equal(loop.sbhm.mean, mean)
     np.testing.assert_array_equal(loop.sbhm.precision, precision)
     assert store.session(loop.session_id).n_steps == 0
-    assert loop.driver.sim.last_retraction is None  # the tissue was released
+    assert loop.driver.last_motion() is None  # the tissue was released
     # The next attempt with a working camera goes through.
     assert loop.step().record is not None and store.session(loop.session_id).n_steps == 1
     loop.events.close()

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bro_console.loop.records import (
+from bro_console.records import (
+    ExecutedRetraction,
     LabelCounts,
     OperatorDecision,
     Proposal,
@@ -56,5 +57,15 @@ def make_record(index: int, n_side: int = 5, n_members: int = 4, seed: int = 0) 
         timings_s={"classify": 0.1 + index, "update": 0.25, "predict": 1 / 3},
         driver_state={"jaw_deg": -20.0, "fault": None, "pose": [0.1, 0.2, 0.3]},
         metrics=StepMetrics(auprc=0.5 + 0.01 * index, discs_left=3, incision_accuracy=None),
-        extras={"visible": rng.uniform(size=n_query) > 0.3, "xi": rng.normal(size=n_query)},
+        executed=ExecutedRetraction(int(rng.integers(n_query)), np.array([0.6, 0.8, rng.normal()]), bool(index % 2)),
+        visible=rng.uniform(size=n_query) > 0.3,
+        cut=rng.uniform(size=n_query) > 0.9,
+        acquisition="nei",
+        acquisition_values=rng.uniform(size=n_query),
+        em_iterations=20,
+        truth=rng.integers(0, 2, size=n_query),
+        truth_visible=rng.uniform(size=n_query) > 0.2,
     )
+
+
+DETAIL_ARRAYS = ("visible", "cut", "acquisition_values", "truth", "truth_visible")

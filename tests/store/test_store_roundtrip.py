@@ -6,10 +6,10 @@ import sqlite3
 
 import numpy as np
 import pytest
-from store_factory import make_info, make_record
+from store_factory import DETAIL_ARRAYS, make_info, make_record
 
 from bro_console.core.sbhm import SBHM
-from bro_console.loop.records import LabelCounts, Proposal, StepRecord, restore_rng, rng_state
+from bro_console.records import LabelCounts, Proposal, StepRecord, restore_rng, rng_state
 from bro_console.store import (
     Replay,
     SessionNotFoundError,
@@ -36,9 +36,11 @@ def assert_records_identical(got: StepRecord, want: StepRecord) -> None:
             assert bits_equal(got.sbhm_state[key], value), key
         else:
             assert type(got.sbhm_state[key]) is type(value) and got.sbhm_state[key] == value, key
-    assert got.extras.keys() == want.extras.keys()
-    for key in want.extras:
-        assert bits_equal(got.extras[key], want.extras[key]), key
+    for name in DETAIL_ARRAYS:
+        assert bits_equal(getattr(got, name), getattr(want, name)), name
+    assert got.executed.q_star_index == want.executed.q_star_index and got.executed.performed == want.executed.performed
+    assert bits_equal(got.executed.plane, want.executed.plane)
+    assert (got.acquisition, got.em_iterations) == (want.acquisition, want.em_iterations)
     assert got.proposal.acquisition_index == want.proposal.acquisition_index
     assert bits_equal(got.proposal.plane, want.proposal.plane)
     assert bits_equal(got.proposal.incision_indices, want.proposal.incision_indices)

@@ -1,0 +1,165 @@
+"""The sequencer's guarantees (issue 10): a fault after any stage leaves the loop state unchanged, and
+operator commands from many threads are applied in order, by the loop thread only."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from bro_console.loop import stages
+from bro_console.loop.gates import Decision
+from bro_console.loop.settings import LoopSettings
+from bro_console.loop.shared_state import Decide, Pause, Resume, SetAcquisition
+from bro_console.loop.simulation import simulated_loop
+from bro_console.store import SessionStore
+
+STAGES = ("observe", "plan_trajectory", "classify", "update_map", "predict", "propose_incision", "incise",
+          "measure", "propose_next")
+BEFORE_INCISION = STAGES[:6]
+
+
+def settings(**overrides):
+    base = dict(max_steps=3, mc_samples=50, plane_samples=100, seed=11)
+    base.update(overrides)
+    return LoopSettings(**base)
+
+
+class InjectedFault(RuntimeError):
+    pass
+
+
+def _always_cut(original):
+    """propose_incision that proposes at least one visible point, so the incise stage always runs."""
+    def propose(query_points, posterior, visible, cut, rule):
+        proposal = original(query_points, posterior, visible, cut, rule)
+        if proposal.indices.size == 0:
+            proposal = type(proposal)(np.flatnonzero(visible)[:1].astype(np.int64), visible)
+        return proposal
+    return propose
+
+
+def _fail_after(original):
+    def fail(*args, **kwargs):
+        original(*args, **kwargs)
+        raise InjectedFault("injected after the stage returned")
+    return fail
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_a_fault_after_any_stage_leaves_the_loop_state_unchanged(stage, monkeypatch, tmp_path, tiny_scene,
+                                                                 untrained_ensemble):
+    monkeypatch.setattr(stages, "propose_incision", _always_cut(stages.propose_incision))
+    reference = simulated_loop(tiny_scene, 3, settings(), classifier=untrained_ensemble).step().record
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
+    before = loop.committed
+    sbhm_before = {k: np.copy(v) for k, v in before.sbhm.to_dict().items()}
+    calls = {"n": 0}
+    original = getattr(stages, stage)
+
+    def counted(*args, **kwargs):
+        calls["n"] += 1
+        return _fail_after(original)(*args, **kwargs)
+
+    monkeypatch.setattr(stages, stage, counted)
+    outcome = loop.step()
+    assert calls["n"] >= 1, f"the stage {stage} never ran"
+    assert outcome.record is None and "InjectedFault" in outcome.reason
+    assert loop.committed is before and loop.step_index == 0 and loop.state == "fault"
+    for key, value in before.sbhm.to_dict().items():
+        np.testing.assert_array_equal(value, sbhm_before[key])
+    assert not loop.cut.any() and loop.next_retraction is before.next_retraction and loop.last_record is None
+    assert store.session(loop.session_id).n_steps == 0
+    assert loop.driver.last_motion() is None  # the tissue was released
+
+    monkeypatch.setattr(stages, stage, original)
+    again = loop.step()
+    assert again.record is not None and again.record.index == 0 and store.session(loop.session_id).n_steps == 1
+    if stage in BEFORE_INCISION:  # nothing in the world changed: the retried step is the uninterrupted one
+        np.testing.assert_array_equal(again.record.mu_f, reference.mu_f)
+        assert again.record.proposal.acquisition_index == reference.proposal.acquisition_index
+    loop.events.close()
+
+
+def test_a_failing_store_write_commits_nothing(monkeypatch, tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
+    before = loop.committed
+    monkeypatch.setattr(store, "append_step", _fail_after(lambda *a: None))
+    outcome = loop.step()
+    assert outcome.record is None and loop.committed is before and loop.state == "fault"
+    loop.events.close()
+
+
+def test_commands_from_many_threads_are_applied_in_order_by_the_loop_thread(tiny_scene, untrained_ensemble):
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    runner = threading.Thread(target=loop.step, name="dissection-loop")
+    runner.start()
+    deadline = time.monotonic() + 60
+    while loop.pending()[0] != "retraction":
+        assert time.monotonic() < deadline, "the retraction gate never opened"
+        time.sleep(0.02)
+    n = len(loop.query_points)
+    per_thread = {k: [int((7 * k + 3 * i) % n) for i in range(10)] for k in range(4)}
+    futures: dict[int, list] = {k: [] for k in per_thread}
+    start = threading.Barrier(len(per_thread) + 1)
+
+    def operator(k: int) -> None:
+        start.wait()
+        for i, q_star in enumerate(per_thread[k]):
+            futures[k].append(loop.put(Decide(Decision("retraction", "override", f"op{k}", q_star_index=q_star))))
+            futures[k].append(loop.put(SetAcquisition("ucb" if i % 2 else "nei")))
+            futures[k].append(loop.put(Pause() if i % 2 else Resume()))
+
+    threads = [threading.Thread(target=operator, args=(k,)) for k in per_thread]
+    for thread in threads:
+        thread.start()
+    start.wait()
+    for thread in threads:
+        thread.join()
+    results = [f.result(timeout=30) for k in futures for f in futures[k]]
+    try:
+        assert all(r.accepted for r in results), [r.reason for r in results if not r.accepted]
+        log = loop.command_log()
+        assert len(log) == sum(len(f) for f in futures.values())
+        assert [entry.sequence for entry in log] == sorted(entry.sequence for entry in log)  # FIFO
+        assert {entry.thread_id for entry in log} == {runner.ident}  # only the loop thread applied them
+        for k, q_stars in per_thread.items():
+            applied = [e.command.decision.q_star_index for e in log
+                       if isinstance(e.command, Decide) and e.command.decision.operator == f"op{k}"]
+            assert applied == q_stars  # each operator's overrides in the order that operator sent them
+        last_override = [e for e in log if isinstance(e.command, Decide)][-1].command.decision.q_star_index
+        assert loop.pending()[1].q_star_index == last_override
+        last_acquisition = [e for e in log if isinstance(e.command, SetAcquisition)][-1].command.name
+        assert loop.acquisition == last_acquisition
+        assert loop.paused == isinstance([e for e in log if isinstance(e.command, (Pause, Resume))][-1].command, Pause)
+    finally:
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        loop.events.close()
+
+
+def test_a_decision_for_an_earlier_proposal_is_refused(tiny_scene, untrained_ensemble):
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    runner = threading.Thread(target=loop.step, name="dissection-loop")
+    runner.start()
+    try:
+        deadline = time.monotonic() + 60
+        while loop.pending()[0] != "retraction":
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        shown = loop.snapshot().gate_id
+        assert loop.submit(Decision("retraction", "approve", "surgeon", gate_id=shown)).accepted
+        while loop.pending()[0] != "incision":
+            assert time.monotonic() < deadline, "the incision gate never opened"
+            time.sleep(0.02)
+        stale = loop.submit(Decision("incision", "approve", "surgeon", gate_id=shown))  # a second, stale click
+        assert not stale.accepted and f"proposal {shown}" in stale.reason
+        assert loop.pending()[0] == "incision"  # still waiting for a decision about what is on screen
+    finally:
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        loop.events.close()

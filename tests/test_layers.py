@@ -1,0 +1,87 @@
+"""Layers only point down: core <- camera/sim <- perception/robot <- store <- loop <- console/experiments
+<- commands (issue 10). The store is an adapter like the robot drivers: the loop may use it, it never
+uses the loop (both use the record types at the bottom). Every import of every module is checked,
+including imports inside functions."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "bro_console"
+
+LAYERS: dict[str, int] = {
+    "__init__": 0, "records": 0, "provenance": 0, "core": 0,
+    "camera": 1, "sim": 1,
+    "perception": 2, "robot": 2,
+    "store": 3,
+    "loop": 4,
+    "console": 5, "experiments": 5,
+    "commands": 6, "cli": 6,
+}
+"""Layer of each top-level module or package of bro_console; a module may import its own layer and below."""
+
+
+def _part(module: str) -> str:
+    """The top-level part of a dotted bro_console module name ("bro_console.loop.engine" -> "loop")."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "__init__"
+
+
+def upward_imports(source: str, module: str) -> list[str]:
+    """Every import in ``source`` (the text of bro_console module ``module``) of a higher layer."""
+    own = LAYERS[_part(module)]
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        names: list[str] = []
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+        for name in names:
+            if name.split(".")[0] != "bro_console" or name == "bro_console":
+                continue
+            part = _part(name)
+            if part in LAYERS and LAYERS[part] > own:
+                found.append(f"{module} (layer {own}) imports {name} (layer {LAYERS[part]})")
+    return sorted(set(found))
+
+
+def _modules() -> list[tuple[str, Path]]:
+    out = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        relative = path.relative_to(PACKAGE.parent).with_suffix("")
+        parts = list(relative.parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out.append((".".join(parts), path))
+    return out
+
+
+def test_every_top_level_part_has_a_layer():
+    parts = {p.stem if p.is_file() else p.name for p in PACKAGE.iterdir() if p.suffix == ".py" or (p / "__init__.py").exists()}
+    assert parts <= set(LAYERS), f"give these a layer in LAYERS: {sorted(parts - set(LAYERS))}"
+
+
+def test_no_module_imports_a_higher_layer():
+    violations = [v for module, path in _modules() for v in upward_imports(path.read_text(), module)]
+    assert violations == []
+
+
+@pytest.mark.parametrize("source, module", [
+    ("from bro_console.loop.engine import DissectionLoop", "bro_console.robot.sim_driver"),
+    ("def f():\n    from bro_console.console.observed_world import ObservedWorld", "bro_console.loop.real_dvrk"),
+    ("import bro_console.loop.settings", "bro_console.store.session_store"),
+    ("from bro_console.sim import scene", "bro_console.core.sbhm"),
+])
+def test_an_upward_import_is_caught(source, module):
+    assert upward_imports(source, module)
+
+
+def test_downward_and_sideways_imports_pass():
+    assert upward_imports("from bro_console.core.sbhm import SBHM\nfrom bro_console.sim import scene",
+                          "bro_console.camera.frames") == []
+    assert upward_imports("import numpy as np\nfrom bro_console.records import StepRecord",
+                          "bro_console.store.codec") == []
