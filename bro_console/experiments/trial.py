@@ -59,9 +59,10 @@ def record_masks(record: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         (y_t (N,) int64, V_c (N,) bool: the classifier's non-occluded points, V_r (N,) bool: the ray-cast
         visible points), notation of the module docstring.
     """
-    extras = record.extras
-    return (np.asarray(extras["truth"]).astype(np.int64), np.asarray(extras["visible"], dtype=bool),
-            np.asarray(extras["truth_visible"], dtype=bool))
+    if record.truth is None or record.visible is None or record.truth_visible is None:
+        raise ValueError(f"step {record.index} carries no simulation truth (not a simulated session?)")
+    return (np.asarray(record.truth).astype(np.int64), np.asarray(record.visible, dtype=bool),
+            np.asarray(record.truth_visible, dtype=bool))
 
 
 @dataclass(frozen=True)
