@@ -172,7 +172,7 @@ class Proposal:
             if plane.shape != (3,) or plane[0] == 0.0 and plane[1] == 0.0:
                 raise ValueError(f"Proposal.plane must be (a, b, c) with (a, b) != 0, got {plane}")
             object.__setattr__(self, "plane", plane)
-            object.__setattr__(self, "acquisition_index", int(self.acquisition_index))
+            object.__setattr__(self, "acquisition_index", int(self.acquisition_index))  # type: ignore[arg-type]
         incision = _array(self.incision_indices, "Proposal.incision_indices", ndim=1, kind="iu")
         if len(np.unique(incision)) != len(incision):
             raise ValueError("Proposal.incision_indices must be distinct")

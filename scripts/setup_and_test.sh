@@ -28,4 +28,5 @@ python -m pip install -q "torch==2.13.0"
 python -m pip install -q -e ".[dev,ray,realsense]"
 
 export MPLBACKEND=Agg
+python -m mypy  # the package type-checks clean ([tool.mypy] in pyproject.toml)
 python -m pytest -q -m "not slow" "$@"

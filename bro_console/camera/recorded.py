@@ -231,7 +231,7 @@ class RecordedClouds(_Recording[tuple[np.ndarray, "np.ndarray | None"]]):
             magic = file.read(3)
         if magic != b"ply":
             raise RecordingError(f"{path} is not a PLY file")
-        cloud = o3d.io.read_point_cloud(str(path), format="ply")
+        cloud = o3d.io.read_point_cloud(str(path), format="ply")  # type: ignore[arg-type]  # open3d accepts str paths
         if not cloud.has_points():
             raise RecordingError(f"{path} holds no points or could not be parsed")
         points = np.asarray(cloud.points, dtype=np.float64)

@@ -7,6 +7,7 @@ import json
 import sys
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.core.retraction import PLANE_FAMILIES
 
 HELP = "Run a headless simulated dissection (Algorithm 1), printing per-step metrics; resumable."
 
@@ -27,6 +28,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-std", type=float, default=2.0, help="logit noise std for single-noisy (default 2)")
     parser.add_argument("--weights", default=None, help="ensemble weights file (default: the shipped ensemble)")
     parser.add_argument("--steps", type=int, default=20, help="step limit (default 20)")
+    parser.add_argument("--plane-family", default="centre", choices=PLANE_FAMILIES,
+                        help="retraction planes: the paper's half-planes through the tissue centre (default), "
+                             "or free offsets (an extension)")
     parser.add_argument("--psm-urdf", default=None,
                         help="arm model for rendering and occlusion (default: the generated scenes/psm/psm.urdf)")
 
@@ -39,7 +43,7 @@ def settings_from_args(args: argparse.Namespace, mode: str):
         acquisition=args.acq, eps=args.eps, gamma=args.gamma, prior_variance=args.prior_variance,
         em_iterations=args.em_iterations, em_tol=args.em_tol, incision_preset=args.incision_preset,
         classifier=args.classifier, logit_noise_std=args.noise_std, max_steps=args.steps, mode=mode,
-        seed=args.seed,
+        plane_family=args.plane_family, seed=args.seed,
     )
 
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
+
+import numpy as np
 
 from bro_console.commands.run import add_loop_arguments, settings_from_args
 
@@ -47,7 +50,7 @@ def _serve_replay(args: argparse.Namespace) -> int:
         return 2
     session_id = args.replay_session if args.replay_session is not None else sessions[-1].id
     stored = store.session(session_id)
-    if "scene_seed" not in stored.info.settings:
+    if "scene_seed" not in stored.info.settings or stored.info.query_points is None:
         print(f"serve: session {session_id} is not a simulated session; it cannot be drawn", file=sys.stderr)
         return 2
     replay = Replay(store, session_id)
@@ -58,7 +61,7 @@ def _serve_replay(args: argparse.Namespace) -> int:
     settings = LoopSettings.from_json(stored.info.settings["loop"])
     holder: dict = {}
     console = Console(on_command=lambda c: holder["controller"].on_command(c), host=args.host, port=args.port)
-    controller = ReplayController(replay, console, stored.info.query_points, sim, settings.acquisition)
+    controller = ReplayController(replay, console, np.asarray(stored.info.query_points), sim, settings.acquisition)
     holder["controller"] = controller
     console.show(controller.view(0))
     print(f"replaying session {session_id} ({len(replay)} steps) of {args.replay}; Ctrl-C to stop", flush=True)
@@ -122,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
 
             Path(args.session).parent.mkdir(parents=True, exist_ok=True)
             store = SessionStore(args.session)
-        session = None
+        session: Any = None  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
         if args.robot == "dvrk":
             from bro_console.loop.real_dvrk import dvrk_loop
 

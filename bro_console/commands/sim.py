@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         plane = plan_retraction(sim.query_points, sim.truth().astype(np.float64), q_star, rng=rng).plane
     else:
         lifted = np.flatnonzero(under & plane.lifted(sim.query_points))
-        q_star = int(rng.choice(lifted)) if lifted.size else None
+        q_star = int(rng.choice(lifted)) if lifted.size else None  # type: ignore[assignment]
     rest_surface = (sim.positions.copy(), sim.scene.mesh.surface_faces())
     result = sim.retract(plane, np.deg2rad(args.angle_deg))
     frame = sim.observe()

@@ -124,7 +124,7 @@ class AccessGate:
                 client.local_storage.set_item(STORAGE_KEY, candidate)
                 grant()
             else:
-                field.value = ""
+                field.value = ""  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
                 message.content = "**Wrong token.** Viewing only."
 
         stored = self._stored_token(client)

@@ -1,18 +1,17 @@
 """The operator console: one viser server, the shared 3D view and status, a control panel per operator tab.
 
-How the loop plugs in::
+How a loop plugs in (what :class:`bro_console.console.controller.ConsoleController` does)::
 
-    commands: queue.Queue[OperatorCommand] = queue.Queue()
-    console = Console(on_command=commands.put)   # prints http://127.0.0.1:8080/?token=...
-    console.show(view)                           # every change of state (new step, proposal, gate)
-    console.animate(tissue_vertices, arm_links=links)  # every solver frame of a retraction (cheap)
-    cmd = commands.get()                         # Approve / Skip / AdjustPlane / PickQueryPoint / ShowStep ...
-    console.refuse(cmd, "q* is not on the lifted side")   # the loop refused cmd: that tab shows why
+    console = Console(on_command=controller.on_command)  # prints http://127.0.0.1:8080/?token=...
+    console.show(view)                                   # every change of state (new step, proposal, gate)
+    console.animate(tissue_vertices, arm_links=links)    # every solver frame of a retraction (cheap)
+    console.refuse(cmd, "q* is not on the lifted side")  # the loop refused cmd: that tab shows why
 
-``on_command`` is called from viser's worker threads, one call per operator action, so hand the command to
-the loop's own thread (a ``queue.Queue`` is enough) rather than acting inside the callback. Every command
-carries the client id and the step (and, for decisions, the gate) that was on screen: refuse it when that is
-no longer what is pending.
+``on_command`` is called from viser's worker threads, one call per operator action. It must not act on the
+loop there: the controller turns each command into a loop command and puts it into the loop's queue
+(:mod:`bro_console.loop.shared_state`), which only the loop thread applies; the E-STOP alone is acted on
+at once. Every command carries the client id and the step (and, for decisions, the gate) that was on
+screen: the loop refuses it when that is no longer what is pending.
 
 From another machine: keep ``host="127.0.0.1"`` and tunnel, ``ssh -L 8080:127.0.0.1:8080 user@console-host``,
 then open the printed URL locally. viser's public share tunnel is disabled.
@@ -130,7 +129,7 @@ class Console:
         with self._lock:
             self.scene.set_cloud_visible(visible)
             for panel in self._panels.values():
-                panel.show_cloud.value = visible
+                panel.show_cloud.value = visible  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
 
     def _add_operator(self, client: viser.ClientHandle) -> None:
         with self._lock:

@@ -173,8 +173,8 @@ class ConsoleController:
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
         elif isinstance(proposal, IncisionProposal):
             view = replace(view, incision_candidates=proposal.indices, pending_gate="incision")
-        elif self._cut_requested() is not None:
-            view = replace(view, incision_candidates=self._cut_requested(), pending_gate="incision")
+        elif (requested := self._cut_requested()) is not None:
+            view = replace(view, incision_candidates=requested, pending_gate="incision")
         elif last is None and self.loop.next_retraction is not None:
             p = self.loop.next_retraction
             view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
@@ -300,7 +300,7 @@ class ConsoleController:
             loop.emergency_stop()
             self.refresh()
             return
-        if isinstance(command, (oc.Approve, oc.Skip)) and self._cut_requested() is not None:
+        if isinstance(command, (oc.Approve, oc.Skip)) and self.confirmation is not None and self._cut_requested() is not None:
             if isinstance(command, oc.Approve):
                 self.confirmation.confirm(f"cut confirmed in the console by {operator}")
             else:

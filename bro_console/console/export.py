@@ -69,6 +69,9 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
         raise ValueError(f"session {stored.id} has no steps")
     sim = SimulatedDissection.sample(load_scene_config(stored.info.scene), int(stored.info.settings["scene_seed"]))
     acquisition = LoopSettings.from_json(stored.info.settings["loop"]).acquisition
+    query_points = stored.info.query_points
+    if query_points is None:
+        raise ValueError(f"session {stored.id} has no query points; it cannot be drawn")
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
@@ -77,7 +80,7 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
         metrics = []
         for index in range(len(replay)):
             record = replay.seek(index)
-            scene.draw(stored_step_view(record, stored.info.query_points, sim, acquisition, len(replay)))
+            scene.draw(stored_step_view(record, query_points, sim, acquisition, len(replay)))
             serializer.insert_sleep(seconds_per_step)
             metrics.append({"step": record.index, "auprc": record.metrics.auprc,
                             "discs_left": record.metrics.discs_left,

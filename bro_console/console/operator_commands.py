@@ -9,8 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Literal
 
-from bro_console.console.view_state import Gate
-
 Mode = Literal["supervised", "autonomous"]
 MODES: tuple[Mode, ...] = ("supervised", "autonomous")
 
@@ -32,7 +30,7 @@ class OperatorCommand:
 class Approve(OperatorCommand):
     """Execute the proposal pending at ``gate`` of ``step`` (refuse it if that is no longer what is pending)."""
 
-    gate: Gate
+    gate: str
 
 
 @dataclass(frozen=True)
@@ -40,7 +38,7 @@ class Skip(OperatorCommand):
     """Do not execute the proposal pending at ``gate`` of ``step`` (retraction: observe without retracting;
     incision: cut nothing)."""
 
-    gate: Gate
+    gate: str
 
 
 @dataclass(frozen=True)
@@ -99,7 +97,7 @@ class PickQueryPoint(OperatorCommand):
     """
 
     index: int
-    gate: Gate | None
+    gate: str | None
 
 
 @dataclass(frozen=True)

@@ -155,7 +155,7 @@ class OperatorPanel:
             (self.emergency_stop, oc.EmergencyStop), (self.pause, oc.Pause), (self.resume, oc.Resume),
             (self.stop, oc.Stop)]
         for button, kind in simple:
-            button.on_click(lambda _e, kind=kind: self._command(kind))
+            button.on_click(lambda _e, kind=kind: self._command(kind))  # type: ignore[misc]
 
         def decide(kind: type[oc.Approve] | type[oc.Skip]) -> None:
             gate = None if self._view is None else self._view.pending_gate
@@ -218,20 +218,20 @@ class OperatorPanel:
             self.layer.options = labels
         self.select_layer(layer)
         self.step.max = max(view.newest_step, 1)
-        self.step.value = view.step
+        self.step.value = view.step  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         self.previous.disabled = view.step == 0
         self.next.disabled = view.step >= view.newest_step
         if view.mode is not None:
-            self.mode.value = view.mode
+            self.mode.value = view.mode  # type: ignore[misc, assignment]  # viser's value setter; mypy reads it as read-only
         if view.acquisition_function in ACQUISITION_FUNCTIONS:
-            self.acquisition.value = view.acquisition_function
+            self.acquisition.value = view.acquisition_function  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         self.approve.disabled = self.skip.disabled = view.pending_gate is None
         self.plane_angle.disabled = self.plane_offset.disabled = view.pending_gate != "retraction"
         self.notice.visible = False
         if view.retraction_plane is not None:
             a, b, c = view.retraction_plane
-            self.plane_angle.value = round(math.degrees(math.atan2(b, a)), 1)
-            self.plane_offset.value = float(np.clip(round(c * 1000.0, 1), -150.0, 150.0))
+            self.plane_angle.value = round(math.degrees(math.atan2(b, a)), 1)  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
+            self.plane_offset.value = float(np.clip(round(c * 1000.0, 1), -150.0, 150.0))  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         self.proposal.content = _proposal_text(view)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
@@ -243,7 +243,7 @@ class OperatorPanel:
 
     def select_layer(self, name: str) -> None:
         """Show ``name`` as the selected heat-map layer (display only; emits nothing)."""
-        self.layer.value = layer_style(name).label
+        self.layer.value = layer_style(name).label  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
 
     def inspect(self, index: int) -> None:
         """Show query point ``index``'s values at this step and its history over the steps seen so far."""

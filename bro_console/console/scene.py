@@ -94,7 +94,7 @@ class ConsoleScene:
         self._raster: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._heat_colors: np.ndarray | None = None
         self._arm_meshes: dict[str, tuple[int, int]] = {}
-        server.scene.configure_environment_map(self._options.environment_map)
+        server.scene.configure_environment_map(self._options.environment_map)  # type: ignore[arg-type]  # a viser HDRI name, checked by viser
         server.scene.configure_default_lights(True, cast_shadow=False)
 
     @property

@@ -8,11 +8,11 @@ scene frame (metres), whose z = 0 plane is the resection surface S (SPEC section
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
 from bro_console.camera.frames import CameraPose
+from bro_console.records import GATES
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
 POSTERIOR_MEAN = "posterior_mean"
@@ -22,8 +22,6 @@ CLASSIFIER_VOTES = "classifier_votes"
 OCCLUSION = "occlusion"
 GROUND_TRUTH = "ground_truth"
 
-Gate = Literal["retraction", "incision"]
-GATES: tuple[Gate, ...] = ("retraction", "incision")
 
 
 @dataclass(frozen=True)
@@ -98,9 +96,9 @@ class ConsoleView:
     latest_step: int | None = None
     auprc: float | None = None
     discs_left: int | None = None
-    mode: Literal["supervised", "autonomous"] | None = None
+    mode: str | None = None
     acquisition_function: str | None = None
-    pending_gate: Gate | None = None
+    pending_gate: str | None = None
     status: str = ""
 
     def __post_init__(self) -> None:

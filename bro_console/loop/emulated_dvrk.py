@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.real_dvrk import notify_listeners
 from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 
@@ -65,12 +66,13 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         emulator.start()
         world = SimulatedDissection.sample(load_scene_config(scene), seed)
         listeners: list[Callable[[np.ndarray], None]] = []
-        confirmation = OperatorConfirmation(on_request=lambda points: [notify(points) for notify in listeners])
+        confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
         driver = DvrkDriver.over_ros1("PSM1", observe_frame=world.observe, confirmation=confirmation)
         classifier = load_classifier(settings) if classifier is None else classifier
         info = SessionInfo(scene=str(scene), settings={"world_seed": seed}, seed=settings.seed,
                            robot_backend="dvrk-emulator")
-        loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info)
+        loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info,
+                              tissue_centre=world.tissue_centre())
     except BaseException:
         emulator.stop()
         for process in owned:

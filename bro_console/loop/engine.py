@@ -567,7 +567,7 @@ class DissectionLoop:
         with timer.stage("release", "releasing"):
             self.driver.release()
 
-        after = self.driver.ground_truth() if truth is not None else None
+        after = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         metrics = stages.measure(truth, after, posterior, outcome)
         finished = (gate.decision.kind == "stop" or (after is not None and after.discs_left == 0)
                     or t + 1 >= settings.max_steps)

@@ -17,8 +17,8 @@ import numpy as np
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
 from bro_console.loop.engine import DissectionLoop
-from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
+from bro_console.records import SessionInfo
 
 
 def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: float = 0.01) -> np.ndarray:
@@ -39,6 +39,12 @@ def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: floa
     axes = [np.arange(lo, hi + 0.5 * spacing_m, spacing_m) for lo, hi in zip(lower, upper)]
     x, y = np.meshgrid(*axes, indexing="ij")
     return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def notify_listeners(listeners: list[Callable[[np.ndarray], None]], points: np.ndarray) -> None:
+    """Tell every listener that the driver handed the incision at ``points`` to the operator."""
+    for listener in listeners:
+        listener(points)
 
 
 @dataclass
@@ -72,10 +78,12 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
         raise ValueError("no tissue found off the surface plane in the camera's first frame")
     query_points = query_grid_over(tissue, spacing_m, margin_m)
     listeners: list[Callable[[np.ndarray], None]] = []
-    confirmation = OperatorConfirmation(on_request=lambda points: [notify(points) for notify in listeners])
+    confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
     driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation)
     settings = replace(settings, segment_tissue=True)
     classifier = load_classifier(settings) if classifier is None else classifier
     info = SessionInfo(scene="dvrk", settings={"arm": arm}, seed=settings.seed, robot_backend="dvrk")
-    loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info)
+    # The paper's planes pass through the tissue's centre: on a real camera, the observed tissue's centroid.
+    loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info,
+                          tissue_centre=tissue[:, :2].mean(axis=0))
     return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue), confirmation, listeners)

@@ -119,14 +119,15 @@ def observe(driver: RobotDriver, segment: bool) -> Observation:
     if np.isnan(frame.depth_m).all():
         raise LoopError("observation: the depth image is all NaN (camera fault)")
     cloud, colors = depth_to_cloud(frame)
+    kept_colors: np.ndarray | None = colors
     if cloud.shape[0] == 0:
         raise LoopError("observation: the point cloud is empty (no valid depth in range)")
     if segment:
         segmented = segment_tissue(cloud, colors)
         if segmented.points.shape[0] == 0:
             raise LoopError("observation: no tissue found off the surface plane")
-        cloud, colors = segmented.points, segmented.colors
-    return Observation(cloud, colors, frame)
+        cloud, kept_colors = segmented.points, segmented.colors
+    return Observation(cloud, kept_colors, frame)
 
 
 def plan_trajectory(cloud: np.ndarray, proposal: RetractionProposal,

@@ -41,6 +41,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -78,7 +79,7 @@ def example_stem(scene_name: str, base_seed: int, index: int, retraction: int = 
     return f"{scene_name}_s{base_seed}_{index:06d}_r{retraction}"
 
 
-def _atomic_write(path: Path, write: Callable[[object], None]) -> None:
+def _atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     with open(tmp, "wb") as f:
         write(f)
@@ -103,7 +104,8 @@ def generate_one(
     for r, ex in enumerate(examples):
         stem = example_stem(Path(scene).stem, base_seed, index, r)
         if isinstance(ex, Exception):
-            _atomic_write(out / f"{stem}.failed", lambda f, e=ex: f.write(str(e).encode()))
+            message = str(ex).encode()
+            _atomic_write(out / f"{stem}.failed", lambda f: f.write(message))
             continue
         arrays = {
             "cloud": np.asarray(ex.cloud, dtype=np.float32),
@@ -121,7 +123,7 @@ def generate_one(
             "inverted_elements": np.int64(ex.inverted_elements),
             "residual_n": np.float64(ex.residual_n),
         }
-        _atomic_write(out / f"{stem}.npz", lambda f, a=arrays: np.savez_compressed(f, **a))
+        _atomic_write(out / f"{stem}.npz", lambda f: np.savez_compressed(f, **arrays))  # type: ignore[arg-type]
         written += 1
     return index, written
 

@@ -345,7 +345,7 @@ class DvrkDriver:
         def converged() -> bool:
             state = self.transport.operating_state()
             error = np.linalg.norm(self.tool_pose()[:3, 3] - target[:3, 3])
-            return error <= self.config.position_tolerance_m and state is not None and not state.is_busy
+            return bool(error <= self.config.position_tolerance_m) and state is not None and not state.is_busy
 
         self._wait(converged, self.config.move_timeout_s, f"goal {np.round(target[:3, 3], 4).tolist()} m",
                    resend=lambda: self._send_move_cp(target), resend_every_s=1.0)

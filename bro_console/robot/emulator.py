@@ -139,6 +139,7 @@ class EmulatedPsm:
             self._homing, self._homed = False, True
 
     def _step_line(self, dt_s: float) -> None:
+        assert self._line is not None
         start, goal, slerp, duration = self._line
         self._line_time = min(self._line_time + dt_s, duration)
         s = self._line_time / duration

@@ -215,7 +215,7 @@ class Ros1ArmEndpoint:
         on_state_command: called with the command string.
     """
 
-    def __init__(self, arm: str, *, on_move_cp: Callable[[np.ndarray], None],
+    def __init__(self, arm: str, *, on_move_cp: Callable[[np.ndarray], object],
                  on_jaw_move_jp: Callable[[float], None], on_state_command: Callable[[str], None]) -> None:
         rospy = import_rospy()
         from geometry_msgs.msg import PoseStamped

@@ -33,8 +33,8 @@ def _raycasting_scene(tissue: TriangleMesh, occluders: Sequence[TriangleMesh]) -
     scene = o3d.t.geometry.RaycastingScene()
     for vertices, triangles in (tissue, *occluders):
         scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+            o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
+            o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
         )
     return scene
 
@@ -95,7 +95,7 @@ class SimCamera:
             The frame; depth_m (H, W) float32 metres, 0 where no tissue is seen first or out of range.
         """
         k = self.intrinsics
-        hits = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(self._pixel_rays))
+        hits = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(self._pixel_rays))  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
         t_hit = hits["t_hit"].numpy().reshape(k.height, k.width)
         geometry = hits["geometry_ids"].numpy().reshape(k.height, k.width)
         hit = np.isfinite(t_hit)
@@ -139,7 +139,7 @@ class SimCamera:
         offsets = points - self.eye
         distance = np.linalg.norm(offsets, axis=1)
         rays = np.concatenate([np.broadcast_to(self.eye, offsets.shape), offsets / distance[:, None]], axis=1)
-        t_hit = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"]
+        t_hit = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"]  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
         unblocked = t_hit.numpy() >= distance - tolerance_m
         return unblocked & self.in_view(points)
 

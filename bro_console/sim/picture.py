@@ -137,7 +137,7 @@ def draw_retraction(
     lifted = result.plane.lifted(q)
     ax.scatter(q[lifted, 0], q[lifted, 1], s=1, color="white")
     if q_star is not None:
-        ax.scatter(*q[q_star, :2], marker="*", s=220, color="gold", edgecolors="k", zorder=5)
+        ax.scatter(q[q_star, 0], q[q_star, 1], marker="*", s=220, color="gold", edgecolors="k", zorder=5)
     ax.set_aspect("equal")
     counts = summary["label_counts"]
     ax.set_title(

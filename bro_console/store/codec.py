@@ -53,7 +53,7 @@ def pack_arrays(arrays: dict[str, np.ndarray], *, compress: bool = False) -> byt
         else:
             stored[key] = array
     buffer = io.BytesIO()
-    (np.savez_compressed if compress else np.savez)(buffer, **stored)
+    (np.savez_compressed if compress else np.savez)(buffer, **stored)  # type: ignore[arg-type]
     return buffer.getvalue()
 
 

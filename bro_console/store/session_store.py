@@ -205,6 +205,7 @@ class SessionStore:
                  int(info.seed), info.robot_backend, info.code_version,
                  info.git_commit if info.git_commit is not None else code_git_commit(), query_points),
             )
+            assert cursor.lastrowid is not None
             return int(cursor.lastrowid)
 
     def session(self, session_id: int) -> StoredSession:
@@ -339,7 +340,7 @@ class SessionStore:
             stem = directory / f"step_{record.index:04d}"
             arrays = step_arrays(record)
             arrays.update({f"sbhm.{key}": value for key, value in state_arrays(record.sbhm_state).items()})
-            np.savez_compressed(stem.with_suffix(".npz"), **arrays)
+            np.savez_compressed(stem.with_suffix(".npz"), **arrays)  # type: ignore[arg-type]
             stem.with_suffix(".json").write_text(json.dumps(step_json(record), indent=2, allow_nan=False))
             written += [stem.with_suffix(".npz"), stem.with_suffix(".json")]
         return written

@@ -163,3 +163,45 @@ def test_a_decision_for_an_earlier_proposal_is_refused(tiny_scene, untrained_ens
         loop.emergency_stop()
         runner.join(timeout=30)
         loop.events.close()
+
+
+def test_the_loop_plans_with_its_plane_family(tiny_scene, untrained_ensemble):
+    loop = simulated_loop(tiny_scene, 3, settings(), classifier=untrained_ensemble)
+    centre = loop.tissue_centre
+    np.testing.assert_allclose(centre, loop.driver.tissue_centre())
+    planes = [loop.next_retraction.plane.as_tuple()]
+    planes.append(tuple(loop.step().record.executed.plane))
+    planes.append(loop.next_retraction.plane.as_tuple())
+    for a, b, c in planes:  # the paper's planes: through the tissue centre
+        assert abs(a * centre[0] + b * centre[1] - c) < 1e-12
+    free = simulated_loop(tiny_scene, 3, settings(plane_family="free"), classifier=untrained_ensemble)
+    assert abs(free.next_retraction.plane.signed_distance(centre[None])[0]) > 1e-6
+    loop.events.close()
+    free.events.close()
+
+
+def test_a_mid_run_acquisition_change_is_recorded_and_honoured_on_resume(tmp_path, tiny_scene, untrained_ensemble):
+    from bro_console.loop.simulation import resume_simulated_loop
+
+    def run(path, interrupt):
+        store = SessionStore(path)
+        loop = simulated_loop(tiny_scene, 3, settings(max_steps=3), store=store, classifier=untrained_ensemble)
+        first = loop.step().record
+        loop.set_acquisition("ucb")  # queued; the loop thread applies it when the next step starts
+        second = loop.step().record
+        if interrupt:
+            loop.events.close()
+            store.close()
+            store = SessionStore(path, create=False)
+            loop = resume_simulated_loop(store, loop.session_id, classifier=untrained_ensemble)
+            assert loop.acquisition == "ucb"
+        third = loop.step().record
+        loop.events.close()
+        return first, second, third
+
+    straight = run(tmp_path / "a.db", interrupt=False)
+    resumed = run(tmp_path / "b.db", interrupt=True)
+    assert [r.acquisition for r in straight] == ["ei", "ucb", "ucb"] == [r.acquisition for r in resumed]
+    for a, b in zip(straight, resumed):
+        np.testing.assert_array_equal(a.mu_f, b.mu_f)
+        assert a.proposal.acquisition_index == b.proposal.acquisition_index

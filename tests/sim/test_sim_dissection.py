@@ -143,10 +143,11 @@ def test_q_star_visible_after_planned_retraction_handful() -> None:
 
 def _q_star_visibility(seeds: range) -> tuple[int, int]:
     """Over primitives x seeds: retractions planned on the true map whose lifted side holds no disc point,
-    and how many of them leave q* visible."""
+    and how many of them leave q* visible. One disc per scene: the paper's half-plane retractions of a
+    many-disc scene are rarely disc-free."""
     visible = eligible = 0
     for name in PRIMITIVES:
-        config = load_scene_config(name)
+        config = _with_discs(name, 1)
         for seed in seeds:
             sim = SimulatedDissection.sample(config, seed)
             plane, q_star = _planned_plane(sim, seed)
