@@ -26,7 +26,7 @@ import numpy as np
 
 from bro_console import __version__
 
-DECISION_KINDS = ("approve", "override", "skip", "pause", "stop")
+DECISION_KINDS = ("approve", "override", "revert", "skip", "pause", "stop")
 """Operator decisions at a gate (issue 5); an autonomous run records ``approve`` by ``"autonomous"``."""
 
 GATES = ("retraction", "incision")
@@ -269,29 +269,42 @@ def restore_rng(state: dict[str, Any]) -> np.random.Generator:
 
 
 @dataclass(frozen=True, eq=False)
-class ExecutedRetraction:
-    """The retraction step t carried out (after any operator override), as opposed to the proposal for
-    step t + 1 that the record's :class:`Proposal` holds.
+class RetractionChoice:
+    """A retraction: the acquisition point q* it exposes and its plane.
 
     Attributes:
-        q_star_index: index of the exposed acquisition point q*_t.
-        plane: (3,) float64 (a, b, c), unit (a, b), the retraction plane a x + b y = c that was used.
-        performed: False when the arm did not move (the operator skipped the retraction, or the plane
-            lifted no observed tissue so q* was already in view).
+        q_star_index: index of q* in the query points.
+        plane: (3,) float64 (a, b, c), unit (a, b), the plane a x + b y = c (lifted side >= c), metres.
     """
 
     q_star_index: int
     plane: np.ndarray
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        if not isinstance(self.q_star_index, (int, np.integer)) or self.q_star_index < 0:
+            raise ValueError(f"{name}.q_star_index must be an int >= 0, got {self.q_star_index!r}")
+        plane = _array(self.plane, f"{name}.plane", ndim=1, kind="f").astype(np.float64, copy=False)
+        if plane.shape != (3,) or (plane[0] == 0.0 and plane[1] == 0.0):
+            raise ValueError(f"{name}.plane must be (a, b, c) with (a, b) != 0, got {plane}")
+        object.__setattr__(self, "q_star_index", int(self.q_star_index))
+        object.__setattr__(self, "plane", plane)
+
+
+@dataclass(frozen=True, eq=False)
+class ExecutedRetraction(RetractionChoice):
+    """The retraction step t carried out (after any operator override), as opposed to the one the
+    planner proposed (``StepRecord.planned``) and to the proposal for step t + 1 (``StepRecord.proposal``).
+
+    Attributes:
+        performed: False when the arm did not move (the operator skipped the retraction, or the plane
+            lifted no observed tissue so q* was already in view).
+    """
+
     performed: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.q_star_index, (int, np.integer)) or self.q_star_index < 0:
-            raise ValueError(f"ExecutedRetraction.q_star_index must be an int >= 0, got {self.q_star_index!r}")
-        plane = _array(self.plane, "ExecutedRetraction.plane", ndim=1, kind="f").astype(np.float64, copy=False)
-        if plane.shape != (3,) or (plane[0] == 0.0 and plane[1] == 0.0):
-            raise ValueError(f"ExecutedRetraction.plane must be (a, b, c) with (a, b) != 0, got {plane}")
-        object.__setattr__(self, "q_star_index", int(self.q_star_index))
-        object.__setattr__(self, "plane", plane)
+        super().__post_init__()
         object.__setattr__(self, "performed", bool(self.performed))
 
 
@@ -329,7 +342,11 @@ class StepRecord:
         driver_state: JSON-serialisable driver state (pose, jaw, faults, ...).
         metrics: AUPRC, discs left, incision accuracy where known.
         cloud_colors: (n, 3) uint8 RGB of the cloud's points, or None.
+        planned: the retraction the planner proposed at this step's gate, before any operator override
+            (what the operator was first shown), or None (old sessions).
         executed: the retraction this step carried out (q*_t and its plane), or None (old sessions).
+        executed_incision: (k,) int64, the query points actually cut at this step (None: no cut was
+            made; the candidates proposed are ``proposal.incision_indices``).
         visible: (N,) bool, the query points the ensemble saw (ensemble-mean p(occluded) <= 0.5).
         cut: (N,) bool, every query point cut so far, this step's incision included.
         acquisition: the acquisition function that chose ``proposal``'s q* ("" when unknown).
@@ -354,7 +371,9 @@ class StepRecord:
     driver_state: dict[str, Any] = field(default_factory=dict)
     metrics: StepMetrics = field(default_factory=StepMetrics)
     cloud_colors: np.ndarray | None = None
+    planned: RetractionChoice | None = None
     executed: ExecutedRetraction | None = None
+    executed_incision: np.ndarray | None = None
     visible: np.ndarray | None = None
     cut: np.ndarray | None = None
     acquisition: str = ""
@@ -417,8 +436,17 @@ class StepRecord:
     def _check_step_details(self, n_query: int) -> None:
         if self.executed is not None and not isinstance(self.executed, ExecutedRetraction):
             raise ValueError("StepRecord.executed must be an ExecutedRetraction or None")
-        if self.executed is not None and self.executed.q_star_index >= n_query:
-            raise ValueError(f"StepRecord.executed.q_star_index {self.executed.q_star_index} is not in [0, {n_query})")
+        if self.planned is not None and not isinstance(self.planned, RetractionChoice):
+            raise ValueError("StepRecord.planned must be a RetractionChoice or None")
+        for name in ("planned", "executed"):
+            choice = getattr(self, name)
+            if choice is not None and choice.q_star_index >= n_query:
+                raise ValueError(f"StepRecord.{name}.q_star_index {choice.q_star_index} is not in [0, {n_query})")
+        if self.executed_incision is not None:
+            cut = _array(self.executed_incision, "StepRecord.executed_incision", ndim=1, kind="iu")
+            if len(cut) and (cut.min() < 0 or cut.max() >= n_query):
+                raise ValueError(f"StepRecord.executed_incision must lie in [0, {n_query})")
+            object.__setattr__(self, "executed_incision", cut.astype(np.int64, copy=False))
         for name, kind in (("visible", "b"), ("cut", "b"), ("truth_visible", "b"), ("truth", "iu"),
                            ("acquisition_values", "f")):
             object.__setattr__(self, name, _optional_mask(getattr(self, name), f"StepRecord.{name}", n_query, kind))

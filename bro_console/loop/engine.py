@@ -62,6 +62,7 @@ from bro_console.loop.shared_state import (
     Decide,
     LoopSnapshot,
     Pause,
+    ResetStop,
     Resume,
     SetAcquisition,
     SetMode,
@@ -71,6 +72,7 @@ from bro_console.loop.stages import Classifier, LoopError
 from bro_console.records import (
     DECISION_KINDS,
     ExecutedRetraction,
+    RetractionChoice,
     LabelCounts,
     OperatorDecision,
     Proposal,
@@ -407,12 +409,30 @@ class DissectionLoop:
             self._shared.update(mode=command.mode)
         elif isinstance(command, SetAcquisition):
             self._shared.update(acquisition=command.name)
+        elif isinstance(command, ResetStop):
+            reason = self._reset_stop()
+            if reason:
+                return CommandResult(False, reason, sequence)
         else:
             reason = self._decide(command.decision, gate)
             if reason:
                 self._publish("refused", {"decision": command.decision, "reason": reason})
                 return CommandResult(False, reason, sequence)
         return CommandResult(True, "", sequence)
+
+    def _reset_stop(self) -> str:
+        """Re-arm after an e-stop (:class:`ResetStop`); the refusal's reason, or "" when done."""
+        if not self.emergency_stopped:
+            return "there is no emergency stop to reset"
+        try:
+            self.driver.clear_stop()
+            self.driver.release()  # let go of whatever the stopped arm holds; the step re-runs from rest
+        except Exception as error:
+            self.driver.stop()
+            return f"the arm did not let go of the tissue ({type(error).__name__}: {error}); the stop stays latched"
+        self._shared.clear_emergency_stop()
+        self._publish("state", {"state": "paused"})
+        return ""
 
     def _decide(self, decision: Decision, gate: "_OpenGate | None") -> str:
         """Apply ``decision`` to the open gate; the refusal's reason, or "" when accepted."""
@@ -423,20 +443,29 @@ class DissectionLoop:
                     f"({gate.name}) is pending now")
         if decision.gate != gate.name:
             return f"the pending proposal is a {gate.name}, not a {decision.gate}"
+        if decision.revision is not None and decision.revision != gate.revision:
+            return (f"the {gate.name} proposal changed since it was shown (revision {decision.revision} shown, "
+                    f"{gate.revision} pending): look at it again")
         if decision.kind not in DECISION_KINDS:
             return f"unknown decision kind {decision.kind!r}"
-        if decision.kind == "override":
+        if decision.kind == "approve" and self._shared.snapshot().paused:
+            return "the loop is paused: press Resume before approving (nothing moves while paused)"
+        if decision.kind in ("override", "revert"):
             try:
-                if isinstance(gate.proposal, RetractionProposal):
+                if decision.kind == "revert":
+                    proposal = gate.original
+                elif isinstance(gate.proposal, RetractionProposal):
                     assert gate.context is not None
-                    gate.proposal = apply_retraction_override(gate.proposal, decision, gate.context)
+                    proposal = apply_retraction_override(gate.proposal, decision, gate.context)
                 else:
-                    gate.proposal = apply_incision_override(gate.proposal, decision)
+                    proposal = apply_incision_override(gate.proposal, decision)
             except (ValueError, TypeError) as error:
                 return str(error)
+            gate.proposal, gate.revision = proposal, gate.revision + 1
             gate.overrides.append(decision)
-            self._shared.update(proposal=gate.proposal)
-            self._publish("proposal", {"gate": gate.name, "proposal": gate.proposal, "overridden": True})
+            self._shared.update(proposal=gate.proposal, revision=gate.revision)
+            self._publish("proposal", {"gate": gate.name, "proposal": gate.proposal,
+                                       "overridden": decision.kind == "override"})
         elif decision.kind == "pause":
             self._shared.update(paused=True)
             self._publish("state", {"state": "paused"})
@@ -448,7 +477,8 @@ class DissectionLoop:
     def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal,
               context: GateContext | None) -> "_OpenGate":
         gate = _OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
-        self._shared.update(gate=name, gate_id=gate.gate_id, proposal=proposal, state=f"awaiting-{name}")
+        self._shared.update(gate=name, gate_id=gate.gate_id, revision=0, proposal=proposal, planned=proposal,
+                            state=f"awaiting-{name}")
         self._publish("state", {"state": f"awaiting-{name}"})
         self._publish("proposal", {"gate": name, "proposal": proposal, "overridden": False, "gate_id": gate.gate_id})
         while True:
@@ -457,11 +487,11 @@ class DissectionLoop:
             if self._shared.emergency_stopped:
                 gate.decision = Decision(name, "stop", "emergency-stop")
             elif gate.decision is None and snap.mode == "autonomous" and not snap.paused:
-                gate.decision = Decision(name, "approve", "autonomous")
+                gate.decision = Decision(name, "approve", "autonomous", gate_id=gate.gate_id, revision=gate.revision)
             if gate.decision is not None:
                 break
             self._shared.wait(0.25)
-        self._shared.update(gate=None, proposal=None)
+        self._shared.update(gate=None, proposal=None, planned=None)
         self._publish("decision", {"gate": name, "decision": gate.decision})
         return gate
 
@@ -477,15 +507,20 @@ class DissectionLoop:
             records.append(outcome.record)
         return records
 
-    def hold(self) -> bool:
-        """On the loop thread, after a step was not completed: pause and apply operator commands until
-        Resume (True) or the emergency stop (False)."""
-        self._shared.update(paused=True)
-        self._publish("state", {"state": "paused"})
-        while self.paused and not self.emergency_stopped:
+    def hold(self, timeout_s: float | None = None) -> bool:
+        """On the loop thread, after a step was not completed: pause (unless e-stopped) and apply operator
+        commands until the loop may run again: not paused and not e-stopped (after an e-stop that takes
+        Reset stop, then Resume). True then; False when ``timeout_s`` passes first."""
+        if not self.emergency_stopped and not self.paused:
+            self._shared.update(paused=True)
+            self._publish("state", {"state": "paused"})
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while self.paused or self.emergency_stopped:
             self._service()
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
             self._shared.wait(0.25)
-        return not self.emergency_stopped
+        return True
 
     def step(self) -> StepOutcome:
         """Run one step of Algorithm 1. Returns the committed record, or a reason nothing was committed."""
@@ -525,8 +560,10 @@ class DissectionLoop:
         if gate.decision.kind == "stop":
             raise _StepStopped("stopped by " + gate.decision.operator)
 
+        planned_retraction = gate.original
         performed = False
         if gate.decision.kind == "approve":
+            self._shared.update(executing=retraction)
             with timer.stage("trajectory"):
                 trajectory = stages.plan_trajectory(stages.observe(self.driver, settings.segment_tissue).cloud,
                                                     retraction, self.kinematics)
@@ -551,8 +588,12 @@ class DissectionLoop:
         self._publish("posterior", {"mu": posterior.mu, "cov_diag": np.diag(posterior.cov).copy(), "visible": data.visible})
 
         truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
-        gate = self._gate("incision", stages.propose_incision(q, posterior, data.visible, committed.cut,
-                                                             settings.incision_rule), None)
+        proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)
+        if proposed_incision.indices.size == 0 and not settings.confirm_empty_incisions:
+            gate = _OpenGate("incision", self._shared.snapshot().gate_id, proposed_incision, None)
+            gate.decision = Decision("incision", "skip", "auto: no incision candidates")
+        else:
+            gate = self._gate("incision", proposed_incision, None)
         incision = gate.proposal
         assert isinstance(incision, IncisionProposal) and gate.decision is not None
         decisions += [self._operator_decision(d) for d in gate.overrides]
@@ -566,6 +607,7 @@ class DissectionLoop:
         cut = committed.cut | (outcome.cut_now if outcome is not None else False)
         with timer.stage("release", "releasing"):
             self.driver.release()
+        self._shared.update(executing=None)
 
         after = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         metrics = stages.measure(truth, after, posterior, outcome)
@@ -579,16 +621,19 @@ class DissectionLoop:
                 proposed = stages.propose_next(acquisition, posterior, q, settings, self.tissue_centre,
                                                _step_rng(settings.seed, t, "acquire"),
                                                _step_rng(settings.seed, t + 1, "plan"))
-        record = self._record(t, observation, classification, update, posterior, incision, proposed, retraction,
-                              performed, decisions, timer.seconds, metrics, cut, acquisition, truth)
+        record = self._record(t, observation, classification, update, posterior, proposed_incision, proposed,
+                              (planned_retraction, retraction), performed, decisions, timer.seconds, metrics,
+                              None if outcome is None else incision.indices, cut, acquisition, truth)
         return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
 
     def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
                 update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,
-                proposed: stages.NextProposal, retraction: RetractionProposal, performed: bool,
-                decisions: list[OperatorDecision], timings: dict[str, float], metrics: Any, cut: np.ndarray,
-                acquisition: str, truth: GroundTruth | None) -> StepRecord:
+                proposed: stages.NextProposal, retractions: tuple[Any, RetractionProposal], performed: bool,
+                decisions: list[OperatorDecision], timings: dict[str, float], metrics: Any,
+                executed_incision: np.ndarray | None, cut: np.ndarray, acquisition: str,
+                truth: GroundTruth | None) -> StepRecord:
         q, data = self.query_points, classification.data
+        planned, retraction = retractions
         seen = data.votes > 0
         next_plane = None if proposed.retraction is None else np.array(proposed.retraction.plane.as_tuple())
         return StepRecord(
@@ -607,7 +652,9 @@ class DissectionLoop:
             timings_s=dict(timings),
             driver_state=self._driver_state(),
             metrics=metrics,
+            planned=RetractionChoice(planned.q_star_index, np.array(planned.plane.as_tuple())),
             executed=ExecutedRetraction(retraction.q_star_index, np.array(retraction.plane.as_tuple()), performed),
+            executed_incision=executed_incision,
             visible=data.visible,
             cut=cut,
             acquisition=acquisition,
@@ -649,7 +696,7 @@ class DissectionLoop:
                 self.driver.release()
             except Exception as release_error:  # the driver may be the thing that failed
                 LOG.warning("release after an aborted step failed: %s", release_error)
-        self._shared.update(fault=reason)
+        self._shared.update(fault=reason, executing=None)
         self._set_state("fault")
         self._publish("fault", {"reason": reason})
         return StepOutcome(None, reason)
@@ -668,7 +715,7 @@ class DissectionLoop:
         return state
 
     def _operator_decision(self, decision: Decision, proposal: RetractionProposal | None = None) -> OperatorDecision:
-        payload = decision.payload()
+        payload = decision.payload()  # includes the proposal id (gate_id, revision) the decision named
         if proposal is not None and decision.kind == "approve":
             payload.update(q_star_index=proposal.q_star_index, plane=list(proposal.plane.as_tuple()))
         return OperatorDecision(decision.gate, decision.kind, decision.operator, payload)
@@ -689,6 +736,8 @@ class _OpenGate:
                  context: GateContext | None) -> None:
         self.name = name
         self.gate_id = gate_id
+        self.revision = 0
+        self.original = proposal
         self.proposal = proposal
         self.context = context
         self.overrides: list[Decision] = []

@@ -23,14 +23,16 @@ class Decision:
     Attributes:
         gate: "retraction" or "incision".
         kind: "approve" (execute the pending proposal), "override" (change it; it stays pending until
-            approved), "skip" (retraction: observe without retracting; incision: cut nothing), "pause"
-            or "stop" (end the run).
+            approved), "revert" (back to the planner's proposal), "skip" (retraction: observe without
+            retracting; incision: cut nothing), "pause" or "stop" (end the run).
         operator: who decided (a console client id, a script name, "autonomous").
         q_star_index: override of the acquisition point (index into the query points).
         plane: override of the plane, (a, b, c) with the lifted side a x + b y >= c; (a, b) is normalised.
         incision_indices: override of the points to cut (indices into the query points).
         gate_id: the proposal this decision was made for (``LoopSnapshot.gate_id`` when it was shown);
             a decision for another proposal is refused. None: whichever proposal of ``gate`` is pending.
+        revision: the proposal's revision shown (``LoopSnapshot.revision``: 0 as planned, +1 per accepted
+            override or revert); a decision for another revision is refused. None: any.
     """
 
     gate: str
@@ -40,6 +42,11 @@ class Decision:
     plane: tuple[float, float, float] | None = None
     incision_indices: tuple[int, ...] | None = None
     gate_id: int | None = None
+    revision: int | None = None
+
+    def proposal_id(self) -> dict[str, int]:
+        """The proposal id the decision names (stored with it), as far as it names one."""
+        return {k: int(v) for k, v in (("gate_id", self.gate_id), ("revision", self.revision)) if v is not None}
 
     def payload(self) -> dict:
         """The override's details as JSON (stored with the step)."""
@@ -50,6 +57,7 @@ class Decision:
             data["plane"] = [float(v) for v in self.plane]
         if self.incision_indices is not None:
             data["incision_indices"] = [int(i) for i in self.incision_indices]
+        data.update(self.proposal_id())
         return data
 
 
@@ -129,8 +137,13 @@ def apply_retraction_override(
                                family=context.plane_family, centre=context.tissue_centre)
         return RetractionProposal(q_star, plan.plane, plan.lifted_mask, plan.cost, overridden=True)
     plane = RetractionPlane.from_coefficients(*decision.plane)
-    if plane.signed_distance(context.query_points[q_star : q_star + 1])[0] < 0.0:
-        raise ValueError(f"the plane {plane.as_tuple()} does not lift q* (query point {q_star})")
+    distance = plane.signed_distance(context.query_points[q_star : q_star + 1])[0]
+    if distance < 0.0:
+        x, y = context.query_points[q_star, :2] * 1000.0
+        raise ValueError(
+            f"a plane at {np.degrees(plane.angle):.1f} deg with offset {plane.offset * 1000.0:.1f} mm does not "
+            f"lift q* at ({x:.1f}, {y:.1f}) mm: it stays {-distance * 1000.0:.1f} mm on the side at rest"
+        )
     lifted = plane.lifted(context.query_points)
     cost = float(context.p_attached[lifted].sum())
     return RetractionProposal(q_star, plane, lifted, cost, overridden=True)

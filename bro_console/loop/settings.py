@@ -34,6 +34,8 @@ class LoopSettings:
             only) or "free" (the offset is optimised too; an extension); see
             :mod:`bro_console.core.retraction`.
         max_steps: step limit (paper: 20).
+        confirm_empty_incisions: open the incision gate even when there is no candidate (so an operator
+            can add cuts by hand); by default such a gate is skipped and recorded as skipped.
         segment_tissue: keep only the tissue of each observed cloud (remove the surface plane, keep the
             largest cluster; :func:`bro_console.camera.segmentation.segment_tissue`): for real cameras,
             whose clouds include the table. The simulator renders the tissue alone.
@@ -58,6 +60,7 @@ class LoopSettings:
     plane_samples: int = 2000
     plane_family: str = "centre"
     max_steps: int = 20
+    confirm_empty_incisions: bool = False
     blas_threads: int | None = 1
     segment_tissue: bool = False
     mode: str = "autonomous"

@@ -53,13 +53,19 @@ class SetAcquisition:
 
 
 @dataclass(frozen=True)
+class ResetStop:
+    """Re-arm after an emergency stop: the latch clears, the arm lets go of the tissue and backs off, and
+    the loop stays paused until :class:`Resume` (which re-runs the interrupted step from its start)."""
+
+
+@dataclass(frozen=True)
 class Decide:
     """Offer ``decision`` to the gate it names (see :class:`~bro_console.loop.gates.Decision`)."""
 
     decision: Decision
 
 
-Command = Union[Pause, Resume, SetMode, SetAcquisition, Decide]
+Command = Union[Pause, Resume, SetMode, SetAcquisition, ResetStop, Decide]
 
 
 @dataclass(frozen=True)
@@ -97,7 +103,10 @@ class LoopSnapshot:
         paused, mode, acquisition: the operator's settings as the loop thread last applied them.
         gate: "retraction" / "incision" while a gate waits for a decision, else None.
         gate_id: counter of opened gates; the id of the open gate (or of the last one).
+        revision: the open gate's proposal revision: 0 as planned, +1 per accepted override or revert.
         proposal: the open gate's proposal (after any accepted override), else None.
+        planned: the open gate's proposal as the planner made it (before any override), else None.
+        executing: the retraction being carried out, from its approval until the tissue is released.
         finished: the dissection is over; emergency_stopped: the latched e-stop.
         fault: why the last step was not completed, or None.
     """
@@ -109,7 +118,10 @@ class LoopSnapshot:
     acquisition: str = "ei"
     gate: str | None = None
     gate_id: int = 0
+    revision: int = 0
     proposal: Proposal | None = None
+    planned: Proposal | None = None
+    executing: RetractionProposal | None = None
     finished: bool = False
     emergency_stopped: bool = False
     fault: str | None = None
@@ -160,8 +172,18 @@ class SharedLoopState:
         """Latch the e-stop and wake the loop thread (callable from any thread, never blocks on the loop)."""
         self._estop.set()
         with self._cond:
-            self._snapshot = replace(self._snapshot, emergency_stopped=True, state="stopped", gate=None, proposal=None)
+            self._snapshot = replace(self._snapshot, emergency_stopped=True, state="stopped", gate=None,
+                                     proposal=None, planned=None)
             self._cond.notify_all()
+
+    def clear_emergency_stop(self) -> LoopSnapshot:
+        """Unlatch the e-stop (the loop thread, applying :class:`ResetStop`); the loop stays paused."""
+        with self._cond:
+            self._estop.clear()
+            self._snapshot = replace(self._snapshot, emergency_stopped=False, paused=True, state="paused",
+                                     executing=None)
+            self._cond.notify_all()
+            return self._snapshot
 
     # ------------------------------------------------------------------ the loop thread
     def update(self, **changes: Any) -> LoopSnapshot:

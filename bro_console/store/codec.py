@@ -24,6 +24,7 @@ from bro_console.records import (
     LabelCounts,
     OperatorDecision,
     Proposal,
+    RetractionChoice,
     StepMetrics,
     StepRecord,
 )
@@ -110,6 +111,11 @@ def step_arrays(record: StepRecord) -> dict[str, np.ndarray]:
         arrays["executed.q_star"] = np.array([record.executed.q_star_index], np.int64)
         arrays["executed.plane"] = record.executed.plane
         arrays["executed.performed"] = np.array([record.executed.performed])
+    if record.planned is not None:
+        arrays["planned.q_star"] = np.array([record.planned.q_star_index], np.int64)
+        arrays["planned.plane"] = record.planned.plane
+    if record.executed_incision is not None:
+        arrays["executed.incision"] = record.executed_incision
     if record.em_iterations is not None:
         arrays["em_iterations"] = np.array([record.em_iterations], np.int64)
     return arrays
@@ -123,6 +129,12 @@ def _detail(arrays: dict[str, np.ndarray], name: str, legacy: str | None = None)
     if name in arrays:
         return arrays[name]
     return arrays.get(f"extras.{legacy or name}")
+
+
+def _planned(arrays: dict[str, np.ndarray]) -> RetractionChoice | None:
+    if "planned.q_star" not in arrays:
+        return None
+    return RetractionChoice(int(arrays["planned.q_star"][0]), arrays["planned.plane"])
 
 
 def _executed(arrays: dict[str, np.ndarray]) -> ExecutedRetraction | None:
@@ -183,7 +195,9 @@ def record_from_row(row: dict[str, Any]) -> StepRecord:
         metrics=StepMetrics(row["auprc"], row["discs_left"], row["incision_accuracy"],
                             row.get("incision_accuracy_any_disc")),
         cloud_colors=arrays.get("cloud_colors"),
+        planned=_planned(arrays),
         executed=_executed(arrays),
+        executed_incision=arrays.get("executed.incision"),
         visible=_detail(arrays, "visible"),
         cut=_detail(arrays, "cut"),
         acquisition=row.get("acquisition") or "",

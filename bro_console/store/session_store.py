@@ -358,11 +358,10 @@ def session_json(stored: StoredSession) -> dict[str, Any]:
 
 
 def step_json(record: StepRecord) -> dict[str, Any]:
-    """Plain-JSON form of a step's non-array fields (the arrays go to the step's npz)."""
-    plane = record.proposal.plane
+    """Plain-JSON form of a step's non-array fields (the arrays go to the step's npz), the retraction and
+    incision under explicit names: planned (shown to the operator), executed, and the next step's proposal."""
     return {
         "step": record.index, "created_s": record.created_s,
-        "q_star": record.proposal.acquisition_index, "plane": None if plane is None else plane.tolist(),
         "n_points": int(len(record.cloud)), "n_candidates": int(len(record.proposal.incision_indices)),
         "decisions": [d.to_json() for d in record.decisions], "timings_s": record.timings_s,
         "seconds": record.total_seconds, "driver_state": record.driver_state,
@@ -370,8 +369,14 @@ def step_json(record: StepRecord) -> dict[str, Any]:
                     "incision_accuracy": record.metrics.incision_accuracy,
                     "incision_accuracy_any_disc": record.metrics.incision_accuracy_any_disc},
         "acquisition": record.acquisition,
-        "executed": None if record.executed is None else {
+        "planned_retraction": None if record.planned is None else {
+            "q_star": record.planned.q_star_index, "plane": record.planned.plane.tolist()},
+        "executed_retraction": None if record.executed is None else {
             "q_star": record.executed.q_star_index, "plane": record.executed.plane.tolist(),
             "performed": record.executed.performed},
+        "proposed_incision": record.proposal.incision_indices.tolist(),
+        "executed_incision": None if record.executed_incision is None else record.executed_incision.tolist(),
+        "next_proposal": None if record.proposal.acquisition_index is None else {
+            "q_star": record.proposal.acquisition_index, "plane": record.proposal.plane.tolist()},
         "rng_state": record.rng_state,
     }

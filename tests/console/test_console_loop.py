@@ -65,7 +65,7 @@ def _operated(loop, store):
 
 def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble):
     store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=2)
+    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=2, confirm_empty_incisions=True)
     loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
     with _operated(loop, store) as (page, controller):
         console = controller.console
@@ -93,7 +93,7 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
     moves the proposal; after a committed step the step-through shows it; an e-stop during the
     retraction motion aborts the step with nothing committed."""
     store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=4)
+    settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=4, confirm_empty_incisions=True)
     # The box preset with a finer mesh and many load steps: a retraction slow enough to stop mid-way.
     scene = tmp_path / "slow_box.toml"
     scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text().replace("target_tets = 500", "target_tets = 2000")
@@ -136,7 +136,7 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
 
 def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_path, tiny_scene, untrained_ensemble):
     store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
+    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2, confirm_empty_incisions=True)
     loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
     with _serving(loop, store) as (controller, browser):
         console = controller.console

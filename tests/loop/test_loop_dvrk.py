@@ -77,7 +77,7 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
     from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
 
     store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1)
+    settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1, confirm_empty_incisions=True)
     session = emulated_dvrk_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble,
                                  master_uri=master.uri)
     loop = session.loop
@@ -154,7 +154,7 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
     emulator.start()
     try:
         store = SessionStore(tmp_path / "s.db")
-        settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1)
+        settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1, confirm_empty_incisions=True)
         session = dvrk_loop(lambda: frames[next(order)], settings, store=store, classifier=untrained_ensemble)
         loop = session.loop
         # The grid covers the tissue's footprint (the simulated grid's extent) to within a grid cell.

@@ -14,7 +14,7 @@ from bro_console.store import SessionStore
 
 
 def settings(**overrides):
-    base = dict(max_steps=3, mc_samples=100, plane_samples=200, seed=5)
+    base = dict(max_steps=3, mc_samples=100, plane_samples=200, seed=5, confirm_empty_incisions=True)
     base.update(overrides)
     return LoopSettings(**base)
 

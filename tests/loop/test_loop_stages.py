@@ -22,7 +22,7 @@ BEFORE_INCISION = STAGES[:6]
 
 
 def settings(**overrides):
-    base = dict(max_steps=3, mc_samples=50, plane_samples=100, seed=11)
+    base = dict(max_steps=3, mc_samples=50, plane_samples=100, seed=11, confirm_empty_incisions=True)
     base.update(overrides)
     return LoopSettings(**base)
 
@@ -205,3 +205,62 @@ def test_a_mid_run_acquisition_change_is_recorded_and_honoured_on_resume(tmp_pat
     for a, b in zip(straight, resumed):
         np.testing.assert_array_equal(a.mu_f, b.mu_f)
         assert a.proposal.acquisition_index == b.proposal.acquisition_index
+
+
+def test_an_incision_gate_without_candidates_needs_no_click(tmp_path, tiny_scene, untrained_ensemble):
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised", confirm_empty_incisions=False), store=store,
+                          classifier=untrained_ensemble)
+    runner = threading.Thread(target=loop.step, name="dissection-loop")
+    runner.start()
+    try:
+        deadline = time.monotonic() + 60
+        while loop.pending()[0] != "retraction":
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert loop.submit(Decision("retraction", "approve", "surgeon", gate_id=loop.snapshot().gate_id)).accepted
+        runner.join(timeout=60)
+        assert not runner.is_alive(), "the step waited at an incision gate with no candidate"
+        record = store.step(loop.session_id, 0)
+        assert record.proposal.incision_indices.size == 0  # the untrained ensemble proposes no cut
+        incision = [d for d in record.decisions if d.gate == "incision"]
+        assert [(d.kind, d.operator) for d in incision] == [("skip", "auto: no incision candidates")]
+        assert record.executed_incision is None
+    finally:
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        loop.events.close()
+
+
+def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny_scene, untrained_ensemble):
+    from bro_console.loop.shared_state import ResetStop
+
+    store = SessionStore(tmp_path / "s.db")
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), store=store, classifier=untrained_ensemble)
+    runner = threading.Thread(target=loop.step, name="dissection-loop")
+    runner.start()
+    try:
+        deadline = time.monotonic() + 60
+        while loop.pending()[0] != "retraction":
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert loop.pause().result(timeout=30).accepted
+        refused = loop.submit(Decision("retraction", "approve", "surgeon"))
+        assert not refused.accepted and "paused" in refused.reason
+        assert loop.state == "awaiting-retraction" and loop.driver.last_motion() is None  # nothing moved
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        assert loop.emergency_stopped and store.session(loop.session_id).n_steps == 0
+        # After the e-stop nothing runs until Reset stop, then Resume.
+        holder = threading.Thread(target=loop.hold, name="dissection-loop")
+        holder.start()
+        assert loop.resume().result(timeout=30).accepted and loop.emergency_stopped
+        assert loop.put(ResetStop()).result(timeout=30).accepted
+        assert not loop.emergency_stopped and loop.paused and holder.is_alive()
+        assert loop.resume().result(timeout=30).accepted
+        holder.join(timeout=30)
+        assert not holder.is_alive()  # the loop may run again
+    finally:
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        loop.events.close()

@@ -41,6 +41,8 @@ def assert_records_identical(got: StepRecord, want: StepRecord) -> None:
     assert got.executed.q_star_index == want.executed.q_star_index and got.executed.performed == want.executed.performed
     assert bits_equal(got.executed.plane, want.executed.plane)
     assert (got.acquisition, got.em_iterations) == (want.acquisition, want.em_iterations)
+    assert got.planned.q_star_index == want.planned.q_star_index and bits_equal(got.planned.plane, want.planned.plane)
+    assert bits_equal(got.executed_incision, want.executed_incision)
     assert got.proposal.acquisition_index == want.proposal.acquisition_index
     assert bits_equal(got.proposal.plane, want.proposal.plane)
     assert bits_equal(got.proposal.incision_indices, want.proposal.incision_indices)
@@ -245,7 +247,10 @@ def test_export_writes_npz_and_json_per_step(tmp_path):
         assert bits_equal(npz["sbhm.precision"], records[1].sbhm_state["precision"])
         assert bits_equal(npz["sigma_f"], records[1].sigma_f)
     meta = json.loads((tmp_path / "out" / "step_0001.json").read_text())
-    assert meta["q_star"] == records[1].proposal.acquisition_index
+    assert meta["next_proposal"]["q_star"] == records[1].proposal.acquisition_index
+    assert meta["executed_retraction"]["q_star"] == records[1].executed.q_star_index
+    assert meta["planned_retraction"]["q_star"] == records[1].planned.q_star_index
+    assert meta["executed_incision"] == records[1].executed_incision.tolist()
     assert meta["decisions"][1]["operator"] == "client-3 (surgeon)"
     with pytest.raises(FileExistsError):
         store.export(session_id, tmp_path / "out")
