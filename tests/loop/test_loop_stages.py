@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -29,6 +30,27 @@ def settings(**overrides):
 
 class InjectedFault(RuntimeError):
     pass
+
+
+def _wait_for(loop, gate: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while loop.pending()[0] != gate:
+        assert time.monotonic() < deadline, f"the {gate} gate never opened"
+        time.sleep(0.02)
+
+
+@contextmanager
+def _step_at_retraction_gate(loop):
+    """Run one step on a loop thread of its own; yield it once the retraction gate is open; e-stop after."""
+    runner = threading.Thread(target=loop.step, name="dissection-loop")
+    runner.start()
+    try:
+        _wait_for(loop, "retraction")
+        yield runner
+    finally:
+        loop.emergency_stop()
+        runner.join(timeout=30)
+        loop.events.close()
 
 
 def _always_cut(original):
@@ -96,12 +118,11 @@ def test_a_failing_store_write_commits_nothing(monkeypatch, tmp_path, tiny_scene
 
 def test_commands_from_many_threads_are_applied_in_order_by_the_loop_thread(tiny_scene, untrained_ensemble):
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
-    runner = threading.Thread(target=loop.step, name="dissection-loop")
-    runner.start()
-    deadline = time.monotonic() + 60
-    while loop.pending()[0] != "retraction":
-        assert time.monotonic() < deadline, "the retraction gate never opened"
-        time.sleep(0.02)
+    with _step_at_retraction_gate(loop) as runner:
+        _apply_from_many_threads(loop, runner)
+
+
+def _apply_from_many_threads(loop, runner) -> None:
     n = len(loop.query_points)
     per_thread = {k: [int((7 * k + 3 * i) % n) for i in range(10)] for k in range(4)}
     futures: dict[int, list] = {k: [] for k in per_thread}
@@ -121,48 +142,31 @@ def test_commands_from_many_threads_are_applied_in_order_by_the_loop_thread(tiny
     for thread in threads:
         thread.join()
     results = [f.result(timeout=30) for k in futures for f in futures[k]]
-    try:
-        assert all(r.accepted for r in results), [r.reason for r in results if not r.accepted]
-        log = loop.command_log()
-        assert len(log) == sum(len(f) for f in futures.values())
-        assert [entry.sequence for entry in log] == sorted(entry.sequence for entry in log)  # FIFO
-        assert {entry.thread_id for entry in log} == {runner.ident}  # only the loop thread applied them
-        for k, q_stars in per_thread.items():
-            applied = [e.command.decision.q_star_index for e in log
-                       if isinstance(e.command, Decide) and e.command.decision.operator == f"op{k}"]
-            assert applied == q_stars  # each operator's overrides in the order that operator sent them
-        last_override = [e for e in log if isinstance(e.command, Decide)][-1].command.decision.q_star_index
-        assert loop.pending()[1].q_star_index == last_override
-        last_acquisition = [e for e in log if isinstance(e.command, SetAcquisition)][-1].command.name
-        assert loop.acquisition == last_acquisition
-        assert loop.paused == isinstance([e for e in log if isinstance(e.command, (Pause, Resume))][-1].command, Pause)
-    finally:
-        loop.emergency_stop()
-        runner.join(timeout=30)
-        loop.events.close()
+    assert all(r.accepted for r in results), [r.reason for r in results if not r.accepted]
+    log = loop.command_log()
+    assert len(log) == sum(len(f) for f in futures.values())
+    assert [entry.sequence for entry in log] == sorted(entry.sequence for entry in log)  # FIFO
+    assert {entry.thread_id for entry in log} == {runner.ident}  # only the loop thread applied them
+    for k, q_stars in per_thread.items():
+        applied = [e.command.decision.q_star_index for e in log
+                   if isinstance(e.command, Decide) and e.command.decision.operator == f"op{k}"]
+        assert applied == q_stars  # each operator's overrides in the order that operator sent them
+    last_override = [e for e in log if isinstance(e.command, Decide)][-1].command.decision.q_star_index
+    assert loop.pending()[1].q_star_index == last_override
+    last_acquisition = [e for e in log if isinstance(e.command, SetAcquisition)][-1].command.name
+    assert loop.acquisition == last_acquisition
+    assert loop.paused == isinstance([e for e in log if isinstance(e.command, (Pause, Resume))][-1].command, Pause)
 
 
 def test_a_decision_for_an_earlier_proposal_is_refused(tiny_scene, untrained_ensemble):
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
-    runner = threading.Thread(target=loop.step, name="dissection-loop")
-    runner.start()
-    try:
-        deadline = time.monotonic() + 60
-        while loop.pending()[0] != "retraction":
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+    with _step_at_retraction_gate(loop) as runner:
         shown = loop.snapshot().gate_id
         assert loop.submit(Decision("retraction", "approve", "surgeon", gate_id=shown)).accepted
-        while loop.pending()[0] != "incision":
-            assert time.monotonic() < deadline, "the incision gate never opened"
-            time.sleep(0.02)
+        _wait_for(loop, "incision")
         stale = loop.submit(Decision("incision", "approve", "surgeon", gate_id=shown))  # a second, stale click
         assert not stale.accepted and f"proposal {shown}" in stale.reason
         assert loop.pending()[0] == "incision"  # still waiting for a decision about what is on screen
-    finally:
-        loop.emergency_stop()
-        runner.join(timeout=30)
-        loop.events.close()
 
 
 def test_the_loop_plans_with_its_plane_family(tiny_scene, untrained_ensemble):
@@ -211,13 +215,7 @@ def test_an_incision_gate_without_candidates_needs_no_click(tmp_path, tiny_scene
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised", confirm_empty_incisions=False), store=store,
                           classifier=untrained_ensemble)
-    runner = threading.Thread(target=loop.step, name="dissection-loop")
-    runner.start()
-    try:
-        deadline = time.monotonic() + 60
-        while loop.pending()[0] != "retraction":
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+    with _step_at_retraction_gate(loop) as runner:
         assert loop.submit(Decision("retraction", "approve", "surgeon", gate_id=loop.snapshot().gate_id)).accepted
         runner.join(timeout=60)
         assert not runner.is_alive(), "the step waited at an incision gate with no candidate"
@@ -226,10 +224,6 @@ def test_an_incision_gate_without_candidates_needs_no_click(tmp_path, tiny_scene
         incision = [d for d in record.decisions if d.gate == "incision"]
         assert [(d.kind, d.operator) for d in incision] == [("skip", "auto: no incision candidates")]
         assert record.executed_incision is None
-    finally:
-        loop.emergency_stop()
-        runner.join(timeout=30)
-        loop.events.close()
 
 
 def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny_scene, untrained_ensemble):
@@ -237,13 +231,7 @@ def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny
 
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), store=store, classifier=untrained_ensemble)
-    runner = threading.Thread(target=loop.step, name="dissection-loop")
-    runner.start()
-    try:
-        deadline = time.monotonic() + 60
-        while loop.pending()[0] != "retraction":
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+    with _step_at_retraction_gate(loop) as runner:
         assert loop.pause().result(timeout=30).accepted
         refused = loop.submit(Decision("retraction", "approve", "surgeon"))
         assert not refused.accepted and "paused" in refused.reason
@@ -260,7 +248,3 @@ def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny
         assert loop.resume().result(timeout=30).accepted
         holder.join(timeout=30)
         assert not holder.is_alive()  # the loop may run again
-    finally:
-        loop.emergency_stop()
-        runner.join(timeout=30)
-        loop.events.close()
