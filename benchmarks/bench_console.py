@@ -77,7 +77,8 @@ def save_screenshots(browser, folder: Path) -> None:
             context = browser.new_context(viewport={"width": 1280, "height": 800})
             page = context.new_page()
             page.goto(url)
-            page.get_by_role("button", name="Approve" if url == app.url else "Unlock controls").wait_for(timeout=60_000)
+            (page.get_by_role("button", name="Approve") if url == app.url
+             else page.get_by_role("link", name="Log in as operator")).wait_for(timeout=60_000)
             try:  # the "software WebGL" toast; cosmetic, so a slow page may keep it
                 page.locator(".mantine-Notification-closeButton").first.click(timeout=10_000)
             except PlaywrightTimeoutError:

@@ -1,47 +1,35 @@
-"""Operator token: only a browser that presents it gets the control panel; every other one is a viewer.
+"""Who may drive the robot: the operator token, login sessions, and the per-tab operator/viewer decision.
 
-viser has no authentication and accepts websocket connections from any origin, so the console gates its
-controls itself. The token (``secrets.token_urlsafe``) is printed once at start, Jupyter-style, as
-``http://127.0.0.1:8080/?token=...``. A browser presents it in one of two ways:
+The token (``secrets.token_urlsafe``) is printed once at start, Jupyter-style, as
+``http://127.0.0.1:8080/?token=...``. It is only ever *presented*, never stored in the browser: opening that
+URL, or typing the token into the console's login page (``/_bro/login``), makes the server create a
+:class:`Session` and answer with an HttpOnly, SameSite=Strict cookie holding the session's random secret
+(see :mod:`bro_console.console.web_guard`, which also strips the token from the address bar by a redirect).
+The token is compared in constant time and never reaches the store, exports, viewers or process arguments.
 
-1. typed into the "Operator token" field of the login panel every new tab shows (clicking "Unlock
-   controls" with the field empty retries the token the tab already holds);
-2. opened with ``?token=...`` in the URL: a tiny script in the login panel copies the query parameter
-   into the tab's ``localStorage`` and strips it from the address bar; the server reads it back through
-   ``client.local_storage``. A token accepted once is kept there, so a reload reconnects as operator.
-
-All controls are client-scoped GUI elements (``client.gui``) that are only created for clients that passed
-the check, so a viewer's page holds no control at all, and viser routes GUI messages per client, so a
-viewer cannot trigger another tab's controls. The check uses ``secrets.compare_digest``.
+A session ends on logout (the "Log out" button of the operator panel) or when it expires (absolute
+lifetime, 12 h by default, checked on the server); every tab of an ended session is disconnected and
+reconnects as a viewer. Each websocket connection is a tab: :class:`AccessGate` looks up the session its
+handshake carried and builds that tab's control panel only for a live session, so a viewer's page holds no
+control at all, and viser routes GUI messages per client, so a viewer cannot trigger another tab's controls.
 """
 
 from __future__ import annotations
 
+import hashlib
 import secrets
 import threading
 import time
-from typing import Callable
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 import viser
 
-STORAGE_KEY = "bro_console_operator_token"
-_HANDSHAKE_KEY = "bro_console_login"
-_PROBE_KEY = "bro_console_probe"
+if TYPE_CHECKING:
+    from bro_console.console.web_guard import WebGuard
 
-# Runs from the login panel's HTML (viser renders GUI HTML with innerHTML, so an onerror handler is the way
-# to run a line of script). It finds the namespace prefix viser's localStorage API uses (from the probe key
-# the server sets just before), moves ?token= from the address bar into localStorage, then reports the token
-# the tab holds (or "") under a handshake key the server cleared just before, so a stale value cannot race it.
-_URL_TOKEN_SNIPPET = (
-    '<img alt="" style="display:none" src="data:image/gif;base64,invalid" onerror="'
-    f"var P='',K='{_PROBE_KEY}';Object.keys(localStorage).forEach(function(k){{"
-    "if(k.slice(-K.length)===K){P=k.slice(0,k.length-K.length);}});"
-    "var p=new URLSearchParams(window.location.search);var t=p.get('token');"
-    f"if(t){{localStorage.setItem(P+'{STORAGE_KEY}',t);p.delete('token');"
-    "var s=p.toString();window.history.replaceState(null,'',window.location.pathname+(s?'?'+s:''));}"
-    f"localStorage.setItem(P+'{_HANDSHAKE_KEY}',localStorage.getItem(P+'{STORAGE_KEY}')||'');"
-    '">'
-)
+DEFAULT_SESSION_TTL_S = 12 * 3600.0
 
 
 def new_token() -> str:
@@ -54,97 +42,211 @@ def operator_url(host: str, port: int, token: str) -> str:
     return f"http://{host}:{port}/?token={token}"
 
 
-class AccessGate:
-    """Decides, per connected browser, operator or viewer, and tells the caller.
+class TokenBucket:
+    """A thread-safe token bucket: at most ``capacity`` events at once, refilled at ``per_s`` per second.
 
     Args:
-        server: the viser server.
-        token: the operator token (see :func:`new_token`).
-        on_operator: called with the client handle once a client has presented the token (build its controls).
-        on_viewer: called with the client handle when a client connects (before any token check).
-        storage_wait_s: how long to wait for a tab's localStorage to report a token at connect time.
+        capacity: burst size.  per_s: sustained rate.  clock: monotonic seconds (tests pass their own).
     """
 
-    def __init__(self, server: viser.ViserServer, token: str, *,
-                 on_operator: Callable[[viser.ClientHandle], None],
-                 on_viewer: Callable[[viser.ClientHandle], None] | None = None,
-                 storage_wait_s: float = 10.0) -> None:
+    def __init__(self, capacity: float, per_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.capacity, self.per_s, self._clock = float(capacity), float(per_s), clock
+        self._level, self._at = float(capacity), clock()
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        """Spend one token if there is one."""
+        with self._lock:
+            now = self._clock()
+            self._level = min(self.capacity, self._level + (now - self._at) * self.per_s)
+            self._at = now
+            if self._level >= 1.0:
+                self._level -= 1.0
+                return True
+            return False
+
+    def wait_s(self) -> float:
+        """Seconds until the next token."""
+        with self._lock:
+            return max(0.0, (1.0 - self._level) / self.per_s)
+
+
+@dataclass(frozen=True)
+class Session:
+    """One operator login.
+
+    Attributes:
+        label: public, random name of the session (``op-`` and 8 hex digits): stored with every decision
+            made in it, shown in its panel; it is not the cookie and grants nothing.
+        created: wall-clock time of the login (s since the epoch).
+        expires_at: monotonic time at which the server ends the session.
+        via: how the token was presented: "url" (the printed URL) or "typed" (the login page).
+    """
+
+    label: str
+    created: float
+    expires_at: float
+    via: str
+
+
+class SessionRegistry:
+    """The operator token and the live sessions (server side only).
+
+    Args:
+        token: the operator token (at least 16 characters).
+        ttl_s: absolute lifetime of a session.
+        max_sessions: live sessions kept; a new login beyond it ends the oldest.
+        clock: monotonic seconds (tests pass their own).
+    """
+
+    def __init__(self, token: str, *, ttl_s: float = DEFAULT_SESSION_TTL_S, max_sessions: int = 16,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if len(token) < 16:
             raise ValueError(f"token must be at least 16 characters, got {len(token)}")
+        if ttl_s <= 0:
+            raise ValueError(f"ttl_s must be positive, got {ttl_s}")
+        self._token = token.encode()
+        self.ttl_s = float(ttl_s)
+        self._max = max_sessions
+        self._clock = clock
+        self._by_digest: dict[bytes, Session] = {}
+        self._order: deque[bytes] = deque()
+        self._lock = threading.Lock()
+
+    def check(self, candidate: str) -> bool:
+        """Whether ``candidate`` is the operator token (constant-time comparison; surrounding blanks ignored)."""
+        return secrets.compare_digest(candidate.strip().encode(), self._token)
+
+    def login(self, candidate: str, *, via: str) -> tuple[Session, str] | None:
+        """A new session and its cookie secret if ``candidate`` is the token, else None."""
+        if not self.check(candidate):
+            return None
+        secret = secrets.token_urlsafe(32)
+        session = Session(f"op-{secrets.token_hex(4)}", time.time(), self._clock() + self.ttl_s, via)
+        digest = _digest(secret)
+        with self._lock:
+            self._by_digest[digest] = session
+            self._order.append(digest)
+            while len(self._order) > self._max:
+                self._by_digest.pop(self._order.popleft(), None)
+        return session, secret
+
+    def lookup(self, secret: str) -> Session | None:
+        """The live session whose cookie secret is ``secret`` (None: unknown, ended or expired)."""
+        digest = _digest(secret)
+        with self._lock:
+            session = self._by_digest.get(digest)
+            if session is not None and session.expires_at <= self._clock():
+                self._by_digest.pop(digest, None)
+                return None
+            return session
+
+    def is_live(self, label: str) -> bool:
+        """Whether the session named ``label`` has neither ended nor expired."""
+        now = self._clock()
+        with self._lock:
+            return any(s.label == label and s.expires_at > now for s in self._by_digest.values())
+
+    def end(self, label: str) -> bool:
+        """End the session named ``label`` (logout); whether it was live."""
+        with self._lock:
+            digests = [d for d, s in self._by_digest.items() if s.label == label]
+            for d in digests:
+                del self._by_digest[d]
+            return bool(digests)
+
+    def expire(self) -> list[str]:
+        """Drop the sessions past their lifetime; their labels."""
+        now = self._clock()
+        with self._lock:
+            gone = [d for d, s in self._by_digest.items() if s.expires_at <= now]
+            return [self._by_digest.pop(d).label for d in gone]
+
+    @property
+    def labels(self) -> frozenset[str]:
+        """Labels of the sessions held (expired ones until the next :meth:`expire`)."""
+        with self._lock:
+            return frozenset(s.label for s in self._by_digest.values())
+
+
+def _digest(secret: str) -> bytes:
+    return hashlib.sha256(secret.encode()).digest()
+
+
+class AccessGate:
+    """Decides, per connected tab, operator or viewer, from the session its websocket handshake carried.
+
+    Args:
+        server: the viser server started by ``guard``.
+        guard: the console's :class:`~bro_console.console.web_guard.WebGuard`.
+        on_operator: called with the client handle and its session when an operator tab connects (build its
+            controls).
+        on_viewer: called with the client handle when a tab without a live session connects.
+    """
+
+    def __init__(self, server: viser.ViserServer, guard: "WebGuard", *,
+                 on_operator: Callable[[viser.ClientHandle, Session], None],
+                 on_viewer: Callable[[viser.ClientHandle], None] | None = None) -> None:
         self._server = server
-        self._token = token
+        self._guard = guard
         self._on_operator = on_operator
         self._on_viewer = on_viewer
-        self._storage_wait_s = storage_wait_s
-        self._operators: set[int] = set()
+        self._operators: dict[int, Session] = {}
         self._lock = threading.Lock()
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
 
     def check(self, candidate: str) -> bool:
         """Whether ``candidate`` is the operator token (constant-time comparison)."""
-        return secrets.compare_digest(candidate.strip().encode(), self._token.encode())
+        return self._guard.sessions.check(candidate)
 
     def is_operator(self, client_id: int) -> bool:
-        """Whether the client with id ``client_id`` has presented the token."""
+        """Whether the tab ``client_id`` belongs to a live operator session."""
+        return self.session(client_id) is not None
+
+    def session(self, client_id: int) -> Session | None:
+        """The live session of tab ``client_id`` (None: a viewer, or its session ended)."""
         with self._lock:
-            return client_id in self._operators
+            session = self._operators.get(client_id)
+        if session is None or not self._guard.sessions.is_live(session.label):
+            return None
+        return session
 
     @property
     def operator_ids(self) -> frozenset[int]:
-        """Ids of the connected clients that have presented the token."""
+        """Ids of the connected tabs of live operator sessions."""
         with self._lock:
-            return frozenset(self._operators)
+            ids = tuple(self._operators)
+        return frozenset(i for i in ids if self.session(i) is not None)
 
     def _connect(self, client: viser.ClientHandle) -> None:
-        if self._on_viewer is not None:
-            self._on_viewer(client)
-        client.local_storage.set_item(_PROBE_KEY, "1")
-        client.local_storage.remove_item(_HANDSHAKE_KEY)
-        with client.gui.add_folder("Operator login", order=-100) as folder:
-            client.gui.add_html(_URL_TOKEN_SNIPPET)
-            field = client.gui.add_text("Operator token", "", hint="Paste the token printed at start.")
-            unlock = client.gui.add_button("Unlock controls", icon=viser.Icon.LOCK_OPEN)
-            message = client.gui.add_markdown("Viewing only: no token presented.")
+        # Runs on a viser worker thread; decides from what the handshake carried, waits on nothing.
+        session = self._guard.session_of(client.client_id)
+        if session is None:
+            self._show_login(client)
+            if self._on_viewer is not None:
+                self._on_viewer(client)
+            return
+        with self._lock:
+            self._operators[client.client_id] = session
+        self._show_session(client, session)
+        self._on_operator(client, session)
 
-        def grant() -> None:
-            with self._lock:
-                if client.client_id in self._operators:
-                    return
-                self._operators.add(client.client_id)
-            folder.remove()
-            self._on_operator(client)
+    def _show_login(self, client: viser.ClientHandle) -> None:
+        with client.gui.add_folder("Operator login", order=-100):
+            client.gui.add_markdown("Viewing only. [Log in as operator](/_bro/login) with the token printed "
+                                    "when the console started.")
 
-        @unlock.on_click
-        def _(event: viser.GuiEvent) -> None:
-            # An empty field retries the token the tab already holds (?token= or an earlier login).
-            typed = field.value.strip()
-            candidate = typed or self._stored_token(client, wait_s=2.0) or ""
-            if candidate and self.check(candidate):
-                client.local_storage.set_item(STORAGE_KEY, candidate)
-                grant()
-            else:
-                field.value = ""  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-                message.content = "**Wrong token.** Viewing only."
+    def _show_session(self, client: viser.ClientHandle, session: Session) -> None:
+        ends = time.strftime("%H:%M", time.localtime(session.created + self._guard.sessions.ttl_s))
+        with client.gui.add_folder("Operator session", order=900, expand_by_default=False):
+            client.gui.add_markdown(f"Session `{session.label}`, tab {client.client_id}; ends at {ends}.")
+            logout = client.gui.add_button("Log out", icon=viser.Icon.LOGOUT)
 
-        stored = self._stored_token(client)
-        if stored and self.check(stored):
-            grant()
-
-    def _stored_token(self, client: viser.ClientHandle, *, wait_s: float | None = None) -> str | None:
-        """The token the tab reports through the login snippet, waiting up to ``wait_s`` (default
-        ``storage_wait_s``) for it."""
-        deadline = time.monotonic() + (self._storage_wait_s if wait_s is None else wait_s)
-        while time.monotonic() < deadline:
-            try:
-                value = client.local_storage.get_item(_HANDSHAKE_KEY, timeout=max(0.1, deadline - time.monotonic()))
-            except (TimeoutError, RuntimeError):
-                return None
-            if value is not None:
-                return value
-            time.sleep(0.1)
-        return None
+        @logout.on_click
+        def _(_event: viser.GuiEvent) -> None:
+            self._guard.end_session(session.label)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
-            self._operators.discard(client.client_id)
+            self._operators.pop(client.client_id, None)

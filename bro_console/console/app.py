@@ -19,6 +19,7 @@ then open the printed URL locally. viser's public share tunnel is disabled.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 
@@ -26,7 +27,9 @@ import numpy as np
 import viser
 
 from bro_console.console import operator_commands as oc
-from bro_console.console.access import AccessGate, new_token, operator_url
+from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
+from bro_console.console.estop import EmergencyStopLine
+from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard
 from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel, StepMetricsRow
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
@@ -46,30 +49,38 @@ class Console:
         token: the operator token; default: a fresh :func:`~bro_console.console.access.new_token`.
         scene_options: appearance of the 3D view.
         print_url: print the operator URL (with the token) once, at start.
+        viewers: admit browsers without an operator session as read-only viewers (False: operators only).
+        max_viewers: viewers connected at once (more are refused).
+        session_ttl_s: lifetime of an operator session (the server ends it then; log in again).
     """
 
     def __init__(self, *, on_command: oc.CommandCallback, host: str = "127.0.0.1", port: int = 8080,
                  token: str | None = None, scene_options: SceneOptions | None = None,
-                 print_url: bool = True) -> None:
+                 print_url: bool = True, viewers: bool = True, max_viewers: int = 8,
+                 session_ttl_s: float = DEFAULT_SESSION_TTL_S) -> None:
         self._on_command = on_command
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
         self._history: dict[int, dict[str, np.ndarray]] = {}
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
-        self.server = viser.ViserServer(host=host, port=port, label="bro-console", verbose=False)
+        self.sessions = SessionRegistry(self.token, ttl_s=session_ttl_s)
+        self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host)
+        self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
         self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
         self.scene = ConsoleScene(self.server, options=scene_options)
         self.status = StatusPanel(self.server)
-        self.gate = AccessGate(self.server, self.token, on_operator=self._add_operator)
+        self._estop = EmergencyStopLine(self._emergency_stop)
+        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator)
         self.scene.on_pick(self._pick)
         self.server.on_client_disconnect(self._remove_operator)
         self.host = host
         self.port = self.server.get_port()
         if host not in ("127.0.0.1", "localhost", "::1"):
-            print(f"bro-console: listening on {host}, reachable from other machines; the operator token is the only "
-                  "guard (prefer 127.0.0.1 and an SSH tunnel)", file=sys.stderr, flush=True)
+            print(f"bro-console: listening on {host}, reachable from other machines over plain HTTP (the token "
+                  "and the session cookie travel unencrypted; prefer 127.0.0.1 and an SSH tunnel)",
+                  file=sys.stderr, flush=True)
         if print_url:
             print(f"bro-console operator URL (keep it private): {self.url}", flush=True)
 
@@ -113,6 +124,8 @@ class Console:
 
     def stop(self) -> None:
         """Close the server (every browser disconnects)."""
+        self.guard.stop()
+        self._estop.close()
         self.server.stop()
 
     def set_layer(self, name: str) -> None:
@@ -131,12 +144,41 @@ class Console:
             for panel in self._panels.values():
                 panel.show_cloud.value = visible  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
 
-    def _add_operator(self, client: viser.ClientHandle) -> None:
+    def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
+        client_id = client.client_id
         with self._lock:
-            panel = OperatorPanel(client, emit=self._on_command,
+            panel = OperatorPanel(client, emit=lambda command: self._emit(client_id, command),
                                   display=DisplayCallbacks(self.set_layer, self.set_cloud_visible),
                                   view=self.scene.view, layer=self.scene.layer, history=self._history)
-            self._panels[client.client_id] = panel
+            self._panels[client_id] = panel
+
+        # The E-STOP skips viser's worker pool: an async callback runs on the event loop and only hands
+        # the press to the E-STOP line's own thread (the panel's own pool callback is dropped in _emit).
+        async def emergency_stop(_event: viser.GuiEvent) -> None:
+            self._estop.press(client_id)
+
+        panel.emergency_stop.on_click(emergency_stop)
+
+    def _emit(self, client_id: int, command: oc.OperatorCommand) -> None:
+        """Forward a command of tab ``client_id`` stamped with its operator session, if that is still live."""
+        if isinstance(command, oc.EmergencyStop):
+            return  # already on its way through the E-STOP line (see _add_operator)
+        session = self.gate.session(client_id)
+        if session is None:
+            with self._lock:
+                panel = self._panels.get(client_id)
+            if panel is not None:
+                panel.show_refusal("your operator session has ended; log in again")
+            self.guard.close_client(client_id, CLOSE_SESSION_ENDED, "operator session ended")
+            return
+        self._on_command(dataclasses.replace(command, session=session.label))
+
+    def _emergency_stop(self, client_id: int) -> None:
+        """On the E-STOP line's thread: stop, whatever the state of the session (stopping is always allowed)."""
+        view = self.scene.view  # no lock: a stop must not wait for a redraw
+        session = self.gate.session(client_id)
+        self._on_command(oc.EmergencyStop(client_id, 0 if view is None else view.step,
+                                          session="" if session is None else session.label))
 
     def _remove_operator(self, client: viser.ClientHandle) -> None:
         with self._lock:
@@ -149,7 +191,7 @@ class Console:
         if panel is None or view is None or not self.gate.is_operator(client_id):
             return  # a viewer's click changes nothing
         panel.inspect(index)
-        self._on_command(oc.PickQueryPoint(client_id, view.step, index=index, gate=view.pending_gate))
+        self._emit(client_id, oc.PickQueryPoint(client_id, view.step, index=index, gate=view.pending_gate))
 
 
 def _refuse_share_url(verbose: bool = True) -> str | None:

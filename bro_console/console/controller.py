@@ -294,7 +294,7 @@ class ConsoleController:
     # ------------------------------------------------------------------ commands
     def on_command(self, command: oc.OperatorCommand) -> None:
         """Handle one operator command (called on a viser worker thread)."""
-        operator = f"console:{command.client_id}"
+        operator = command.operator  # session and tab (operator_commands.OperatorCommand.operator)
         loop = self.loop
         if isinstance(command, oc.EmergencyStop):
             loop.emergency_stop()

@@ -6,7 +6,7 @@ when it was issued, so the loop can refuse a command about a proposal it has alr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Literal
 
 Mode = Literal["supervised", "autonomous"]
@@ -20,10 +20,17 @@ class OperatorCommand:
     Attributes:
         client_id: viser client id of the operator's browser tab.
         step: the step shown in that tab when the command was issued.
+        session: label of the operator session the tab is logged in with (the console stamps it).
     """
 
     client_id: int
     step: int
+    session: str = field(default="", kw_only=True)
+
+    @property
+    def operator(self) -> str:
+        """Who issued it, as stored with a decision: ``console:<session>/tab<client id>``."""
+        return f"console:{self.session}/tab{self.client_id}" if self.session else f"console:{self.client_id}"
 
 
 @dataclass(frozen=True)

@@ -144,7 +144,7 @@ def test_console_renders_non_blank_scene(console, operator) -> None:
 def test_console_operator_approves_and_steps(console, operator) -> None:
     app, commands = console
     page, client_id = operator
-    assert "token=" not in page.url  # the login snippet moved it out of the address bar
+    assert "token=" not in page.url  # the login redirect took it out of the address bar
     _drain(commands)
     page.get_by_role("button", name="Approve").click()
     approve = _next_command(commands, oc.Approve)
@@ -224,21 +224,18 @@ def test_console_viewer_without_token_has_no_controls(console, operator, viewer_
     page = viewer_context.new_page()
     page.goto(f"http://127.0.0.1:{app.port}/")
     page.get_by_text("Step 2").wait_for(timeout=LOAD_TIMEOUT_MS)
-    page.get_by_role("button", name="Unlock controls").wait_for(timeout=LOAD_TIMEOUT_MS)
+    page.get_by_role("link", name="Log in as operator").wait_for(timeout=LOAD_TIMEOUT_MS)
     time.sleep(1.0)
     for label in ("Approve", "Skip", "EMERGENCY STOP", "Pause", "Resume", "Stop session", "Previous step",
-                  "Next step", "Share"):
+                  "Next step", "Share", "Log out"):
         assert page.get_by_role("button", name=label).count() == 0, label
     for label in ("Mode", "Acquisition", "Heat-map layer", "Plane angle (deg)", "Step", "Observed cloud"):
         assert page.get_by_text(label, exact=True).count() == 0, label
-    # Its only input is the login panel's token field.
-    assert _inputs(page).count() == 1
+    # No input at all: the token is typed on the console's own login page, never into viser's GUI.
+    assert _inputs(page).count() == 0
     (viewer_id,) = set(app.server.get_clients()) - {operator_id}
     assert not app.gate.is_operator(viewer_id)
-    # A wrong token is refused; a click on the tissue changes nothing.
-    page.get_by_role("textbox").fill("not-the-token-" + "x" * 20)
-    page.get_by_role("button", name="Unlock controls").click()
-    page.get_by_text("Wrong token").wait_for(timeout=20_000)
+    # A click on the tissue changes nothing (wrong tokens: tests/console/test_console_access_browser.py).
     _wait_camera(app, viewer_id)
     x, y = _screen_point(app, viewer_id, app.view.query_points[400] + [0, 0, 0.012], page)
     page.mouse.click(x, y)
@@ -251,9 +248,9 @@ def test_console_typed_token_unlocks_and_survives_reload(console, viewer_context
     app, _ = console
     page = viewer_context.new_page()
     page.goto(f"http://127.0.0.1:{app.port}/")
-    page.get_by_role("button", name="Unlock controls").wait_for(timeout=LOAD_TIMEOUT_MS)
-    page.get_by_role("textbox").fill(app.token)
-    page.get_by_role("button", name="Unlock controls").click()
+    page.get_by_role("link", name="Log in as operator").click()
+    page.get_by_label("Operator token").fill(app.token)
+    page.get_by_role("button", name="Log in").click()
     page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)
     page.reload()
     page.get_by_role("button", name="Approve").wait_for(timeout=LOAD_TIMEOUT_MS)

@@ -77,7 +77,8 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
         approve.click()
         _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
         record = store.step(loop.session_id, 0)
-        assert {d.operator for d in record.decisions} == {f"console:{next(iter(console.gate.operator_ids))}"}
+        (tab,) = console.gate.operator_ids  # decisions carry the operator session and the tab
+        assert {d.operator for d in record.decisions} == {f"console:{console.gate.session(tab).label}/tab{tab}"}
         # Step-through shows the stored step (nothing re-run).
         _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
         page.get_by_role("button", name="EMERGENCY STOP").click()

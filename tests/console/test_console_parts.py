@@ -10,7 +10,7 @@ import pytest
 
 from bro_console.console import geometry
 from bro_console.console import view_state as vs
-from bro_console.console.access import AccessGate, new_token, operator_url
+from bro_console.console.access import SessionRegistry, new_token, operator_url
 from bro_console.console.demo_view import box_mesh, demo_view
 from bro_console.console.layers import colorbar_image, colorize, layer_style
 
@@ -100,21 +100,23 @@ def test_console_layer_colours_and_legend() -> None:
 
 
 def test_console_token_and_gate_checks() -> None:
-    import viser
+    from bro_console.console.app import Console
+    from bro_console.console.scene import SceneOptions
 
     token = new_token()
     assert len(token) == 43 and token != new_token()
     assert operator_url("127.0.0.1", 8080, token) == f"http://127.0.0.1:8080/?token={token}"
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    with pytest.raises(ValueError, match="token"):
+        SessionRegistry("short")
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False, token=token,
+                  scene_options=SceneOptions(environment_map=None))
     try:
-        with pytest.raises(ValueError, match="token"):
-            AccessGate(server, "short", on_operator=lambda client: None)
-        gate = AccessGate(server, token, on_operator=lambda client: None)
+        gate = app.gate
         assert gate.check(token) and gate.check(f" {token}\n")
         assert not gate.check(token[:-1]) and not gate.check("")
         assert not gate.is_operator(0) and gate.operator_ids == frozenset()
     finally:
-        server.stop()
+        app.stop()
 
 
 def test_console_scene_updates_in_place() -> None:

@@ -1,0 +1,478 @@
+"""The console's front door, inside viser's own server: every HTTP request and websocket handshake passes here.
+
+viser 1.1.1 serves its page and its websocket on one port with ``websockets.asyncio.server.serve(...,
+process_request=<viser's static file server>)`` and has no authentication hook. websockets' ``process_request``
+*is* the supported hook for exactly this (it runs on the event loop for every request, before the
+handshake, and may answer it), so :meth:`WebGuard.start` builds the :class:`viser.ViserServer` with
+viser's own ``process_request`` wrapped by :meth:`WebGuard._handle`. Nothing of viser is copied and no
+proxy stands in front, so there is no second port: the only way in is this function. The wrapping happens
+while viser's server thread calls ``serve`` (identified by that thread, under a lock); if it did not
+happen, :meth:`start` refuses to serve.
+
+What it enforces (nothing here waits on a browser or uses a worker thread):
+
+- **Host**: ``localhost``, the bind name or an IP literal, so a DNS-rebinding page cannot be same-origin.
+- **Websocket handshakes**: ``Origin`` must be the console's own (``http://`` + Host); viser's subprotocol
+  must be offered; the session cookie makes the tab an operator's, otherwise it is a viewer, admitted only
+  while fewer than ``max_viewers`` viewers are connected (and never with ``viewers=False``).
+- **Login**: ``/?token=`` (the printed URL) and ``/_bro/session`` (the login page's request, token in a
+  header) are rate-limited together (a token bucket); a good token sets an HttpOnly, SameSite=Strict
+  cookie and the URL form redirects to ``/``, so the token leaves the address bar.
+- **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin,
+  ``frame-ancestors 'none'``, scripts only viser's own bootstrap by hash); a page load into a frame is
+  refused; ``?websocket=`` and ``?playbackPath=`` are redirected away before viser's page can read them.
+- **Viewers' messages**: a viewer has no control, so any GUI or click message from it counts against a
+  small budget; past it the connection is closed. viser's share-URL handlers are removed.
+- **Bad messages**: websockets logs a failing connection handler with a full traceback; for guarded
+  connections that becomes one rate-limited line.
+
+viser internals read here (viser is pinned at 1.1.1 and the tests exercise each): ``_websock_server``
+(``_server_thread``, ``_live_connections``, ``_background_event_loop``, ``register_handler`` /
+``unregister_handler``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import functools
+import hashlib
+import http
+import ipaddress
+import logging
+import re
+import secrets
+import threading
+import time
+import weakref
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable
+from urllib.parse import parse_qsl, urlencode, urlsplit
+
+import viser
+import websockets.asyncio.server as ws_server
+from viser import _messages
+from websockets.asyncio.server import ServerConnection
+from websockets.datastructures import Headers
+from websockets.http11 import Request, Response
+
+from bro_console.console import login_page
+from bro_console.console.access import Session, SessionRegistry, TokenBucket
+
+LOG = logging.getLogger(__name__)
+
+PAGE_PATHS = ("/", "/index.html")
+UNFOLLOWED_PARAMS = ("websocket", "playbackPath")  # viser's page would connect to / load from these
+# Messages a tab sends only when it acts on something; a viewer has nothing to act on.
+ACTION_MESSAGES: tuple[type[_messages.Message], ...] = (
+    _messages.GuiUpdateMessage, _messages.GuiButtonHoldMessage, _messages.GuiFormSubmitMessage,
+    _messages.GuiFormDirtyMessage, _messages.FileTransferStartUpload, _messages.FileTransferPart,
+    _messages.CommandTriggerMessage, _messages.SceneNodeClickMessage, _messages.ScenePointerMessage,
+    _messages.ShareUrlRequest, _messages.ShareUrlDisconnect)
+CLOSE_SESSION_ENDED = 4001
+CLOSE_VIEWER_BUDGET = 4002
+
+_START_LOCK = threading.Lock()
+_GUARDED: "weakref.WeakSet[ServerConnection]" = weakref.WeakSet()
+
+
+class RateLimitedLog:
+    """At most ``lines`` log lines per ``window_s``; the count of the ones held back is logged next."""
+
+    def __init__(self, logger: logging.Logger, lines: int = 10, window_s: float = 10.0) -> None:
+        self._logger, self._lines, self._window = logger, lines, window_s
+        self._start, self._count, self._held = 0.0, 0, 0
+        self._lock = threading.Lock()
+
+    def warning(self, message: str, *args: object) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if now - self._start > self._window:
+                if self._held:
+                    self._logger.warning("%d similar lines held back in the last %.0f s", self._held, self._window)
+                self._start, self._count, self._held = now, 0, 0
+            self._count += 1
+            if self._count > self._lines:
+                self._held += 1
+                return
+        self._logger.warning(message, *args)
+
+
+LINES = RateLimitedLog(LOG)
+
+
+class _OneLineHandlerErrors(logging.Filter):
+    """websockets logs a connection whose handler raised (viser's, on a malformed message) with a full
+    traceback; for connections that came through a guard, log one rate-limited line instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        connection = getattr(record, "websocket", None)
+        if connection is None or connection not in _GUARDED:
+            return True
+        error = record.exc_info[1] if record.exc_info else None
+        reason = f"{type(error).__name__}: {str(error)[:100]}" if error is not None else record.getMessage()[:100]
+        LINES.warning("closed the connection of %s: %s", _peer(connection), ascii(reason))
+        return False
+
+
+_FILTER = _OneLineHandlerErrors()
+logging.getLogger("websockets.server").addFilter(_FILTER)
+
+
+def _peer(connection: ServerConnection) -> str:
+    try:
+        address = connection.remote_address
+        return f"{address[0]}:{address[1]}"
+    except Exception:
+        return "a client"
+
+
+@functools.lru_cache(maxsize=1)
+def _viser_script_hashes() -> tuple[str, ...]:
+    """CSP hash sources of the inline scripts of viser's page (its bootstrap, which loads the app)."""
+    page = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_text(encoding="utf-8")
+    scripts = re.findall(r"<script\b[^>]*>(.*?)</script>", page, flags=re.S)
+    if not scripts:
+        raise RuntimeError("viser's page has no inline script to allow: its build changed; refusing to serve")
+    return tuple(f"'sha256-{base64.b64encode(hashlib.sha256(s.encode()).digest()).decode()}'" for s in scripts)
+
+
+def page_policy(host: str) -> str:
+    """The Content-Security-Policy of viser's page, as served to ``host`` (the request's Host header).
+
+    Scripts: viser's bootstrap by hash, and what it loads (``'strict-dynamic'``); no inline event handlers,
+    so HTML rendered by viser cannot run script. Network: only this origin (``data:``/``blob:`` are
+    in-page resources viser fetches, e.g. its WebAssembly decoders).
+    """
+    return "; ".join((
+        "default-src 'none'",
+        f"script-src {' '.join(_viser_script_hashes())} 'strict-dynamic' 'wasm-unsafe-eval'",
+        "worker-src 'self' blob: data:",
+        "style-src 'self' 'unsafe-inline'",
+        "img-src 'self' data: blob:",
+        "font-src 'self' data:",
+        "media-src 'self' data: blob:",
+        f"connect-src 'self' ws://{host} data: blob:",
+        "frame-ancestors 'none'",
+        "base-uri 'none'",
+        "form-action 'none'",
+        "object-src 'none'",
+    ))
+
+
+LOGIN_POLICY = ("default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; img-src 'self'; "
+                "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
+
+
+class WebGuard:
+    """The access layer in front of viser's page and websocket (see the module docstring).
+
+    Args:
+        sessions: the operator token and sessions.
+        viewers: admit tabs without a session as read-only viewers (``serve --no-viewers``: False).
+        max_viewers: viewers connected at once; further viewer handshakes are refused (503).
+        bind_host: the interface the console binds (its name is an accepted Host).
+        login_rate: (burst, per second) of token-bearing requests, all sources together.
+        viewer_budget: (messages, seconds): action messages a viewer may send before it is disconnected.
+    """
+
+    def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
+                 bind_host: str = "127.0.0.1", login_rate: tuple[float, float] = (10.0, 1.0),
+                 viewer_budget: tuple[int, float] = (20, 10.0)) -> None:
+        self.sessions = sessions
+        self.viewers = viewers
+        self.max_viewers = max_viewers
+        self.cookie_name = f"bro_console_{secrets.token_hex(4)}"  # per instance: two consoles on one host
+        self._names = {"localhost", bind_host.lower()}
+        self._logins = TokenBucket(*login_rate)
+        self._viewer_budget = viewer_budget
+        self._lock = threading.Lock()
+        self._session_of: "weakref.WeakKeyDictionary[ServerConnection, Session]" = weakref.WeakKeyDictionary()
+        self._viewer_connections: set[ServerConnection] = set()
+        self._spent: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._server: viser.ViserServer | None = None
+        self._installed = False
+        self._stop = threading.Event()
+        self.events: deque[tuple[str, str]] = deque(maxlen=500)  # (kind, detail): what was refused, for tests
+
+    # ------------------------------------------------------------------ starting viser behind the guard
+    def start(self, *, host: str, port: int, label: str) -> viser.ViserServer:
+        """Start a :class:`viser.ViserServer` whose every request passes through this guard."""
+        server = viser.ViserServer.__new__(viser.ViserServer)
+        real_serve = ws_server.serve
+        guard = self
+
+        def serve(*args: Any, **kwargs: Any) -> Any:
+            infra = server.__dict__.get("_websock_server")
+            if infra is not None and infra.__dict__.get("_server_thread") is threading.current_thread():
+                kwargs["process_request"] = guard._wrap(kwargs.get("process_request"))
+                guard._installed = True
+            return real_serve(*args, **kwargs)
+
+        with _START_LOCK:
+            setattr(ws_server, "serve", serve)
+            try:
+                viser.ViserServer.__init__(server, host=host, port=port, label=label, verbose=False)
+            finally:
+                setattr(ws_server, "serve", real_serve)
+        infra = server._websock_server
+        if not (self._installed and isinstance(getattr(infra, "_live_connections", None), dict)
+                and getattr(infra, "_background_event_loop", None) is not None):
+            server.stop()
+            raise RuntimeError("could not put the access layer in front of viser's server (viser changed?); "
+                               "refusing to serve the console unguarded")
+        self._server = server
+        infra.unregister_handler(_messages.ShareUrlRequest)
+        infra.unregister_handler(_messages.ShareUrlDisconnect)
+        for message_class in ACTION_MESSAGES:
+            infra.register_handler(message_class, self._count_action)
+        threading.Thread(target=self._expire_sessions, name="console-sessions", daemon=True).start()
+        return server
+
+    def stop(self) -> None:
+        """Stop the session-expiry thread (the caller stops the viser server)."""
+        self._stop.set()
+
+    def _wrap(self, original: Callable[[ServerConnection, Request], Response | None] | None
+              ) -> Callable[[ServerConnection, Request], Response | None]:
+        def process_request(connection: ServerConnection, request: Request) -> Response | None:
+            try:
+                return self._handle(connection, request, original)
+            except Exception as error:  # never a traceback per request
+                LINES.warning("request %s failed: %s", ascii(request.path[:80]), type(error).__name__)
+                return _response(http.HTTPStatus.INTERNAL_SERVER_ERROR, "internal error\n")
+        return process_request
+
+    # ------------------------------------------------------------------ sessions and tabs
+    def session_of(self, client_id: int) -> Session | None:
+        """The live session the handshake of viser client ``client_id`` carried (None: a viewer)."""
+        connection = self._connection(client_id)
+        with self._lock:
+            session = None if connection is None else self._session_of.get(connection)
+        if session is None or not self.sessions.is_live(session.label):
+            return None
+        return session
+
+    def end_session(self, label: str) -> None:
+        """Log the session ``label`` out: forget it and disconnect its tabs (they come back as viewers)."""
+        self.sessions.end(label)
+        self.events.append(("logout", label))
+        self._close_session_tabs(label)
+
+    def close_client(self, client_id: int, code: int, reason: str) -> None:
+        """Close viser client ``client_id``'s websocket (callable from any thread)."""
+        connection = self._connection(client_id)
+        if connection is not None:
+            self._close(connection, code, reason)
+
+    def _connection(self, client_id: int) -> ServerConnection | None:
+        if self._server is None:
+            return None
+        connection: ServerConnection | None = self._server._websock_server._live_connections.get(client_id)
+        return connection
+
+    def _close(self, connection: ServerConnection, code: int, reason: str) -> None:
+        assert self._server is not None
+        loop = self._server._websock_server._background_event_loop
+        if loop is not None and not loop.is_closed():
+            asyncio.run_coroutine_threadsafe(connection.close(code, reason), loop)
+
+    def _close_session_tabs(self, label: str) -> None:
+        with self._lock:
+            tabs = [c for c, s in self._session_of.items() if s.label == label]
+        for connection in tabs:
+            self._close(connection, CLOSE_SESSION_ENDED, "operator session ended")
+
+    def _expire_sessions(self) -> None:
+        interval = min(5.0, self.sessions.ttl_s / 4)
+        while not self._stop.wait(interval):
+            for label in self.sessions.expire():
+                self.events.append(("expired", label))
+                LOG.warning("operator session %s expired; its tabs are viewers now", label)
+                self._close_session_tabs(label)
+
+    def _count_action(self, client_id: int, _message: _messages.Message) -> None:
+        """On the event loop, for every action message: a viewer's count against its budget."""
+        connection = self._connection(client_id)
+        if connection is None or self.session_of(client_id) is not None:
+            return
+        limit, window = self._viewer_budget
+        now = time.monotonic()
+        with self._lock:
+            spent = [t for t in self._spent.get(connection, []) if now - t < window] + [now]
+            self._spent[connection] = spent
+        if len(spent) == limit + 1:
+            self.events.append(("viewer-budget", str(client_id)))
+            LINES.warning("viewer %s sent %d action messages in %.0f s: disconnected", _peer(connection), limit + 1, window)
+            self._close(connection, CLOSE_VIEWER_BUDGET, "viewers have no controls")
+
+    # ------------------------------------------------------------------ requests
+    def _handle(self, connection: ServerConnection, request: Request,
+                original: Callable[[ServerConnection, Request], Response | None] | None) -> Response | None:
+        hosts = request.headers.get_all("Host")
+        if len(hosts) != 1 or not self._host_allowed(hosts[0]):
+            return self._refuse(http.HTTPStatus.FORBIDDEN, "host", ascii(hosts[:2]))
+        host = hosts[0].lower()
+        if request.headers.get("Upgrade", "").lower() == "websocket":
+            return self._handshake(connection, request, host)
+        url = urlsplit(request.path)
+        query = parse_qsl(url.query, keep_blank_values=True)
+        path = url.path
+        if path == login_page.LOGIN_PATH:
+            return _response(http.HTTPStatus.OK, login_page.login_page(dict(query).get("m", "")),
+                             "text/html; charset=utf-8", policy=LOGIN_POLICY)
+        if path == login_page.SCRIPT_PATH:
+            return _response(http.HTTPStatus.OK, login_page.SCRIPT, "text/javascript; charset=utf-8",
+                             policy=LOGIN_POLICY)
+        if path == login_page.STYLE_PATH:
+            return _response(http.HTTPStatus.OK, login_page.STYLE, "text/css; charset=utf-8", policy=LOGIN_POLICY)
+        if path == login_page.SESSION_PATH:
+            return self._typed_login(request)
+        if path in PAGE_PATHS:
+            if request.headers.get("Sec-Fetch-Dest", "document") not in ("document", "empty"):
+                return self._refuse(http.HTTPStatus.FORBIDDEN, "frame",
+                                    ascii(request.headers.get("Sec-Fetch-Dest", "")[:20]), policy=page_policy(host))
+            names = {name for name, _ in query}
+            if "token" in names:
+                return self._url_login(query)
+            if names & set(UNFOLLOWED_PARAMS):
+                self.events.append(("unfollowed", ",".join(sorted(names & set(UNFOLLOWED_PARAMS)))))
+                return _redirect(_without(query, UNFOLLOWED_PARAMS))
+            if not self.viewers and self._cookie_session(request) is None:
+                return _redirect(f"{login_page.LOGIN_PATH}?m=required")
+        if original is None:
+            return _response(http.HTTPStatus.NOT_FOUND, "not found\n")
+        response = original(connection, request)
+        if response is not None:
+            _secure(response.headers, page_policy(host) if path in PAGE_PATHS else LOGIN_POLICY)
+        return response
+
+    def _handshake(self, connection: ServerConnection, request: Request, host: str) -> Response | None:
+        origins = request.headers.get_all("Origin")
+        if len(origins) != 1 or origins[0].lower() != f"http://{host}":
+            return self._refuse(http.HTTPStatus.FORBIDDEN, "origin", ascii(origins[:2])[:120])
+        offered = {p.strip() for value in request.headers.get_all("Sec-WebSocket-Protocol") for p in value.split(",")}
+        if f"viser-v{viser.__version__}" not in offered:
+            return self._refuse(http.HTTPStatus.BAD_REQUEST, "subprotocol", ascii(sorted(offered)[:3])[:120])
+        session = self._cookie_session(request)
+        if session is None:
+            if not self.viewers:
+                return self._refuse(http.HTTPStatus.FORBIDDEN, "no-viewers", _peer(connection))
+            with self._lock:
+                full = len(self._viewer_connections) >= self.max_viewers
+                if not full:
+                    self._viewer_connections.add(connection)
+            if full:
+                return self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-cap", _peer(connection))
+            task = asyncio.get_running_loop().create_task(self._release_viewer(connection))
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
+        else:
+            with self._lock:
+                self._session_of[connection] = session
+        _GUARDED.add(connection)
+        return None
+
+    async def _release_viewer(self, connection: ServerConnection) -> None:
+        try:
+            await connection.wait_closed()
+        finally:
+            with self._lock:
+                self._viewer_connections.discard(connection)
+
+    def _cookie_session(self, request: Request) -> Session | None:
+        for header in request.headers.get_all("Cookie"):
+            for part in header.split(";"):
+                name, _, value = part.strip().partition("=")
+                if name == self.cookie_name and value:
+                    session = self.sessions.lookup(value)
+                    if session is not None:
+                        return session
+        return None
+
+    def _url_login(self, query: list[tuple[str, str]]) -> Response:
+        rest = _without(query, ("token",) + UNFOLLOWED_PARAMS)
+        if not self._logins.take():
+            self._refuse(http.HTTPStatus.TOO_MANY_REQUESTS, "login-rate", "url")
+            return _redirect(f"{login_page.LOGIN_PATH}?m=busy")
+        made = self.sessions.login(dict(query).get("token", ""), via="url")
+        if made is None:
+            self._refuse(http.HTTPStatus.FORBIDDEN, "login", "wrong token (url)")
+            return _redirect(f"{login_page.LOGIN_PATH}?m=wrong")
+        session, secret = made
+        self.events.append(("login", f"{session.label} url"))
+        return _redirect(rest, cookie=self._cookie(secret))
+
+    def _typed_login(self, request: Request) -> Response:
+        site = request.headers.get("Sec-Fetch-Site", "same-origin")
+        if site != "same-origin":
+            return self._refuse(http.HTTPStatus.FORBIDDEN, "login", f"from {ascii(site[:20])}")
+        if not self._logins.take():
+            response = self._refuse(http.HTTPStatus.TOO_MANY_REQUESTS, "login-rate", "typed")
+            response.headers["Retry-After"] = str(max(1, round(self._logins.wait_s())))
+            return response
+        made = self.sessions.login(request.headers.get(login_page.TOKEN_HEADER, ""), via="typed")
+        if made is None:
+            return self._refuse(http.HTTPStatus.FORBIDDEN, "login", "wrong token (typed)")
+        session, secret = made
+        self.events.append(("login", f"{session.label} typed"))
+        return _response(http.HTTPStatus.NO_CONTENT, "", cookie=self._cookie(secret))
+
+    def _cookie(self, secret: str) -> str:
+        return (f"{self.cookie_name}={secret}; Path=/; HttpOnly; SameSite=Strict; "
+                f"Max-Age={int(self.sessions.ttl_s)}")
+
+    def _host_allowed(self, host: str) -> bool:
+        host = host.strip().lower()
+        if host.startswith("["):
+            name = host[1:host.find("]")] if "]" in host else ""
+        else:
+            name, _, port = host.rpartition(":") if ":" in host else (host, "", "")
+            if port and not port.isdigit():
+                return False
+        if name in self._names:
+            return True
+        try:
+            ipaddress.ip_address(name)  # an IP literal cannot be re-pointed by DNS
+            return True
+        except ValueError:
+            return False
+
+    def _refuse(self, status: http.HTTPStatus, kind: str, detail: str, policy: str = LOGIN_POLICY) -> Response:
+        self.events.append((kind, detail))
+        LINES.warning("refused (%s %d): %s", kind, status.value, detail)
+        return _response(status, f"{status.phrase}\n", policy=policy)
+
+
+def _without(query: list[tuple[str, str]], names: tuple[str, ...]) -> str:
+    rest = [(k, v) for k, v in query if k not in names]
+    return "/" + (f"?{urlencode(rest)}" if rest else "")
+
+
+def _secure(headers: Headers, policy: str) -> None:
+    headers["Content-Security-Policy"] = policy
+    headers["X-Frame-Options"] = "DENY"
+    headers["X-Content-Type-Options"] = "nosniff"
+    headers["Referrer-Policy"] = "no-referrer"
+    headers["Cache-Control"] = "no-store"
+    headers["Cross-Origin-Resource-Policy"] = "same-origin"
+
+
+def _response(status: http.HTTPStatus, body: str, content_type: str = "text/plain; charset=utf-8", *,
+              policy: str = LOGIN_POLICY, cookie: str | None = None) -> Response:
+    payload = body.encode()
+    headers = Headers()
+    headers["Content-Type"] = content_type
+    headers["Content-Length"] = str(len(payload))
+    _secure(headers, policy)
+    if cookie is not None:
+        headers["Set-Cookie"] = cookie
+    return Response(status.value, status.phrase, headers, payload)
+
+
+def _redirect(location: str, *, cookie: str | None = None) -> Response:
+    response = _response(http.HTTPStatus.SEE_OTHER, "", cookie=cookie)
+    response.headers["Location"] = location
+    return response

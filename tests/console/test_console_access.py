@@ -1,0 +1,363 @@
+"""The console's front door without a browser: sessions, the HTTP routes, websocket handshakes, raw and bad
+messages from tokenless clients, the E-STOP line with viser's worker pool saturated, no growth per connection.
+(The same attacks in Chromium: test_console_access_browser.py.)"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+import time
+
+import pytest
+import websockets
+
+from bro_console.console import operator_commands as oc
+from bro_console.console import web_guard
+from bro_console.console.access import SessionRegistry, TokenBucket
+from bro_console.console.access_probe import CAMERA, connect, encode, http_get, login_cookie
+from bro_console.console.app import Console
+from bro_console.console.demo_view import demo_view
+from bro_console.console.scene import SceneOptions
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture()
+def console():
+    commands: queue.Queue = queue.Queue()
+    app = Console(on_command=commands.put, port=0, print_url=False, max_viewers=3,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        app.show(demo_view(2, latest_step=3))
+        yield app, commands
+    finally:
+        app.stop()
+
+
+def _wait(predicate, timeout_s=30.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert predicate(), f"timed out waiting for {what}"
+
+
+def _refused(port, **kwargs) -> int:
+    async def attempt() -> int:
+        try:
+            connection = await connect(port, register=False, **kwargs)
+        except websockets.InvalidStatus as refused:
+            return refused.response.status_code
+        await connection.close()
+        return 101
+    return asyncio.run(attempt())
+
+
+def test_sessions_expire_end_and_rate_limit() -> None:
+    clock = Clock()
+    registry = SessionRegistry("t" * 43, ttl_s=60.0, max_sessions=2, clock=clock)
+    assert registry.login("t" * 42, via="url") is None and registry.login("", via="typed") is None
+    first, secret = registry.login(f" {'t' * 43}\n", via="url")
+    assert registry.lookup(secret) == first and registry.lookup(secret + "x") is None
+    assert first.label.startswith("op-") and first.label not in secret and "t" * 43 not in secret
+    clock.t += 59.0
+    assert registry.is_live(first.label)
+    clock.t += 1.0
+    assert registry.lookup(secret) is None and not registry.is_live(first.label)  # server-side expiry
+    second, s2 = registry.login("t" * 43, via="typed")
+    assert registry.end(second.label) and registry.lookup(s2) is None and not registry.end(second.label)
+    a, sa = registry.login("t" * 43, via="url")
+    registry.login("t" * 43, via="url")
+    registry.login("t" * 43, via="url")
+    assert registry.lookup(sa) is None  # only the newest max_sessions are kept
+    bucket = TokenBucket(3, 1.0, clock=clock)
+    assert [bucket.take() for _ in range(5)] == [True, True, True, False, False]
+    assert bucket.wait_s() == pytest.approx(1.0)
+    clock.t += 1.0
+    assert bucket.take() and not bucket.take()
+
+
+def test_http_login_page_headers_and_redirects(console) -> None:
+    app, _ = console
+    port = app.port
+    status, headers, body = http_get(port, "/")
+    policy = headers["Content-Security-Policy"]
+    assert status == 200 and b"<script" in body
+    assert f"connect-src 'self' ws://127.0.0.1:{port} data: blob:" in policy and "frame-ancestors 'none'" in policy
+    assert "'unsafe-inline'" not in policy.split("script-src")[1].split(";")[0]  # no inline handlers run
+    assert headers["X-Frame-Options"] == "DENY" and headers["Cache-Control"] == "no-store"
+    # The printed URL: a session cookie that page script cannot read, and the token leaves the address bar.
+    status, headers, _ = http_get(port, f"/?token={app.token}&hideViserLogo")
+    cookie = headers["Set-Cookie"]
+    assert status == 303 and headers["Location"] == "/?hideViserLogo="
+    assert "HttpOnly" in cookie and "SameSite=Strict" in cookie and app.token not in cookie
+    status, headers, _ = http_get(port, "/?token=" + "x" * 43)
+    assert status == 303 and headers["Location"] == "/_bro/login?m=wrong" and headers["Set-Cookie"] is None
+    # The login page's request: the token in a header, same origin only.
+    assert http_get(port, "/_bro/session", {"X-Bro-Token": app.token})[0] == 204
+    assert http_get(port, "/_bro/session", {"X-Bro-Token": app.token, "Sec-Fetch-Site": "cross-site"})[0] == 403
+    assert http_get(port, "/_bro/session", {"X-Bro-Token": "nope"})[0] == 403
+    status, headers, body = http_get(port, "/_bro/login?m=<script>")
+    assert status == 200 and b"<script>" not in body.split(b"<main>")[1].split(b"</main>")[0]
+    assert "script-src 'self'" in headers["Content-Security-Policy"]
+    # ?websocket= / ?playbackPath= are redirected away before viser's page can read them.
+    status, headers, _ = http_get(port, "/?websocket=ws://127.0.0.1:1&playbackPath=http://x/a.viser&darkMode")
+    assert status == 303 and headers["Location"] == "/?darkMode="
+    # DNS rebinding (a foreign Host) and page loads into frames are refused.
+    assert http_get(port, "/", {"Host": f"evil.example:{port}"})[0] == 403
+    assert http_get(port, "/", {"Host": f"localhost:{port}"})[0] == 200
+    assert http_get(port, "/", {"Sec-Fetch-Dest": "iframe"})[0] == 403
+    assert http_get(port, "/../../etc/passwd")[0] == 404
+    assert app.token not in repr(list(app.guard.events))
+
+
+def test_login_attempts_are_rate_limited(console) -> None:
+    app, _ = console
+    clock = Clock()
+    app.guard._logins = TokenBucket(10, 1.0, clock=clock)  # the console's bucket, on a clock of the test's
+    statuses = [http_get(app.port, "/_bro/session", {"X-Bro-Token": ""})[0] for _ in range(30)]
+    assert statuses == [403] * 10 + [429] * 20  # a burst of 10, then 1 per second, all sources together
+    status, headers, _ = http_get(app.port, f"/?token={app.token}")
+    assert status == 303 and headers["Location"] == "/_bro/login?m=busy" and not app.sessions.labels
+    clock.t += 1.0
+    status, headers, _ = http_get(app.port, f"/?token={app.token}")
+    assert status == 303 and headers["Location"] == "/" and len(app.sessions.labels) == 1
+
+
+def test_websocket_handshakes_origin_subprotocol_and_viewer_cap(console) -> None:
+    app, _ = console
+    port = app.port
+    assert _refused(port, origin=None) == 403
+    assert _refused(port, origin="http://127.0.0.1:1") == 403  # another port of the same host
+    assert _refused(port, origin=f"http://localhost:{port}") == 403  # not the origin the socket is for
+    assert _refused(port, origin="null") == 403  # a sandboxed or file:// page
+    assert _refused(port, subprotocol=False) == 400
+    kinds = [kind for kind, _ in app.guard.events]
+    assert kinds.count("origin") == 4 and "subprotocol" in kinds
+
+    async def viewers() -> list:
+        held = [await connect(port, register=False) for _ in range(3)]
+        try:
+            with pytest.raises(websockets.InvalidStatus) as full:
+                await connect(port, register=False)
+            assert full.value.response.status_code == 503
+            cookie = login_cookie(port, app.token)  # operators do not count against the viewer cap
+            operator = await connect(port, cookie=cookie, register=False)
+            await operator.close()
+        finally:
+            for c in held:
+                await c.close()
+        await asyncio.sleep(0.3)
+        again = await connect(port, register=False)  # a closed viewer frees its place
+        await again.close()
+        return held
+
+    asyncio.run(viewers())
+
+
+def test_no_viewers_admits_only_sessions() -> None:
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False, viewers=False,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        status, headers, _ = http_get(app.port, "/")
+        assert status == 303 and headers["Location"] == "/_bro/login?m=required"
+        assert _refused(app.port) == 403
+        cookie = login_cookie(app.port, app.token)
+        assert http_get(app.port, "/", {"Cookie": cookie})[0] == 200
+        assert _refused(app.port, cookie=cookie) == 101
+    finally:
+        app.stop()
+
+
+def _panel_uuids(app: Console, client_id: int) -> dict[str, str]:
+    panel = app._panels[client_id]
+    return {name: getattr(panel, name)._impl.uuid for name in ("emergency_stop", "approve", "skip", "pause")}
+
+
+def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(console) -> None:
+    app, commands = console
+    port = app.port
+
+    async def attack() -> tuple[int | None, int]:
+        operator = await connect(port, cookie=login_cookie(port, app.token))
+        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        (operator_id,) = app._panels
+        uuids = _panel_uuids(app, operator_id)
+        viewer = await connect(port)
+        messages = [encode("GuiUpdateMessage", uuid=uuid, updates={"value": True}) for uuid in uuids.values()]
+        messages += [encode("SceneNodeClickMessage", name="/tissue", instance_index=None, ray_origin=(0.0, 0.0, 1.0),
+                            ray_direction=(0.0, 0.0, -1.0), screen_pos=(0.5, 0.5), modifier=None),
+                     encode("ShareUrlRequest")]
+        sent = 0
+        try:
+            try:
+                for _ in range(5):
+                    for message in messages:  # the operator's controls by their ids, a click, a share request
+                        await viewer.send(message)
+                        sent += 1
+                async for _ in viewer:
+                    pass
+            except websockets.ConnectionClosed:
+                pass
+            code = viewer.close_code
+        finally:
+            await viewer.close()
+            await operator.close()
+        return code, sent
+
+    code, sent = asyncio.run(attack())
+    assert sent > 20 and code == web_guard.CLOSE_VIEWER_BUDGET  # disconnected once past its budget
+    time.sleep(1.0)
+    assert commands.empty()  # nothing reached the loop
+    assert [k for k, _ in app.guard.events].count("viewer-budget") == 1
+
+
+def test_bad_and_huge_messages_close_only_the_sender_with_one_log_line(console, caplog, monkeypatch) -> None:
+    app, _ = console
+    port = app.port
+    monkeypatch.setattr(web_guard, "LINES", web_guard.RateLimitedLog(web_guard.LOG, lines=5, window_s=60.0))
+    caplog.set_level(logging.WARNING)
+
+    async def send_bad() -> list:
+        codes = []
+        bystander = await connect(port, cookie=login_cookie(port, app.token))
+        for payload in [b"\x00garbage", "text frame", encode("GuiUpdateMessage", uuid=5),
+                        encode("NoSuchMessage")] * 3:
+            connection = await connect(port, register=False)
+            await connection.send(payload)
+            try:
+                async for _ in connection:
+                    pass
+            except websockets.ConnectionClosed:
+                pass
+            codes.append(connection.close_code)
+        huge = await connect(port, register=False)
+        try:
+            await huge.send(b"\x00" * (50 * 1024 * 1024 + 16))
+            async for _ in huge:
+                pass
+        except websockets.ConnectionClosed:
+            pass
+        codes.append(huge.close_code)
+        await bystander.send(CAMERA)  # the other connection is untouched
+        assert bystander.state is websockets.State.OPEN
+        await bystander.close()
+        return codes
+
+    codes = asyncio.run(send_bad())
+    assert codes[:12] == [1011] * 12 and codes[12] == 1009
+    ours = [r for r in caplog.records if r.name == web_guard.LOG.name and "closed the connection" in r.getMessage()]
+    assert len(ours) == 5  # one line per bad message, rate-limited to 5 in the window
+    assert all(r.exc_info is None and "\n" not in r.getMessage() for r in caplog.records)
+    assert not [r for r in caplog.records if r.name.startswith("websockets")]  # no traceback from websockets
+
+
+def test_estop_has_its_own_thread_while_the_worker_pool_is_saturated(console) -> None:
+    app, commands = console
+    port = app.port
+    seen: queue.Queue = queue.Queue()
+    app._on_command = lambda command: seen.put((command, threading.current_thread().name, time.monotonic()))
+    release = threading.Event()
+
+    async def press() -> tuple[float, list]:
+        operator = await connect(port, cookie=login_cookie(port, app.token))
+        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        (operator_id,) = app._panels
+        uuids = _panel_uuids(app, operator_id)
+        for _ in range(40):  # every worker of viser's pool busy (32), and more waiting
+            app.server._thread_executor.submit(release.wait, 30)
+        await operator.send(encode("GuiUpdateMessage", uuid=uuids["approve"], updates={"value": True}))
+        t0 = time.monotonic()
+        await operator.send(encode("GuiUpdateMessage", uuid=uuids["emergency_stop"], updates={"value": True}))
+        command, thread, at = seen.get(timeout=10)
+        pending = list(seen.queue)
+        release.set()
+        await operator.close()
+        return at - t0, [command, thread, pending, operator_id]
+
+    latency, (command, thread, pending, operator_id) = asyncio.run(press())
+    assert isinstance(command, oc.EmergencyStop) and thread == "console-estop" and latency < 0.5
+    assert pending == []  # the Approve was still waiting for a worker
+    assert command.client_id == operator_id and command.session in app.sessions.labels
+    assert command.operator == f"console:{command.session}/tab{operator_id}"
+
+
+def test_commands_carry_the_session_and_stop_when_it_ends(console) -> None:
+    app, commands = console
+    port = app.port
+
+    async def run() -> tuple:
+        cookie = login_cookie(port, app.token)
+        operator = await connect(port, cookie=cookie)
+        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        (operator_id,) = app._panels
+        uuids = _panel_uuids(app, operator_id)
+        await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
+        pause = commands.get(timeout=10)
+        label = app.gate.session(operator_id).label
+        app.guard.end_session(label)  # what the panel's "Log out" does
+        try:
+            async for _ in operator:
+                pass
+        except websockets.ConnectionClosed:
+            pass
+        again = await connect(port, cookie=cookie)  # the old cookie is only a viewer's now
+        _wait(lambda: len(app.server.get_clients()) >= 1 and not app.gate.operator_ids, what="a viewer")
+        await again.close()
+        return pause, label, operator.close_code, operator_id
+
+    pause, label, code, operator_id = asyncio.run(run())
+    assert isinstance(pause, oc.Pause) and pause.session == label and pause.operator == f"console:{label}/tab{operator_id}"
+    assert code == web_guard.CLOSE_SESSION_ENDED and label not in app.sessions.labels
+
+
+def test_expired_session_disconnects_its_tabs() -> None:
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False, session_ttl_s=1.0,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        async def run() -> int | None:
+            operator = await connect(app.port, cookie=login_cookie(app.port, app.token))
+            try:
+                async for _ in operator:
+                    pass
+            except websockets.ConnectionClosed:
+                pass
+            return operator.close_code
+        t0 = time.monotonic()
+        assert asyncio.run(run()) == web_guard.CLOSE_SESSION_ENDED
+        assert time.monotonic() - t0 < 5.0 and any(k == "expired" for k, _ in app.guard.events)
+    finally:
+        app.stop()
+
+
+def test_no_growth_per_connection(console) -> None:
+    app, _ = console
+    port = app.port
+    cookie = login_cookie(port, app.token)
+
+    async def churn() -> None:
+        for i in range(60):
+            connection = await connect(port, cookie=cookie if i % 2 else None, register=False)
+            await connection.close()
+        for _ in range(30):
+            try:
+                c = await connect(port, origin="http://127.0.0.1:1", register=False)
+                await c.close()
+            except websockets.InvalidStatus:
+                pass
+
+    asyncio.run(churn())
+    guard = app.guard
+    _wait(lambda: not guard._viewer_connections and not guard._tasks, what="viewer bookkeeping released")
+    import gc
+
+    gc.collect()
+    assert len(guard._session_of) == 0 and len(guard._spent) == 0
+    assert not app.server._websock_server._live_connections
