@@ -4,17 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+from bro_console.cli import SEED, integer
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 
 HELP = "Print a worked example of the core: SBHM updates, posterior, incision candidates, next retraction."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--grid", type=int, default=20, help="query grid is GRID x GRID at 5 mm (default 20)")
-    parser.add_argument("--steps", type=int, default=3, help="number of sequential updates (default 3)")
-    parser.add_argument("--members", type=int, default=20, help="ensemble members voting per point (default 20)")
+    parser.add_argument("--grid", type=integer(3), default=20, help="query grid is GRID x GRID at 5 mm (default 20)")
+    parser.add_argument("--steps", type=integer(1), default=3, help="number of sequential updates (default 3)")
+    parser.add_argument("--members", type=integer(1), default=20, help="ensemble members voting per point (default 20)")
     parser.add_argument("--acq", default="ei", choices=ACQUISITION_FUNCTIONS, help="acquisition function")
-    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--seed", type=SEED, default=0, help="random seed")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,8 +27,6 @@ def run(args: argparse.Namespace) -> int:
     from bro_console.core.retraction import plan_retraction
     from bro_console.core.sbhm import SBHM
 
-    if args.grid < 3 or args.steps < 1 or args.members < 1:
-        raise SystemExit("demo-core: --grid >= 3, --steps >= 1 and --members >= 1 are required")
     rng = np.random.default_rng(args.seed)
     axis = (np.arange(args.grid) - (args.grid - 1) / 2) * 0.005
     queries = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)

@@ -7,6 +7,7 @@ import argparse
 import shlex
 import sys
 
+from bro_console.cli import SEED, integer, real, refuse
 from bro_console.core.retraction import PLANE_FAMILIES
 
 HELP = "run the simulated-dissection study (acquisitions vs random, noise study); CSV, figures, report"
@@ -24,26 +25,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="quick: < 15 min on 2 cores (6 trials, 12 steps); paper: 30 trials, 20 steps. "
                              "Flags below override the preset")
     parser.add_argument("--scenes", type=_names, default=None, help="comma list of box,cylinder,ellipsoid or .toml paths")
-    parser.add_argument("--trials", type=int, default=None, help="trials per scene (paper 30)")
-    parser.add_argument("--steps", type=int, default=None, help="step limit per dissection (paper 20)")
+    parser.add_argument("--trials", type=integer(1), default=None, help="trials per scene (paper 30)")
+    parser.add_argument("--steps", type=integer(1), default=None, help="step limit per dissection (paper 20)")
     parser.add_argument("--acq", type=_names, default=None, help="comma list of ei,nei,ucb,random,bald")
-    parser.add_argument("--seed", type=int, default=None, help="master seed (trial seeds derive from it)")
+    parser.add_argument("--seed", type=SEED, default=None, help="master seed (trial seeds derive from it)")
     parser.add_argument("--noise-study", action=argparse.BooleanOptionalAction, default=None,
                         help="also run the single-noisy-classifier study (on in the presets)")
-    parser.add_argument("--mc-samples", type=int, default=None, help="Monte-Carlo draws for Sigma_f")
-    parser.add_argument("--em-iterations", type=int, default=None, help="SBHM EM iterations per update (paper 20)")
-    parser.add_argument("--plane-samples", type=int, default=None, help="candidate retraction planes per step")
+    parser.add_argument("--mc-samples", type=integer(2), default=None, help="Monte-Carlo draws for Sigma_f")
+    parser.add_argument("--em-iterations", type=integer(1), default=None, help="SBHM EM iterations per update (paper 20)")
+    parser.add_argument("--plane-samples", type=integer(1), default=None, help="candidate retraction planes per step")
     parser.add_argument("--plane-family", choices=PLANE_FAMILIES, default=None,
                         help="retraction planes: centre (the paper's, through the tissue centre; default) or "
                              "free (offset optimised too)")
     parser.add_argument("--out", default="results", help="results folder; an interrupted run there is resumed")
     parser.add_argument("--ray-address", default=None,
                         help="run trials as Ray tasks on this cluster (auto | HOST:PORT); default: local process pool")
-    parser.add_argument("--workers", type=int, default=None, help="process-pool size (default: one per core)")
+    parser.add_argument("--workers", type=integer(1), default=None, help="process-pool size (default: one per core)")
     parser.add_argument("--weights", default=None, help="ensemble weights (default: scenes/models/attachment_ensemble.pt)")
-    parser.add_argument("--untrained-members", type=int, default=None,
+    parser.add_argument("--untrained-members", type=integer(1), default=None,
                         help="development only: an untrained seeded ensemble of this many members instead of weights")
-    parser.add_argument("--time-budget-s", type=float, default=None,
+    parser.add_argument("--time-budget-s", type=real(0.0), default=None,
                         help="stop after this many seconds and report on the finished units (resume later); "
                              "0 = only re-merge and report")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -53,11 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from bro_console.commands.run import classifier_of
     from bro_console.experiments.compare import comparison_report
     from bro_console.experiments.config import PAPER_METHODS, ClassifierSource, ExperimentConfig, preset
     from bro_console.experiments.runner import run_experiment
 
     if args.compare is not None:
+        refuse(args, [dest for dest in args._options if dest not in ("help", "compare")],
+               "with --compare (it only compares two finished results folders)")
         try:
             print(comparison_report(*args.compare), end="")
         except (ValueError, FileNotFoundError) as error:
@@ -70,6 +74,12 @@ def run(args: argparse.Namespace) -> int:
         "noise_study": args.noise_study, "mc_samples": args.mc_samples, "em_iterations": args.em_iterations,
         "plane_samples": args.plane_samples, "plane_family": args.plane_family,
     }
+    if args.ray_address is not None:
+        refuse(args, ("workers",), "with --ray-address (the cluster schedules the trials)")
+    if args.untrained_members is not None:
+        refuse(args, ("weights",), "with --untrained-members (the untrained ensemble replaces the weights)")
+    elif args.weights is not None:
+        classifier_of(args)  # a missing or incompatible file fails here, naming --weights, not in every worker
     try:
         if args.preset is None:
             defaults = {"methods": (*PAPER_METHODS, "bald"), "noise_study": False}

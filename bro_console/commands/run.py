@@ -5,9 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.cli import SEED, CommandError, UsageError, integer, option_error, real, refuse
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
 from bro_console.core.retraction import PLANE_FAMILIES
+
+if TYPE_CHECKING:
+    from bro_console.loop.settings import LoopSettings
+    from bro_console.sim.config import SceneConfig
 
 HELP = "Run a headless simulated dissection (Algorithm 1), printing per-step metrics; resumable."
 
@@ -15,19 +22,20 @@ HELP = "Run a headless simulated dissection (Algorithm 1), printing per-step met
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     """Options shared by ``run`` and ``serve``: the loop's settings."""
     parser.add_argument("--scene", default="box", help="box, cylinder, ellipsoid or a scene TOML path (default box)")
-    parser.add_argument("--seed", type=int, default=7, help="scene and run seed (default 7)")
+    parser.add_argument("--seed", type=SEED, default=7, help="scene and run seed (default 7)")
     parser.add_argument("--acq", default="ei", choices=ACQUISITION_FUNCTIONS, help="acquisition function")
-    parser.add_argument("--eps", type=float, default=None, help="acquisition eps (default: paper's per function)")
-    parser.add_argument("--gamma", type=float, default=1e4, help="SBHM RBF gamma, m^-2 (default 1e4)")
-    parser.add_argument("--prior-variance", type=float, default=1e4, help="SBHM prior variance (default 1e4)")
-    parser.add_argument("--em-iterations", type=int, default=20, help="EM iterations per update (default 20)")
-    parser.add_argument("--em-tol", type=float, default=None, help="EM stopping tolerance on xi (default none)")
+    parser.add_argument("--eps", type=real(0.0), default=None, help="acquisition eps (default: paper's per function)")
+    parser.add_argument("--gamma", type=real(above=0.0), default=1e4, help="SBHM RBF gamma, m^-2 (default 1e4)")
+    parser.add_argument("--prior-variance", type=real(above=0.0), default=1e4, help="SBHM prior variance (default 1e4)")
+    parser.add_argument("--em-iterations", type=integer(1), default=20, help="EM iterations per update (default 20)")
+    parser.add_argument("--em-tol", type=real(above=0.0), default=None, help="EM stopping tolerance on xi (default none)")
     parser.add_argument("--incision-preset", default="simulation", choices=["simulation", "real-world"])
     parser.add_argument("--classifier", default="ensemble", choices=["ensemble", "single-noisy"],
                         help="the shipped ensemble, or member 0 with logit noise (noise study)")
-    parser.add_argument("--noise-std", type=float, default=2.0, help="logit noise std for single-noisy (default 2)")
-    parser.add_argument("--weights", default=None, help="ensemble weights file (default: the shipped ensemble)")
-    parser.add_argument("--steps", type=int, default=20, help="step limit (default 20)")
+    parser.add_argument("--noise-std", type=real(0.0), default=2.0, help="logit noise std for single-noisy (default 2)")
+    parser.add_argument("--weights", default=None,
+                        help="ensemble weights file (default: the shipped ensemble); the session records its sha256")
+    parser.add_argument("--steps", type=integer(1), default=20, help="step limit (default 20)")
     parser.add_argument("--plane-family", default="centre", choices=PLANE_FAMILIES,
                         help="retraction planes: the paper's half-planes through the tissue centre (default), "
                              "or free offsets (an extension)")
@@ -35,16 +43,75 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
                         help="arm model for rendering and occlusion (default: the generated scenes/psm/psm.urdf)")
 
 
-def settings_from_args(args: argparse.Namespace, mode: str):
-    """LoopSettings from the shared options."""
+LOOP_OPTIONS = ("scene", "seed", "acq", "eps", "gamma", "prior_variance", "em_iterations", "em_tol",
+                "incision_preset", "classifier", "noise_std", "weights", "steps", "plane_family", "psm_urdf")
+"""The options of :func:`add_loop_arguments` (what a new dissection is made of)."""
+
+
+def settings_from_args(args: argparse.Namespace, mode: str) -> LoopSettings:
+    """LoopSettings from the shared options, refusing those that would have no effect."""
     from bro_console.loop.settings import LoopSettings
 
-    return LoopSettings(
-        acquisition=args.acq, eps=args.eps, gamma=args.gamma, prior_variance=args.prior_variance,
-        em_iterations=args.em_iterations, em_tol=args.em_tol, incision_preset=args.incision_preset,
-        classifier=args.classifier, logit_noise_std=args.noise_std, max_steps=args.steps, mode=mode,
-        plane_family=args.plane_family, seed=args.seed,
-    )
+    if ACQUISITIONS[args.acq].default_eps is None:
+        refuse(args, ("eps",), f"with --acq {args.acq} (it has no eps)")
+    if args.classifier != "single-noisy":
+        refuse(args, ("noise_std",), f"with --classifier {args.classifier} (the logit noise is for single-noisy)")
+    try:
+        return LoopSettings(
+            acquisition=args.acq, eps=args.eps, gamma=args.gamma, prior_variance=args.prior_variance,
+            em_iterations=args.em_iterations, em_tol=args.em_tol, incision_preset=args.incision_preset,
+            classifier=args.classifier, logit_noise_std=args.noise_std, max_steps=args.steps, mode=mode,
+            plane_family=args.plane_family, seed=args.seed,
+        )
+    except ValueError as error:
+        raise UsageError(str(error)) from error
+
+
+def scene_config(args: argparse.Namespace) -> SceneConfig:
+    """The SceneConfig of ``--scene`` (a preset or a scene TOML file); UsageError naming it if there is none."""
+    from bro_console.sim.config import load_scene_config
+
+    try:
+        return load_scene_config(args.scene)
+    except (ValueError, OSError) as error:
+        raise option_error("--scene", args.scene, error) from error
+
+
+def classifier_of(args: argparse.Namespace, settings: LoopSettings | None = None) -> tuple[Any, Path]:
+    """The classifier of ``--weights`` (the shipped ensemble without it) for ``settings`` (default LoopSettings),
+    and the file it came from; UsageError naming ``--weights`` if that is missing or not a compatible ensemble."""
+    from bro_console.loop.settings import LoopSettings
+    from bro_console.loop.simulation import WeightsError, load_classifier
+    from bro_console.perception.ensemble import SHIPPED_PATH
+
+    try:
+        classifier = load_classifier(LoopSettings() if settings is None else settings, args.weights)
+    except WeightsError as error:
+        if args.weights is None:  # the shipped file: the installation is at fault, not the command line
+            raise CommandError(str(error)) from error
+        raise option_error("--weights", args.weights, error) from error
+    return classifier, SHIPPED_PATH if args.weights is None else Path(args.weights)
+
+
+def simulation_inputs(args: argparse.Namespace, settings: LoopSettings) -> tuple[Any, Path]:
+    """Check ``--scene`` and ``--psm-urdf`` and load ``--weights`` before anything is written.
+
+    Returns the classifier and the weights file it came from (for the session row).
+    """
+    scene_config(args)
+    if args.psm_urdf is not None and not Path(args.psm_urdf).is_file():
+        raise UsageError(f"--psm-urdf {args.psm_urdf}: no such file")
+    return classifier_of(args, settings)
+
+
+def open_store(flag: str, path: str, create: bool) -> Any:
+    """The SessionStore at ``path`` (named by option ``flag``); with ``create=False`` it must exist."""
+    from bro_console.store import SessionStore
+
+    try:
+        return SessionStore(path, create=create)
+    except (ValueError, OSError) as error:
+        raise option_error(flag, path, error) from error
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,7 +119,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="autonomous", choices=["autonomous"],
                         help="headless runs are autonomous; use 'serve' to supervise")
     parser.add_argument("--session", default=None, help="SQLite session file to record into (created if missing)")
-    parser.add_argument("--resume", type=int, default=None, metavar="SESSION",
+    parser.add_argument("--resume", type=integer(1), default=None, metavar="SESSION",
                         help="continue session SESSION of --session from its last committed step")
     parser.add_argument("--json", action="store_true", help="one JSON object per step and a final summary")
 
@@ -77,41 +144,41 @@ def _step_json(record, query_points) -> dict:
     }
 
 
+def _loop(args: argparse.Namespace) -> Any:
+    """The dissection loop asked for: resumed from ``--session`` or new (recorded there if given)."""
+    from bro_console.loop.simulation import resume_simulated_loop, simulated_loop
+
+    if args.resume is None:
+        settings = settings_from_args(args, args.mode)
+        classifier, weights = simulation_inputs(args, settings)
+        store = None if args.session is None else open_store("--session", args.session, create=True)
+        return simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
+                              psm_urdf=args.psm_urdf, weights=weights)
+    if args.session is None:
+        raise UsageError(f"--resume {args.resume}: needs --session FILE, the session file to continue")
+    refuse(args, (*LOOP_OPTIONS, "mode"), f"with --resume (session {args.resume} keeps the settings it was started with)")
+    store = open_store("--session", args.session, create=False)
+    try:
+        return resume_simulated_loop(store, args.resume)
+    except (LookupError, ValueError) as error:  # no such session, not a simulated one, weights changed (WeightsError)
+        raise option_error("--resume", args.resume, error) from error
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from bro_console.loop.simulation import resume_simulated_loop, simulated_loop
-
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    store = None
-    if args.session is not None:
-        from pathlib import Path
-
-        from bro_console.store import SessionStore
-
-        Path(args.session).parent.mkdir(parents=True, exist_ok=True)
-        store = SessionStore(args.session)
-    elif args.resume is not None:
-        print("run: --resume needs --session FILE", file=sys.stderr)
-        return 2
-    try:
-        if args.resume is not None:
-            loop = resume_simulated_loop(store, args.resume)
-        else:
-            loop = simulated_loop(args.scene, args.seed, settings_from_args(args, "autonomous"), store=store,
-                                  psm_urdf=args.psm_urdf)
-    except (ValueError, FileNotFoundError, LookupError) as error:
-        print(f"run: {error}", file=sys.stderr)
-        return 2
+    loop = _loop(args)
     if not args.json:
-        where = f", session {loop.session_id} in {args.session}" if store is not None else ""
-        print(f"dissection of {args.scene} (seed {args.seed}), {loop.query_points.shape[0]} query points, "
-              f"acquisition {loop.acquisition}{where}; starting at step {loop.step_index}")
+        what = f"dissection of {args.scene} (seed {args.seed})" if args.resume is None else "resumed dissection"
+        where = f", session {loop.session_id} in {args.session}" if args.session is not None else ""
+        print(f"{what}, {loop.query_points.shape[0]} query points, acquisition {loop.acquisition}{where}; "
+              f"starting at step {loop.step_index}")
     records = []
     while not loop.finished and loop.step_index < loop.settings.max_steps:
         outcome = loop.step()
         if outcome.record is None:
-            print(f"run: step {loop.step_index} not completed: {outcome.reason}", file=sys.stderr)
+            print(f"bro-console run: step {loop.step_index} not completed: {outcome.reason}", file=sys.stderr)
             break
         records.append(outcome.record)
         print(json.dumps(_step_json(outcome.record, loop.query_points)) if args.json else _step_line(outcome.record),

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import errno
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bro_console.commands.run import add_loop_arguments, settings_from_args
+from bro_console.cli import PORT, CommandError, UsageError, integer, option_error, refuse
+from bro_console.commands.run import (LOOP_OPTIONS, add_loop_arguments, open_store, scene_config, settings_from_args,
+                                      simulation_inputs)
 
 HELP = "Serve the browser console: supervise a dissection on the simulator, or step through a stored session."
 
@@ -29,38 +32,83 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", default="supervised", choices=["supervised", "autonomous"])
     parser.add_argument("--session", default=None, help="SQLite session file to record into")
     parser.add_argument("--replay", default=None, metavar="FILE", help="step through a stored session file instead")
-    parser.add_argument("--replay-session", type=int, default=None, help="session id in --replay (default: the last)")
+    parser.add_argument("--replay-session", type=integer(1), default=None, help="session id in --replay (default: the last)")
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1; use an SSH tunnel)")
-    parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--port", type=PORT, default=8080,
+                        help="TCP port (default 8080); it must be free, or 0 for any free port")
     parser.add_argument("--exit-when-done", action="store_true", help="exit when the dissection ends (demos, tests)")
+    parser.add_argument("--no-viewers", action="store_true",
+                        help="admit operators only: a browser without an operator session gets the login page")
+
+
+CAMERA_OPTIONS = ("camera_calibration", "camera_serial", "recorded")
+"""The options of ``--robot dvrk``'s camera."""
+
+
+def _check_port(host: str, port: int) -> None:
+    """UsageError unless ``port`` is free on ``host`` (viser would silently take the next one); 0 is any free port."""
+    import socket
+
+    if port == 0:
+        return
+    try:
+        addresses = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as error:
+        raise option_error("--host", host, error.strerror or str(error)) from error
+    for family, kind, proto, _, address in addresses:
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server binds: TIME_WAIT is free
+            try:
+                probe.bind(address)
+            except OSError as error:
+                if error.errno == errno.EADDRINUSE:
+                    raise UsageError(f"--port {port}: already in use on {host} (another console?); choose another "
+                                     f"port, or --port 0 for any free one") from error
+                raise UsageError(f"--port {port}: cannot listen on {host} ({error.strerror})") from error
+
+
+def _console(args: argparse.Namespace, on_command: Any) -> Any:
+    """The console's server on ``--host``/``--port``, after printing its URL (with the port actually bound)."""
+    from bro_console.console.app import Console
+
+    console = Console(on_command=on_command, host=args.host, port=args.port, print_url=False,
+                      viewers=not args.no_viewers)
+    if args.port != 0 and console.port != args.port:  # taken between the check and the start
+        console.stop()
+        raise CommandError(f"--port {args.port}: taken by another program while the console started")
+    print(f"bro-console operator URL (keep it private): {console.url}", flush=True)
+    return console
 
 
 def _serve_replay(args: argparse.Namespace) -> int:
-    from bro_console.console.app import Console
     from bro_console.console.replay import ReplayController
     from bro_console.loop.settings import LoopSettings
     from bro_console.sim.config import load_scene_config
     from bro_console.sim.dissection import SimulatedDissection
-    from bro_console.store import Replay, SessionStore
+    from bro_console.store import Replay
 
-    store = SessionStore(args.replay, create=False)
+    refuse(args, (*LOOP_OPTIONS, "robot", "arm", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
+           "with --replay (a stored session is shown as it was recorded)")
+    store = open_store("--replay", args.replay, create=False)
     sessions = store.sessions()
     if not sessions:
-        print(f"serve: {args.replay} holds no session", file=sys.stderr)
-        return 2
+        raise UsageError(f"--replay {args.replay}: holds no session")
     session_id = args.replay_session if args.replay_session is not None else sessions[-1].id
-    stored = store.session(session_id)
+    try:
+        stored = store.session(session_id)
+    except LookupError as error:
+        raise option_error("--replay-session", session_id, error) from error
     if "scene_seed" not in stored.info.settings or stored.info.query_points is None:
-        print(f"serve: session {session_id} is not a simulated session; it cannot be drawn", file=sys.stderr)
-        return 2
+        raise UsageError(f"--replay {args.replay}: session {session_id} is not a simulated session; it cannot be drawn")
     replay = Replay(store, session_id)
     if len(replay) == 0:
-        print(f"serve: session {session_id} has no steps", file=sys.stderr)
-        return 2
+        raise UsageError(f"--replay {args.replay}: session {session_id} has no steps")
+    _check_port(args.host, args.port)
+    _interrupt_on_sigterm()
     sim = SimulatedDissection.sample(load_scene_config(stored.info.scene), int(stored.info.settings["scene_seed"]))
     settings = LoopSettings.from_json(stored.info.settings["loop"])
     holder: dict = {}
-    console = Console(on_command=lambda c: holder["controller"].on_command(c), host=args.host, port=args.port)
+    console = _console(args, lambda c: holder["controller"].on_command(c))
     controller = ReplayController(replay, console, np.asarray(stored.info.query_points), sim, settings.acquisition)
     holder["controller"] = controller
     console.show(controller.view(0))
@@ -69,21 +117,48 @@ def _serve_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _camera(args: argparse.Namespace):
+def _check_robot_options(args: argparse.Namespace) -> None:
+    """Refuse the options that do not apply to ``--robot``."""
+    refuse(args, ("replay_session",), "without --replay")
+    if args.robot == "sim":
+        refuse(args, ("arm", *CAMERA_OPTIONS), "with --robot sim (they are for --robot dvrk)")
+        return
+    because = f"with --robot {args.robot}"
+    refuse(args, ("weights",), f"{because} (only --robot sim loads other weights and records them in the session)")
+    refuse(args, ("psm_urdf",), f"{because} (the arm model is for --robot sim)")
+    if args.robot == "dvrk-emulator":
+        refuse(args, ("arm", *CAMERA_OPTIONS), f"{because} (it emulates PSM1 and observes the simulator)")
+        return
+    refuse(args, ("scene",), f"{because} (the tissue is what the camera sees)")
+    if args.recorded is not None:
+        refuse(args, ("camera_calibration", "camera_serial"), "with --recorded (they are for a RealSense)")
+    elif args.camera_calibration is None:
+        raise UsageError("--robot dvrk needs --camera-calibration FILE (a RealSense) or --recorded DIR")
+    elif not Path(args.camera_calibration).is_file():
+        raise UsageError(f"--camera-calibration {args.camera_calibration}: no such file")
+
+
+def _camera(args: argparse.Namespace) -> Any:
     """The frame source of ``--robot dvrk``: a recording (cycled) or a RealSense."""
     if args.recorded is not None:
         import itertools
 
         from bro_console.camera.recorded import RecordedFrames
 
-        frames = RecordedFrames(args.recorded)
+        try:
+            frames = RecordedFrames(args.recorded)
+        except ValueError as error:
+            raise option_error("--recorded", args.recorded, error) from error
         order = itertools.cycle(range(len(frames)))
         return lambda: frames[next(order)]
-    if args.camera_calibration is None:
-        raise ValueError("--robot dvrk needs --camera-calibration FILE (RealSense) or --recorded DIR")
-    from bro_console.camera.realsense import RealSenseCamera
+    try:
+        from bro_console.camera.realsense import RealSenseCamera
 
-    return RealSenseCamera.open(args.camera_calibration, serial=args.camera_serial).read
+        return RealSenseCamera.open(args.camera_calibration, serial=args.camera_serial).read
+    except ImportError as error:
+        raise CommandError(f"a RealSense needs pyrealsense2 ({error})") from error
+    except ValueError as error:  # an unreadable calibration
+        raise option_error("--camera-calibration", args.camera_calibration, error) from error
 
 
 def _interrupt_on_sigterm() -> None:
@@ -105,55 +180,66 @@ def _wait_forever() -> None:
         pass
 
 
+def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """(loop, store or None, dVRK session or None) of ``--robot``, everything checked before the store opens."""
+    settings = settings_from_args(args, args.mode)
+    classifier: Any = None
+    weights: Path | None = None
+    camera: Any = None
+    if args.robot == "sim":
+        classifier, weights = simulation_inputs(args, settings)
+    elif args.robot == "dvrk":
+        camera = _camera(args)
+    else:
+        scene_config(args)
+    _check_port(args.host, args.port)
+    _interrupt_on_sigterm()  # from here on, child processes and the arm need the clean-up
+    store = None if args.session is None else open_store("--session", args.session, create=True)
+    if args.robot == "sim":
+        from bro_console.loop.simulation import simulated_loop
+
+        loop = simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
+                              psm_urdf=args.psm_urdf, weights=weights)
+        return loop, store, None
+    session: Any  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
+    try:
+        if args.robot == "dvrk":
+            from bro_console.loop.real_dvrk import dvrk_loop
+
+            session = dvrk_loop(camera, settings, store=store, arm=args.arm)
+        else:
+            from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
+
+            session = emulated_dvrk_loop(args.scene, args.seed, settings, store=store)
+    except (ImportError, OSError, RuntimeError, ValueError) as error:  # no ROS master, no arm, no tissue in view
+        raise CommandError(f"--robot {args.robot}: {error}") from error
+    return session.loop, store, session
+
+
 def run(args: argparse.Namespace) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    _interrupt_on_sigterm()
-    try:
-        if args.replay is not None:
-            return _serve_replay(args)
-        from bro_console.console.app import Console
-        from bro_console.console.controller import ConsoleController
-        from bro_console.loop.simulation import simulated_loop
+    if args.replay is not None:
+        return _serve_replay(args)
+    _check_robot_options(args)
+    from bro_console.console.controller import ConsoleController
 
-        store = None
-        if args.session is not None:
-            from pathlib import Path
-
-            from bro_console.store import SessionStore
-
-            Path(args.session).parent.mkdir(parents=True, exist_ok=True)
-            store = SessionStore(args.session)
-        session: Any = None  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
-        if args.robot == "dvrk":
-            from bro_console.loop.real_dvrk import dvrk_loop
-
-            session = dvrk_loop(_camera(args), settings_from_args(args, args.mode), store=store, arm=args.arm)
-            loop = session.loop
-        elif args.robot == "dvrk-emulator":
-            from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
-
-            session = emulated_dvrk_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store)
-            loop = session.loop
-        else:
-            loop = simulated_loop(args.scene, args.seed, settings_from_args(args, args.mode), store=store,
-                                  psm_urdf=args.psm_urdf)
-    except (ValueError, FileNotFoundError, LookupError, OSError, RuntimeError) as error:
-        print(f"serve: {error}", file=sys.stderr)
-        return 2
+    loop, store, session = _session(args)
     holder: dict = {}
-    console = Console(on_command=lambda c: holder["controller"].on_command(c), host=args.host, port=args.port)
-    if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
-        controller = ConsoleController(loop, console, store=store, world=session.world,
-                                       confirmation=session.confirmation)
-        session.incision_listeners.append(lambda _points: controller.refresh_soon())
-    else:
-        controller = ConsoleController(loop, console, store=store)
-    holder["controller"] = controller
-    print(f"serving the {args.scene} scene (seed {args.seed}) in {args.mode} mode; Ctrl-C to stop", flush=True)
-    controller.start()
+    console = None
     try:
+        console = _console(args, lambda c: holder["controller"].on_command(c))
+        if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
+            controller = ConsoleController(loop, console, store=store, world=session.world,
+                                           confirmation=session.confirmation)
+            session.incision_listeners.append(lambda _points: controller.refresh_soon())
+        else:
+            controller = ConsoleController(loop, console, store=store)
+        holder["controller"] = controller
+        where = f"the {args.scene} scene (seed {args.seed})" if args.robot != "dvrk" else f"the dVRK arm {args.arm}"
+        print(f"serving {where} in {args.mode} mode; Ctrl-C to stop", flush=True)
+        controller.start()
         if args.exit_when_done:
             controller.join()
         else:
@@ -163,7 +249,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if not loop.finished:
             loop.emergency_stop()  # never leave the arm moving when the console goes away
-        console.stop()
+        if console is not None:
+            console.stop()
         if session is not None and hasattr(session, "close"):
             session.close()
     return 0

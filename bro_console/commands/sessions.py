@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
+from typing import Any
+
+from bro_console.cli import UsageError
 
 HELP = "List, show or export recorded sessions (SQLite session store)."
 
@@ -26,62 +28,80 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     export.add_argument("--json", action="store_true", help="print the written paths as JSON")
 
 
-def _session_id(store, text: str) -> int:
+def _session_id(store: Any, text: str) -> int:
     if text == "last":
         sessions = store.sessions()
         if not sessions:
-            raise LookupError(f"{store.path} holds no sessions")
+            raise UsageError(f"{store.path} holds no sessions")
         return sessions[-1].id
     try:
-        return int(text)
+        session_id = int(text)
     except ValueError:
-        raise ValueError(f"session must be an integer id or 'last', got {text!r}") from None
+        raise UsageError(f"session {text}: expected an integer id or 'last'") from None
+    try:
+        store.session(session_id)
+    except LookupError as error:
+        raise UsageError(str(error)) from error
+    return session_id
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def _list(store: Any, as_json: bool) -> None:
+    from bro_console.store.session_store import session_json
+
+    for stored in store.sessions():
+        if as_json:
+            print(json.dumps(session_json(stored)))
+        else:
+            created = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(stored.info.created_s))
+            print(f"{stored.id:>4}  {created}Z  {stored.info.scene:<10} seed={stored.info.seed:<6} "
+                  f"{stored.info.robot_backend:<6} steps={stored.n_steps:<3} "
+                  f"code={stored.info.code_version}@{(stored.info.git_commit or '?')[:12]}")
+
+
+def _show(store: Any, session_id: int, as_json: bool) -> None:
+    from bro_console.store.session_store import session_json
+
+    stored, summaries = store.session(session_id), store.step_summaries(session_id)
+    if as_json:
+        print(json.dumps({"session": session_json(stored), "steps": [s.to_json() for s in summaries]}))
+        return
+    info = stored.info
+    print(f"session {stored.id}: scene {info.scene}, seed {info.seed}, backend {info.robot_backend}, "
+          f"code {info.code_version}@{info.git_commit or '?'}")
+    print(f"settings: {json.dumps(info.settings, sort_keys=True)}")
+    print(f"{'step':>4} {'q*':>5} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} {'points':>7} "
+          f"{'seconds':>8} {'MB':>6}  decisions")
+    for s in summaries:
+        print(f"{s.index:>4} {'-' if s.acquisition_index is None else s.acquisition_index:>5} "
+              f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
+              f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
+              f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")
+
+
 def run(args: argparse.Namespace) -> int:
     from bro_console.store import SessionStore
-    from bro_console.store.session_store import session_json
 
     try:
         store = SessionStore(args.db, create=False)
-        if args.action == "list":
-            for stored in store.sessions():
-                if args.json:
-                    print(json.dumps(session_json(stored)))
-                else:
-                    created = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(stored.info.created_s))
-                    print(f"{stored.id:>4}  {created}Z  {stored.info.scene:<10} seed={stored.info.seed:<6} "
-                          f"{stored.info.robot_backend:<6} steps={stored.n_steps:<3} "
-                          f"code={stored.info.code_version}@{(stored.info.git_commit or '?')[:12]}")
-            return 0
-        session_id = _session_id(store, args.session)
-        if args.action == "show":
-            stored, summaries = store.session(session_id), store.step_summaries(session_id)
-            if args.json:
-                print(json.dumps({"session": session_json(stored), "steps": [s.to_json() for s in summaries]}))
-                return 0
-            info = stored.info
-            print(f"session {stored.id}: scene {info.scene}, seed {info.seed}, backend {info.robot_backend}, "
-                  f"code {info.code_version}@{info.git_commit or '?'}")
-            print(f"settings: {json.dumps(info.settings, sort_keys=True)}")
-            print(f"{'step':>4} {'q*':>5} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} {'points':>7} "
-                  f"{'seconds':>8} {'MB':>6}  decisions")
-            for s in summaries:
-                print(f"{s.index:>4} {'-' if s.acquisition_index is None else s.acquisition_index:>5} "
-                      f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
-                      f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
-                      f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")
-            return 0
-        written = store.export(session_id, args.out)
-        if args.json:
-            print(json.dumps([str(p) for p in written]))
-        else:
-            print(f"exported session {session_id} ({len(written)} files) to {args.out}")
+    except (OSError, ValueError) as error:
+        raise UsageError(str(error)) from error
+    if args.action == "list":
+        _list(store, args.json)
         return 0
-    except (OSError, LookupError, ValueError) as error:
-        print(f"bro-console sessions: {error}", file=sys.stderr)
-        return 2
+    session_id = _session_id(store, args.session)
+    if args.action == "show":
+        _show(store, session_id, args.json)
+        return 0
+    try:
+        written = store.export(session_id, args.out)
+    except FileExistsError as error:
+        raise UsageError(f"out {args.out}: exists and is not an empty folder") from error
+    if args.json:
+        print(json.dumps([str(p) for p in written]))
+    else:
+        print(f"exported session {session_id} ({len(written)} files) to {args.out}")
+    return 0

@@ -5,25 +5,31 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from bro_console.cli import SEED, UsageError, real
+from bro_console.commands.run import scene_config
 from bro_console.core.retraction import RetractionPlane, plan_retraction
+
+if TYPE_CHECKING:
+    from bro_console.sim.mesh import TetMesh
 
 HELP = "simulate one retraction of a random tissue scene; write a picture and/or print JSON"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", default="box", help="preset name (box, cylinder, ellipsoid) or a .toml path")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (non-negative)")
+    parser.add_argument("--seed", type=SEED, default=0, help="scene seed (non-negative)")
     parser.add_argument(
         "--plane",
         default=None,
         help="retraction plane 'a,b,c' (lifted side a x + b y >= c, metres); default: planned for a random q*",
     )
-    parser.add_argument("--angle-deg", type=float, default=90.0, help="retraction angle in degrees")
+    parser.add_argument("--angle-deg", type=real(above=0.0, maximum=180.0), default=90.0,
+                        help="retraction angle in degrees, in (0, 180] (default 90)")
     parser.add_argument("--out", type=Path, default=None, help="PNG to write")
     parser.add_argument("--json", action="store_true", help="print one JSON object with the run's numbers")
 
@@ -33,21 +39,29 @@ def _parse_plane(text: str) -> RetractionPlane:
         a, b, c = (float(v) for v in text.split(","))
         return RetractionPlane.from_coefficients(a, b, c)
     except ValueError as err:
-        raise ValueError(f"--plane: expected 'a,b,c' with (a, b) not zero, got {text!r}") from err
+        raise UsageError(f"--plane {text}: expected 'a,b,c' (finite numbers, a and b not both zero)") from err
+
+
+def _check_lifts_tissue(text: str, plane: RetractionPlane, mesh: TetMesh) -> None:
+    """UsageError naming ``--plane`` if the plane lifts no node of the tissue's top surface."""
+    from bro_console.sim.mechanics import top_surface_nodes
+
+    top = mesh.nodes[top_surface_nodes(mesh)]
+    if not np.any(plane.signed_distance(top) >= 0.0):
+        low, high = top[:, :2].min(axis=0), top[:, :2].max(axis=0)
+        raise UsageError(f"--plane {text}: lifts no tissue (a x + b y >= c holds nowhere on it; the tissue spans "
+                         f"x {low[0]:.3f}..{high[0]:.3f} m, y {low[1]:.3f}..{high[1]:.3f} m)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from bro_console.sim.config import load_scene_config
     from bro_console.sim.dissection import SimulatedDissection
     from bro_console.sim.labels import label_counts
 
-    try:
-        config = load_scene_config(args.scene)
-        plane = None if args.plane is None else _parse_plane(args.plane)
-        sim = SimulatedDissection.sample(config, args.seed)
-    except ValueError as err:
-        print(f"bro-console sim: {err}", file=sys.stderr)
-        return 2
+    config = scene_config(args)
+    plane = None if args.plane is None else _parse_plane(args.plane)
+    sim = SimulatedDissection.sample(config, args.seed)
+    if plane is not None:
+        _check_lifts_tissue(args.plane, plane, sim.scene.mesh)
     rng = np.random.default_rng([args.seed, 2])
     under = sim.scene.in_footprint(sim.query_points)
     if plane is None:
