@@ -9,11 +9,13 @@ Used by ``tests/console/test_console_access*.py`` and ``benchmarks/bench_console
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
+import contextlib
 import http.client
 import threading
+import time
 from collections import Counter
-from typing import Any
+from collections.abc import Iterator
+from typing import Any, Callable
 
 import msgspec
 import viser
@@ -23,6 +25,73 @@ from websockets.asyncio.client import ClientConnection
 from bro_console.console import login_page
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
+
+
+def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: str = "condition") -> None:
+    """Poll ``predicate`` until it holds; TimeoutError naming ``what`` after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if not predicate():
+        raise TimeoutError(f"timed out waiting for {what}")
+
+
+@contextlib.contextmanager
+def demo_console(on_command: Callable[[Any], None], **options: Any) -> Iterator[Any]:
+    """A console on any free port showing the demo step 2 of 3 (no loop); stopped at exit."""
+    from bro_console.console.app import Console
+    from bro_console.console.demo_view import demo_view
+    from bro_console.console.scene import SceneOptions
+
+    app = Console(on_command=on_command, port=0, print_url=False, scene_options=SceneOptions(environment_map=None),
+                  **options)
+    try:
+        app.show(demo_view(2, latest_step=3))
+        yield app
+    finally:
+        app.stop()
+
+
+@contextlib.contextmanager
+def served_loop(loop: Any) -> Iterator[tuple[Any, Any]]:
+    """``loop`` behind a console (controller started); yields (console, controller); stops it all at exit."""
+    from bro_console.console.app import Console
+    from bro_console.console.controller import ConsoleController
+    from bro_console.console.scene import SceneOptions
+
+    holder: dict[str, Any] = {}
+    console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
+                      scene_options=SceneOptions(environment_map=None))
+    controller = holder["c"] = ConsoleController(loop, console)
+    controller.start()
+    try:
+        yield console, controller
+    finally:
+        if not loop.emergency_stopped:
+            loop.emergency_stop()
+        controller.close()
+        console.stop()
+        loop.events.close()
+
+
+def press_emergency_stop(page: Any, loop: Any, before_click: Callable[[], object] | None = None) -> tuple[float, float]:
+    """Click the page's EMERGENCY STOP; (seconds from the browser's pointerdown on it to ``loop``'s stop,
+    seconds from Playwright's click call). The browser's clock is this machine's; Playwright's own checks
+    before it dispatches the click are not part of the console's latency. ``before_click`` runs just before."""
+    button = page.get_by_role("button", name="EMERGENCY STOP")
+    button.wait_for(timeout=120_000)
+    page.evaluate("document.addEventListener('pointerdown', () => { window.pressedAt = Date.now(); }, "
+                  "{capture: true, once: true})")
+    if before_click is not None:
+        before_click()
+    t0 = time.time()
+    button.click()
+    while not loop.emergency_stopped and time.time() - t0 < 30.0:
+        time.sleep(0.0005)
+    stopped = time.time()
+    if not loop.emergency_stopped:
+        raise TimeoutError("the loop did not stop within 30 s of the click")
+    return stopped - page.evaluate("window.pressedAt") / 1000.0, stopped - t0
 
 
 def http_get(port: int, path: str, headers: dict[str, str] | None = None,
@@ -71,12 +140,14 @@ async def connect(port: int, *, cookie: str | None = None, origin: str | None = 
     return connection
 
 
-async def _drain(connection: ClientConnection) -> None:
+async def until_closed(connection: ClientConnection) -> int | None:
+    """Read (and drop) everything until the server closes ``connection``; its close code."""
     try:
         async for _ in connection:
             pass
     except websockets.ConnectionClosed:
         pass
+    return connection.close_code
 
 
 async def _empty_login(port: int) -> int:
@@ -103,20 +174,26 @@ class Flood:
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="flood", daemon=True)
         self._thread.start()
-        self._tasks: list[concurrent.futures.Future[None]] = []
 
     def idle_viewers(self, n: int, every_s: float = 10.0) -> None:
         for _ in range(n):
-            self._tasks.append(asyncio.run_coroutine_threadsafe(self._viewer(every_s), self._loop))
+            asyncio.run_coroutine_threadsafe(self._viewer(every_s), self._loop)
 
     def logins(self, n: int, timeout_s: float = 60.0) -> Counter[str]:
         """``n`` empty login attempts at once; waits for their answers (status -> count)."""
-        async def burst() -> list[int]:
-            return list(await asyncio.gather(*(_empty_login(self.port) for _ in range(n)), return_exceptions=False))
+        async def burst() -> list[int | BaseException]:
+            return list(await asyncio.gather(*(_empty_login(self.port) for _ in range(n)), return_exceptions=True))
         statuses = asyncio.run_coroutine_threadsafe(burst(), self._loop).result(timeout_s)
-        counts = Counter(f"login {s}" for s in statuses)
+        counts = Counter("login error" if isinstance(s, BaseException) else f"login {s}" for s in statuses)
         self.outcomes.update(counts)
         return counts
+
+    def logins_now(self, n: int) -> threading.Thread:
+        """Start :meth:`logins` on a thread and return it once the attempts are on their way (5 ms)."""
+        thread = threading.Thread(target=self.logins, args=(n,), name="flood-logins", daemon=True)
+        thread.start()
+        time.sleep(0.005)
+        return thread
 
     async def _viewer(self, every_s: float) -> None:
         while True:
@@ -131,13 +208,22 @@ class Flood:
                 await asyncio.sleep(every_s)
                 continue
             self.outcomes["viewer accepted"] += 1
-            drain = asyncio.ensure_future(_drain(connection))
-            await asyncio.sleep(every_s)
-            await connection.close()
-            await drain
+            drain = asyncio.ensure_future(until_closed(connection))
+            try:
+                await asyncio.sleep(every_s)
+            finally:
+                await connection.close()
+                await drain
 
     def stop(self) -> None:
-        for task in self._tasks:
-            task.cancel()
+        """Close every client and end the flood's event loop."""
+        async def shutdown() -> None:
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self._loop).result(30)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=10)
+        self._loop.close()

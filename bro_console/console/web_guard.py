@@ -26,7 +26,8 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **Bad messages**: websockets logs a failing connection handler with a full traceback; for guarded
   connections that becomes one rate-limited line.
 
-viser internals read here (viser is pinned at 1.1.1 and the tests exercise each): ``_websock_server``
+viser internals read here (written against viser 1.1.1; :meth:`WebGuard.start` checks them and refuses to
+serve unguarded, and tests/console/test_console_access*.py exercise each): ``_websock_server``
 (``_server_thread``, ``_live_connections``, ``_background_event_loop``, ``register_handler`` /
 ``unregister_handler``).
 """

@@ -5,6 +5,7 @@ messages from tokenless clients, the E-STOP line with viser's worker pool satura
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import queue
 import threading
@@ -16,10 +17,9 @@ import websockets
 from bro_console.console import operator_commands as oc
 from bro_console.console import web_guard
 from bro_console.console.access import SessionRegistry, TokenBucket
-from bro_console.console.access_probe import CAMERA, connect, encode, http_get, login_cookie
+from bro_console.console.access_probe import (CAMERA, connect, demo_console, encode, http_get, login_cookie,
+                                              until_closed, wait_until)
 from bro_console.console.app import Console
-from bro_console.console.demo_view import demo_view
-from bro_console.console.scene import SceneOptions
 
 
 class Clock:
@@ -33,20 +33,8 @@ class Clock:
 @pytest.fixture()
 def console():
     commands: queue.Queue = queue.Queue()
-    app = Console(on_command=commands.put, port=0, print_url=False, max_viewers=3,
-                  scene_options=SceneOptions(environment_map=None))
-    try:
-        app.show(demo_view(2, latest_step=3))
+    with demo_console(commands.put, max_viewers=3) as app:
         yield app, commands
-    finally:
-        app.stop()
-
-
-def _wait(predicate, timeout_s=30.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while not predicate() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert predicate(), f"timed out waiting for {what}"
 
 
 def _refused(port, **kwargs) -> int:
@@ -163,17 +151,13 @@ def test_websocket_handshakes_origin_subprotocol_and_viewer_cap(console) -> None
 
 
 def test_no_viewers_admits_only_sessions() -> None:
-    app = Console(on_command=queue.Queue().put, port=0, print_url=False, viewers=False,
-                  scene_options=SceneOptions(environment_map=None))
-    try:
+    with demo_console(queue.Queue().put, viewers=False) as app:
         status, headers, _ = http_get(app.port, "/")
         assert status == 303 and headers["Location"] == "/_bro/login?m=required"
         assert _refused(app.port) == 403
         cookie = login_cookie(app.port, app.token)
         assert http_get(app.port, "/", {"Cookie": cookie})[0] == 200
         assert _refused(app.port, cookie=cookie) == 101
-    finally:
-        app.stop()
 
 
 def _panel_uuids(app: Console, client_id: int) -> dict[str, str]:
@@ -187,7 +171,7 @@ def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(
 
     async def attack() -> tuple[int | None, int]:
         operator = await connect(port, cookie=login_cookie(port, app.token))
-        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
         (operator_id,) = app._panels
         uuids = _panel_uuids(app, operator_id)
         viewer = await connect(port)
@@ -197,16 +181,12 @@ def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(
                      encode("ShareUrlRequest")]
         sent = 0
         try:
-            try:
+            with contextlib.suppress(websockets.ConnectionClosed):
                 for _ in range(5):
                     for message in messages:  # the operator's controls by their ids, a click, a share request
                         await viewer.send(message)
                         sent += 1
-                async for _ in viewer:
-                    pass
-            except websockets.ConnectionClosed:
-                pass
-            code = viewer.close_code
+            code = await until_closed(viewer)
         finally:
             await viewer.close()
             await operator.close()
@@ -232,20 +212,11 @@ def test_bad_and_huge_messages_close_only_the_sender_with_one_log_line(console, 
                         encode("NoSuchMessage")] * 3:
             connection = await connect(port, register=False)
             await connection.send(payload)
-            try:
-                async for _ in connection:
-                    pass
-            except websockets.ConnectionClosed:
-                pass
-            codes.append(connection.close_code)
+            codes.append(await until_closed(connection))
         huge = await connect(port, register=False)
-        try:
+        with contextlib.suppress(websockets.ConnectionClosed):
             await huge.send(b"\x00" * (50 * 1024 * 1024 + 16))
-            async for _ in huge:
-                pass
-        except websockets.ConnectionClosed:
-            pass
-        codes.append(huge.close_code)
+        codes.append(await until_closed(huge))
         await bystander.send(CAMERA)  # the other connection is untouched
         assert bystander.state is websockets.State.OPEN
         await bystander.close()
@@ -268,7 +239,7 @@ def test_estop_has_its_own_thread_while_the_worker_pool_is_saturated(console) ->
 
     async def press() -> tuple[float, list]:
         operator = await connect(port, cookie=login_cookie(port, app.token))
-        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
         (operator_id,) = app._panels
         uuids = _panel_uuids(app, operator_id)
         for _ in range(40):  # every worker of viser's pool busy (32), and more waiting
@@ -296,20 +267,16 @@ def test_commands_carry_the_session_and_stop_when_it_ends(console) -> None:
     async def run() -> tuple:
         cookie = login_cookie(port, app.token)
         operator = await connect(port, cookie=cookie)
-        _wait(lambda: len(app._panels) == 1, what="the operator panel")
+        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
         (operator_id,) = app._panels
         uuids = _panel_uuids(app, operator_id)
         await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
         pause = commands.get(timeout=10)
         label = app.gate.session(operator_id).label
         app.guard.end_session(label)  # what the panel's "Log out" does
-        try:
-            async for _ in operator:
-                pass
-        except websockets.ConnectionClosed:
-            pass
+        await until_closed(operator)
         again = await connect(port, cookie=cookie)  # the old cookie is only a viewer's now
-        _wait(lambda: len(app.server.get_clients()) >= 1 and not app.gate.operator_ids, what="a viewer")
+        wait_until(lambda: len(app.server.get_clients()) >= 1 and not app.gate.operator_ids, what="a viewer")
         await again.close()
         return pause, label, operator.close_code, operator_id
 
@@ -319,22 +286,12 @@ def test_commands_carry_the_session_and_stop_when_it_ends(console) -> None:
 
 
 def test_expired_session_disconnects_its_tabs() -> None:
-    app = Console(on_command=queue.Queue().put, port=0, print_url=False, session_ttl_s=1.0,
-                  scene_options=SceneOptions(environment_map=None))
-    try:
+    with demo_console(queue.Queue().put, session_ttl_s=1.0) as app:
         async def run() -> int | None:
-            operator = await connect(app.port, cookie=login_cookie(app.port, app.token))
-            try:
-                async for _ in operator:
-                    pass
-            except websockets.ConnectionClosed:
-                pass
-            return operator.close_code
+            return await until_closed(await connect(app.port, cookie=login_cookie(app.port, app.token)))
         t0 = time.monotonic()
         assert asyncio.run(run()) == web_guard.CLOSE_SESSION_ENDED
         assert time.monotonic() - t0 < 5.0 and any(k == "expired" for k, _ in app.guard.events)
-    finally:
-        app.stop()
 
 
 def test_no_growth_per_connection(console) -> None:
@@ -355,7 +312,7 @@ def test_no_growth_per_connection(console) -> None:
 
     asyncio.run(churn())
     guard = app.guard
-    _wait(lambda: not guard._viewer_connections and not guard._tasks, what="viewer bookkeeping released")
+    wait_until(lambda: not guard._viewer_connections and not guard._tasks, what="viewer bookkeeping released")
     import gc
 
     gc.collect()
