@@ -4,7 +4,8 @@ Per-trial summaries (one number per (scene, trial, method)):
 
 * ``mean_auprc``: the mean of AUPRC over the ``steps`` steps (the normalised area under the
   AUPRC-over-time curve of the paper's acquisition figure; finished trials padded with 1.0);
-* ``final_auprc``: AUPRC at the last step;
+* ``first_auprc`` / ``final_auprc``: AUPRC at the first / last step (every method of a trial maps the
+  same data at step 0, so ``first_auprc`` compares the maps alone);
 * ``steps_used``: steps the dissection ran (the step limit unless every disc was cut before it);
 * ``cleared``: 1 if every disc was cut within the step limit, else 0;
 * ``incision_accuracy`` / ``incision_accuracy_any_disc``: candidates inside an expanded disc (attached
@@ -187,6 +188,8 @@ class Study:
 def _summary(rows: list[StepRow], metric: str) -> float:
     if metric == "mean_auprc":
         return float(np.mean([r.auprc for r in rows]))
+    if metric == "first_auprc":
+        return rows[0].auprc
     if metric == "final_auprc":
         return rows[-1].auprc
     if metric == "steps_used":
@@ -202,5 +205,5 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         if not cut or any(not np.isfinite(a) for a, _ in cut):
             return math.nan
         return float(sum(a * n for a, n in cut) / sum(n for _, n in cut))
-    raise ValueError(f"metric must be mean_auprc, final_auprc, steps_used, cleared, one of {ACCURACY_COLUMNS} or "
+    raise ValueError(f"metric must be mean_auprc, first_auprc, final_auprc, steps_used, cleared, one of {ACCURACY_COLUMNS} or "
                      f"one of {tuple(NOISE_SCORES)}, got {metric!r}")

@@ -6,11 +6,13 @@ same (scene, trial, method) unit in both runs on the same tissue from the same f
 summary metric m of :mod:`bro_console.experiments.analysis` the comparison is the paired difference
 m_A - m_B over the trials complete in both (95 % Student-t and paired bootstrap intervals).
 
-q* agreement: ``q_star`` at step t is the point the acquisition chose from the map updated at t.
+q* agreement: ``q_star`` at step t is the point the acquisition chose from the map updated at t; a
+trial takes part when both runs proposed a q* at step 0 (a dissection that cut every disc at step 0
+proposes none).
 
-* first proposal: the fraction of trials whose step-0 q* is the same in A and B. At step 0 both maps were
-  updated on the same data (same tissue, same random first retraction), so this isolates the setting's
-  effect on the map's argmax of the acquisition function;
+* first proposal: the fraction of those trials whose step-0 q* is the same in A and B. At step 0 both
+  maps were updated on the same data (same tissue, same random first retraction), so this isolates the
+  setting's effect on the argmax of the acquisition function (``first_auprc`` does the same for the map);
 * every step: the fraction of (trial, step) pairs, over the steps both dissections were still running and
   proposed a q*, where the two q* are the same. Once the two runs pick different points their data differ,
   so later steps compare diverged dissections;
@@ -25,18 +27,23 @@ from pathlib import Path
 import numpy as np
 
 from bro_console.experiments.analysis import Study, paired_difference
-from bro_console.experiments.config import ExperimentConfig
+from bro_console.experiments.config import NOISE_METHOD, ExperimentConfig
 from bro_console.experiments.report import format_interval, format_number, verdict
 from bro_console.experiments.results_io import read_study_config
 from bro_console.experiments.runner import folder_study
 
-COMPARED_METRICS = ("mean_auprc", "final_auprc", "incision_accuracy", "incision_accuracy_any_disc", "steps_used")
-NOISE_METRICS = ("sbhm_visible", "raw_visible")
+COMPARED_METRICS = ("first_auprc", "mean_auprc", "final_auprc", "incision_accuracy", "incision_accuracy_any_disc", "steps_used")
+NOISE_METRICS = ("sbhm_visible", "sbhm_truth", "raw_visible")
+_DIRECTION = {"better": "A higher", "worse": "A lower"}  # a higher steps_used is not "better"
 
 
 @dataclass(frozen=True)
 class QStarAgreement:
-    """How often two studies chose the same q* for one (scene, method); definitions in the module docstring."""
+    """How often two studies chose the same q* for one (scene, method); definitions in the module docstring.
+
+    Attributes:
+        trials: trials complete in both where both proposed a q* at step 0 (the denominator of the others).
+    """
 
     scene: str
     method: str
@@ -56,15 +63,18 @@ def q_star_agreement(a: Study, b: Study, scene: str, method: str) -> QStarAgreem
     index_a, index_b = rows(a), rows(b)
     q_a, q_b = (s.step_matrix(scene, method, "q_star") for s in (a, b))
     run_a, run_b = (s.step_matrix(scene, method, "carried") == 0 for s in (a, b))
-    first_same = steps_same = steps_compared = identical = 0
+    proposed = first_same = steps_same = steps_compared = identical = 0
     for trial in trials:
         qa, qb = q_a[index_a[trial]], q_b[index_b[trial]]
         both = run_a[index_a[trial]] & run_b[index_b[trial]] & (qa >= 0) & (qb >= 0)
-        first_same += int(both[0] and qa[0] == qb[0])
+        if not both[0]:
+            continue
+        proposed += 1
+        first_same += int(qa[0] == qb[0])
         steps_same += int(np.sum(qa[both] == qb[both]))
         steps_compared += int(both.sum())
         identical += int(np.array_equal(np.where(run_a[index_a[trial]], qa, -2), np.where(run_b[index_b[trial]], qb, -2)))
-    return QStarAgreement(scene, method, len(trials), first_same, steps_same, steps_compared, identical)
+    return QStarAgreement(scene, method, proposed, first_same, steps_same, steps_compared, identical)
 
 
 def _differences(config_a: ExperimentConfig, config_b: ExperimentConfig) -> str:
@@ -89,15 +99,19 @@ def comparison_report(out_a: str | Path, out_b: str | Path) -> str:
     pairs = [(s, m) for s in a.scenes if s in b.scenes for m in a.methods if m in b.methods]
     lines = [f"# Paired comparison: A = `{out_a}` minus B = `{out_b}`", "",
              f"Settings that differ (A vs B): {_differences(config_a, config_b)}.", "",
-             "| scene | method | metric | n | A - B [95 % t] | 95 % paired bootstrap | verdict |", "|---|---|---|---|---|---|---|"]
+             "| scene | method | metric | n | A - B [95 % t] | 95 % paired bootstrap | both intervals |",
+             "|---|---|---|---|---|---|---|"]
     for scene, method in pairs:
-        metrics = NOISE_METRICS if method == "noise" else COMPARED_METRICS
+        metrics = NOISE_METRICS if method == NOISE_METHOD else COMPARED_METRICS
         for metric in metrics:
             d = paired_difference(a.trial_values(scene, method, metric), b.trial_values(scene, method, metric),
                                   (scene, method, "B", metric))
             lines.append(f"| {Path(scene).stem} | {method} | {metric} | {d.t.n} | {format_interval(d.t)} | "
-                         f"[{format_number(d.bootstrap_lo)}, {format_number(d.bootstrap_hi)}] | {verdict(d)} |")
-    lines += ["", "| scene | method | trials | same first q* | same q*, every running step | identical q* runs |",
+                         f"[{format_number(d.bootstrap_lo)}, {format_number(d.bootstrap_hi)}] | "
+                         f"{_DIRECTION.get(verdict(d), verdict(d))} |")
+    lines += ["", "q*: over the trials where both proposed a q* at step 0 (definitions in "
+              "`bro_console.experiments.compare`).", "",
+              "| scene | method | trials | same first q* | same q*, every running step | identical q* runs |",
               "|---|---|---|---|---|---|"]
     for scene, method in pairs:
         q = q_star_agreement(a, b, scene, method)

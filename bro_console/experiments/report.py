@@ -218,11 +218,11 @@ def _incision_section(study: Study, methods: list[str], figure: str) -> list[str
              "plain radius. Per trial the steps are pooled (correct candidates / all candidates); trials without any",
              "candidate are left out (n counts trials with candidates). Against the paper's text: the 5 mm expansion",
              "for reporting and the plain-radius removal match it; its \"an attachment disk\" reads as either",
-             "column, so both are given. Paper: "
-             + ", ".join(f"{k.upper()} {v:.3f}" for k, v in PAPER_INCISION_ACCURACY.items())
-             + f". \"BRO mean\" averages {', '.join(bro) or 'no method'} per trial (one value per tissue). "
-             "\"vs paper\": where the paper's value lies against both 95 % intervals (\"below\" / \"above\": both",
-             "intervals exclude it on that side).", "",
+             "column, so both are given.",
+             "Paper: " + ", ".join(f"{k.upper()} {v:.3f}" for k, v in PAPER_INCISION_ACCURACY.items()) + ".",
+             f"\"BRO mean\" averages {', '.join(bro) or 'no method'} per trial (one value per tissue). \"vs paper\":",
+             "where the paper's value lies against both 95 % intervals (\"below\" / \"above\": both intervals",
+             "exclude it on that side; \"includes\": at least one contains it).", "",
              "| scene | paper | method | n | attached [95 % t] | 95 % bootstrap | vs paper | "
              "any disc [95 % t] | 95 % bootstrap | vs paper |",
              "|---|---|---|---|---|---|---|---|---|---|"]
