@@ -13,6 +13,10 @@ loop there: the controller turns each command into a loop command and puts it in
 at once. Every command carries the client id and the step (and, for decisions, the gate) that was on
 screen: the loop refuses it when that is no longer what is pending.
 
+Access: every HTTP request and websocket handshake passes :mod:`~bro_console.console.web_guard` (login,
+Origin, CSP, caps); :mod:`~bro_console.console.access` holds the sessions and decides operator or viewer per
+tab; the E-STOP takes :mod:`~bro_console.console.estop`'s line, never viser's worker pool.
+
 From another machine: keep ``host="127.0.0.1"`` and tunnel, ``ssh -L 8080:127.0.0.1:8080 user@console-host``,
 then open the printed URL locally. viser's public share tunnel is disabled.
 """
