@@ -194,8 +194,7 @@ class Console:
             view = self.scene.view
         if panel is None or view is None or not self.gate.is_operator(client_id):
             return  # a viewer's click changes nothing
-        panel.inspect(index)
-        self._emit(client_id, oc.PickQueryPoint(client_id, view.step, index=index, gate=view.pending_gate))
+        panel.pick(index)  # inspects; edits q* or the cut only in the panel's edit mode
 
 
 def _refuse_share_url(verbose: bool = True) -> str | None:

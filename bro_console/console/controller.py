@@ -30,9 +30,10 @@ from bro_console.console.from_record import view_from_record
 from bro_console.camera.frames import CameraPose
 from bro_console.console.view_state import ACQUISITION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh, ConsoleView
 from bro_console.camera.observed_world import ObservedWorld
-from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.engine import DECISION_TIMEOUT_S, DissectionLoop
 from bro_console.loop.events import LoopEvent
 from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
+from bro_console.loop.shared_state import ResetStop
 from bro_console.records import StepRecord
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.robot.driver import RetractionMotion, SimulatedBackend
@@ -167,7 +168,10 @@ class ConsoleController:
         last = self.loop.last_record
         view = self._record_view(last, gate, status) if last is not None else self._prior_view(status)
         # The live step is the one in progress: its map is the last committed step's posterior.
-        view = replace(view, step=step, latest_step=step, mode=snap.mode, acquisition_function=snap.acquisition)
+        view = replace(view, step=step, latest_step=step, mode=snap.mode, acquisition_function=snap.acquisition,
+                       paused=snap.paused, emergency_stopped=snap.emergency_stopped, finished=snap.finished,
+                       proposal_id=None if snap.gate is None else (snap.gate_id, snap.revision),
+                       overridden=snap.gate is not None and snap.proposal is not snap.planned)
         if isinstance(proposal, RetractionProposal):
             view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
@@ -179,6 +183,11 @@ class ConsoleController:
             p = self.loop.next_retraction
             view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
                            lifted_mask=p.lifted_mask)
+        if snap.executing is not None:  # from approval to release (incision gate included): the executed plan
+            view = replace(view, acquisition_index=snap.executing.q_star_index, executing=proposal is None,
+                           retraction_plane=snap.executing.plane.as_tuple(), lifted_mask=snap.executing.lifted_mask)
+            if proposal is None:
+                view = replace(view, incision_candidates=np.zeros(0, np.int64))
         return view
 
     def _cut_requested(self) -> np.ndarray | None:
@@ -197,7 +206,7 @@ class ConsoleController:
         if snap.emergency_stopped:
             return f"step {step}: EMERGENCY STOP - the arm is halted"
         if snap.finished:
-            return f"finished after {step} steps"
+            return self._summary(step)
         if snap.gate is not None:
             return f"step {step}: {snap.gate} proposed, waiting for the operator's approval"
         fault = self.fault
@@ -206,6 +215,20 @@ class ConsoleController:
         if snap.paused:
             return f"step {step}: paused"
         return f"step {step}: {snap.state}"
+
+    def _summary(self, steps: int) -> str:
+        """What the dissection achieved, for the end of the run."""
+        last = self.loop.last_record
+        left = None if last is None else last.metrics.discs_left
+        cut = None if not isinstance(self.world, SimulatedDissection) else len(self.world.cut_discs())
+        if left == 0:
+            why = "every attachment disc was cut"
+        elif self.loop.settings.max_steps <= steps:
+            why = f"the {self.loop.settings.max_steps}-step limit was reached"
+        else:
+            why = "the operator stopped the session"
+        discs = "" if left is None else f"; discs cut {cut}, still attached {left}"
+        return f"finished after {steps} steps ({why}){discs}"
 
     def refresh(self) -> None:
         """Redraw the live view for every browser (unless someone is stepping through stored steps)."""
@@ -305,12 +328,16 @@ class ConsoleController:
                 self.confirmation.confirm(f"cut confirmed in the console by {operator}")
             else:
                 self.confirmation.reject(f"not cut ({operator})")
-        elif isinstance(command, (oc.Approve, oc.Skip)):
-            kind = "approve" if isinstance(command, oc.Approve) else "skip"
-            self._submit(command, Decision(command.gate, kind, operator))
+        elif isinstance(command, (oc.Approve, oc.Skip, oc.Revert)):
+            kind = {oc.Approve: "approve", oc.Skip: "skip", oc.Revert: "revert"}[type(command)]
+            self._submit(command, _decision(command.gate, kind, operator, command.proposal_id))
         elif isinstance(command, oc.AdjustPlane):
             plane = (float(np.cos(command.angle_rad)), float(np.sin(command.angle_rad)), float(command.offset_m))
-            self._submit(command, Decision("retraction", "override", operator, plane=plane))
+            self._submit(command, _decision("retraction", "override", operator, command.proposal_id, plane=plane))
+        elif isinstance(command, oc.ResetStop):
+            result = loop.put(ResetStop()).result(timeout=DECISION_TIMEOUT_S)
+            if not result.accepted:
+                self.console.refuse(command, result.reason)
         elif isinstance(command, oc.PickQueryPoint):
             self._pick(command, operator)
         elif isinstance(command, oc.Pause):
@@ -346,14 +373,16 @@ class ConsoleController:
 
     def _pick(self, command: oc.PickQueryPoint, operator: str) -> None:
         gate, proposal = self.loop.pending()
-        if command.gate is None or gate is None:
-            return  # inspection only
-        if gate == "retraction":
-            self._submit(command, Decision("retraction", "override", operator, q_star_index=int(command.index)))
+        if not command.edit or command.gate is None or gate is None:
+            return  # inspection only: a click changes nothing unless the operator chose an edit mode
+        if command.gate == "retraction":
+            self._submit(command, _decision("retraction", "override", operator, command.proposal_id,
+                                            q_star_index=int(command.index)))
         elif isinstance(proposal, IncisionProposal):
             chosen = set(int(i) for i in proposal.indices)
             chosen ^= {int(command.index)}
-            self._submit(command, Decision("incision", "override", operator, incision_indices=tuple(sorted(chosen))))
+            self._submit(command, _decision("incision", "override", operator, command.proposal_id,
+                                            incision_indices=tuple(sorted(chosen))))
 
     def _show_step(self, command: oc.ShowStep) -> None:
         if command.target_step == self.loop.step_index:
@@ -385,16 +414,21 @@ class ConsoleController:
         self._thread.start()
 
     def _run(self) -> None:
-        while not self.loop.finished and not self.loop.emergency_stopped:
+        """The loop thread: run steps; after a fault wait for Resume, after an E-STOP for Reset stop and
+        Resume (the interrupted step then runs again from its start); end when the dissection is over."""
+        while not self._closed.is_set() and not self.loop.finished:
+            if self.loop.emergency_stopped:
+                self._hold_until_resumed()
+                continue
             outcome = self.loop.step()
-            if outcome.record is None:
-                if self.loop.finished or self.loop.emergency_stopped:
-                    break
-                # A fault or refused observation: wait for the operator (resume) before trying again.
-                self.refresh_soon()
-                if not self.loop.hold():
-                    break
-        self.refresh()
+            if outcome.record is None and not self.loop.finished and not self.loop.emergency_stopped:
+                self.refresh_soon()  # a fault or a refused observation: nothing was committed
+                self._hold_until_resumed()
+        self.refresh_soon()
+
+    def _hold_until_resumed(self) -> None:
+        while not self._closed.is_set() and not self.loop.hold(timeout_s=0.5):
+            pass
 
     def join(self, timeout_s: float | None = None) -> None:
         """Wait for the loop thread to end."""
@@ -405,3 +439,9 @@ class ConsoleController:
         """Stop listening to the loop."""
         self._closed.set()
         self._unsubscribe()
+
+
+def _decision(gate: str, kind: str, operator: str, proposal_id: tuple[int, int] | None, **override: Any) -> Decision:
+    """A Decision naming the proposal (gate id, revision) the operator's command was made on."""
+    gate_id, revision = (None, None) if proposal_id is None else (int(proposal_id[0]), int(proposal_id[1]))
+    return Decision(gate, kind, operator, gate_id=gate_id, revision=revision, **override)

@@ -35,17 +35,33 @@ class OperatorCommand:
 
 @dataclass(frozen=True)
 class Approve(OperatorCommand):
-    """Execute the proposal pending at ``gate`` of ``step`` (refuse it if that is no longer what is pending)."""
+    """Execute the proposal ``proposal_id`` = (gate id, revision) pending at ``gate``; the loop refuses it
+    if that is no longer exactly what is pending."""
 
     gate: str
+    proposal_id: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
 class Skip(OperatorCommand):
-    """Do not execute the proposal pending at ``gate`` of ``step`` (retraction: observe without retracting;
-    incision: cut nothing)."""
+    """Do not execute the proposal ``proposal_id`` pending at ``gate`` (retraction: observe without
+    retracting; incision: cut nothing)."""
 
     gate: str
+    proposal_id: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True)
+class Revert(OperatorCommand):
+    """Throw away the operator's overrides of proposal ``proposal_id``: back to the planner's proposal."""
+
+    gate: str
+    proposal_id: tuple[int, int] | None = None
+
+
+@dataclass(frozen=True)
+class ResetStop(OperatorCommand):
+    """Re-arm after an emergency stop (the arm lets go and backs off; the loop stays paused until Resume)."""
 
 
 @dataclass(frozen=True)
@@ -92,19 +108,23 @@ class AdjustPlane(OperatorCommand):
 
     angle_rad: float
     offset_m: float
+    proposal_id: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
 class PickQueryPoint(OperatorCommand):
     """The operator clicked query point ``index`` (it is shown in the inspector).
 
-    ``gate`` is the gate pending on screen: at "retraction" the click proposes ``index`` as the new q* (the loop
-    re-plans the plane and shows it before approval); at "incision" it adds ``index`` to or removes it from
-    the candidates; at None it only inspects.
+    A click only inspects unless the operator chose an edit mode (``edit``): then, with ``gate`` the gate
+    pending on screen, at "retraction" it proposes ``index`` as the new q* (the loop re-plans the plane and
+    shows it, marked as an override, before approval) and at "incision" it adds ``index`` to or removes it
+    from the cut.
     """
 
     index: int
     gate: str | None
+    edit: bool = False
+    proposal_id: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)

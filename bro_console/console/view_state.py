@@ -76,6 +76,12 @@ class ConsoleView:
         pending_gate: the gate waiting for the operator ("retraction": q* and the plane; "incision": the
             candidates), or None (nothing to approve: running, autonomous, or a stored step).
         status: one line of status text for every viewer ("step 3: waiting for approval").
+        proposal_id: (gate id, revision) of the pending proposal: what an operator's decision names, so it
+            can never apply to another proposal; None when nothing is pending.
+        overridden: the pending proposal is an operator's override, not the planner's.
+        executing: the q* and plane shown are the retraction being carried out now (approved, not yet
+            released), not a proposal.
+        paused, emergency_stopped, finished: the loop's run state (what the controls may do).
     """
 
     step: int
@@ -100,6 +106,12 @@ class ConsoleView:
     acquisition_function: str | None = None
     pending_gate: str | None = None
     status: str = ""
+    proposal_id: tuple[int, int] | None = None
+    overridden: bool = False
+    executing: bool = False
+    paused: bool = False
+    emergency_stopped: bool = False
+    finished: bool = False
 
     def __post_init__(self) -> None:
         if self.step < 0:

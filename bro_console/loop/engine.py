@@ -407,8 +407,10 @@ class DissectionLoop:
             self._publish("state", {"state": self.state})
         elif isinstance(command, SetMode):
             self._shared.update(mode=command.mode)
+            self._publish("state", {"state": self.state, "mode": command.mode})
         elif isinstance(command, SetAcquisition):
             self._shared.update(acquisition=command.name)
+            self._publish("state", {"state": self.state, "acquisition": command.name})
         elif isinstance(command, ResetStop):
             reason = self._reset_stop()
             if reason:

@@ -146,6 +146,27 @@ def _executed(arrays: dict[str, np.ndarray]) -> ExecutedRetraction | None:
     return ExecutedRetraction(int(q_star[0]), plane, True if performed is None else bool(performed[0]))
 
 
+def step_details(record: StepRecord) -> dict[str, Any]:
+    """What the step did, under explicit names (JSON): the retraction the planner proposed (what the operator
+    was first shown), the one executed, the incision proposed and the one executed, and the proposal for
+    the next step."""
+    def retraction(choice: RetractionChoice | None) -> dict[str, Any] | None:
+        return None if choice is None else {"q_star": choice.q_star_index, "plane": choice.plane.tolist()}
+
+    executed = retraction(record.executed)
+    if executed is not None and record.executed is not None:
+        executed["performed"] = record.executed.performed
+    plane = record.proposal.plane
+    return {
+        "planned_retraction": retraction(record.planned),
+        "executed_retraction": executed,
+        "proposed_incision": record.proposal.incision_indices.tolist(),
+        "executed_incision": None if record.executed_incision is None else record.executed_incision.tolist(),
+        "next_proposal": None if plane is None else {"q_star": record.proposal.acquisition_index,
+                                                     "plane": plane.tolist()},
+    }
+
+
 def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
     """Column values of the ``steps`` row for ``record`` (see the schema in ``session_store``)."""
     plane = record.proposal.plane
@@ -168,6 +189,7 @@ def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
         "incision_accuracy": metrics.incision_accuracy,
         "incision_accuracy_any_disc": metrics.incision_accuracy_any_disc,
         "acquisition": record.acquisition,
+        "details": json.dumps(step_details(record), allow_nan=False),
         "arrays": pack_arrays(step_arrays(record), compress=compress),
         "sbhm": pack_arrays(state_arrays(record.sbhm_state), compress=compress),
     }

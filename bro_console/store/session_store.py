@@ -25,6 +25,7 @@ from bro_console.provenance import code_git_commit
 from bro_console.records import SessionInfo, StepRecord, StoredSession
 from bro_console.store.codec import (
     pack_arrays,
+    step_details,
     record_from_row,
     state_arrays,
     step_arrays,
@@ -32,12 +33,15 @@ from bro_console.store.codec import (
     unpack_arrays,
 )
 
-SCHEMA_VERSION = 2
-"""1: the first schema. 2: ``steps.incision_accuracy_any_disc`` and ``steps.acquisition`` (added in place to
-a version-1 file when it is opened; its old rows read NULL there)."""
+SCHEMA_VERSION = 3
+"""1: the first schema. 2: ``steps.incision_accuracy_any_disc`` and ``steps.acquisition``. 3: ``steps.details``
+(JSON: the planned and executed retraction, the proposed and executed incision, the next proposal).
+An older file is migrated in place when it is opened; its old rows read NULL in the new columns (their
+details are then decoded from the step's arrays)."""
 
 _MIGRATIONS = {
     1: "ALTER TABLE steps ADD COLUMN incision_accuracy_any_disc REAL; ALTER TABLE steps ADD COLUMN acquisition TEXT;",
+    2: "ALTER TABLE steps ADD COLUMN details TEXT;",
 }
 
 _SCHEMA = """
@@ -75,6 +79,7 @@ CREATE TABLE IF NOT EXISTS steps (
     sbhm              BLOB    NOT NULL,
     incision_accuracy_any_disc REAL,
     acquisition       TEXT,
+    details           TEXT,
     UNIQUE (session_id, step_index)
 );
 """
@@ -82,7 +87,7 @@ CREATE TABLE IF NOT EXISTS steps (
 _STEP_COLUMNS = (
     "step_index", "created_s", "acquisition_index", "plane_a", "plane_b", "plane_c", "n_points",
     "n_candidates", "decisions", "timings", "driver_state", "rng_state", "auprc", "discs_left",
-    "incision_accuracy", "arrays", "sbhm", "incision_accuracy_any_disc", "acquisition",
+    "incision_accuracy", "arrays", "sbhm", "incision_accuracy_any_disc", "acquisition", "details",
 )
 _SUMMARY_COLUMNS = (
     "step_index", "created_s", "acquisition_index", "n_points", "n_candidates", "decisions", "timings",
@@ -117,6 +122,7 @@ class StepSummary:
     discs_left: int | None
     incision_accuracy: float | None
     stored_bytes: int
+    details: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form (for ``--json`` output)."""
@@ -125,6 +131,7 @@ class StepSummary:
             "n_points": self.n_points, "n_candidates": self.n_candidates, "decisions": list(self.decisions),
             "seconds": self.seconds, "auprc": self.auprc, "discs_left": self.discs_left,
             "incision_accuracy": self.incision_accuracy, "stored_bytes": self.stored_bytes,
+            **self.details,
         }
 
 
@@ -298,16 +305,19 @@ class SessionStore:
             yield self.step(session_id, index)
 
     def step_summaries(self, session_id: int) -> list[StepSummary]:
-        """One :class:`StepSummary` per step, without decoding any array."""
+        """One :class:`StepSummary` per step, without decoding any array (except for rows written before
+        schema 3, whose details are decoded from their arrays)."""
         self.session(session_id)
         with self._lock:
             rows = self._conn.execute(
-                f"SELECT {', '.join(_SUMMARY_COLUMNS)}, length(arrays) + length(sbhm) AS stored_bytes"
+                f"SELECT {', '.join(_SUMMARY_COLUMNS)}, details, length(arrays) + length(sbhm) AS stored_bytes"
                 " FROM steps WHERE session_id = ? ORDER BY step_index",
                 (session_id,),
             ).fetchall()
         return [
             StepSummary(
+                details=json.loads(row["details"]) if row["details"] is not None else
+                step_details(self.step(session_id, row["step_index"])),
                 index=row["step_index"], created_s=row["created_s"], acquisition_index=row["acquisition_index"],
                 n_points=row["n_points"], n_candidates=row["n_candidates"],
                 decisions=tuple(f"{d['gate']}:{d['kind']}" for d in json.loads(row["decisions"])),
@@ -359,9 +369,9 @@ def session_json(stored: StoredSession) -> dict[str, Any]:
 
 def step_json(record: StepRecord) -> dict[str, Any]:
     """Plain-JSON form of a step's non-array fields (the arrays go to the step's npz), the retraction and
-    incision under explicit names: planned (shown to the operator), executed, and the next step's proposal."""
+    incision under explicit names (:func:`~bro_console.store.codec.step_details`)."""
     return {
-        "step": record.index, "created_s": record.created_s,
+        "step": record.index, "created_s": record.created_s, **step_details(record),
         "n_points": int(len(record.cloud)), "n_candidates": int(len(record.proposal.incision_indices)),
         "decisions": [d.to_json() for d in record.decisions], "timings_s": record.timings_s,
         "seconds": record.total_seconds, "driver_state": record.driver_state,
@@ -369,14 +379,5 @@ def step_json(record: StepRecord) -> dict[str, Any]:
                     "incision_accuracy": record.metrics.incision_accuracy,
                     "incision_accuracy_any_disc": record.metrics.incision_accuracy_any_disc},
         "acquisition": record.acquisition,
-        "planned_retraction": None if record.planned is None else {
-            "q_star": record.planned.q_star_index, "plane": record.planned.plane.tolist()},
-        "executed_retraction": None if record.executed is None else {
-            "q_star": record.executed.q_star_index, "plane": record.executed.plane.tolist(),
-            "performed": record.executed.performed},
-        "proposed_incision": record.proposal.incision_indices.tolist(),
-        "executed_incision": None if record.executed_incision is None else record.executed_incision.tolist(),
-        "next_proposal": None if record.proposal.acquisition_index is None else {
-            "q_star": record.proposal.acquisition_index, "plane": record.proposal.plane.tolist()},
         "rng_state": record.rng_state,
     }

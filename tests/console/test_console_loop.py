@@ -83,7 +83,6 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
         _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
         page.get_by_role("button", name="EMERGENCY STOP").click()
         _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-        controller.join(timeout_s=30)
         assert loop.driver._stopped.is_set() and loop.state == "stopped"
         assert store.session(loop.session_id).n_steps == 1
         page.get_by_text("EMERGENCY STOP - the arm is halted").first.wait_for(timeout=TIMEOUT_MS)
@@ -97,21 +96,25 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
     settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=4, confirm_empty_incisions=True)
     # The box preset with a finer mesh and many load steps: a retraction slow enough to stop mid-way.
     scene = tmp_path / "slow_box.toml"
-    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text().replace("target_tets = 500", "target_tets = 2000")
+    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text()
                      .replace("load_steps = 10", "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, settings, store=store, classifier=untrained_ensemble)
     with _operated(loop, store) as (page, controller):
         _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         proposal = loop.pending()[1]
         # Half a millimetre lower offset: q* stays lifted; accepted, the pending plane moves.
-        offset = page.get_by_role("slider").nth(1)
-        offset.focus()
-        offset.press("ArrowLeft")
+        offset = page.get_by_label("Plane offset (mm)")
+        lower = round(proposal.plane.offset * 1000.0 - 0.5, 1)
+        offset.fill(f"{lower}")
+        page.get_by_role("button", name="Apply plane").click()
         _wait(lambda: loop.pending()[1] is not proposal, what="an accepted plane override")
         overridden = loop.pending()[1]
         assert overridden.overridden and overridden.plane.offset < proposal.plane.offset
+        _wait(lambda: abs(float(offset.input_value()) - overridden.plane.offset * 1000.0) < 0.06,
+              what="the plane fields showing the accepted override")  # the planned value equals the typed one
         # Offset +150 mm: the lifted side a x + b y >= 0.15 m holds no query point, q* included.
-        offset.press("End")
+        offset.fill("150")
+        page.get_by_role("button", name="Apply plane").click()
         page.get_by_text("does not lift q*").first.wait_for(timeout=TIMEOUT_MS)
         assert loop.pending()[1] is overridden  # refused: the proposal is unchanged
         page.get_by_role("button", name="Approve").click()
@@ -126,13 +129,13 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
         page.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
         # E-stop while the arm is moving.
         page.get_by_role("button", name="Approve").click()
-        _wait(lambda: loop.state == "retracting" or controller._fault is not None, what="the retraction to start")
-        assert controller._fault is None, controller._fault
+        _wait(lambda: loop.state == "retracting" or controller.fault is not None, what="the retraction to start")
+        assert controller.fault is None, controller.fault
         page.get_by_role("button", name="EMERGENCY STOP").click()
         _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-        controller.join(timeout_s=60)
+        _wait(lambda: controller.fault is not None, what="the interrupted step's fault")
         assert store.session(loop.session_id).n_steps == 1  # the interrupted step left nothing
-        assert "emergency stop during the retraction" in (controller._fault or "")  # stopped mid-motion
+        assert "emergency stop during the retraction" in (controller.fault or "")  # stopped mid-motion
 
 
 def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_path, tiny_scene, untrained_ensemble):

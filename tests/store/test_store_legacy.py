@@ -58,3 +58,12 @@ def test_a_schema_1_session_resumes_and_appends(tmp_path, untrained_ensemble):
     assert again.executed.q_star_index == first.proposal.acquisition_index
     assert again.acquisition == "ei"
     loop.events.close()
+
+
+def test_a_schema_1_session_lists_its_steps_details(tmp_path):
+    store = SessionStore(_copy(tmp_path), create=False)
+    (stored,) = store.sessions()
+    (summary,) = store.step_summaries(stored.id)
+    details = summary.to_json()
+    assert details["executed_retraction"]["q_star"] == 42 and details["planned_retraction"] is None
+    assert details["next_proposal"]["q_star"] == store.step(stored.id, 0).proposal.acquisition_index

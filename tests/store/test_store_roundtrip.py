@@ -254,3 +254,22 @@ def test_export_writes_npz_and_json_per_step(tmp_path):
     assert meta["decisions"][1]["operator"] == "client-3 (surgeon)"
     with pytest.raises(FileExistsError):
         store.export(session_id, tmp_path / "out")
+
+
+def test_step_summaries_say_what_each_step_planned_and_executed(tmp_path):
+    from bro_console.store.codec import step_details
+
+    store = SessionStore(tmp_path / "s.db")
+    session_id = store.create_session(make_info())
+    records = [make_record(i) for i in range(2)]
+    for record in records:
+        store.append_step(session_id, record)
+    for summary, record in zip(store.step_summaries(session_id), records):
+        shown = summary.to_json()
+        assert shown["planned_retraction"]["q_star"] == record.planned.q_star_index
+        assert shown["executed_retraction"] == {"q_star": record.executed.q_star_index,
+                                                "plane": record.executed.plane.tolist(),
+                                                "performed": record.executed.performed}
+        assert shown["executed_incision"] == record.executed_incision.tolist()
+        assert shown["next_proposal"]["q_star"] == record.proposal.acquisition_index
+        assert {k: shown[k] for k in step_details(record)} == step_details(record)
