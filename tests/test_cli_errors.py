@@ -140,7 +140,7 @@ CASES = [
     ("serve", "--replay", "{dir}/s.db", "--replay-session", "9"),
     ("serve", "--replay-session", "1", "--scene", TINY),
     ("serve", "--arm", "PSM2", "--scene", TINY),
-    ("serve", "--robot", "dvrk-emulator", "--weights", "{dir}/other.pt"),
+    ("serve", "--robot", "dvrk-emulator", "--weights", "{dir}/missing.pt"),  # checked before ROS starts
     ("serve", "--robot", "dvrk", "--recorded", "{dir}/data", "--scene", "cylinder"),
     ("serve", "--robot", "dvrk", "--recorded", "{dir}/data", "--camera-serial", "123"),
     ("serve", "--robot", "dvrk", "--recorded", "{dir}/data", "--session", "{dir}/new.db"),

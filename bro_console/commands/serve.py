@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from bro_console.cli import PORT, CommandError, UsageError, integer, option_error, refuse
-from bro_console.commands.run import (LOOP_OPTIONS, add_loop_arguments, open_store, scene_config, settings_from_args,
-                                      simulation_inputs)
+from bro_console.commands.run import (LOOP_OPTIONS, add_loop_arguments, classifier_of, open_store, scene_config,
+                                      settings_from_args, simulation_inputs)
 
 HELP = "Serve the browser console: supervise a dissection on the simulator, or step through a stored session."
 
@@ -124,7 +124,6 @@ def _check_robot_options(args: argparse.Namespace) -> None:
         refuse(args, ("arm", *CAMERA_OPTIONS), "with --robot sim (they are for --robot dvrk)")
         return
     because = f"with --robot {args.robot}"
-    refuse(args, ("weights",), f"{because} (only --robot sim loads other weights and records them in the session)")
     refuse(args, ("psm_urdf",), f"{because} (the arm model is for --robot sim)")
     if args.robot == "dvrk-emulator":
         refuse(args, ("arm", *CAMERA_OPTIONS), f"{because} (it emulates PSM1 and observes the simulator)")
@@ -188,10 +187,12 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     camera: Any = None
     if args.robot == "sim":
         classifier, weights = simulation_inputs(args, settings)
-    elif args.robot == "dvrk":
-        camera = _camera(args)
     else:
-        scene_config(args)
+        classifier, weights = classifier_of(args, settings)
+        if args.robot == "dvrk":
+            camera = _camera(args)
+        else:
+            scene_config(args)
     _check_port(args.host, args.port)
     _interrupt_on_sigterm()  # from here on, child processes and the arm need the clean-up
     store = None if args.session is None else open_store("--session", args.session, create=True)
@@ -206,11 +207,12 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
         if args.robot == "dvrk":
             from bro_console.loop.real_dvrk import dvrk_loop
 
-            session = dvrk_loop(camera, settings, store=store, arm=args.arm)
+            session = dvrk_loop(camera, settings, store=store, arm=args.arm, classifier=classifier, weights=weights)
         else:
             from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
 
-            session = emulated_dvrk_loop(args.scene, args.seed, settings, store=store)
+            session = emulated_dvrk_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
+                                         weights=weights)
     except (ImportError, OSError, RuntimeError, ValueError) as error:  # no ROS master, no arm, no tissue in view
         raise CommandError(f"--robot {args.robot}: {error}") from error
     return session.loop, store, session

@@ -57,7 +57,7 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
     """Everything the console shows for ``record``.
 
     Args:
-        record: the step (map, cloud, proposal).
+        record: the step (map, cloud, the retraction it executed, its incision candidates).
         query_points: (N, 2) or (N, 3) metres, scene frame (z = 0 when 2-D): the session's query grid.
         tissue_vertices: (V, 3) metres, scene frame.  tissue_faces: (F, 3) int.
         acquisition, ground_truth: see :func:`record_layers` (``acquisition`` is also shown as the loop's
@@ -73,9 +73,12 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         raise ValueError(f"query_points must have shape ({len(record.mu_f)}, 2 or 3), got {q.shape}")
     if q.shape[1] == 2:
         q = np.column_stack([q, np.zeros(len(q))])
+    # A stored step shows the retraction it executed (older records: the proposal they hold).
+    shown_plane = record.executed.plane if record.executed is not None else record.proposal.plane
+    q_star = record.executed.q_star_index if record.executed is not None else record.proposal.acquisition_index
     plane = lifted = None
-    if record.proposal.plane is not None:
-        retraction = RetractionPlane.from_coefficients(*record.proposal.plane)
+    if shown_plane is not None:
+        retraction = RetractionPlane.from_coefficients(*shown_plane)
         plane = retraction.as_tuple()
         lifted = retraction.lifted(q)
     centres = np.zeros((0, 3)) if cut_disc_centres is None else np.asarray(cut_disc_centres, dtype=np.float64)
@@ -85,7 +88,7 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         query_points=q, layers=record_layers(record, acquisition=acquisition, ground_truth=ground_truth),
         cloud_points=record.cloud if len(record.cloud) else None,
         cloud_colors=record.cloud_colors if len(record.cloud) else None,
-        acquisition_index=record.proposal.acquisition_index, retraction_plane=plane, lifted_mask=lifted,
+        acquisition_index=q_star, retraction_plane=plane, lifted_mask=lifted,
         incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
         arm_links=arm_links, camera=camera, latest_step=latest_step, auprc=record.metrics.auprc,
         discs_left=record.metrics.discs_left, mode=mode, acquisition_function=acquisition,

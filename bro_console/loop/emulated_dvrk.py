@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,7 +42,8 @@ class EmulatedDvrkSession:
 
 
 def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any | None = None,
-                       classifier: Any | None = None, master_uri: str | None = None) -> EmulatedDvrkSession:
+                       classifier: Any | None = None, master_uri: str | None = None,
+                       weights: str | Path | None = None) -> EmulatedDvrkSession:
     """Start the emulated PSM (and a ROS master unless ``master_uri`` is given) and a loop on DvrkDriver.
 
     Args:
@@ -49,7 +51,8 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         settings, store, classifier: as for :func:`simulated_loop`.
         master_uri: an already running ROS master (this process may host one rospy node only).
     """
-    from bro_console.loop.simulation import load_classifier
+    from bro_console.loop.simulation import load_classifier, weights_record
+    from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
     from bro_console.robot.ros_processes import EmulatorProcess, ros_environment, start_rosmaster
     from bro_console.sim.config import load_scene_config
@@ -68,8 +71,9 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         listeners: list[Callable[[np.ndarray], None]] = []
         confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
         driver = DvrkDriver.over_ros1("PSM1", observe_frame=world.observe, confirmation=confirmation)
-        classifier = load_classifier(settings) if classifier is None else classifier
-        info = SessionInfo(scene=str(scene), settings={"world_seed": seed}, seed=settings.seed,
+        classifier = load_classifier(settings, weights) if classifier is None else classifier
+        row = {"world_seed": seed, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
+        info = SessionInfo(scene=str(scene), settings=row, seed=settings.seed,
                            robot_backend="dvrk-emulator")
         loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info,
                               tissue_centre=world.tissue_centre())

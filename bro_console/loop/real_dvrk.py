@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,14 +60,15 @@ class RealDvrkSession:
 
 def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: Any | None = None,
               classifier: Any | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
-              margin_m: float = 0.01) -> RealDvrkSession:
+              margin_m: float = 0.01, weights: str | Path | None = None) -> RealDvrkSession:
     """A loop on the dVRK arm ``arm`` (ROS_MASTER_URI from the environment) and the camera ``read_frame``.
 
     Raises:
         ValueError: the first frame shows no tissue.
     """
     from bro_console.camera.observed_world import ObservedWorld
-    from bro_console.loop.simulation import load_classifier
+    from bro_console.loop.simulation import load_classifier, weights_record
+    from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
 
     frame = read_frame()
@@ -81,8 +83,9 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
     driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation)
     settings = replace(settings, segment_tissue=True)
-    classifier = load_classifier(settings) if classifier is None else classifier
-    info = SessionInfo(scene="dvrk", settings={"arm": arm}, seed=settings.seed, robot_backend="dvrk")
+    classifier = load_classifier(settings, weights) if classifier is None else classifier
+    row: dict[str, Any] = {"arm": arm, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
+    info = SessionInfo(scene="dvrk", settings=row, seed=settings.seed, robot_backend="dvrk")
     # The paper's planes pass through the tissue's centre: on a real camera, the observed tissue's centroid.
     loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info,
                           tissue_centre=tissue[:, :2].mean(axis=0))

@@ -73,7 +73,7 @@ def workspace_mask(cloud: np.ndarray, query_points: np.ndarray, config: ModelCon
     """(n,) bool: cloud points inside the trained workspace (normalised coordinates within the limit)."""
     centre = query_points[:, :2].mean(axis=0)
     rel = np.column_stack([cloud[:, :2] - centre, cloud[:, 2]]) / config.scale_m
-    return (np.abs(rel) <= config.workspace_limit).all(axis=1)
+    return np.asarray((np.abs(rel) <= config.workspace_limit).all(axis=1))
 
 
 class AttachmentEnsemble:

@@ -76,7 +76,8 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        fields: dict = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**fields)
 
 
 class EnsembleLinear(nn.Module):
@@ -265,6 +266,7 @@ class AttachmentNet(nn.Module):
             global_cloud = global_cloud.unsqueeze(0).expand(e, *global_cloud.shape)
         r = c.scale_m / c.local_scale_m
         w, b = self.local.weight, self.local.bias
+        assert b is not None  # the local layer is built with a bias
         surface_q = torch.cat([queries[..., :2], torch.zeros_like(queries[..., 2:])], dim=-1)
         point_term = torch.bmm((r * cloud).reshape(e, -1, 3), w).reshape(*cloud.shape[:-1], -1)
         query_term = torch.baddbmm(-b, (r * surface_q).reshape(e, -1, 3), w).reshape(*queries.shape[:-1], -1)

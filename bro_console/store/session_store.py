@@ -113,7 +113,7 @@ class StepSummary:
 
     index: int
     created_s: float
-    acquisition_index: int | None
+    acquisition_index: int | None  # the NEXT step's q* (``details["next_proposal"]``); kept for listings
     n_points: int
     n_candidates: int
     decisions: tuple[str, ...]
@@ -123,15 +123,16 @@ class StepSummary:
     incision_accuracy: float | None
     stored_bytes: int
     details: dict[str, Any] = dataclasses.field(default_factory=dict)
+    decision_log: tuple[dict[str, Any], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """Plain-JSON form (for ``--json`` output)."""
         return {
-            "step": self.index, "created_s": self.created_s, "q_star": self.acquisition_index,
+            "step": self.index, "created_s": self.created_s,
             "n_points": self.n_points, "n_candidates": self.n_candidates, "decisions": list(self.decisions),
             "seconds": self.seconds, "auprc": self.auprc, "discs_left": self.discs_left,
             "incision_accuracy": self.incision_accuracy, "stored_bytes": self.stored_bytes,
-            **self.details,
+            "decision_log": list(self.decision_log), **self.details,
         }
 
 
@@ -321,6 +322,7 @@ class SessionStore:
                 index=row["step_index"], created_s=row["created_s"], acquisition_index=row["acquisition_index"],
                 n_points=row["n_points"], n_candidates=row["n_candidates"],
                 decisions=tuple(f"{d['gate']}:{d['kind']}" for d in json.loads(row["decisions"])),
+                decision_log=tuple(json.loads(row["decisions"])),
                 seconds=float(sum(json.loads(row["timings"]).values())), auprc=row["auprc"],
                 discs_left=row["discs_left"], incision_accuracy=row["incision_accuracy"],
                 stored_bytes=row["stored_bytes"],

@@ -44,6 +44,16 @@ def _choose(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option).click()
 
 
+def _move_q_star(page, controller, index: int) -> None:
+    """In the "moves q*" edit mode, click query point ``index``; wait until the override is shown."""
+    _choose(page, "Clicking the tissue", "moves q* (retraction)")
+    _wait(lambda: controller.console._panels[_tab(controller)].click_mode.value != "inspects a point",
+          what="the edit mode")
+    controller.console._pick(_tab(controller), index)
+    _wait(lambda: controller.loop.pending()[1].q_star_index == index, what="the q* override")
+    page.get_by_text("operator override").first.wait_for(timeout=TIMEOUT_MS)
+
+
 def _pid(loop) -> tuple[int, int]:
     snap = loop.snapshot()
     return snap.gate_id, snap.revision
@@ -60,12 +70,7 @@ def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_pat
         page.get_by_text(f"Query point {other}").first.wait_for(timeout=TIMEOUT_MS)  # the inspector shows it
         time.sleep(1.0)
         assert loop.pending()[1] is planned  # ... and nothing else changed
-        _choose(page, "Clicking the tissue", "moves q* (retraction)")
-        _wait(lambda: controller.console._panels[_tab(controller)].click_mode.value != "inspects a point",
-              what="the edit mode")
-        controller.console._pick(_tab(controller), other)
-        _wait(lambda: loop.pending()[1].q_star_index == other, what="the q* override")
-        page.get_by_text("operator override").first.wait_for(timeout=TIMEOUT_MS)
+        _move_q_star(page, controller, other)
         page.get_by_role("button", name="Revert to planner").click()
         _wait(lambda: loop.pending()[1].q_star_index == planned.q_star_index, what="the revert")
         page.get_by_text("planner's proposal").first.wait_for(timeout=TIMEOUT_MS)
@@ -189,12 +194,7 @@ def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untraine
         planned = loop.pending()[1]
         under = np.flatnonzero(loop.driver.world.scene.in_footprint(loop.query_points))
         target = int(under[len(under) // 3]) if int(under[len(under) // 3]) != planned.q_star_index else int(under[0])
-        _choose(page, "Clicking the tissue", "moves q* (retraction)")
-        _wait(lambda: controller.console._panels[_tab(controller)].click_mode.value != "inspects a point",
-              what="the edit mode")
-        controller.console._pick(_tab(controller), target)
-        _wait(lambda: loop.pending()[1].q_star_index == target, what="the q* override")
-        page.get_by_text("operator override").first.wait_for(timeout=TIMEOUT_MS)
+        _move_q_star(page, controller, target)
         page.get_by_role("button", name="Approve").click()
         _wait(lambda: loop.state == "retracting", what="the motion")
         page.get_by_text("Executing").first.wait_for(timeout=TIMEOUT_MS)
@@ -238,3 +238,32 @@ def test_an_approve_made_on_gate_a_never_approves_gate_b(tmp_path, tiny_scene, u
         _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
         incision = [d for d in store.step(loop.session_id, 0).decisions if d.gate == "incision"]
         assert [d.kind for d in incision] == ["approve"] and incision[0].payload["gate_id"] == shown[0] + 1
+
+
+def test_sessions_show_json_lists_what_the_operator_saw_decided_and_the_robot_did(tmp_path, tiny_scene,
+                                                                                  untrained_ensemble, capsys):
+    import json
+
+    from bro_console.cli import main
+
+    path = tmp_path / "s.db"
+    store = SessionStore(path)
+    loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
+    with _operated(loop, store) as (page, controller):
+        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        planned = loop.pending()[1]
+        other = (planned.q_star_index + 7) % len(loop.query_points)
+        _move_q_star(page, controller, other)
+        page.get_by_role("button", name="Approve").click()
+        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+    assert main(["sessions", "show", str(path), str(loop.session_id), "--json"]) == 0
+    (step,) = json.loads(capsys.readouterr().out)["steps"]
+    assert step["planned_retraction"]["q_star"] == planned.q_star_index  # what the operator was shown
+    assert step["executed_retraction"]["q_star"] == other and isinstance(step["executed_retraction"]["performed"], bool)
+    log = step["decision_log"]
+    assert [(d["gate"], d["kind"]) for d in log] == [("retraction", "override"), ("retraction", "approve"),
+                                                     ("incision", "skip")]
+    override, approve = log[0], log[1]
+    assert override["operator"].startswith("console:") and override["payload"]["q_star_index"] == other
+    assert approve["payload"]["q_star_index"] == other and approve["payload"]["revision"] == 1  # the id it saw
+    assert log[2]["operator"] == "auto: no incision candidates" and step["executed_incision"] is None
