@@ -317,7 +317,8 @@ class OperatorPanel:
         if mode != INSPECT and not edit:
             self.show_refusal(f"'{mode}' works while a {'retraction' if mode == EDIT_TARGET else 'incision'} "
                               "is proposed; this click only inspected the point")
-            return
+        if not edit:
+            return  # inspecting is local to this tab: nothing is sent to the loop
         self._command(lambda c, s: oc.PickQueryPoint(c, s, index=index, gate=view.pending_gate, edit=edit,
                                                      proposal_id=view.proposal_id))
 

@@ -149,12 +149,16 @@ def test_console_operator_approves_and_steps(console, operator) -> None:
     page.get_by_role("button", name="Approve").click()
     approve = _next_command(commands, oc.Approve)
     assert (approve.client_id, approve.step, approve.gate) == (client_id, 2, "retraction")
+    assert approve.proposal_id == app.view.proposal_id  # the proposal the operator saw
     page.get_by_role("button", name="EMERGENCY STOP").click()
     assert _next_command(commands, oc.EmergencyStop).client_id == client_id
     page.get_by_role("button", name="Previous step").click()
     assert _next_command(commands, oc.ShowStep).target_step == 1
     page.get_by_role("combobox", name="Mode", exact=True).click()
     page.get_by_role("option", name="autonomous").click()
+    page.get_by_text("Switch to autonomous?").first.wait_for(timeout=20_000)  # nothing is sent before confirming
+    assert not any(isinstance(c, oc.SetMode) for c in list(commands.queue))
+    page.get_by_role("button", name="Switch to autonomous").click()
     assert _next_command(commands, oc.SetMode).mode == "autonomous"
 
 
@@ -167,12 +171,21 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     target = int(np.argmin(np.hypot(view.query_points[:, 0] + 0.03, view.query_points[:, 1] - 0.0)))
     on_top = view.query_points[target] + [0.0, 0.0, 0.012]  # the box's top face above the query point
     x, y = _screen_point(app, client_id, on_top, page)
-    page.mouse.click(x, y)
+    page.mouse.click(x, y)  # the default mode inspects: the inspector shows the point, nothing is sent
+    page.get_by_text("Query point ").first.wait_for(timeout=20_000)
+    time.sleep(1.0)
+    assert not any(isinstance(c, oc.PickQueryPoint) for c in list(commands.queue))
+    page.get_by_role("combobox", name="Clicking the tissue").click()
+    page.get_by_role("option", name="moves q* (retraction)").click()
+    time.sleep(1.0)
+    page.mouse.click(x, y)  # in the edit mode the same click proposes the point as q*
     pick = _next_command(commands, oc.PickQueryPoint)
-    assert (pick.client_id, pick.gate) == (client_id, "retraction")
+    assert (pick.client_id, pick.gate, pick.edit, pick.proposal_id) == (client_id, "retraction", True, view.proposal_id)
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
     page.get_by_text(f"Query point {pick.index}").wait_for(timeout=20_000)
+    page.get_by_role("combobox", name="Clicking the tissue").click()
+    page.get_by_role("option", name="inspects a point").click()
 
 
 def test_console_plane_override_and_refusal_reason(console, operator) -> None:
@@ -180,17 +193,19 @@ def test_console_plane_override_and_refusal_reason(console, operator) -> None:
     page, client_id = operator
     _drain(commands)
     a, b, c = app.view.retraction_plane
-    angle = page.get_by_role("slider").first  # "Plane angle (deg)", the panel's first slider
-    angle.focus()
-    angle.press("ArrowRight")
+    turned = round(float(np.degrees(np.arctan2(b, a))) + 1.0, 1)
+    page.get_by_label("Plane angle (deg)").fill(f"{turned}")
+    page.get_by_role("button", name="Apply plane").click()
     adjust = _next_command(commands, oc.AdjustPlane)
-    assert adjust.client_id == client_id
-    turned_deg = np.degrees(adjust.angle_rad - np.arctan2(b, a))
-    assert 0.0 < turned_deg <= 1.5  # one 1-degree slider step (the slider snaps to whole degrees first)
+    assert adjust.client_id == client_id and adjust.proposal_id == app.view.proposal_id
+    assert np.degrees(adjust.angle_rad) == pytest.approx(turned, abs=1e-9)  # exactly the typed angle
     assert np.isclose(adjust.offset_m, round(c * 1000.0, 1) / 1000.0)
     app.refuse(adjust, "q* would not be lifted by this plane")
     page.get_by_text("q* would not be lifted by this plane").wait_for(timeout=20_000)
-    app.show(app.view)  # the next view clears the notice
+    app.show(app.view)  # a redraw keeps the notice: it stays until dismissed
+    time.sleep(1.0)
+    assert page.get_by_text("q* would not be lifted by this plane").first.is_visible()
+    page.get_by_role("button", name="Dismiss").click()
     page.get_by_text("q* would not be lifted by this plane").wait_for(state="hidden", timeout=20_000)
 
 
