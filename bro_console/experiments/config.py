@@ -17,14 +17,14 @@ from typing import Any
 
 import numpy as np
 
-from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, PAPER_ACQUISITIONS
 from bro_console.core.retraction import PLANE_FAMILIES
 
 NOISE_METHOD = "noise"
 """Method name of the noise-study dissections (single member, logit noise, EI)."""
 
 NOISE_ACQUISITION = "ei"
-PAPER_METHODS = ("ei", "nei", "ucb", "random")
+PAPER_METHODS = PAPER_ACQUISITIONS  # ("ei", "nei", "ucb", "random"): the registry's in-paper functions
 PAPER_SCENES = ("box", "cylinder", "ellipsoid")
 
 

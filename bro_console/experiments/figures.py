@@ -16,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from bro_console.core.acquisition import ACQUISITIONS
 from bro_console.experiments.analysis import Interval, Study
 from bro_console.experiments.config import NOISE_METHOD
 
 PAPER_INCISION_ACCURACY = {"box": 0.549, "cylinder": 0.681, "ellipsoid": 0.760}
-_COLOURS = {"ei": "tab:blue", "nei": "tab:orange", "ucb": "tab:green", "random": "tab:gray", "bald": "tab:red"}
+_COLOURS = {name: spec.colour for name, spec in ACQUISITIONS.items()}  # the acquisition registry's colours
 
 
 def _pyplot():

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import subprocess
 import time
 from contextlib import closing
 from dataclasses import dataclass
@@ -37,6 +36,7 @@ from bro_console.experiments.results_io import (
     write_atomic,
     write_steps_csv,
 )
+from bro_console.provenance import code_git_commit
 
 BACKENDS = ("process", "ray")
 RUNS_JSON = "runs.json"
@@ -73,19 +73,6 @@ def machine_description() -> str:
     except OSError:
         pass
     return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
-
-
-def git_commit() -> str:
-    """HEAD of the repository this package runs from ("-dirty" with uncommitted changes), or "unknown"."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        sha = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return sha + ("-dirty" if dirty else "")
 
 
 def record_invocation(out: Path, provenance: Provenance, units_run: int) -> list[dict]:
@@ -199,7 +186,7 @@ def _write_outputs(
     provenance = Provenance(
         command=command, machine=machine_description(), backend=backend_text, wall_s=wall_s,
         unit_seconds=sum(r.wall_s for r in finished.values()), resumed_units=resumed,
-        units_finished=len(finished), units_total=len(units), git_commit=git_commit(),
+        units_finished=len(finished), units_total=len(units), git_commit=code_git_commit() or "unknown",
         date_utc=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
     )
     history = record_invocation(out, provenance, units_run)
