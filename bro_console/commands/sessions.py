@@ -7,6 +7,8 @@ import json
 import time
 from typing import Any
 
+import numpy as np
+
 from bro_console.cli import UsageError
 
 HELP = "List, show or export recorded sessions (SQLite session store)."
@@ -21,10 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show.add_argument("db", help="session store file")
     show.add_argument("session", help="session id, or 'last'")
     show.add_argument("--json", action="store_true", help="one JSON object: the session and its steps")
-    export = actions.add_parser("export", help="write session.json and step_NNNN.npz/.json into a folder")
+    export = actions.add_parser("export", help="write session.json and step_NNNN.npz/.json into a folder, or one "
+                                               "MCAP file (--format mcap) to open in Foxglove/Lichtblick")
     export.add_argument("db", help="session store file")
     export.add_argument("session", help="session id, or 'last'")
-    export.add_argument("out", help="output folder (must not exist or be empty)")
+    export.add_argument("out", nargs="?", help="output folder (must not exist or be empty) or .mcap file")
+    export.add_argument("--out", dest="out_option", metavar="OUT", help="the output, as an option")
+    export.add_argument("--format", choices=("folder", "mcap"), default="folder",
+                        help="folder: JSON + npz per step (default); mcap: one MCAP file with Foxglove schemas")
     export.add_argument("--json", action="store_true", help="print the written paths as JSON")
 
 
@@ -83,6 +89,43 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
               f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")
 
 
+def _known_poses(info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(camera_to_scene, scene_from_arm_base) a session implies without storing them: a simulated session's
+    camera comes from its scene file as it is now and its arm sits at the generated model's default
+    placement; for other backends both are unknown."""
+    if info.robot_backend != "sim":
+        return None, None
+    from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
+    from bro_console.sim.camera import SimCamera
+    from bro_console.sim.config import load_scene_config
+
+    try:
+        camera = SimCamera.from_config(load_scene_config(info.scene).camera).camera_to_scene
+    except ValueError:
+        camera = None
+    return camera, DEFAULT_SCENE_FROM_RCM
+
+
+def _export_mcap(store: Any, session_id: int, out: str, as_json: bool) -> int:
+    from bro_console.robot.psm_model import JOINT_NAMES
+    from bro_console.store.mcap_export import export_mcap
+
+    camera, arm_base = _known_poses(store.session(session_id).info)
+    try:
+        result = export_mcap(store, session_id, out, camera_to_scene=camera, scene_from_arm_base=arm_base,
+                             joint_names=JOINT_NAMES)
+    except FileExistsError as error:
+        raise UsageError(f"out {out}: exists") from error
+    if as_json:
+        print(json.dumps({"path": str(result.path), "messages": result.messages, "omitted": list(result.omitted)}))
+    else:
+        print(f"exported session {session_id} to {result.path}: "
+              + ", ".join(f"{topic} {count}" for topic, count in result.messages.items()))
+        for reason in result.omitted:
+            print(f"omitted {reason}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from bro_console.store import SessionStore
 
@@ -97,12 +140,17 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "show":
         _show(store, session_id, args.json)
         return 0
+    if (args.out is None) == (args.out_option is None):
+        raise UsageError("export: give the output once, as OUT or --out OUT")
+    out = args.out if args.out is not None else args.out_option
+    if args.format == "mcap":
+        return _export_mcap(store, session_id, out, args.json)
     try:
-        written = store.export(session_id, args.out)
+        written = store.export(session_id, out)
     except FileExistsError as error:
-        raise UsageError(f"out {args.out}: exists and is not an empty folder") from error
+        raise UsageError(f"out {out}: exists and is not an empty folder") from error
     if args.json:
         print(json.dumps([str(p) for p in written]))
     else:
-        print(f"exported session {session_id} ({len(written)} files) to {args.out}")
+        print(f"exported session {session_id} ({len(written)} files) to {out}")
     return 0
