@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from bro_console.experiments.config import ClassifierSource, TrialUnit
@@ -35,7 +35,7 @@ def default_workers() -> int:
 
 def run_process_pool(
     units: Sequence[TrialUnit], source: ClassifierSource, workers: int | None = None
-) -> Iterator[TrialResult]:
+) -> Generator[TrialResult, None, None]:
     """Run ``units`` in ``workers`` spawned processes (default: one per core); yield results as they finish."""
     if not units:
         return
@@ -54,7 +54,7 @@ def run_process_pool(
                 future.cancel()
 
 
-def run_ray(units: Sequence[TrialUnit], source: ClassifierSource, address: str | None = None) -> Iterator[TrialResult]:
+def run_ray(units: Sequence[TrialUnit], source: ClassifierSource, address: str | None = None) -> Generator[TrialResult, None, None]:
     """Run ``units`` as Ray tasks (one CPU each); yield results as they finish.
 
     Args:

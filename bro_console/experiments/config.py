@@ -65,12 +65,11 @@ class ClassifierSource:
         from bro_console.perception.ensemble import AttachmentEnsemble
         from bro_console.perception.model import AttachmentNet, ModelConfig
 
-        kwargs = {"logit_noise_std": logit_noise_std, "noise_seed": noise_seed}
         if self.untrained_members is not None:
             net = AttachmentNet(ModelConfig(), list(range(self.untrained_members)))
-            ensemble = AttachmentEnsemble(net, **kwargs)
+            ensemble = AttachmentEnsemble(net, logit_noise_std=logit_noise_std, noise_seed=noise_seed)
         else:
-            ensemble = AttachmentEnsemble.load(self.weights, **kwargs)
+            ensemble = AttachmentEnsemble.load(self.weights, logit_noise_std=logit_noise_std, noise_seed=noise_seed)
         return ensemble.member(0) if single_member else ensemble
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -226,7 +227,10 @@ def _incision_section(study: Study, methods: list[str], figure: str) -> list[str
              "| scene | paper | method | n | attached [95 % t] | 95 % bootstrap | vs paper | "
              "any disc [95 % t] | 95 % bootstrap | vs paper |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    rows = [(m, lambda scene, metric, m=m: study.trial_values(scene, m, metric)) for m in methods]
+    def values_of(method: str) -> Callable[[str, str], dict[int, float]]:
+        return lambda scene, metric: study.trial_values(scene, method, metric)
+
+    rows: list[tuple[str, Callable[[str, str], dict[int, float]]]] = [(m, values_of(m)) for m in methods]
     if bro:
         rows.append(("BRO mean", lambda scene, metric: study.mean_over_methods(scene, bro, metric)))
     for scene in study.scenes:

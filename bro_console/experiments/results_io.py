@@ -112,7 +112,7 @@ def read_steps_csv(path: Path) -> list[StepRow]:
     """Inverse of :func:`write_steps_csv` (a CSV written before issue 16 is read through
     :func:`~bro_console.experiments.trial.upgrade_row`)."""
     parse = {"int": int, "float": float, "str": str}
-    types = {f.name: parse[f.type] for f in fields(StepRow)}
+    types = {f.name: parse[str(f.type)] for f in fields(StepRow)}
     with path.open(newline="") as file:
         return [
             StepRow(**upgrade_row({k: (math.nan if v == "" else types[k](v)) for k, v in record.items()}))

@@ -3,7 +3,20 @@
 Recipe (``PRESETS["paper"]``): N_e = 20 members with different seeds, 160 epochs of Adam, learning rate
 x0.1 every 80 epochs, cross-entropy with the attached class weighted x6. The paper gives neither the
 learning rate nor the batch size; ours are 1e-3 and 32 scenes. ``PRESETS["dev"]`` is the same recipe
-scaled to a 2-core developer machine (see its ``note``).
+scaled to a 2-core developer machine for a few hundred scenes (see its ``note``). ``PRESETS["cpu"]`` keeps
+the paper's N_e = 20 and its loss, and scales the schedule so that 20 members over a few thousand scenes
+train in about 45 minutes of one CPU core (one torch thread, ~2.5 ms per member, scene and step):
+
+* epochs 12 instead of 160 (x0.075), the learning rate x0.1 once, after 8 (paper: after 80, i.e. at half
+  time; we decay at two thirds because a short run is still improving at half time);
+* batch 8 scenes instead of 32 (4x the optimiser steps per epoch, which a short run needs more than a
+  low-noise gradient);
+* 128 random query points per scene and step instead of the whole grid (~900 points, x0.14; a fresh draw
+  every step, so over 12 epochs every grid point is seen about 1.7 times per member);
+* the global feature max-pooled over 256 random cloud points per step instead of all 2048 (inference
+  uses a fixed-seed 256-point subset, so training and use see the same density).
+
+Adam, the x6 attached class weight, the architecture and the split are the paper preset's.
 
 All members train at once in the stacked :class:`~bro_console.perception.model.AttachmentNet`: the loss
 is the sum of the members' losses, so each member gets exactly its own gradient and its own Adam update,
@@ -68,20 +81,37 @@ class TrainConfig:
     note: str = ""
 
 
+_DEV = TrainConfig(
+    members=10,
+    epochs=20,
+    lr_step_epochs=14,
+    batch_size=8,
+    queries_per_scene=256,
+    val_every=4,
+    model=ModelConfig(global_points=256),
+    note=(
+        "scaled for 2 CPU cores: 10 members (paper 20), 20 epochs with lr x0.1 after 14 (paper 160 / 80), "
+        "batch 8 scenes, 256 random query points per scene and step (paper: our full grid), global "
+        "feature pooled over 256 random cloud points (paper preset: all 2048)"
+    ),
+)
+
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(note="the paper's recipe: 20 members, 160 epochs, lr x0.1 every 80, attached x6"),
-    "dev": TrainConfig(
-        members=10,
-        epochs=20,
-        lr_step_epochs=14,
-        batch_size=8,
-        queries_per_scene=256,
-        val_every=4,
-        model=ModelConfig(global_points=256),
+    "dev": _DEV,
+    # dev's batch and global-point subsample, the paper's 20 members, fewer query points and epochs
+    "cpu": replace(
+        _DEV,
+        members=20,
+        epochs=12,
+        lr_step_epochs=8,
+        queries_per_scene=128,
+        val_every=2,
         note=(
-            "scaled for 2 CPU cores: 10 members (paper 20), 20 epochs with lr x0.1 after 14 (paper 160 / 80), "
-            "batch 8 scenes, 256 random query points per scene and step (paper: our full grid), global "
-            "feature pooled over 256 random cloud points (paper preset: all 2048)"
+            "scaled for one CPU core and a few thousand scenes (~45 min): 20 members (as the paper), 12 epochs "
+            "with lr x0.1 after 8 (paper 160 / 80), batch 8 scenes (paper preset 32), 128 random query points "
+            "per scene and step (paper: our full grid), global feature pooled over 256 random cloud points "
+            "(paper preset: all 2048); Adam, attached weight x6 and architecture unchanged"
         ),
     ),
 }
@@ -276,7 +306,7 @@ class TrainResult:
 
 
 def _per_primitive(ensemble: AttachmentEnsemble, data: ExampleSet, weight: float) -> dict[str, EvalResult]:
-    out = {}
+    out: dict[str, EvalResult] = {}
     if len(data) == 0:
         return out
     for prim in sorted(set(data.primitives.tolist())):
