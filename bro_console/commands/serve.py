@@ -27,8 +27,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-calibration", default=None,
                         help="camera -> scene 4x4 transform (.npy or JSON) for a RealSense (--robot dvrk)")
     parser.add_argument("--camera-serial", default=None, help="RealSense serial number (default: the first)")
-    parser.add_argument("--recorded", default=None, metavar="DIR",
-                        help="replay a folder of recorded depth frames as the camera (--robot dvrk), cycling")
+    parser.add_argument("--recorded", default=None, metavar="PATH",
+                        help="replay a recording as the camera (--robot dvrk), cycling: a folder of depth frames, "
+                             "or a ROS 1 .bag, ROS 2 bag folder or .mcap file (with --camera-calibration)")
+    parser.add_argument("--camera-topic", default=None,
+                        help="colour image topic of a bag (default /camera/color/image_raw; 'none' for no colour)")
+    parser.add_argument("--depth-topic", default=None,
+                        help="depth image topic of a bag (default /camera/aligned_depth_to_color/image_raw)")
+    parser.add_argument("--info-topic", default=None,
+                        help="CameraInfo topic of a bag (default /camera/aligned_depth_to_color/camera_info)")
     parser.add_argument("--mode", default="supervised", choices=["supervised", "autonomous"])
     parser.add_argument("--session", default=None, help="SQLite session file to record into")
     parser.add_argument("--replay", default=None, metavar="FILE", help="step through a stored session file instead")
@@ -41,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="admit operators only: a browser without an operator session gets the login page")
 
 
-CAMERA_OPTIONS = ("camera_calibration", "camera_serial", "recorded")
+BAG_TOPIC_OPTIONS = ("camera_topic", "depth_topic", "info_topic")
+CAMERA_OPTIONS = ("camera_calibration", "camera_serial", "recorded", *BAG_TOPIC_OPTIONS)
 """The options of ``--robot dvrk``'s camera."""
 
 
@@ -129,10 +137,20 @@ def _check_robot_options(args: argparse.Namespace) -> None:
         refuse(args, ("arm", *CAMERA_OPTIONS), f"{because} (it emulates PSM1 and observes the simulator)")
         return
     refuse(args, ("scene",), f"{because} (the tissue is what the camera sees)")
-    if args.recorded is not None:
-        refuse(args, ("camera_calibration", "camera_serial"), "with --recorded (they are for a RealSense)")
-    elif args.camera_calibration is None:
-        raise UsageError("--robot dvrk needs --camera-calibration FILE (a RealSense) or --recorded DIR")
+    from bro_console.camera.bag_frames import is_bag
+
+    if args.recorded is not None and is_bag(args.recorded):
+        refuse(args, ("camera_serial",), "with --recorded (it is for a RealSense)")
+        if args.camera_calibration is None:
+            raise UsageError(f"--recorded {args.recorded}: a bag needs --camera-calibration FILE (the camera pose)")
+    elif args.recorded is not None:
+        refuse(args, ("camera_calibration", "camera_serial", *BAG_TOPIC_OPTIONS),
+               "with --recorded DIR (they are for a RealSense or a bag; the folder has camera.json)")
+        return
+    else:
+        refuse(args, BAG_TOPIC_OPTIONS, "without a bag (--recorded)")
+    if args.camera_calibration is None:
+        raise UsageError("--robot dvrk needs --camera-calibration FILE (a RealSense) or --recorded PATH")
     elif not Path(args.camera_calibration).is_file():
         raise UsageError(f"--camera-calibration {args.camera_calibration}: no such file")
 
@@ -142,10 +160,11 @@ def _camera(args: argparse.Namespace) -> Any:
     if args.recorded is not None:
         import itertools
 
+        from bro_console.camera.bag_frames import is_bag
         from bro_console.camera.recorded import RecordedFrames
 
         try:
-            frames = RecordedFrames(args.recorded)
+            frames = _bag_frames(args) if is_bag(args.recorded) else RecordedFrames(args.recorded)
         except ValueError as error:
             raise option_error("--recorded", args.recorded, error) from error
         order = itertools.cycle(range(len(frames)))
@@ -158,6 +177,19 @@ def _camera(args: argparse.Namespace) -> Any:
         raise CommandError(f"a RealSense needs pyrealsense2 ({error})") from error
     except ValueError as error:  # an unreadable calibration
         raise option_error("--camera-calibration", args.camera_calibration, error) from error
+
+
+def _bag_frames(args: argparse.Namespace) -> Any:
+    """The frames of the bag ``--recorded`` on the topics given (the RealSense wrapper's by default)."""
+    from bro_console.camera import bag_frames
+    from bro_console.camera.calibration import load_camera_to_scene
+
+    camera_topic = bag_frames.REALSENSE_CAMERA_TOPIC if args.camera_topic is None else args.camera_topic
+    return bag_frames.BagFrames(
+        args.recorded, load_camera_to_scene(args.camera_calibration),
+        camera_topic=None if camera_topic == "none" else camera_topic,
+        depth_topic=args.depth_topic or bag_frames.REALSENSE_DEPTH_TOPIC,
+        info_topic=args.info_topic or bag_frames.REALSENSE_INFO_TOPIC)
 
 
 def _interrupt_on_sigterm() -> None:

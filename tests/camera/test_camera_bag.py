@@ -128,3 +128,32 @@ def test_bad_bags_give_clear_errors(tmp_path, frames):
     truncated.write_bytes(whole.read_bytes()[: whole.stat().st_size // 2])
     with pytest.raises(RecordingError, match="not a readable bag"):
         BagFrames(truncated, pose)
+
+
+def test_serve_recorded_takes_a_bag_with_its_calibration_and_topics(tmp_path, frames):
+    import json
+
+    from bro_console.cli import UsageError, build_parser
+    from bro_console.commands import serve
+
+    bag = write_bag(tmp_path / "b.bag", frames, kind="ros1")
+    calibration = tmp_path / "camera_to_scene.json"
+    calibration.write_text(json.dumps(frames[0].camera_to_scene.tolist()))
+    parser = build_parser()
+
+    def parse(*argv):
+        args = parser.parse_args(["serve", "--robot", "dvrk", *argv])
+        serve._check_robot_options(args)
+        return args
+
+    read = serve._camera(parse("--recorded", str(bag), "--camera-calibration", str(calibration),
+                               "--depth-topic", REALSENSE_DEPTH_TOPIC))
+    first, second = read(), read()
+    np.testing.assert_array_equal(first.color, frames[0].color)
+    assert second.timestamp_s == pytest.approx(frames[1].timestamp_s, abs=1e-9)
+    with pytest.raises(UsageError, match="needs --camera-calibration"):
+        parse("--recorded", str(bag))
+    with pytest.raises(UsageError, match="--depth-topic"):
+        parse("--recorded", str(tmp_path), "--depth-topic", "/d")  # a folder has no topics
+    with pytest.raises(UsageError, match="/nope"):
+        serve._camera(parse("--recorded", str(bag), "--camera-calibration", str(calibration), "--info-topic", "/nope"))
