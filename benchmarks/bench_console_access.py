@@ -4,8 +4,9 @@ Each trial starts a simulated dissection loop (the tiny box scene of the tests, 
 a console, opens the operator URL in headless Chromium, waits for the retraction gate and clicks EMERGENCY
 STOP; the latency is from the browser's pointerdown on the button to ``loop.emergency_stopped`` (and, for
 reference, from Playwright's ``click`` call, which first waits for the button to be stable). With the
-flood, 40 tokenless websocket clients (the console's own Origin: the most a web page can do) connect, idle
-and reconnect every 10 s, and 500 empty login attempts are fired at the moment of the click. The two
+flood (a process of its own, as an attacker's would be), 40 tokenless websocket clients (the console's own
+Origin: the most a web page can do) connect, idle and reconnect every 10 s, and 500 empty login attempts
+are fired at the moment of the click. The two
 conditions alternate, ``--repeats`` trials each.
 
     python benchmarks/bench_console_access.py [--repeats 3] [--viewers 40] [--logins 500]
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bro_console.console.access_probe import Flood, press_emergency_stop, served_loop, wait_until
+from bro_console.console.access_probe import FloodProcess, StopTiming, press_emergency_stop, served_loop, wait_until
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 
@@ -28,13 +29,12 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 TINY_SCENE = Path(__file__).parents[1] / "tests" / "loop" / "tiny_box.toml"
 
 
-def trial(browser, classifier, *, flood: bool, viewers: int, logins: int) -> tuple[float, float, dict[str, int]]:
-    """One E-STOP press; (seconds from the browser's pointerdown on the button to the loop's stop, seconds from
-    Playwright's click call, the flood's outcomes)."""
+def trial(browser, classifier, *, flood: bool, viewers: int, logins: int) -> tuple[StopTiming, dict[str, int]]:
+    """One E-STOP press; (its timing, the flood's outcomes)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
     with served_loop(loop) as (console, _controller):
-        attack = Flood(console.port) if flood else None
+        attack = FloodProcess(console.port) if flood else None
         context = browser.new_context(viewport={"width": 1100, "height": 720})
         try:
             page = context.new_page()
@@ -45,11 +45,12 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int) -> tup
             if attack is not None:
                 attack.idle_viewers(viewers, every_s=10.0)
                 wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
-            latency, from_call = press_emergency_stop(
-                page, loop, before_click=None if attack is None else lambda: bursts.append(attack.logins_now(logins)))
+            timing = press_emergency_stop(
+                page, loop, console,
+                before_click=None if attack is None else lambda: bursts.append(attack.logins_now(logins)))
             for burst in bursts:
                 burst.join(timeout=120)
-            return latency, from_call, dict(attack.outcomes) if attack is not None else {}
+            return timing, dict(attack.outcomes) if attack is not None else {}
         finally:
             if attack is not None:
                 attack.stop()
@@ -69,32 +70,31 @@ def main() -> None:
     from bro_console.perception.model import AttachmentNet, ModelConfig
 
     classifier = AttachmentEnsemble(AttachmentNet(ModelConfig(), [0, 1, 2]))
-    from_press: dict[bool, list[float]] = {False: [], True: []}
-    from_click_call: dict[bool, list[float]] = {False: [], True: []}
+    timings: dict[bool, list[StopTiming]] = {False: [], True: []}
     outcomes: dict[str, int] = {}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
         try:
             for i in range(args.repeats):
                 for flood in (False, True):
-                    latency, from_call, seen = trial(browser, classifier, flood=flood, viewers=args.viewers,
-                                                     logins=args.logins)
-                    from_press[flood].append(latency)
-                    from_click_call[flood].append(from_call)
+                    timing, seen = trial(browser, classifier, flood=flood, viewers=args.viewers, logins=args.logins)
+                    timings[flood].append(timing)
                     for k, v in seen.items():
                         outcomes[k] = outcomes.get(k, 0) + v
-                    print(f"trial {i + 1} {'flood   ' if flood else 'no flood'}: loop stopped {latency * 1000:7.1f} ms "
-                          f"after the browser's pointerdown ({from_call * 1000:7.1f} ms after Playwright's click call)",
-                          flush=True)
+                    print(f"trial {i + 1} {'flood   ' if flood else 'no flood'}: loop stopped "
+                          f"{timing.from_pointerdown * 1000:7.1f} ms after the browser's click, "
+                          f"{timing.from_server * 1000:6.1f} ms after the press reached the console "
+                          f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call)", flush=True)
         finally:
             browser.close()
     print()
     for flood, label in ((False, "without the flood"), (True, f"with the flood ({args.viewers} tokenless clients, "
                                                                f"{args.logins} empty logins)")):
-        pressed, called = np.array(from_press[flood]) * 1000, np.array(from_click_call[flood]) * 1000
-        print(f"E-STOP latency {label}, {len(pressed)} presses: from the browser's click median "
-              f"{np.median(pressed):.1f} ms (max {pressed.max():.1f}); from Playwright's click call median "
-              f"{np.median(called):.1f} ms (max {called.max():.1f})")
+        for name, title in (("from_pointerdown", "browser click -> loop stopped"),
+                            ("from_server", "press at the console -> loop stopped")):
+            values = np.array([getattr(t, name) for t in timings[flood]]) * 1000
+            print(f"E-STOP {label}, {title}: median {np.median(values):.1f} ms, max {values.max():.1f} ms "
+                  f"({len(values)} presses)")
     print("flood outcomes (all trials):", ", ".join(f"{k}: {v}" for k, v in sorted(outcomes.items())))
 
 

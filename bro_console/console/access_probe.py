@@ -11,10 +11,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import http.client
+import multiprocessing
 import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import msgspec
@@ -74,24 +76,54 @@ def served_loop(loop: Any) -> Iterator[tuple[Any, Any]]:
         loop.events.close()
 
 
-def press_emergency_stop(page: Any, loop: Any, before_click: Callable[[], object] | None = None) -> tuple[float, float]:
-    """Click the page's EMERGENCY STOP; (seconds from the browser's pointerdown on it to ``loop``'s stop,
-    seconds from Playwright's click call). The browser's clock is this machine's; Playwright's own checks
-    before it dispatches the click are not part of the console's latency. ``before_click`` runs just before."""
-    button = page.get_by_role("button", name="EMERGENCY STOP")
-    button.wait_for(timeout=120_000)
-    page.evaluate("document.addEventListener('pointerdown', () => { window.pressedAt = Date.now(); }, "
-                  "{capture: true, once: true})")
-    if before_click is not None:
-        before_click()
-    t0 = time.time()
-    button.click()
-    while not loop.emergency_stopped and time.time() - t0 < 30.0:
-        time.sleep(0.0005)
-    stopped = time.time()
-    if not loop.emergency_stopped:
+@dataclass
+class StopTiming:
+    """One E-STOP press, in seconds before the loop's stop: from the browser's pointerdown on the button
+    (the browser's clock is this machine's), from the press reaching the console (its async click handler on
+    viser's event loop), and from Playwright's click call (which first waits for the button to be stable)."""
+
+    from_pointerdown: float
+    from_server: float
+    from_click_call: float
+
+
+def press_emergency_stop(page: Any, loop: Any, console: Any,
+                         before_click: Callable[[], object] | None = None) -> StopTiming:
+    """Click the page's EMERGENCY STOP and time it (:class:`StopTiming`); ``before_click`` runs just before.
+
+    The stop's time is taken when ``loop.emergency_stop()`` returns (latched, driver stopped), by a wrapper
+    around it, so nothing polls the loop meanwhile."""
+    received: list[float] = []
+    stopped: list[float] = []
+    done = threading.Event()
+    line, press, emergency_stop = console._estop, console._estop.press, loop.emergency_stop
+
+    def timed_press(client_id: int) -> None:
+        received.append(time.time())
+        press(client_id)
+
+    def timed_stop() -> None:
+        emergency_stop()
+        stopped.append(time.time())
+        done.set()
+
+    line.press, loop.emergency_stop = timed_press, timed_stop
+    try:
+        button = page.get_by_role("button", name="EMERGENCY STOP")
+        button.wait_for(timeout=120_000)
+        page.evaluate("document.addEventListener('pointerdown', () => { window.pressedAt = Date.now(); }, "
+                      "{capture: true, once: true})")
+        if before_click is not None:
+            before_click()
+        t0 = time.time()
+        button.click()
+        done.wait(30.0)
+    finally:
+        line.press, loop.emergency_stop = press, emergency_stop
+    if not (stopped and received and loop.emergency_stopped):
         raise TimeoutError("the loop did not stop within 30 s of the click")
-    return stopped - page.evaluate("window.pressedAt") / 1000.0, stopped - t0
+    return StopTiming(stopped[0] - page.evaluate("window.pressedAt") / 1000.0, stopped[0] - received[0],
+                      stopped[0] - t0)
 
 
 def http_get(port: int, path: str, headers: dict[str, str] | None = None,
@@ -227,3 +259,63 @@ class Flood:
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(timeout=10)
         self._loop.close()
+
+
+class FloodProcess:
+    """A :class:`Flood` in a child process, as an attacker would run it: it competes with the console for the
+    CPU, not for the console's interpreter lock. Same methods as :class:`Flood`."""
+
+    def __init__(self, port: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self._pipe, child = context.Pipe()
+        self._lock = threading.Lock()
+        self._process = context.Process(target=_flood_main, args=(port, child), name="flood", daemon=True)
+        self._process.start()
+        self._ask("ready")
+
+    def _ask(self, *request: Any, timeout_s: float = 120.0) -> Any:
+        with self._lock:
+            self._pipe.send(request)
+            if not self._pipe.poll(timeout_s):
+                raise TimeoutError(f"the flood process did not answer {request[0]!r} (exit code {self._process.exitcode})")
+            return self._pipe.recv()
+
+    def idle_viewers(self, n: int, every_s: float = 10.0) -> None:
+        self._ask("idle_viewers", n, every_s)
+
+    @property
+    def outcomes(self) -> Counter[str]:
+        return Counter(self._ask("outcomes"))
+
+    def logins(self, n: int) -> Counter[str]:
+        return Counter(self._ask("logins", n))
+
+    def logins_now(self, n: int) -> threading.Thread:
+        """Start :meth:`logins` on a thread and return it once the attempts are on their way (5 ms)."""
+        thread = threading.Thread(target=self.logins, args=(n,), name="flood-logins", daemon=True)
+        thread.start()
+        time.sleep(0.005)
+        return thread
+
+    def stop(self) -> None:
+        self._ask("stop")
+        self._process.join(timeout=30)
+
+
+def _flood_main(port: int, pipe: Any) -> None:
+    flood = Flood(port)
+    while True:
+        request = pipe.recv()
+        if request[0] == "stop":
+            flood.stop()
+            pipe.send(None)
+            return
+        if request[0] == "ready":
+            pipe.send(None)
+        elif request[0] == "idle_viewers":
+            flood.idle_viewers(*request[1:])
+            pipe.send(None)
+        elif request[0] == "logins":
+            pipe.send(dict(flood.logins(*request[1:])))
+        elif request[0] == "outcomes":
+            pipe.send(dict(flood.outcomes))

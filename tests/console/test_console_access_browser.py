@@ -21,7 +21,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from bro_console.console.access_probe import Flood, demo_console, press_emergency_stop, served_loop, wait_until
+from bro_console.console.access_probe import FloodProcess, demo_console, press_emergency_stop, served_loop, wait_until
 from bro_console.console.app import Console
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
@@ -224,18 +224,17 @@ def test_estop_within_half_a_second_under_a_tokenless_flood(browser, tiny_scene,
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(tiny_scene, 3, settings, classifier=untrained_ensemble)
     with served_loop(loop) as (console, _controller):
-        flood = Flood(console.port)
+        flood = FloodProcess(console.port)
         context, page = _logged_in(browser, console)
         try:
             wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
             flood.idle_viewers(40, every_s=10.0)
             wait_until(lambda: sum(flood.outcomes.values()) >= 40, what="the 40 tokenless clients")
             bursts: list[threading.Thread] = []
-            latency, from_call = press_emergency_stop(page, loop, before_click=lambda: bursts.append(flood.logins_now(500)))
+            timing = press_emergency_stop(page, loop, console, before_click=lambda: bursts.append(flood.logins_now(500)))
             bursts[0].join(timeout=60)
-            print(f"E-STOP under the flood: {latency * 1000:.0f} ms from the browser's click, "
-                  f"{from_call * 1000:.0f} ms from Playwright's click call")
-            assert latency < 0.5, f"E-STOP took {latency:.3f} s under the flood"
+            print(f"E-STOP under the flood: {timing}")
+            assert timing.from_pointerdown < 0.5, f"E-STOP took {timing.from_pointerdown:.3f} s under the flood"
             outcomes = flood.outcomes
             assert outcomes["viewer accepted"] <= console.guard.max_viewers + 8  # capped (reconnects count again)
             assert outcomes["viewer refused 503"] >= 40 - console.guard.max_viewers
