@@ -44,7 +44,7 @@ from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTE
 
 INSPECT, EDIT_TARGET, EDIT_CUT = "inspects a point", "moves q* (retraction)", "adds/removes a cut point (incision)"
 CLICK_MODES = (INSPECT, EDIT_TARGET, EDIT_CUT)
-PLANE_COMMIT_DELAY_S = 1.0
+PLANE_COMMIT_DELAY_S = 1.5
 """Typed plane values are committed this long after the last keystroke (or at once with Apply plane)."""
 
 

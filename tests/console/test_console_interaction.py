@@ -93,11 +93,14 @@ def test_typed_offset_is_the_offset_executed(tmp_path, tiny_scene, untrained_ens
         angle_deg = round(math.degrees(math.atan2(q[1], q[0])), 1)
         normal = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
         offset_mm = float(math.floor(normal @ q * 1000.0 - 3.0))  # q* stays 3 mm inside the lifted side
-        page.get_by_label("Plane angle (deg)").fill(f"{angle_deg}")
+        page.get_by_label("Plane angle (deg)").fill(f"{angle_deg}")  # planned once typing pauses
+        _wait(lambda: abs(math.degrees(loop.pending()[1].plane.angle) - angle_deg) < 1e-9, what="the typed angle")
         field = page.get_by_label("Plane offset (mm)")
+        _wait(lambda: abs(float(field.input_value()) - loop.pending()[1].plane.offset * 1000.0) < 0.06,
+              what="the fields showing the new plan")
         field.click()
-        field.fill("")
-        field.type(f"{offset_mm:.0f}", delay=120)  # key by key, like a person: no keystroke is a plan
+        field.press("Control+a")
+        field.type(f"{offset_mm:.0f}", delay=50)  # key by key, like a person: no keystroke is a plan
         field.press("Enter")
         _wait(lambda: abs(loop.pending()[1].plane.offset - offset_mm / 1000.0) < 1e-12, what="the typed plane")
         planned_mm = {round(e.command.decision.plane[2] * 1000.0, 6) for e in loop.command_log()
@@ -256,8 +259,9 @@ def test_sessions_show_json_lists_what_the_operator_saw_decided_and_the_robot_di
         _move_q_star(page, controller, other)
         page.get_by_role("button", name="Approve").click()
         _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+    capsys.readouterr()  # drop what the console printed
     assert main(["sessions", "show", str(path), str(loop.session_id), "--json"]) == 0
-    (step,) = json.loads(capsys.readouterr().out)["steps"]
+    (step,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"]
     assert step["planned_retraction"]["q_star"] == planned.q_star_index  # what the operator was shown
     assert step["executed_retraction"]["q_star"] == other and isinstance(step["executed_retraction"]["performed"], bool)
     log = step["decision_log"]
