@@ -98,7 +98,7 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
         controller.on_command(oc.Approve(client_id=1, step=0, gate="retraction"))
         wait(lambda: loop.pending()[0] == "incision", "the incision gate (after the CRTK retraction)")
         visible = int(np.flatnonzero(loop.pending()[1].visible)[0])
-        controller.on_command(oc.PickQueryPoint(client_id=1, step=0, index=visible, gate="incision"))
+        controller.on_command(oc.PickQueryPoint(client_id=1, step=0, index=visible, gate="incision", edit=True))
         wait(lambda: visible in loop.pending()[1].indices, "the incision override")
         controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))
         wait(lambda: session.confirmation.pending is not None, "the driver to hand the cut to the operator")
