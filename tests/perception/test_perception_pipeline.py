@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -11,16 +12,17 @@ import pytest
 from bro_console.cli import main
 from bro_console.perception.datagen import example_seed, generate
 from bro_console.perception.ensemble import AttachmentEnsemble
-from bro_console.perception.training import load_examples, split_of
+from bro_console.perception.training import PRESETS, load_examples, split_of
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def tiny_scene(tmp_path: Path) -> str:
     """The ellipsoid preset with a coarse mesh and a small camera image, so one example takes ~1 s."""
-    text = (ROOT / "scenes" / "ellipsoid.toml").read_text()
-    for old, new in (("target_tets = 500", "target_tets = 100"), ("width = 320", "width = 96"), ("height = 240", "height = 72")):
+    text = re.sub(r"target_tets = \d+", "target_tets = 100", (ROOT / "scenes" / "ellipsoid.toml").read_text())
+    for old, new in (("width = 320", "width = 96"), ("height = 240", "height = 72")):
         text = text.replace(old, new)
+    assert "target_tets = 100" in text and "width = 96" in text and "height = 72" in text
     path = tmp_path / "tiny.toml"
     path.write_text(text)
     return str(path)
@@ -39,6 +41,14 @@ def test_split_by_scene_seed_is_a_fixed_hash():
     split = split_of(seeds, 0.1, 0.1)
     assert abs((split == "test").mean() - 0.1) < 0.02 and abs((split == "val").mean() - 0.1) < 0.02
     np.testing.assert_array_equal(split_of(seeds[::-1], 0.1, 0.1), split[::-1])
+
+
+def test_cpu_preset_keeps_the_papers_ensemble_and_loss_and_scales_the_schedule():
+    paper, cpu = PRESETS["paper"], PRESETS["cpu"]
+    assert cpu.members == paper.members == 20
+    assert (cpu.lr, cpu.lr_gamma, cpu.attached_weight, cpu.model.point_channels) == (
+        paper.lr, paper.lr_gamma, paper.attached_weight, paper.model.point_channels)
+    assert cpu.epochs < paper.epochs and cpu.lr_step_epochs < cpu.epochs and cpu.queries_per_scene == 128
 
 
 def test_datagen_then_train_learns_better_than_chance(tmp_path):
