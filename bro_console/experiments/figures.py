@@ -109,7 +109,7 @@ def incision_figure(study: Study, methods: list[str], path: Path) -> Path:
     """Two panels: accuracy against the discs attached at each step, and against every original disc."""
     plt = _pyplot()
     width_in = 1.2 + 1.1 * len(study.scenes) * len(methods) / 2
-    fig, axes = plt.subplots(1, 2, figsize=(2 * width_in, 3.4), squeeze=False, sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(1.3 * width_in, 3.6), squeeze=False, sharey=True)
     width = 0.8 / len(methods)
     panels = (("incision_accuracy", "against discs attached at the step"),
               ("incision_accuracy_any_disc", "against any original disc"))
@@ -127,11 +127,12 @@ def incision_figure(study: Study, methods: list[str], path: Path) -> Path:
                 ax.hlines(paper, i - 0.45, i + 0.45, colors="black", linestyles="--",
                           label="paper" if i == 0 else None)
         ax.set_xticks(np.arange(len(study.scenes)), [Path(s).stem.upper() for s in study.scenes])
-        ax.set_ylim(0.0, 1.05)
+        ax.set_ylim(0.0, 1.25)
+        ax.set_yticks(np.linspace(0.0, 1.0, 6))
         ax.set_title(title, fontsize="small")
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("incision accuracy (radius + 5 mm)")
-    axes[0][-1].legend(fontsize="small", ncol=2)
+    axes[0][0].legend(fontsize="x-small", ncol=len(methods) + 1, loc="upper center", columnspacing=0.8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
