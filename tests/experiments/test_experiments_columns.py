@@ -38,11 +38,9 @@ PROBABILITIES = np.stack([
 
 
 def _record(probabilities=PROBABILITIES, q_star=3, accuracy=0.5, any_disc=0.75, candidates=(0, 4), index=2):
-    masks = {"truth": TRUTH, "visible": VISIBLE, "truth_visible": TRUTH_VISIBLE}
-    # The ground truth rides both in ``extras`` and as attributes while the loop's record moves from one
-    # to the other (trial.record_masks reads it).
     return SimpleNamespace(
-        index=index, probabilities=probabilities, mu_f=MU_F, extras=masks, **masks,
+        index=index, probabilities=probabilities, mu_f=MU_F, truth=TRUTH, visible=VISIBLE,
+        truth_visible=TRUTH_VISIBLE,
         metrics=SimpleNamespace(auprc=0.5, discs_left=2, incision_accuracy=accuracy,
                                 incision_accuracy_any_disc=any_disc),
         proposal=SimpleNamespace(acquisition_index=q_star, incision_indices=np.array(candidates, np.int64)),
@@ -80,8 +78,7 @@ def test_single_member_hard_label_is_its_own_class_and_undefined_subsets_are_nan
     assert row.auprc_raw == pytest.approx(_ap(VISIBLE, own_class), abs=1e-12)
     assert row.q_star == -1 and math.isnan(row.incision_accuracy) and math.isnan(row.incision_accuracy_any_disc)
     nothing_visible = _record()
-    nothing_visible.extras = {**nothing_visible.extras, "truth_visible": np.zeros(8, bool)}
-    nothing_visible.truth_visible = nothing_visible.extras["truth_visible"]
+    nothing_visible.truth_visible = np.zeros(8, bool)
     row = step_row(unit, nothing_visible)
     assert math.isnan(row.auprc_visible_truth) and math.isnan(row.auprc_raw_truth)
     carried = carried_row(unit, 5)
