@@ -33,7 +33,7 @@ from bro_console.camera.observed_world import ObservedWorld
 from bro_console.loop.engine import DECISION_TIMEOUT_S, DissectionLoop
 from bro_console.loop.events import LoopEvent
 from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
-from bro_console.loop.shared_state import ResetStop
+from bro_console.loop.shared_state import LoopSnapshot, ResetStop
 from bro_console.records import StepRecord
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.robot.driver import RetractionMotion, SimulatedBackend
@@ -198,7 +198,7 @@ class ConsoleController:
         q = self.loop.query_points
         return np.unique(np.argmin(np.linalg.norm(q[None, :, :2] - points[:, None, :2], axis=2), axis=1))
 
-    def _status(self, snap: Any) -> str:
+    def _status(self, snap: LoopSnapshot) -> str:
         step, requested = snap.step_index, self._cut_requested()
         if requested is not None:
             return (f"step {step}: cut at the {len(requested)} pink points, then Approve "

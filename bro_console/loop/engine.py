@@ -563,6 +563,7 @@ class DissectionLoop:
             raise _StepStopped("stopped by " + gate.decision.operator)
 
         planned_retraction = gate.original
+        assert isinstance(planned_retraction, RetractionProposal)
         performed = False
         if gate.decision.kind == "approve":
             self._shared.update(executing=retraction)
@@ -624,18 +625,18 @@ class DissectionLoop:
                                                _step_rng(settings.seed, t, "acquire"),
                                                _step_rng(settings.seed, t + 1, "plan"))
         record = self._record(t, observation, classification, update, posterior, proposed_incision, proposed,
-                              (planned_retraction, retraction), performed, decisions, timer.seconds, metrics,
+                              planned_retraction, retraction, performed, decisions, timer.seconds, metrics,
                               None if outcome is None else incision.indices, cut, acquisition, truth)
         return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
 
     def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
                 update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,
-                proposed: stages.NextProposal, retractions: tuple[Any, RetractionProposal], performed: bool,
+                proposed: stages.NextProposal, planned: RetractionProposal, retraction: RetractionProposal,
+                performed: bool,
                 decisions: list[OperatorDecision], timings: dict[str, float], metrics: Any,
                 executed_incision: np.ndarray | None, cut: np.ndarray, acquisition: str,
                 truth: GroundTruth | None) -> StepRecord:
         q, data = self.query_points, classification.data
-        planned, retraction = retractions
         seen = data.votes > 0
         next_plane = None if proposed.retraction is None else np.array(proposed.retraction.plane.as_tuple())
         return StepRecord(

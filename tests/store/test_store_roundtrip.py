@@ -207,12 +207,18 @@ def test_corrupt_file_is_reported(tmp_path):
         SessionStore(tmp_path / "missing.db", create=False)
 
 
-def test_replay_steps_forward_and_back_without_recomputing(tmp_path):
-    store = SessionStore(tmp_path / "r.db")
+def _stored(path, n_steps: int):
+    """A store at ``path`` with one session of ``n_steps`` synthetic steps: (store, session id, records)."""
+    store = SessionStore(path)
     session_id = store.create_session(make_info())
-    records = [make_record(i) for i in range(4)]
+    records = [make_record(i) for i in range(n_steps)]
     for record in records:
         store.append_step(session_id, record)
+    return store, session_id, records
+
+
+def test_replay_steps_forward_and_back_without_recomputing(tmp_path):
+    store, session_id, records = _stored(tmp_path / "r.db", 4)
     replay = Replay(store, session_id, cache_size=2)
     assert len(replay) == 4 and replay.position == 0
     assert_records_identical(replay.current, records[0])
@@ -259,11 +265,7 @@ def test_export_writes_npz_and_json_per_step(tmp_path):
 def test_step_summaries_say_what_each_step_planned_and_executed(tmp_path):
     from bro_console.store.codec import step_details
 
-    store = SessionStore(tmp_path / "s.db")
-    session_id = store.create_session(make_info())
-    records = [make_record(i) for i in range(2)]
-    for record in records:
-        store.append_step(session_id, record)
+    store, session_id, records = _stored(tmp_path / "s.db", 2)
     for summary, record in zip(store.step_summaries(session_id), records):
         shown = summary.to_json()
         assert shown["planned_retraction"]["q_star"] == record.planned.q_star_index
