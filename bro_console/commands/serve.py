@@ -262,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
     loop, store, session = _session(args)
     holder: dict = {}
     console = None
+    controller = None
     try:
         console = _console(args, lambda c: holder["controller"].on_command(c))
         if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
@@ -283,6 +284,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if not loop.finished:
             loop.emergency_stop()  # never leave the arm moving when the console goes away
+        if controller is not None:
+            controller.close()
         if console is not None:
             console.stop()
         if session is not None and hasattr(session, "close"):

@@ -69,9 +69,7 @@ def served_loop(loop: Any) -> Iterator[tuple[Any, Any]]:
     try:
         yield console, controller
     finally:
-        if not loop.emergency_stopped:
-            loop.emergency_stop()
-        controller.close()
+        controller.close()  # e-stops the loop and joins its threads
         console.stop()
         loop.events.close()
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from dataclasses import replace
 from typing import Any
 
@@ -94,6 +95,7 @@ class ConsoleController:
         self._fault: str | None = None
         self._browsing = False  # an operator is looking at a stored step: live updates wait
         self._thread: threading.Thread | None = None
+        self._helpers: tuple[threading.Thread, ...] = ()
         self._dirty = threading.Event()
         self._closed = threading.Event()
         self._motions: queue.Queue[RetractionMotion] = queue.Queue(maxsize=1)
@@ -408,10 +410,11 @@ class ConsoleController:
     def start(self) -> None:
         """Show the first view and run the loop in a background thread."""
         self.refresh()
-        threading.Thread(target=self._refresher, name="console-refresh", daemon=True).start()
-        threading.Thread(target=self._animator, name="console-animation", daemon=True).start()
+        self._helpers = (threading.Thread(target=self._refresher, name="console-refresh", daemon=True),
+                         threading.Thread(target=self._animator, name="console-animation", daemon=True))
         self._thread = threading.Thread(target=self._run, name="dissection-loop", daemon=True)
-        self._thread.start()
+        for thread in (*self._helpers, self._thread):
+            thread.start()
 
     def _run(self) -> None:
         """The loop thread: run steps; after a fault wait for Resume, after an E-STOP for Reset stop and
@@ -435,10 +438,25 @@ class ConsoleController:
         if self._thread is not None:
             self._thread.join(timeout_s)
 
-    def close(self) -> None:
-        """Stop listening to the loop."""
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop the loop and end the controller's threads.
+
+        A console that goes away must not leave the arm moving or a gate waiting for nobody: an
+        unfinished loop is emergency-stopped (the driver halts at once, the interrupted step commits
+        nothing), then the loop, refresh and animation threads are joined. Raises ``TimeoutError``
+        naming the threads still running after ``timeout_s``.
+        """
+        if not self.loop.finished and not self.loop.emergency_stopped:
+            self.loop.emergency_stop()
         self._closed.set()
         self._unsubscribe()
+        deadline = time.monotonic() + timeout_s
+        threads = (*self._helpers, *(() if self._thread is None else (self._thread,)))
+        for thread in threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
+        alive = [t.name for t in threads if t.is_alive()]
+        if alive:
+            raise TimeoutError(f"console threads still running after {timeout_s:.0f} s: {', '.join(alive)}")
 
 
 def _decision(gate: str, kind: str, operator: str, proposal_id: tuple[int, int] | None, **override: Any) -> Decision:

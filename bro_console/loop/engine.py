@@ -521,7 +521,7 @@ class DissectionLoop:
             self._service()
             if deadline is not None and time.monotonic() >= deadline:
                 return False
-            self._shared.wait(0.25)
+            self._shared.wait(0.25, wake_on_estop=False)
         return True
 
     def step(self) -> StepOutcome:

@@ -207,8 +207,10 @@ class SharedLoopState:
         with self._cond:
             self._audit.append(AppliedCommand(sequence, command, result, threading.get_ident()))
 
-    def wait(self, timeout_s: float) -> None:
-        """Sleep until a command arrives, the e-stop latches or ``timeout_s`` passes."""
+    def wait(self, timeout_s: float, *, wake_on_estop: bool = True) -> None:
+        """Sleep until a command arrives, the e-stop latches or ``timeout_s`` passes. With
+        ``wake_on_estop=False`` (waiting for Reset stop while latched) a latched e-stop does not end the
+        sleep, so a stopped loop sleeps rather than spins."""
         with self._cond:
-            if not self._queue and not self._estop.is_set():
+            if not self._queue and not (wake_on_estop and self._estop.is_set()):
                 self._cond.wait(timeout_s)

@@ -47,8 +47,7 @@ def _serving(loop, store):
             finally:
                 browser.close()
     finally:
-        if not loop.emergency_stopped:
-            loop.emergency_stop()
+        controller.close()  # e-stops the loop and joins its threads
         console.stop()
         loop.events.close()
 

@@ -109,8 +109,7 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
         assert record.driver_state["driver"] == "DvrkDriver" and len(record.driver_state["joints"]) == 6
         assert [(d.gate, d.kind) for d in record.decisions][-1] == ("incision", "approve")
     finally:
-        loop.emergency_stop()
-        controller.join(timeout_s=10)
+        controller.close()  # e-stops the loop and joins its threads
         console.stop()
         loop.events.close()
         session.close()

@@ -248,3 +248,38 @@ def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny
         assert loop.resume().result(timeout=30).accepted
         holder.join(timeout=30)
         assert not holder.is_alive()  # the loop may run again
+
+
+def test_a_stopped_loop_sleeps_while_it_waits_for_reset(tiny_scene, untrained_ensemble, monkeypatch):
+    """Held after an e-stop, the loop thread sleeps between commands: it services the queue a few times a
+    second, not in a busy loop (a spinning stopped loop once took a core per console)."""
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    loop.emergency_stop()
+    calls = []
+    service = loop._service
+    monkeypatch.setattr(loop, "_service", lambda *a, **k: (calls.append(1), service(*a, **k)))
+    assert loop.hold(timeout_s=1.0) is False  # still stopped: the hold times out
+    assert len(calls) <= 10, f"{len(calls)} wake-ups in 1 s"
+    loop.events.close()
+
+
+def test_closing_the_console_stops_the_loop_and_ends_its_threads(tiny_scene, untrained_ensemble):
+    from bro_console.console.app import Console
+    from bro_console.console.controller import ConsoleController
+    from bro_console.console.scene import SceneOptions
+
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    console = Console(on_command=lambda c: None, port=0, print_url=False,
+                      scene_options=SceneOptions(environment_map=None))
+    controller = ConsoleController(loop, console)
+    before = set(threading.enumerate())
+    controller.start()
+    try:
+        _wait_for(loop, "retraction")
+        controller.close()  # the console goes away with the loop waiting at a gate
+        assert loop.emergency_stopped and loop.driver.last_motion() is None  # nothing moved, arm halted
+        assert not [t.name for t in set(threading.enumerate()) - before if t.is_alive()
+                    and t.name in ("dissection-loop", "console-refresh", "console-animation")]
+    finally:
+        console.stop()
+        loop.events.close()
