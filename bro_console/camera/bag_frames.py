@@ -71,6 +71,40 @@ def _color(message: Any, topic: str) -> np.ndarray:
     return np.ascontiguousarray(_pixels(message, topic, "u1", channels)[:, :, list(order)])
 
 
+def read_topics(path: Path, topics: dict[str, str], optional: tuple[str, ...] = ()) -> dict[str, list[tuple[float, Any]]]:
+    """Every message of ``topics`` (kind -> topic) in the bag ``path``, deserialised, as (header stamp, message).
+
+    The kinds in ``optional`` may be absent from the bag or hold no messages (their lists are then empty);
+    every other topic must be there with at least one message.
+
+    Raises:
+        RecordingError: the bag cannot be read (or is truncated), or a required topic is missing or empty.
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    found: dict[str, list[tuple[float, Any]]] = {kind: [] for kind in topics}
+    kinds = {topic: kind for kind, topic in topics.items()}
+    try:
+        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            present = {c.topic for c in reader.connections}
+            required = [topic for kind, topic in topics.items() if kind not in optional]
+            if missing := sorted(t for t in required if t not in present):
+                raise RecordingError(f"{path} has no topic {', '.join(missing)} (topics: {sorted(present)})")
+            connections = [c for c in reader.connections if c.topic in kinds]
+            for connection, _, raw in reader.messages(connections=connections) if connections else ():  # [] is all
+                message = reader.deserialize(raw, connection.msgtype)
+                found[kinds[connection.topic]].append((_stamp(message), message))
+    except RecordingError:
+        raise
+    except Exception as error:  # rosbags raises its own error types per format, and struct/EOF errors on truncation
+        raise RecordingError(f"{path} is not a readable bag: {type(error).__name__}: {error}") from None
+    for kind, topic in topics.items():
+        if not found[kind] and kind not in optional:
+            raise RecordingError(f"{path}: topic {topic} holds no messages")
+    return found
+
+
 class BagFrames(_Recording[RGBDFrame]):
     """The RGB-D frames of a bag; see the module docstring.
 
@@ -81,6 +115,9 @@ class BagFrames(_Recording[RGBDFrame]):
         depth_topic: depth image topic (aligned to the colour image when there is one).
         info_topic: the depth image's CameraInfo topic.
         max_skew_s: largest accepted stamp difference between a depth image and its colour image.
+
+    Attributes:
+        topics: the topics read, by kind (``depth``, ``info``, ``color``).
 
     Raises:
         RecordingError: unreadable or truncated bag, a missing topic, an unknown encoding, sizes that
@@ -94,7 +131,8 @@ class BagFrames(_Recording[RGBDFrame]):
         self.path = Path(path)
         self.camera_to_scene = check_rigid_transform(camera_to_scene, "camera_to_scene")
         topics = {"depth": depth_topic, "info": info_topic, **({"color": camera_topic} if camera_topic else {})}
-        messages = self._read(topics)
+        self.topics = topics
+        messages = read_topics(self.path, topics)
         info = messages["info"][0][1]
         k = np.asarray(info.k if hasattr(info, "k") else info.K, np.float64)  # ROS 2 names it k, ROS 1 K
         self.intrinsics = CameraIntrinsics(int(info.width), int(info.height), float(k[0]), float(k[4]),
@@ -104,31 +142,6 @@ class BagFrames(_Recording[RGBDFrame]):
         colors = [(stamp, _color(m, camera_topic)) for stamp, m in messages.get("color", [])] if camera_topic else []
         self._frames = [self._frame(stamp, _depth_m(m, depth_topic), colors, max_skew_s)
                         for stamp, m in sorted(messages["depth"], key=lambda item: item[0])]
-
-    def _read(self, topics: dict[str, str]) -> dict[str, list[tuple[float, Any]]]:
-        """Every message of ``topics`` (kind -> topic), deserialised, as (header stamp, message)."""
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
-        found: dict[str, list[tuple[float, Any]]] = {kind: [] for kind in topics}
-        kinds = {topic: kind for kind, topic in topics.items()}
-        try:
-            with AnyReader([self.path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-                present = {c.topic for c in reader.connections}
-                if missing := sorted(t for t in topics.values() if t not in present):
-                    raise RecordingError(f"{self.path} has no topic {', '.join(missing)} (topics: {sorted(present)})")
-                connections = [c for c in reader.connections if c.topic in kinds]
-                for connection, _, raw in reader.messages(connections=connections):
-                    message = reader.deserialize(raw, connection.msgtype)
-                    found[kinds[connection.topic]].append((_stamp(message), message))
-        except RecordingError:
-            raise
-        except Exception as error:  # rosbags raises its own error types per format, and struct/EOF errors on truncation
-            raise RecordingError(f"{self.path} is not a readable bag: {type(error).__name__}: {error}") from None
-        for kind, topic in topics.items():
-            if not found[kind]:
-                raise RecordingError(f"{self.path}: topic {topic} holds no messages")
-        return found
 
     def _frame(self, stamp: float, depth: np.ndarray, colors: list[tuple[float, np.ndarray]],
                max_skew_s: float) -> RGBDFrame:

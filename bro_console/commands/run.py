@@ -1,4 +1,5 @@
-"""``bro-console run``: a headless dissection on the simulator (autonomous), recorded in a session file."""
+"""``bro-console run``: a headless dissection (autonomous), recorded in a session file: on the simulator, or
+offline on a recording (``--recorded``: a depth-frame folder or a bag; see :mod:`bro_console.loop.recorded`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from bro_console.cli import SEED, CommandError, UsageError, integer, option_error, real, refuse
+from bro_console.commands._recording import (BAG_TOPIC_OPTIONS, add_topic_arguments, is_bag_recording,
+                                             open_recording, recording_source)
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
 from bro_console.core.retraction import PLANE_FAMILIES
 
@@ -16,7 +19,8 @@ if TYPE_CHECKING:
     from bro_console.loop.settings import LoopSettings
     from bro_console.sim.config import SceneConfig
 
-HELP = "Run a headless simulated dissection (Algorithm 1), printing per-step metrics; resumable."
+HELP = ("Run a headless dissection (Algorithm 1) on the simulator, or offline on a recording (--recorded), "
+        "printing per-step metrics; resumable.")
 
 
 def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
@@ -122,6 +126,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", type=integer(1), default=None, metavar="SESSION",
                         help="continue session SESSION of --session from its last committed step")
     parser.add_argument("--json", action="store_true", help="one JSON object per step and a final summary")
+    parser.add_argument("--recorded", default=None, metavar="PATH",
+                        help="run offline on a recording instead of the simulator, one frame per step (at most as "
+                             "many steps as frames; nothing moves): a folder of depth frames with camera.json, or "
+                             "a ROS 1 .bag, ROS 2 bag folder or .mcap file (with --camera-calibration)")
+    parser.add_argument("--camera-calibration", default=None, help="camera -> scene 4x4 transform (.npy or JSON) of a bag")
+    add_topic_arguments(parser)
+    parser.add_argument("--arm", default="PSM1",
+                        help="the PSM whose measured_js, jaw/measured_js and measured_cp a bag may hold "
+                             "(recorded with the steps if present; default PSM1)")
+
+
+RECORDING_OPTIONS = ("camera_calibration", *BAG_TOPIC_OPTIONS, "arm")
+"""The options of ``--recorded``."""
 
 
 def _step_line(record) -> str:
@@ -150,18 +167,46 @@ def _loop(args: argparse.Namespace) -> Any:
 
     if args.resume is None:
         settings = settings_from_args(args, args.mode)
+        if args.recorded is not None:
+            return _recorded_loop(args, settings)
+        refuse(args, RECORDING_OPTIONS, "without --recorded")
         classifier, weights = simulation_inputs(args, settings)
         store = None if args.session is None else open_store("--session", args.session, create=True)
         return simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
                               psm_urdf=args.psm_urdf, weights=weights)
     if args.session is None:
         raise UsageError(f"--resume {args.resume}: needs --session FILE, the session file to continue")
-    refuse(args, (*LOOP_OPTIONS, "mode"), f"with --resume (session {args.resume} keeps the settings it was started with)")
+    refuse(args, (*LOOP_OPTIONS, "mode", "recorded", *RECORDING_OPTIONS), f"with --resume (session {args.resume} keeps the settings it was started with)")
     store = open_store("--session", args.session, create=False)
     try:
         return resume_simulated_loop(store, args.resume)
     except (LookupError, ValueError) as error:  # no such session, not a simulated one, weights changed (WeightsError)
         raise option_error("--resume", args.resume, error) from error
+
+
+def _recorded_loop(args: argparse.Namespace, settings: LoopSettings) -> Any:
+    """A new loop on the recording ``--recorded``, everything read and checked before the store opens."""
+    from dataclasses import replace
+
+    from bro_console.camera.recorded import RecordingError
+    from bro_console.loop.recorded import recorded_loop, recorded_view
+    from bro_console.robot.bag_psm import read_psm
+
+    refuse(args, ("scene", "psm_urdf"), "with --recorded (the tissue and the arm are what was recorded)")
+    bag = is_bag_recording(args)
+    if not bag:
+        refuse(args, ("arm",), "with --recorded DIR (a folder has no PSM topics)")
+    frames = open_recording(args)
+    try:
+        view = recorded_view(frames, settings.max_steps)
+        if bag:
+            view = replace(view, psm=read_psm(args.recorded, args.arm, [frame.timestamp_s for frame in view.frames]))
+    except (RecordingError, ValueError) as error:
+        raise option_error("--recorded", args.recorded, error) from error
+    classifier, weights = classifier_of(args, settings)
+    store = None if args.session is None else open_store("--session", args.session, create=True)
+    return recorded_loop(view, settings, source=recording_source(args, frames), store=store, classifier=classifier,
+                         weights=weights)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -171,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
     loop = _loop(args)
     if not args.json:
         what = f"dissection of {args.scene} (seed {args.seed})" if args.resume is None else "resumed dissection"
+        if args.recorded is not None:
+            what = f"offline dissection of the recording {args.recorded} ({loop.settings.max_steps} frames used)"
         where = f", session {loop.session_id} in {args.session}" if args.session is not None else ""
         print(f"{what}, {loop.query_points.shape[0]} query points, acquisition {loop.acquisition}{where}; "
               f"starting at step {loop.step_index}")
@@ -185,10 +232,11 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
     last = loop.last_record
     discs_left = None if last is None else last.metrics.discs_left
+    limit = "end of the recording" if args.recorded is not None and loop.settings.max_steps < args.steps else "step limit"
     summary = {
         "summary": True, "session": loop.session_id, "steps": loop.step_index, "discs_left": discs_left,
         "complete": discs_left == 0, "seconds": sum(r.total_seconds for r in records),
-        "reason": "all discs removed" if discs_left == 0 else ("step limit" if loop.step_index >= loop.settings.max_steps else "interrupted"),
+        "reason": "all discs removed" if discs_left == 0 else (limit if loop.step_index >= loop.settings.max_steps else "interrupted"),
     }
     print(json.dumps(summary) if args.json else
           f"done: {summary['steps']} steps, discs left {discs_left} ({summary['reason']}), {summary['seconds']:.1f} s")

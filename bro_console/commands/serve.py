@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.cli import PORT, CommandError, UsageError, integer, option_error, refuse
+from bro_console.commands._recording import BAG_TOPIC_OPTIONS, add_topic_arguments, is_bag_recording, open_recording
 from bro_console.commands.run import (LOOP_OPTIONS, add_loop_arguments, classifier_of, open_store, scene_config,
                                       settings_from_args, simulation_inputs)
 
@@ -30,12 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--recorded", default=None, metavar="PATH",
                         help="replay a recording as the camera (--robot dvrk), cycling: a folder of depth frames, "
                              "or a ROS 1 .bag, ROS 2 bag folder or .mcap file (with --camera-calibration)")
-    parser.add_argument("--camera-topic", default=None,
-                        help="colour image topic of a bag (default /camera/color/image_raw; 'none' for no colour)")
-    parser.add_argument("--depth-topic", default=None,
-                        help="depth image topic of a bag (default /camera/aligned_depth_to_color/image_raw)")
-    parser.add_argument("--info-topic", default=None,
-                        help="CameraInfo topic of a bag (default /camera/aligned_depth_to_color/camera_info)")
+    add_topic_arguments(parser)
     parser.add_argument("--mode", default="supervised", choices=["supervised", "autonomous"])
     parser.add_argument("--session", default=None, help="SQLite session file to record into")
     parser.add_argument("--replay", default=None, metavar="FILE", help="step through a stored session file instead")
@@ -48,7 +44,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="admit operators only: a browser without an operator session gets the login page")
 
 
-BAG_TOPIC_OPTIONS = ("camera_topic", "depth_topic", "info_topic")
 CAMERA_OPTIONS = ("camera_calibration", "camera_serial", "recorded", *BAG_TOPIC_OPTIONS)
 """The options of ``--robot dvrk``'s camera."""
 
@@ -137,16 +132,10 @@ def _check_robot_options(args: argparse.Namespace) -> None:
         refuse(args, ("arm", *CAMERA_OPTIONS), f"{because} (it emulates PSM1 and observes the simulator)")
         return
     refuse(args, ("scene",), f"{because} (the tissue is what the camera sees)")
-    from bro_console.camera.bag_frames import is_bag
-
-    if args.recorded is not None and is_bag(args.recorded):
+    if args.recorded is not None:
         refuse(args, ("camera_serial",), "with --recorded (it is for a RealSense)")
-        if args.camera_calibration is None:
-            raise UsageError(f"--recorded {args.recorded}: a bag needs --camera-calibration FILE (the camera pose)")
-    elif args.recorded is not None:
-        refuse(args, ("camera_calibration", "camera_serial", *BAG_TOPIC_OPTIONS),
-               "with --recorded DIR (they are for a RealSense or a bag; the folder has camera.json)")
-        return
+        if not is_bag_recording(args):
+            return
     else:
         refuse(args, BAG_TOPIC_OPTIONS, "without a bag (--recorded)")
     if args.camera_calibration is None:
@@ -160,13 +149,7 @@ def _camera(args: argparse.Namespace) -> Any:
     if args.recorded is not None:
         import itertools
 
-        from bro_console.camera.bag_frames import is_bag
-        from bro_console.camera.recorded import RecordedFrames
-
-        try:
-            frames = _bag_frames(args) if is_bag(args.recorded) else RecordedFrames(args.recorded)
-        except ValueError as error:
-            raise option_error("--recorded", args.recorded, error) from error
+        frames = open_recording(args)
         order = itertools.cycle(range(len(frames)))
         return lambda: frames[next(order)]
     try:
@@ -177,19 +160,6 @@ def _camera(args: argparse.Namespace) -> Any:
         raise CommandError(f"a RealSense needs pyrealsense2 ({error})") from error
     except ValueError as error:  # an unreadable calibration
         raise option_error("--camera-calibration", args.camera_calibration, error) from error
-
-
-def _bag_frames(args: argparse.Namespace) -> Any:
-    """The frames of the bag ``--recorded`` on the topics given (the RealSense wrapper's by default)."""
-    from bro_console.camera import bag_frames
-    from bro_console.camera.calibration import load_camera_to_scene
-
-    camera_topic = bag_frames.REALSENSE_CAMERA_TOPIC if args.camera_topic is None else args.camera_topic
-    return bag_frames.BagFrames(
-        args.recorded, load_camera_to_scene(args.camera_calibration),
-        camera_topic=None if camera_topic == "none" else camera_topic,
-        depth_topic=args.depth_topic or bag_frames.REALSENSE_DEPTH_TOPIC,
-        info_topic=args.info_topic or bag_frames.REALSENSE_INFO_TOPIC)
 
 
 def _interrupt_on_sigterm() -> None:

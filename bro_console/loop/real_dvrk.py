@@ -42,6 +42,25 @@ def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: floa
     return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
 
 
+def first_view(frame: RGBDFrame, spacing_m: float = 0.005, margin_m: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The tissue in the first frame (segmented) and the query grid over it (:func:`query_grid_over`).
+
+    Returns:
+        tissue: (n, 3) float64 tissue points, metres, scene frame.
+        query_points: (N, 3) float64, metres, scene frame, z = 0.
+
+    Raises:
+        ValueError: the frame holds no valid depth, or no tissue off the surface plane.
+    """
+    cloud, colors = depth_to_cloud(frame)
+    if len(cloud) < 3:
+        raise ValueError("the camera's first frame holds no valid depth")
+    tissue = segment_tissue(cloud, colors).points
+    if len(tissue) == 0:
+        raise ValueError("no tissue found off the surface plane in the camera's first frame")
+    return tissue, query_grid_over(tissue, spacing_m, margin_m)
+
+
 def notify_listeners(listeners: list[Callable[[np.ndarray], None]], points: np.ndarray) -> None:
     """Tell every listener that the driver handed the incision at ``points`` to the operator."""
     for listener in listeners:
@@ -72,13 +91,7 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
 
     frame = read_frame()
-    cloud, colors = depth_to_cloud(frame)
-    if len(cloud) < 3:
-        raise ValueError("the camera's first frame holds no valid depth")
-    tissue = segment_tissue(cloud, colors).points
-    if len(tissue) == 0:
-        raise ValueError("no tissue found off the surface plane in the camera's first frame")
-    query_points = query_grid_over(tissue, spacing_m, margin_m)
+    tissue, query_points = first_view(frame, spacing_m, margin_m)
     listeners: list[Callable[[np.ndarray], None]] = []
     confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
     driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation)

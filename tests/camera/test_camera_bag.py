@@ -11,16 +11,13 @@ import pytest
 from bro_console.camera.bag_frames import (
     REALSENSE_CAMERA_TOPIC,
     REALSENSE_DEPTH_TOPIC,
-    REALSENSE_INFO_TOPIC,
     BagFrames,
     is_bag,
 )
 from bro_console.camera.recorded import RecordingError
 
 rosbags = pytest.importorskip("rosbags")
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from bag_factory import write_bag  # noqa: E402
 
 TINY_SCENE = str(Path(__file__).parents[1] / "loop" / "tiny_box.toml")
 
@@ -35,59 +32,6 @@ def frames():
     out = [sim.observe(timestamp_s=1000.0 + 0.1 * i) for i in range(3)]
     assert out[0].depth_m.max() > 0 and out[0].color.any()
     return out
-
-
-def messages(store, frame, depth_encoding, color_encoding, ros1=False):
-    """(color, depth, info) sensor_msgs as the RealSense wrapper publishes them."""
-    Header = store.types["std_msgs/msg/Header"]
-    Time = store.types["builtin_interfaces/msg/Time"]
-    Image = store.types["sensor_msgs/msg/Image"]
-    CameraInfo = store.types["sensor_msgs/msg/CameraInfo"]
-    RegionOfInterest = store.types["sensor_msgs/msg/RegionOfInterest"]
-    sec = int(frame.timestamp_s)
-    stamp = Time(sec=sec, nanosec=int(round((frame.timestamp_s - sec) * 1e9)))
-    header = (Header(seq=0, stamp=stamp, frame_id="camera_color_optical_frame") if ros1
-              else Header(stamp=stamp, frame_id="camera_color_optical_frame"))
-    k = frame.intrinsics
-    h, w = k.height, k.width
-    if depth_encoding == "16UC1":
-        depth = np.round(frame.depth_m * 1000).astype("<u2")
-    else:
-        depth = frame.depth_m.astype("<f4")
-    color = frame.color if color_encoding == "rgb8" else frame.color[:, :, ::-1]
-    color_msg = Image(header=header, height=h, width=w, encoding=color_encoding, is_bigendian=0, step=3 * w,
-                      data=np.ascontiguousarray(color).reshape(-1).view(np.uint8))
-    depth_msg = Image(header=header, height=h, width=w, encoding=depth_encoding, is_bigendian=0,
-                      step=depth.itemsize * w, data=depth.reshape(-1).view(np.uint8))
-    fields = dict(header=header, height=h, width=w, distortion_model="plumb_bob", binning_x=0, binning_y=0,
-                  roi=RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
-    matrices = dict(d=np.zeros(5), k=k.matrix().reshape(-1), r=np.eye(3).reshape(-1),
-                    p=np.hstack([k.matrix(), np.zeros((3, 1))]).reshape(-1))
-    info = CameraInfo(**fields, **({name.upper(): value for name, value in matrices.items()} if ros1 else matrices))
-    return {REALSENSE_CAMERA_TOPIC: color_msg, REALSENSE_DEPTH_TOPIC: depth_msg, REALSENSE_INFO_TOPIC: info}
-
-
-def write_bag(path, frames, kind="ros2", depth_encoding="16UC1", color_encoding="rgb8", skip=()):
-    """A bag of ``frames`` on the RealSense topics (``skip``: topics left out)."""
-    ros1 = kind == "ros1"
-    store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
-    types = {REALSENSE_CAMERA_TOPIC: "sensor_msgs/msg/Image", REALSENSE_DEPTH_TOPIC: "sensor_msgs/msg/Image",
-             REALSENSE_INFO_TOPIC: "sensor_msgs/msg/CameraInfo"}
-    if ros1:
-        writer = Writer1(path)
-    else:
-        writer = Writer2(path, version=9, storage_plugin=StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3)
-    with writer:
-        connections = {topic: writer.add_connection(topic, msgtype, typestore=store)
-                       for topic, msgtype in types.items() if topic not in skip}
-        for frame in frames:
-            for topic, message in messages(store, frame, depth_encoding, color_encoding, ros1).items():
-                if topic in connections:
-                    data = (store.serialize_ros1 if ros1 else store.serialize_cdr)(message, types[topic])
-                    writer.write(connections[topic], int(round(frame.timestamp_s * 1e9)), data)
-    if kind == "mcap":
-        return next(Path(path).glob("*.mcap"))
-    return Path(path)
 
 
 @pytest.mark.parametrize("kind, depth_encoding, color_encoding", [
