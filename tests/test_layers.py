@@ -1,5 +1,5 @@
-"""Layers only point down: core <- camera/sim <- perception/robot <- store <- loop <- console/experiments
-<- commands (issue 10). The store is an adapter like the robot drivers: the loop may use it, it never
+"""Layers only point down: core <- camera/sim <- perception/robot <- store/registration <- loop <-
+console/experiments <- commands (issue 10). The store is an adapter like the robot drivers: the loop may use it, it never
 uses the loop (both use the record types at the bottom). Every import of every module is checked,
 including imports inside functions."""
 
@@ -16,7 +16,7 @@ LAYERS: dict[str, int] = {
     "__init__": 0, "records": 0, "provenance": 0, "core": 0,
     "camera": 1, "sim": 1,
     "perception": 2, "robot": 2,
-    "store": 3,
+    "store": 3, "registration": 3,
     "loop": 4,
     "console": 5, "experiments": 5,
     "commands": 6, "cli": 6,

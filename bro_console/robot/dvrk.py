@@ -230,6 +230,24 @@ class DvrkDriver:
         jaw_rad = float(jaw.positions[0]) if jaw is not None and len(jaw.positions) else 0.0
         return JointState(self.joint_names, positions.copy(), jaw_rad, joints.received_s)
 
+    # -- registration ------------------------------------------------------------------------------
+    def make_ready(self) -> None:
+        """Wait for the arm to publish, enable it and home it if needed (DriverFault on timeout)."""
+        self._ensure_ready()
+
+    def move_tool_to(self, pose: np.ndarray) -> None:
+        """Move the tool tip to ``pose`` ((4, 4), scene frame) inside the workspace box at the speed limit
+        (what a retraction waypoint gets: checked, enabled and homed if needed, speed-limited increments)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        self._check_workspace(pose[:3, 3], "tool-tip goal")
+        self._ensure_ready()
+        self._move_to(pose)
+
+    def measured_cp(self) -> np.ndarray:
+        """Current measured tool-tip pose (4, 4) in the arm's base frame (as the arm reports it); DriverFault
+        if stale."""
+        return self._fresh_pose().pose.copy()
+
     # -- helpers -----------------------------------------------------------------------------------
     def tool_pose(self) -> np.ndarray:
         """Current measured tool-tip pose (4, 4) in the scene frame; DriverFault if stale."""

@@ -83,6 +83,7 @@ class SimCamera:
         occluders: Sequence[TriangleMesh] = (),
         *,
         timestamp_s: float = 0.0,
+        seen: Sequence[tuple[TriangleMesh, tuple[int, int, int]]] = (),
     ) -> RGBDFrame:
         """Render the tissue-segmented depth image and a Lambert-shaded colour image.
 
@@ -90,24 +91,28 @@ class SimCamera:
             tissue: the tissue's boundary surface (vertices (n, 3) metres, scene frame; triangles (m, 3)).
             occluders: further meshes (the arm) that block the view but return no depth.
             timestamp_s: stamped on the frame.
+            seen: further meshes that return depth like the tissue, each with its RGB colour (registration
+                renders the resection surface and the tool-tip marker this way).
 
         Returns:
-            The frame; depth_m (H, W) float32 metres, 0 where no tissue is seen first or out of range.
+            The frame; depth_m (H, W) float32 metres, 0 where no tissue (or ``seen`` mesh) is seen first or
+            out of range.
         """
         k = self.intrinsics
-        hits = _raycasting_scene(tissue, occluders).cast_rays(o3d.core.Tensor(self._pixel_rays))  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
+        meshes = (*occluders, *(mesh for mesh, _ in seen))
+        hits = _raycasting_scene(tissue, meshes).cast_rays(o3d.core.Tensor(self._pixel_rays))  # type: ignore[call-overload]  # open3d's stubs omit numpy arrays
         t_hit = hits["t_hit"].numpy().reshape(k.height, k.width)
-        geometry = hits["geometry_ids"].numpy().reshape(k.height, k.width)
         hit = np.isfinite(t_hit)
-        on_tissue = hit & (geometry == 0)
+        geometry = np.where(hit, hits["geometry_ids"].numpy().reshape(k.height, k.width), 0).astype(np.int64)
+        returns = hit & ((geometry == 0) | (geometry > len(occluders)))
         in_range = (t_hit >= self.min_depth_m) & (t_hit <= self.max_depth_m)
-        depth = np.where(on_tissue & in_range, t_hit, 0.0).astype(np.float32)
+        depth = np.where(returns & in_range, t_hit, 0.0).astype(np.float32)
 
         normals = hits["primitive_normals"].numpy().reshape(k.height, k.width, 3)
         view = self.camera_to_scene[:3, 2]
         shade = 0.35 + 0.65 * np.abs(normals @ view)
-        base = np.where(on_tissue[..., None], TISSUE_RGB, OCCLUDER_RGB)
-        color = np.where(hit[..., None], base * shade[..., None], 0.0).astype(np.uint8)
+        palette = np.array([TISSUE_RGB, *([OCCLUDER_RGB] * len(occluders)), *(rgb for _, rgb in seen)], np.float64)
+        color = np.where(hit[..., None], palette[geometry] * shade[..., None], 0.0).astype(np.uint8)
         return RGBDFrame(depth, color, k, self.camera_to_scene.copy(), timestamp_s)
 
     def cloud(self, frame: RGBDFrame) -> np.ndarray:
