@@ -92,7 +92,10 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
 def _known_poses(info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(camera_to_scene, scene_from_arm_base) a session implies without storing them: a simulated session's
     camera comes from its scene file as it is now and its arm sits at the generated model's default
-    placement; for other backends both are unknown."""
+    placement; a recording's session row keeps its camera calibration; for other backends both are unknown."""
+    if info.robot_backend == "recording":
+        camera = info.settings.get("recording", {}).get("camera_to_scene")
+        return (None if camera is None else np.asarray(camera, np.float64)), None
     if info.robot_backend != "sim":
         return None, None
     from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM

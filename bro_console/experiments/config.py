@@ -10,6 +10,7 @@ the SBHM predictive distribution as normal").
 
 from __future__ import annotations
 
+import hashlib
 import zlib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -59,6 +60,16 @@ class ClassifierSource:
             path = Path(self.weights) if self.weights else SHIPPED_PATH
             if not path.is_file():
                 raise FileNotFoundError(f"no ensemble weights at {path} (train them, or pass --weights)")
+
+    def record(self) -> dict[str, Any]:
+        """What ``experiment.json`` pins of the classifier: ``weights`` and ``untrained_members`` as given,
+        and ``sha256``, the hex digest of the weights file used (the shipped one for None; None untrained)."""
+        digest = None
+        if self.untrained_members is None:
+            from bro_console.perception.ensemble import SHIPPED_PATH
+
+            digest = hashlib.sha256(Path(self.weights or SHIPPED_PATH).read_bytes()).hexdigest()
+        return {"weights": self.weights, "untrained_members": self.untrained_members, "sha256": digest}
 
     def load(self, logit_noise_std: float = 0.0, noise_seed: int = 0, single_member: bool = False) -> Any:
         """The ensemble (or its member 0 with logit noise, for the noise study)."""

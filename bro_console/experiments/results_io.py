@@ -2,8 +2,9 @@
 
 Every file is written atomically (a temporary file in the same folder, then ``os.replace``), so an
 interrupted run leaves either the whole file or none; a resumed run skips the units whose file exists.
-``experiment.json`` pins the study (config and classifier): resuming into a folder that holds a different
-study is refused rather than mixing results.
+``experiment.json`` pins the study (config and classifier, with the sha256 of the weights file): resuming
+into a folder that holds a different study, or the same study with other weights, is refused rather than
+mixing results.
 """
 
 from __future__ import annotations
@@ -47,15 +48,17 @@ def pin_study(out: Path, config: ExperimentConfig, source: ClassifierSource) -> 
     """Write ``experiment.json``, or check that the one there describes the same study.
 
     Raises:
-        ValueError: ``out`` holds results of a different study (other settings or classifier).
+        ValueError: ``out`` holds results of a different study (other settings, classifier or weights file).
     """
-    classifier = {"weights": source.weights, "untrained_members": source.untrained_members}
+    classifier = source.record()
     study = {"config": config.to_json(), "classifier": classifier}
     path = out / STUDY_JSON
     if path.is_file():
         stored = json.loads(path.read_text())
         # Compared as configs, so that a study stored before a field existed reads with that field's
-        # meaning then (ExperimentConfig.from_json).
+        # meaning then (ExperimentConfig.from_json); a study pinned before the weights' sha256 was, by the rest.
+        if "sha256" not in stored["classifier"]:
+            classifier.pop("sha256")
         if ExperimentConfig.from_json(stored["config"]) != config or stored["classifier"] != classifier:
             raise ValueError(f"out: {out} holds a different study ({path}); use another --out to start a new one")
         return

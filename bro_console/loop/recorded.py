@@ -4,7 +4,7 @@ The query grid and the plane centre come from the first frame, as on a real dVRK
 (:func:`bro_console.loop.real_dvrk.first_view`); every cloud is segmented. Step t observes frame t
 (:class:`~bro_console.robot.recorded_driver.RecordedDriver`), so a run has at most as many steps as the
 recording has frames. The session row names the recording (``settings["recording"]``): where it came
-from, the frames' stamps and, if the bag has them, the PSM readings at each frame.
+from, the frames' stamps, the camera calibration and, if the bag has them, the PSM readings at each frame.
 """
 
 from __future__ import annotations
@@ -74,6 +74,7 @@ def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: dict[st
     settings = replace(settings, segment_tissue=True, max_steps=len(view.frames))
     classifier = load_classifier(settings, weights) if classifier is None else classifier
     recording = {**source, "frames": len(view.frames), "stamps_s": [frame.timestamp_s for frame in view.frames],
+                 "camera_to_scene": view.frames[0].camera_to_scene.tolist(),
                  "psm": None if view.psm is None else [reading.to_json() for reading in view.psm]}
     row = {"recording": recording, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
     info = SessionInfo(scene="recording", settings=row, seed=settings.seed, robot_backend="recording")

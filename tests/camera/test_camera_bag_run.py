@@ -101,6 +101,17 @@ def test_psm_topics_in_a_bag_are_recorded_in_time_order(tmp_path, recording, cap
     np.testing.assert_allclose(psm[1]["tool_pose"], pose, atol=1e-12)
     assert psm[0]["joint_names"] == [f"joint_{i}" for i in range(6)]
 
+    # The session opens in Foxglove with the recorded joints and the camera's calibration on /tf.
+    from mcap.reader import make_reader
+
+    assert main(["sessions", "export", str(tmp_path / "s.db"), "last", "--format", "mcap", "--out",
+                 str(tmp_path / "s.mcap")]) == 0
+    with (tmp_path / "s.mcap").open("rb") as stream:
+        counts = make_reader(stream).get_summary().statistics.channel_message_counts
+        channels = {c.id: c.topic for c in make_reader(stream).get_summary().channels.values()}
+    assert {channels[i]: n for i, n in counts.items() if channels[i] in ("/psm/joint_states", "/tf")} == {
+        "/psm/joint_states": 2, "/tf": 2}
+
 
 def test_without_psm_topics_the_steps_say_so(tmp_path, recording, capsys):
     folder, frames = recording

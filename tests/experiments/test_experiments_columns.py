@@ -1,5 +1,6 @@
 """The issue-16 columns of steps.csv on a hand-made step record, checked against independent computations
-(sklearn's average precision, the argmax written out by hand), and old results folders still read."""
+(sklearn's average precision, the argmax written out by hand), and old results folders still read;
+experiment.json pins the weights file's sha256."""
 
 import json
 import math
@@ -96,6 +97,27 @@ def test_noise_summaries_and_any_disc_accuracy_pool_over_running_steps(tiny_conf
     assert values("raw_soft_truth") == pytest.approx(rows[0].auprc_raw_soft_truth)
     assert values("incision_accuracy") == pytest.approx((0.5 * 2 + 1.0 * 3) / 5)
     assert values("incision_accuracy_any_disc") == pytest.approx((0.75 * 2 + 1.0 * 3) / 5)
+
+
+def test_experiment_json_pins_the_weights_sha256(tmp_path):
+    import hashlib
+
+    from bro_console.experiments.config import ClassifierSource
+    from bro_console.perception.ensemble import SHIPPED_PATH
+
+    weights = tmp_path / "w.pt"
+    weights.write_bytes(b"first weights")
+    pin_study(tmp_path / "a", ExperimentConfig(trials=2), ClassifierSource(str(weights)))
+    pinned = json.loads((tmp_path / "a" / "experiment.json").read_text())["classifier"]
+    assert pinned == {"weights": str(weights), "untrained_members": None,
+                      "sha256": hashlib.sha256(b"first weights").hexdigest()}
+    pin_study(tmp_path / "a", ExperimentConfig(trials=2), ClassifierSource(str(weights)))  # same file: resumes
+    weights.write_bytes(b"other weights")
+    with pytest.raises(ValueError, match="different study"):
+        pin_study(tmp_path / "a", ExperimentConfig(trials=2), ClassifierSource(str(weights)))
+    pin_study(tmp_path / "b", ExperimentConfig(trials=2), ClassifierSource())
+    shipped = json.loads((tmp_path / "b" / "experiment.json").read_text())["classifier"]["sha256"]
+    assert shipped == hashlib.sha256(SHIPPED_PATH.read_bytes()).hexdigest()
 
 
 def test_an_old_results_folder_still_loads(tmp_path, untrained):
