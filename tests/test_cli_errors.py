@@ -85,7 +85,7 @@ BAD_NUMBERS = {
     "datagen": {"--n": "0", "--seed": "x", "--retractions": "0", "--workers": "0", "--points": "0"},
     "demo-core": {"--grid": "2", "--steps": "0", "--members": "0", "--seed": "-1"},
     "dvrk-emulator": {"--rate": "0", "--max-speed": "-0.1", "--jaw-speed": "nan"},
-    "export": {"--session": "0", "--seconds-per-step": "0"},
+    "export": {"--session": "0"},
     "experiment": {"--trials": "0", "--steps": "0", "--seed": "-1", "--mc-samples": "1", "--em-iterations": "0",
                    "--plane-samples": "0", "--workers": "0", "--untrained-members": "0", "--time-budget-s": "-1"},
     "train": {"--members": "0", "--epochs": "0", "--lr": "0", "--lr-step-epochs": "0", "--lr-gamma": "-1",

@@ -1,13 +1,18 @@
 """Self-contained step-through demos: a stored session recorded as a viser scene file + the static viewer.
 
-``export_demo`` draws every stored step of a session into a headless viser server (the same scene code
-as the live console), records the scene messages with viser's scene serializer (one stored step every
-``seconds_per_step`` of playback) and writes, into the output folder:
+``export_demo`` draws every stored step of a session into a headless viser server (the console's scene
+code, wrapped by :class:`~bro_console.console.demo_scene.DemoScene` with a step caption and a legend),
+records the scene messages with viser's scene serializer and writes, into the output folder:
 
 - ``recording.viser``: the recording;
 - ``index.html``: viser's prebuilt single-file client (from the installed viser package);
-- ``demo.html``: a launcher that opens ``index.html?playbackPath=recording.viser``;
-- ``demo.json``: what was exported (session, scene, steps, metrics per step).
+- ``demo.html``: a page that says how to read the timeline and plays ``index.html?playbackPath=recording.viser``
+  in a frame;
+- ``demo.json``: what was exported (session, scene, steps, metrics and caption per step).
+
+The static player has a time slider, no step slider, so every stored step is one segment of exactly
+:data:`SECONDS_PER_STEP` = 1 s: second k of the timeline (k <= t < k + 1) is step k, and the caption above the
+tissue names it. Each step replaces the one observed-cloud node's points, so a step shows its own cloud only.
 
 The folder plays in any browser from any static file server, no Python needed (browsers refuse to
 ``fetch`` a recording from ``file://``; e.g. ``npx http-server DIR`` or GitHub Pages).
@@ -22,15 +27,23 @@ from pathlib import Path
 
 import viser
 
+from bro_console.console.demo_scene import DemoScene
 from bro_console.console.replay import stored_step_view
-from bro_console.console.scene import ConsoleScene, SceneOptions
+from bro_console.records import StepRecord
 
 VIEWER = Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
+SECONDS_PER_STEP = 1.0
 LAUNCHER = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>bro-console demo: {title}</title>
-<meta http-equiv="refresh" content="0; url=index.html?playbackPath=recording.viser">
-</head><body><p><a href="index.html?playbackPath=recording.viser">Open the {title} demo</a>
-(serve this folder with any static file server).</p></body></html>
+<style>html, body {{ margin: 0; height: 100%; font-family: sans-serif; }}
+body {{ display: flex; flex-direction: column; }} p {{ margin: 0.4em 0.8em; }}
+iframe {{ flex: 1; border: 0; width: 100%; }}</style>
+</head><body><p><b>{title}</b>, {steps} steps. The time slider at the bottom counts steps: second k is step k
+(0 to {last}; each step lasts exactly 1 s, use the speed menu to slow down, or type a step number into the time
+field). The caption above the tissue names the step and its status; the legend right of it names every glyph.
+<a href="index.html?playbackPath=recording.viser">Open the player alone</a>
+(serve this folder with any static file server).</p>
+<iframe src="index.html?playbackPath=recording.viser" title="{title} demo"></iframe></body></html>
 """
 
 
@@ -43,8 +56,20 @@ class ExportedDemo:
     recording_bytes: int
 
 
-def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | None = None,
-                seconds_per_step: float = 2.0) -> ExportedDemo:
+def step_caption(record: StepRecord, n_steps: int) -> str:
+    """The caption of a stored step: its number, its decisions and its metrics, one line each.
+
+    Args:
+        record: the stored step.  n_steps: steps in the session.
+    """
+    decisions = ", ".join(f"{d.gate} {d.kind} ({d.operator})" for d in record.decisions) or "no decisions"
+    m = record.metrics
+    return (f"step {record.index} of {n_steps - 1}\n{decisions}\n"
+            f"AUPRC {m.auprc:.3f}, discs left {m.discs_left}, "
+            f"incision candidates {len(record.proposal.incision_indices)}")
+
+
+def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | None = None) -> ExportedDemo:
     """Write the step-through demo of a stored simulated session (see the module docstring).
 
     Raises:
@@ -75,16 +100,18 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        scene = ConsoleScene(server, options=SceneOptions(environment_map=None))
+        scene = DemoScene(server)
         serializer = server.get_scene_serializer()
         metrics = []
         for index in range(len(replay)):
             record = replay.seek(index)
-            scene.draw(stored_step_view(record, query_points, sim, acquisition, len(replay)))
-            serializer.insert_sleep(seconds_per_step)
+            caption = step_caption(record, len(replay))
+            scene.draw(stored_step_view(record, query_points, sim, acquisition, len(replay)), caption)
+            serializer.insert_sleep(SECONDS_PER_STEP)
             metrics.append({"step": record.index, "auprc": record.metrics.auprc,
                             "discs_left": record.metrics.discs_left,
-                            "incision_candidates": int(len(record.proposal.incision_indices))})
+                            "incision_candidates": int(len(record.proposal.incision_indices)),
+                            "caption": caption})
         recording = serializer.serialize()
     finally:
         server.stop()
@@ -94,8 +121,8 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
     (folder / "recording.viser").write_bytes(recording)
     shutil.copyfile(VIEWER, folder / "index.html")
     title = f"{stored.info.scene} seed {stored.info.settings['scene_seed']}"
-    (folder / "demo.html").write_text(LAUNCHER.format(title=title))
+    (folder / "demo.html").write_text(LAUNCHER.format(title=title, steps=len(replay), last=len(replay) - 1))
     (folder / "demo.json").write_text(json.dumps(
         {"scene": stored.info.scene, "scene_seed": stored.info.settings["scene_seed"], "session": stored.id,
-         "acquisition": acquisition, "seconds_per_step": seconds_per_step, "steps": metrics}, indent=1))
+         "acquisition": acquisition, "seconds_per_step": SECONDS_PER_STEP, "steps": metrics}, indent=1))
     return ExportedDemo(folder, len(replay), len(recording))
