@@ -85,6 +85,8 @@ BAD_NUMBERS = {
     "datagen": {"--n": "0", "--seed": "x", "--retractions": "0", "--workers": "0", "--points": "0"},
     "demo-core": {"--grid": "2", "--steps": "0", "--members": "0", "--seed": "-1"},
     "dvrk-emulator": {"--rate": "0", "--max-speed": "-0.1", "--jaw-speed": "nan"},
+    "calibrate": {"--max-rms-mm": "0", "--inlier-threshold-mm": "-1", "--marker-radius-mm": "nan", "--settle": "-1",
+                  "--seed": "-2", "--wrong-detections": "0.9", "--depth-noise-mm": "-0.1", "--max-speed": "1"},
     "export": {"--session": "0"},
     "experiment": {"--trials": "0", "--steps": "0", "--seed": "-1", "--mc-samples": "1", "--em-iterations": "0",
                    "--plane-samples": "0", "--workers": "0", "--untrained-members": "0", "--time-budget-s": "-1"},
@@ -94,7 +96,8 @@ BAD_NUMBERS = {
 }
 """One out-of-range value for every numeric option of every command."""
 
-REQUIRED = {"datagen": ["--scene", TINY, "--n", "1", "--out", "{dir}/data_out"], "export": ["{dir}/s.db", "--out", "{dir}/demo"],
+REQUIRED = {"calibrate": ["--robot", "dvrk-emulator", "--out", "{dir}/c.json"],
+            "datagen": ["--scene", TINY, "--n", "1", "--out", "{dir}/data_out"], "export": ["{dir}/s.db", "--out", "{dir}/demo"],
             "train": ["--data", "{dir}/data", "--out", "{dir}/model"]}
 """What each command needs besides the option under test."""
 
@@ -124,6 +127,12 @@ CASES = [
     ("sim", "--scene", "sphere"),
     ("datagen", "--scene", "sphere", "--n", "1", "--out", "{dir}/data_out"),
     ("serve", "--robot", "dvrk", "--session", "{dir}/new.db"),
+    ("calibrate", "--robot", "dvrk", "--out", "{dir}/c.json", "--accept-plane"),  # no camera
+    ("calibrate", "--robot", "dvrk-emulator", "--realsense", "--out", "{dir}/c.json", "--accept-plane"),
+    ("calibrate", "--robot", "dvrk", "--recorded", "{dir}/data", "--scene", "box", "--out", "{dir}/c.json"),
+    ("calibrate", "--robot", "dvrk-emulator", "--out", "{dir}/missing/c.json", "--accept-plane"),
+    ("calibrate", "--robot", "dvrk-emulator", "--out", "{dir}/c.json"),  # no terminal: needs --accept-plane
+    ("calibrate", "--robot", "dvrk-emulator", "--out", "{dir}/c.json", "--marker-offset-mm", "1,2"),
     ("serve", "--robot", "dvrk", "--camera-calibration", "{dir}/missing.npy"),
     ("export", "{dir}/missing.db", "--out", "{dir}/demo"),
     ("export", "{dir}/s.db", "--session", "9", "--out", "{dir}/demo"),
