@@ -6,6 +6,8 @@ How a loop plugs in (what :class:`bro_console.console.controller.ConsoleControll
     console.show(view)                                   # every change of state (new step, proposal, gate)
     console.animate(tissue_vertices, arm_links=links)    # every solver frame of a retraction (cheap)
     console.refuse(cmd, "q* is not on the lifted side")  # the loop refused cmd: that tab shows why
+    console.show_stored(client_id, stored_view)          # step-through: that tab alone shows a stored step
+    console.camera.show(image, caption); console.arm.show(readout); console.status.show_progress(...)
 
 ``on_command`` is called from viser's worker threads, one call per operator action. It must not act on the
 loop there: the controller turns each command into a loop command and puts it into the loop's queue
@@ -34,8 +36,10 @@ from bro_console.console import operator_commands as oc
 from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
 from bro_console.console.estop import EmergencyStopLine
 from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard
-from bro_console.console.panels import DisplayCallbacks, OperatorPanel, StatusPanel, StepMetricsRow
+from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel
+from bro_console.console.panels import OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
+from bro_console.console.status_panels import ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, dock_left_column
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 
 
@@ -65,6 +69,8 @@ class Console:
         self._on_command = on_command
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
+        self._displays: dict[int, DisplayPanel] = {}
+        self._stored: dict[int, ConsoleScene] = {}  # tabs looking at a stored step: their shadowing scene
         self._history: dict[int, dict[str, np.ndarray]] = {}
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
@@ -73,10 +79,14 @@ class Console:
         self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
         self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
-        self.scene = ConsoleScene(self.server, options=scene_options)
+        self._scene_options = scene_options or SceneOptions()
+        self.scene = ConsoleScene(self.server, options=self._scene_options)
         self.status = StatusPanel(self.server)
+        self.camera = CameraPanel(self.server)
+        self.arm = ArmPanel(self.server)
+        dock_left_column(self.camera, self.arm, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
-        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator)
+        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer)
         self.scene.on_pick(self._pick)
         self.server.on_client_disconnect(self._remove_operator)
         self.host = host
@@ -99,7 +109,8 @@ class Console:
         return self.scene.view
 
     def show(self, view: ConsoleView) -> None:
-        """Draw ``view`` for every browser and bring every operator panel in line with it."""
+        """Draw the live ``view`` for every browser (a tab looking at a stored step keeps it) and bring every
+        panel in line with it."""
         with self._lock:
             self.scene.draw(view)
             layer = self.scene.layer or next(iter(view.layers))
@@ -107,7 +118,47 @@ class Console:
             self._metrics[view.step] = StepMetricsRow.of(view)
             self.status.show(view, layer, self._metrics)
             for panel in self._panels.values():
-                panel.show(view, layer)
+                panel.show(view)
+            for display in self._displays.values():
+                display.show(view, layer)
+
+    def show_stored(self, client_id: int, view: ConsoleView) -> None:
+        """Tab ``client_id`` alone shows the stored step ``view`` (its scene nodes shadow the live ones)."""
+        with self._lock:
+            display = self._displays.get(client_id)
+            client = self.server.get_clients().get(client_id)
+            if display is None or client is None:
+                return
+            scene = self._stored.get(client_id)
+            if scene is None:
+                scene = ConsoleScene(self.server, options=dataclasses.replace(
+                    self._scene_options, show_cloud=self.scene.cloud_visible, tissue_style=self.scene.tissue_style),
+                    scene=client.scene, clickable=False)
+                self._stored[client_id] = scene
+            hidden_arm = tuple(self.scene.handles.arm_links) if self.scene.view is not None else ()
+            scene.draw(dataclasses.replace(view, stored=True), layer=self._layer_for(view))
+            scene.hide_arm_links(hidden_arm)
+            display.show(dataclasses.replace(view, stored=True), self._layer_for(view), live=False)
+
+    def show_live(self, client_id: int) -> None:
+        """Tab ``client_id`` returns to the live view (its stored step's nodes are removed)."""
+        with self._lock:
+            scene = self._stored.pop(client_id, None)
+            if scene is not None:
+                scene.remove()
+            display = self._displays.get(client_id)
+            if display is not None:
+                display.back_to_live()
+
+    def showing_stored(self, client_id: int) -> int | None:
+        """The stored step tab ``client_id`` looks at, or None when it shows the live view."""
+        with self._lock:
+            scene = self._stored.get(client_id)
+            return None if scene is None or scene.view is None else scene.view.step
+
+    def _layer_for(self, view: ConsoleView) -> str:
+        layer = self.scene.layer
+        return layer if layer in view.layers else next(iter(view.layers))
 
     def animate(self, tissue_vertices: np.ndarray, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
         """One animation frame of a retraction: move the tissue surface (and the arm), nothing else.
@@ -138,22 +189,62 @@ class Console:
             self.scene.set_layer(name)
             if self.scene.view is not None:
                 self.status.show(self.scene.view, name, self._metrics)
-            for panel in self._panels.values():
-                panel.select_layer(name)
+            for scene in self._stored.values():
+                if scene.view is not None and name in scene.view.layers:
+                    scene.set_layer(name)
+            for display in self._displays.values():
+                display.select_layer(name)
 
     def set_cloud_visible(self, visible: bool) -> None:
         """Show or hide the observed cloud, for every browser."""
         with self._lock:
-            self.scene.set_cloud_visible(visible)
-            for panel in self._panels.values():
-                panel.show_cloud.value = visible  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
+            for scene in (self.scene, *self._stored.values()):
+                scene.set_cloud_visible(visible)
+            for display in self._displays.values():
+                display.set_cloud(visible)
+
+    def set_tissue_style(self, style: str) -> None:
+        """Draw the tissue as a wireframe, a translucent shell or not at all, for every browser."""
+        with self._lock:
+            for scene in (self.scene, *self._stored.values()):
+                scene.set_tissue_style(style)
+            for display in self._displays.values():
+                display.set_tissue(style)
+
+    def camera_preset(self, client_id: int, preset: str) -> None:
+        """Move tab ``client_id``'s camera to ``preset`` ("operator" or "top")."""
+        client = self.server.get_clients().get(client_id)
+        if client is None or self.scene.view is None:
+            return
+        eye, target = self.scene.framing(preset)
+        with client.atomic():
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = eye
+            client.camera.look_at = target
+
+    def _add_display(self, client: viser.ClientHandle) -> None:
+        client_id = client.client_id
+        callbacks = DisplayCallbacks(self.set_layer, self.set_cloud_visible, self.set_tissue_style,
+                                     self._request_step, self.camera_preset)
+        with self._lock:
+            self._displays[client_id] = DisplayPanel(
+                client, callbacks=callbacks, view=self.scene.view, layer=self.scene.layer,
+                cloud_visible=self.scene.cloud_visible, tissue_style=self.scene.tissue_style)
+
+    def _request_step(self, client_id: int, step: int) -> None:
+        """Step-through is display-only: any tab (viewer or operator) may look at a stored step."""
+        view = self.scene.view
+        self._on_command(oc.ShowStep(client_id, 0 if view is None else view.step, target_step=step))
+
+    def _add_viewer(self, client: viser.ClientHandle) -> None:
+        self._add_display(client)
 
     def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
         client_id = client.client_id
+        self._add_display(client)
         with self._lock:
             panel = OperatorPanel(client, emit=lambda command: self._emit(client_id, command),
-                                  display=DisplayCallbacks(self.set_layer, self.set_cloud_visible),
-                                  view=self.scene.view, layer=self.scene.layer, history=self._history)
+                                  view=self.scene.view, history=self._history)
             self._panels[client_id] = panel
 
         # The E-STOP skips viser's worker pool: an async callback runs on the event loop and only hands
@@ -187,6 +278,8 @@ class Console:
     def _remove_operator(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._panels.pop(client.client_id, None)
+            self._displays.pop(client.client_id, None)
+            self._stored.pop(client.client_id, None)  # its nodes went with the connection
 
     def _pick(self, client_id: int, index: int) -> None:
         with self._lock:

@@ -5,13 +5,16 @@ console's callbacks run on viser's worker threads and only put commands into the
 (:mod:`bro_console.loop.shared_state`) and read its snapshots: a decision is validated by the loop thread
 and a refusal's reason goes back to the tab that sent it; nothing reaches the robot until the loop thread
 accepts an approval. The emergency stop is handled directly in the callback, never queued. Loop events
-arrive on the event bus's thread and only mark the view dirty; the ``console-refresh`` thread redraws;
-the ``console-animation`` thread replays a retraction's frames on its own timer. The controller's own
-shared fields (the fault text, the records seen, whether an operator is browsing) are touched under its
-lock only.
+arrive on the event bus's thread and only mark the view dirty; the ``console-refresh`` thread redraws
+(and keeps the progress line, the camera image and the arm panel current); the ``console-animation``
+thread draws a simulated retraction's load steps as the solver settles them. The controller's own shared
+fields (the fault text, the records seen, the decision-time map) are touched under its lock only.
 
 Step-through: ``ShowStep`` shows a stored step (from the session store, or the loop's own records when
-there is no store) without re-running anything; the next loop event brings the live view back.
+there is no store) to the tab that asked, without re-running anything; other tabs stay live.
+
+Decision-time map: at the incision gate the heat map is this step's posterior (the loop's "posterior"
+event, after the update with this step's observation), and the cloud is this step's.
 """
 
 from __future__ import annotations
@@ -28,8 +31,10 @@ import numpy as np
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
+from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.camera.frames import CameraPose
-from bro_console.console.view_state import ACQUISITION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh, ConsoleView
+from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh,
+                                            ConsoleView)
 from bro_console.camera.observed_world import ObservedWorld
 from bro_console.loop.engine import DECISION_TIMEOUT_S, DissectionLoop
 from bro_console.loop.events import LoopEvent
@@ -37,8 +42,11 @@ from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposa
 from bro_console.loop.shared_state import LoopSnapshot, ResetStop
 from bro_console.records import StepRecord
 from bro_console.robot.arm_mesh import ArmMesh
-from bro_console.robot.driver import RetractionMotion, SimulatedBackend
+from bro_console.core.retraction import RetractionPlane
+from bro_console.robot.driver import MotionFrame, SimulatedBackend
 from bro_console.robot.sim_driver import SimDriver
+from bro_console.robot.status import read_arm
+from bro_console.robot.trajectory import default_grasp_point
 from bro_console.sim.dissection import SimulatedDissection
 
 LOG = logging.getLogger(__name__)
@@ -93,12 +101,15 @@ class ConsoleController:
         self._lock = threading.RLock()
         self._records: dict[int, StepRecord] = {}
         self._fault: str | None = None
-        self._browsing = False  # an operator is looking at a stored step: live updates wait
+        self._decision_map: tuple[int, dict[str, np.ndarray], np.ndarray] | None = None  # (step, layers, cloud)
+        self._observed_cloud: np.ndarray | None = None
         self._thread: threading.Thread | None = None
         self._helpers: tuple[threading.Thread, ...] = ()
         self._dirty = threading.Event()
         self._closed = threading.Event()
-        self._motions: queue.Queue[RetractionMotion] = queue.Queue(maxsize=1)
+        self._motions: queue.Queue[MotionFrame] = queue.Queue(maxsize=1)
+        self.progress = ProgressFeed()
+        self.camera_feed = CameraFeed()
         self._unsubscribe = loop.subscribe(self._on_event)
         self._camera = self._camera_pose()
 
@@ -155,12 +166,12 @@ class ConsoleController:
         """The view before the first step: the prior map and the initial proposal."""
         vertices, faces = self._tissue()
         q = self.loop.query_points
-        mu, cov = self.loop.sbhm.predict(q, n_samples=100, rng=np.random.default_rng(0))
-        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        return ConsoleView(step=0, tissue_vertices=vertices, tissue_faces=faces, query_points=q,
-                           layers={POSTERIOR_MEAN: mu, POSTERIOR_STD: std, ACQUISITION: np.zeros(len(q))},
+        sbhm = self.loop.sbhm
+        layers = {POSTERIOR_MEAN: sbhm.predict_mean(q), POSTERIOR_STD: sbhm.predict_std(q),
+                  ACQUISITION: np.zeros(len(q))}  # exact moments: no Monte-Carlo texture on a blank map
+        return ConsoleView(step=0, tissue_vertices=vertices, tissue_faces=faces, query_points=q, layers=layers,
                            arm_links=self._arm(), camera=self._camera, status=status, mode=self.loop.mode,
-                           acquisition_function=self.loop.acquisition)
+                           acquisition_function=self.loop.acquisition, prior=True)
 
     def live_view(self) -> ConsoleView:
         """What the loop is doing now: the last step's map with the pending proposal, if any."""
@@ -178,7 +189,8 @@ class ConsoleController:
             view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
                            lifted_mask=proposal.lifted_mask, pending_gate="retraction")
         elif isinstance(proposal, IncisionProposal):
-            view = replace(view, incision_candidates=proposal.indices, pending_gate="incision")
+            view = replace(self._at_decision_time(view, step), incision_candidates=proposal.indices,
+                           pending_gate="incision")
         elif (requested := self._cut_requested()) is not None:
             view = replace(view, incision_candidates=requested, pending_gate="incision")
         elif last is None and self.loop.next_retraction is not None:
@@ -190,7 +202,28 @@ class ConsoleController:
                            retraction_plane=snap.executing.plane.as_tuple(), lifted_mask=snap.executing.lifted_mask)
             if proposal is None:
                 view = replace(view, incision_candidates=np.zeros(0, np.int64))
-        return view
+        return self._with_grasp(view)
+
+    def _at_decision_time(self, view: ConsoleView, step: int) -> ConsoleView:
+        """``view`` with this step's posterior and cloud, once the loop has updated the map with them."""
+        with self._lock:
+            fresh = self._decision_map
+        if fresh is None or fresh[0] != step:
+            return view
+        _, layers, cloud = fresh
+        return replace(view, layers={**view.layers, **layers}, cloud_points=cloud, cloud_colors=None, prior=False)
+
+    def _with_grasp(self, view: ConsoleView) -> ConsoleView:
+        """Add where the arm will grasp for the retraction shown: the far edge of the lifted side on the
+        tissue surface (the trajectory stage applies the same rule to the cloud it sees at approval)."""
+        if view.retraction_plane is None or view.pending_gate != "retraction":
+            return view  # once approved, the arm has grasped: the preview is over
+        a, b, c = view.retraction_plane
+        try:
+            grasp = default_grasp_point(view.tissue_vertices, RetractionPlane((a, b), c))
+        except ValueError:  # the plane lifts no tissue: no grasp to show
+            return view
+        return replace(view, grasp_point=grasp)
 
     def _cut_requested(self) -> np.ndarray | None:
         """Query-point indices of an incision the driver handed to the operator, or None."""
@@ -233,28 +266,45 @@ class ConsoleController:
         return f"finished after {steps} steps ({why}){discs}"
 
     def refresh(self) -> None:
-        """Redraw the live view for every browser (unless someone is stepping through stored steps)."""
+        """Redraw the live view for every browser (a tab looking at a stored step keeps it) and the panels."""
         with self._lock:
-            if self._browsing:
-                return
             try:
                 self.console.show(self.live_view())
+                self.refresh_panels()
             except Exception:  # drawing must never take the loop down
                 LOG.exception("console refresh failed")
 
+    def refresh_panels(self) -> None:
+        """The progress line, the camera image (when a new frame or proposal came) and the arm panel."""
+        stage = self.progress.current()
+        if stage is None:
+            self.console.status.show_progress(None, 0.0)
+        else:
+            self.console.status.show_progress(stage.label, stage.elapsed_s(), stage.fraction)
+        picture = self.camera_feed.image_if_changed(self.console.view)
+        if picture is not None:
+            self.console.camera.show(*picture)
+        self.console.arm.show(read_arm(self.loop.driver, self.loop.kinematics, self.fault))
+
     def _refresher(self) -> None:
         # Events only mark the view dirty; this thread draws the newest state, so a burst of events
-        # costs one redraw, not a backlog that lags behind the loop.
+        # costs one redraw, not a backlog that lags behind the loop. Between events it keeps the
+        # progress line and the arm panel live (5 Hz) and follows a real (or emulated) arm as it moves.
         while not self._closed.is_set():
             if self._dirty.wait(timeout=0.2):
                 self._dirty.clear()
                 self.refresh()
-            elif self.loop.state == "retracting" and not isinstance(self.loop.driver, SimulatedBackend):
-                self._move_arm()  # a real (or emulated) arm: follow its measured joints while it moves
+                continue
+            try:
+                if self.loop.state == "retracting" and not isinstance(self.loop.driver, SimulatedBackend):
+                    self._move_arm()
+                self.refresh_panels()
+            except Exception:
+                LOG.exception("console panel refresh failed")
 
     def _move_arm(self) -> None:
         view = self.console.view
-        if view is None or self._browsing:
+        if view is None:
             return
         try:
             self.console.animate(view.tissue_vertices, arm_links=self._arm())
@@ -270,51 +320,53 @@ class ConsoleController:
             if event.kind == "step":
                 record = event.data["record"]
                 self._records[record.index] = record
-                self._browsing = False  # the loop moved on: show it
                 if isinstance(self.world, ObservedWorld):  # not simulated: show what the camera saw
                     self.world.update(record.cloud)
-            browsing = self._browsing
-        if event.kind == "state" and event.data.get("state") == "observing" and not browsing:
-            self._queue_animation()
-        if event.kind in ("step", "proposal", "state", "fault", "finished"):
+            elif event.kind == "posterior":
+                visible = np.asarray(event.data["visible"], dtype=bool)
+                layers = {POSTERIOR_MEAN: np.asarray(event.data["mu"]),
+                          POSTERIOR_STD: np.sqrt(np.maximum(np.asarray(event.data["cov_diag"]), 0.0)),
+                          OCCLUSION: (~visible).astype(np.float64)}
+                cloud = self._observed_cloud
+                self._decision_map = (event.step, layers, cloud) if cloud is not None else None
+            elif event.kind == "observation":
+                self._observed_cloud = np.asarray(event.data["cloud"])
+        if event.kind == "observation":
+            self.camera_feed.on_frame(event.data["frame"])
+        if event.kind == "state":
+            self.progress.on_state(str(event.data.get("state")))
+        if event.kind in ("step", "proposal", "state", "fault", "finished", "observation"):
             self._dirty.set()
 
     def refresh_soon(self) -> None:
         """Ask for a redraw from any thread (e.g. when the driver hands an incision to the operator)."""
         self._dirty.set()
 
-    def _queue_animation(self) -> None:
-        """Hand the retraction that just finished (simulation only) to the animation thread; a newer one
-        replaces one still waiting."""
-        motion = self.loop.driver.last_motion() if isinstance(self.loop.driver, SimulatedBackend) else None
-        if motion is None:
-            return
+    def _on_motion_frame(self, frame: MotionFrame) -> None:
+        """A load step settled (the solver's thread): hand the newest to the animation thread."""
+        self.progress.on_load_step(frame.index, frame.count)
         try:
-            self._motions.get_nowait()
+            self._motions.get_nowait()  # a newer frame replaces one not drawn yet
         except queue.Empty:
             pass
-        self._motions.put_nowait(motion)
+        self._motions.put_nowait(frame)
 
-    def _animator(self, frame_s: float = 0.08) -> None:
-        """Play each queued retraction's load steps, the arm following the carry waypoints.
-
-        The quasi-static solve returns all its load-step states at once, so the tissue is animated from
-        rest to the held shape right after the solve rather than while it runs.
-        """
+    def _animator(self) -> None:
+        """Draw each load step of a simulated retraction as the solver settles it, the arm following the
+        carry waypoints: the tissue moves while the solve goes on."""
         while not self._closed.is_set():
             try:
-                motion = self._motions.get(timeout=0.2)
+                frame = self._motions.get(timeout=0.2)
             except queue.Empty:
                 continue
-            for frame, joints in zip(motion.tissue_frames, motion.arm_joints):
-                if self._closed.is_set() or self._motions.qsize():
-                    break
-                arm = None if joints is None else arm_link_meshes(self.arm, joints, motion.jaw_rad)
-                try:
-                    self.console.animate(frame, arm_links=arm)
-                except ValueError:  # the view on screen is not this tissue (e.g. a stored step)
-                    break
-                self._closed.wait(frame_s)
+            arm = None if frame.arm_joints is None else arm_link_meshes(self.arm, frame.arm_joints, frame.jaw_rad)
+            try:
+                self.console.animate(frame.tissue, arm_links=arm)
+                self.refresh_panels()
+            except ValueError:  # the view on screen is not this tissue
+                pass
+            except Exception:
+                LOG.exception("console animation failed")
 
     # ------------------------------------------------------------------ commands
     def on_command(self, command: oc.OperatorCommand) -> None:
@@ -387,10 +439,9 @@ class ConsoleController:
                                             incision_indices=tuple(sorted(chosen))))
 
     def _show_step(self, command: oc.ShowStep) -> None:
-        if command.target_step == self.loop.step_index:
-            with self._lock:
-                self._browsing = False
-            self.refresh()  # back to the live step
+        """Show the tab that asked a stored step (display only: nothing is re-run, other tabs stay live)."""
+        if command.target_step >= self.loop.step_index:
+            self.console.show_live(command.client_id)
             return
         record = self.records.get(command.target_step)
         if record is None and self.store is not None and self.loop.session_id is not None:
@@ -401,10 +452,9 @@ class ConsoleController:
         if record is None:
             self.console.refuse(command, f"there is no stored step {command.target_step}")
             return
-        with self._lock:
-            self._browsing = True
-            self.console.show(self._record_view(record, None, f"showing stored step {record.index} (nothing re-run); "
-                                                f"step {self.loop.step_index} is live"))
+        view = self._record_view(record, None, f"showing stored step {record.index} (nothing re-run); "
+                                                f"step {self.loop.step_index} is live")
+        self.console.show_stored(command.client_id, replace(view, arm_links=()))
 
     # ------------------------------------------------------------------ running
     def start(self) -> None:
@@ -413,6 +463,8 @@ class ConsoleController:
         self._helpers = (threading.Thread(target=self._refresher, name="console-refresh", daemon=True),
                          threading.Thread(target=self._animator, name="console-animation", daemon=True))
         self._thread = threading.Thread(target=self._run, name="dissection-loop", daemon=True)
+        if isinstance(self.loop.driver, SimulatedBackend):
+            self.loop.driver.stream_motion(self._on_motion_frame)
         for thread in (*self._helpers, self._thread):
             thread.start()
 
@@ -450,6 +502,8 @@ class ConsoleController:
             self.loop.emergency_stop()
         self._closed.set()
         self._unsubscribe()
+        if isinstance(self.loop.driver, SimulatedBackend):
+            self.loop.driver.stream_motion(None)
         deadline = time.monotonic() + timeout_s
         threads = (*self._helpers, *(() if self._thread is None else (self._thread,)))
         for thread in threads:

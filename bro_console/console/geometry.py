@@ -227,3 +227,50 @@ def grid_raster(query_points: np.ndarray, *, pixels_per_cell: int = 8) -> tuple[
     near = np.all(np.abs(centres - q[nearest]) <= spacing * 0.5 + 1e-9, axis=1)
     index = np.where(near, nearest, -1).reshape(h, w)
     return index, xy_min, xy_max
+
+
+def pull_arc(grasp: np.ndarray, plane: tuple[float, float, float], z0: float, *, angle: float = np.pi / 2,
+             n: int = 12) -> np.ndarray:
+    """The path of the grasp point when the lifted side folds ``angle`` about the hinge line.
+
+    With n = (a, b, 0) the plane's normal, d = n . g - c the grasp's distance from the hinge and
+    t = g_z - z0 its height, the grasp at fold angle theta is
+    h + d (cos theta n + sin theta z) + t (-sin theta n + cos theta z), h the hinge foot on S: a quarter
+    circle up and back over the hinge (the goal shape of SPEC section 5, drawn for its grasp point).
+
+    Args:
+        grasp: (3,) metres, scene frame, on the lifted side.  plane: (a, b, c), (a, b) a unit vector.
+        z0: height of S.  angle: fold angle, rad.  n: segments.
+
+    Returns:
+        (n + 1, 3) float64 points from the grasp to its folded position.
+    """
+    g = np.asarray(grasp, dtype=np.float64)
+    a, b, c = plane
+    normal = np.array([a, b, 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    d = float(normal[:2] @ g[:2] - c)
+    t = float(g[2] - z0)
+    foot = np.array([*(g[:2] - d * normal[:2]), z0])
+    theta = np.linspace(0.0, angle, n + 1)[:, None]
+    return foot + d * (np.cos(theta) * normal + np.sin(theta) * up) + t * (-np.sin(theta) * normal + np.cos(theta) * up)
+
+
+def framing(lo: np.ndarray, hi: np.ndarray, z0: float, away_from_xy: np.ndarray | None = None,
+            *, top: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A camera (eye, look-at target) that frames the footprint [lo, hi] on S.
+
+    The eye is above and to the side of the footprint, on the side opposite ``away_from_xy`` (the arm's
+    base, so the arm stands behind the tissue rather than in front of the view); from -y when that is
+    None. ``top`` looks straight down.
+    """
+    extent = float(np.max(hi - lo))
+    centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z0])
+    if top:
+        return centre + np.array([0.0, -1e-3 * extent, 1.5 * extent]), centre
+    side = np.array([0.0, -1.0])
+    if away_from_xy is not None:
+        offset = centre[:2] - np.asarray(away_from_xy, dtype=np.float64)
+        if np.linalg.norm(offset) > 1e-9:
+            side = offset / np.linalg.norm(offset)
+    return centre + np.array([*(0.85 * extent * side), 0.95 * extent]), centre

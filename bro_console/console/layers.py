@@ -25,15 +25,32 @@ class LayerStyle:
     colormap: str
     vmin: float | None = None
     vmax: float | None = None
+    info: str = ""
 
 
 LAYER_STYLES: dict[str, LayerStyle] = {
-    vs.POSTERIOR_MEAN: LayerStyle("Posterior mean p(attached)", "viridis", 0.0, 1.0),
-    vs.POSTERIOR_STD: LayerStyle("Posterior std", "magma"),
-    vs.ACQUISITION: LayerStyle("Acquisition value", "plasma"),
-    vs.CLASSIFIER_VOTES: LayerStyle("Classifier votes (fraction attached)", "viridis", 0.0, 1.0),
-    vs.OCCLUSION: LayerStyle("Occluded", "Greys", 0.0, 1.0),
-    vs.GROUND_TRUTH: LayerStyle("Ground-truth attachment", "Reds", 0.0, 1.0),
+    vs.POSTERIOR_MEAN: LayerStyle(
+        "Posterior mean p(attached)", "viridis", 0.0, 1.0,
+        "The SBHM's probability that the tissue is attached at each query point (probit approximation, SPEC "
+        "section 2). Unitless, 0 to 1; 0.5 means the map does not know."),
+    vs.POSTERIOR_STD: LayerStyle(
+        "Std of p(attached) over posterior weight samples", "magma", 0.0, 0.5,
+        "How unsure the map is: the standard deviation of p(attached) when the SBHM's weights are drawn "
+        "from their posterior (the diagonal of Sigma_f the acquisition uses). Unitless, 0 to 0.5 (0.5: "
+        "a fair coin)."),
+    vs.ACQUISITION: LayerStyle(
+        "Acquisition value", "plasma", None, None,
+        "The acquisition function's score that chose this step's q* (its maximum); in the function's own "
+        "units, scaled to this step's range."),
+    vs.CLASSIFIER_VOTES: LayerStyle(
+        "Classifier votes (fraction attached)", "viridis", 0.0, 1.0,
+        "The fraction of ensemble members that labelled the point attached at this step (points the camera "
+        "did not see have no vote: 0)."),
+    vs.OCCLUSION: LayerStyle(
+        "Occluded", "Greys", 0.0, 1.0, "1 where the classifier ensemble called the point occluded at this step."),
+    vs.GROUND_TRUTH: LayerStyle(
+        "Ground-truth attachment", "Reds", 0.0, 1.0,
+        "The simulator's truth: 1 where the tissue is attached (never shown to the planner)."),
 }
 
 
@@ -83,13 +100,14 @@ def _render_colorbar(style: LayerStyle, lo: float, hi: float, width_px: int, hei
     from matplotlib.colorbar import ColorbarBase
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
 
     dpi = 100
     fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
-    ax = fig.add_axes((0.05, 0.36, 0.9, 0.28))
+    ax = fig.add_axes((0.09, 0.36, 0.82, 0.28))  # room either side for the end ticks' labels
     ColorbarBase(ax, cmap=matplotlib.colormaps[style.colormap], norm=Normalize(lo, hi), orientation="horizontal")
     ax.xaxis.set_major_locator(MaxNLocator(5))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _pos: f"{x:.3g}"))
     ax.tick_params(labelsize=8, length=2, pad=1)
     ax.set_title(style.label, fontsize=9, pad=4)
     buf = io.BytesIO()

@@ -1,9 +1,10 @@
-"""The console's GUI: a read-only status panel every browser sees, and the operator's control panel.
+"""The operator's control panel (the read-only panels are in ``status_panels.py``, the display controls every
+browser gets in ``display_panel.py``).
 
 The operator panel is built per client (``client.gui``) and only for a client that presented the operator
 token (see ``access.py``). Its controls never act themselves: each one emits a typed
-:class:`~bro_console.console.operator_commands.OperatorCommand` to the callback the caller gave, except the
-display-only ones (layer, cloud toggle), which call the display callbacks. Nothing here talks to the robot.
+:class:`~bro_console.console.operator_commands.OperatorCommand` to the callback the caller gave. Nothing
+here talks to the robot.
 
 Interaction model (what each control may do, by the state on screen)::
 
@@ -29,15 +30,13 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
 import viser
-from viser import uplot
 
 from bro_console.console import operator_commands as oc
-from bro_console.console.layers import colorbar_image, layer_style
+from bro_console.console.layers import layer_style
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTERIOR_MEAN, POSTERIOR_STD,
                                             ConsoleView)
@@ -48,93 +47,23 @@ PLANE_COMMIT_DELAY_S = 1.5
 """Typed plane values are committed this long after the last keystroke (or at once with Apply plane)."""
 
 
-class StatusPanel:
-    """Server-scoped, read-only: the status line, the colour-bar legend of the layer shown, and the metrics
-    over the steps (AUPRC and discs left in simulation, map entropy always).
-
-    Args:
-        server: the viser server (every browser sees this panel).
-    """
-
-    def __init__(self, server: viser.ViserServer) -> None:
-        with server.gui.add_folder("Status", order=-950):
-            self.status = server.gui.add_markdown("Waiting for the first step.")
-            self.legend = server.gui.add_image(np.full((72, 320, 3), 255, dtype=np.uint8), format="png")
-        with server.gui.add_folder("Metrics over steps", order=20, expand_by_default=False):
-            self.metrics = server.gui.add_uplot(
-                (np.zeros(1), np.zeros(1), np.zeros(1)),
-                (uplot.Series(label="step"), uplot.Series(label="AUPRC", stroke="#1f77b4", width=2),
-                 uplot.Series(label="entropy (bits)", stroke="#d62728", width=2)),
-                scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(range=(0.0, 1.0))},
-                aspect=1.6)
-            self.discs = server.gui.add_markdown("")
-        self._legend_shown: np.ndarray | None = None
-
-    def show(self, view: ConsoleView, layer: str, history: Mapping[int, StepMetricsRow]) -> None:
-        """Show the status of ``view``, the legend of ``layer`` (a key of ``view.layers``) and ``history``."""
-        line = f"**Step {view.step}** of {view.newest_step}"
-        self.status.content = f"{line}  \n{view.status}" if view.status else line
-        legend = colorbar_image(layer_style(layer), view.layers[layer])
-        if legend is not self._legend_shown:  # cached images are shared: identity means unchanged
-            self.legend.image = legend
-            self._legend_shown = legend
-        steps = sorted(history)
-        rows = [history[s] for s in steps]
-        self.metrics.data = (np.array(steps, dtype=np.float64),
-                             np.array([np.nan if r.auprc is None else r.auprc for r in rows]),
-                             np.array([np.nan if r.entropy_bits is None else r.entropy_bits for r in rows]))
-        discs = [f"{s}: {r.discs_left}" for s, r in zip(steps, rows) if r.discs_left is not None]
-        self.discs.content = ("Attached discs left, per step: " + ", ".join(discs)) if discs else ""
-
-
-@dataclass(frozen=True)
-class StepMetricsRow:
-    """The metrics of one step the status panel plots (None where unknown)."""
-
-    auprc: float | None
-    discs_left: int | None
-    entropy_bits: float | None
-
-    @classmethod
-    def of(cls, view: ConsoleView) -> "StepMetricsRow":
-        return cls(view.auprc, view.discs_left, view.map_entropy_bits)
-
-
-@dataclass
-class DisplayCallbacks:
-    """What the operator panel calls for display-only changes (they move nothing).
-
-    Attributes:
-        set_layer: show heat-map layer ``name``.
-        set_cloud_visible: show or hide the observed cloud.
-    """
-
-    set_layer: Callable[[str], None]
-    set_cloud_visible: Callable[[bool], None]
-
-
 class OperatorPanel:
     """The control panel of one operator's browser tab.
 
     Args:
         client: the operator's client handle (controls are local to this tab).
         emit: receives every :class:`OperatorCommand` this tab issues.
-        display: display-only callbacks.
-        view: the view on screen when the panel is built (None: before the first step).
-        layer: the heat-map layer shown.
+        view: the live view when the panel is built (None: before the first step).
         history: step -> that step's layers (the inspector's history; shared, owned by the caller).
     """
 
-    def __init__(self, client: viser.ClientHandle, *, emit: oc.CommandCallback, display: DisplayCallbacks,
-                 view: ConsoleView | None, layer: str | None,
+    def __init__(self, client: viser.ClientHandle, *, emit: oc.CommandCallback, view: ConsoleView | None,
                  history: Mapping[int, Mapping[str, np.ndarray]]) -> None:
         self._client = client
         self._emit = emit
-        self._display = display
         self._view = view
         self._history = history
         self._inspected: int | None = None
-        self._layer_by_label: dict[str, str] = {}
         self._shown_id: tuple[int, int] | None = None  # the proposal whose values fill the plane fields
         self._decided: tuple[int, int] | None = None  # the proposal this tab last approved or skipped
         self._typing: threading.Timer | None = None  # the pending commit of typed plane values
@@ -173,19 +102,12 @@ class OperatorPanel:
             self.stop = gui.add_button("Stop session", icon=viser.Icon.PLAYER_STOP)
             self.mode = gui.add_dropdown("Mode", oc.MODES, initial_value="supervised")
             self.acquisition = gui.add_dropdown("Acquisition", ACQUISITION_FUNCTIONS, initial_value="ei")
-        with gui.add_folder("View", order=-700):
-            self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",))
-            self.show_cloud = gui.add_checkbox("Observed cloud", True)
-        with gui.add_folder("Step-through", order=-600):
-            self.step = gui.add_slider("Step", 0, 1, 1, 0)
-            self.previous = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT)
-            self.next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
-        with gui.add_folder("Inspector", order=-500):
+        with gui.add_folder("Inspector", order=-450):
             self.inspector = gui.add_markdown("Click the tissue or the surface to inspect a query point.")
 
         self._wire()
         if view is not None:
-            self.show(view, layer or next(iter(view.layers)))
+            self.show(view)
 
     def _command(self, make: Callable[[int, int], oc.OperatorCommand]) -> None:
         step = self._view.step if self._view is not None else 0
@@ -245,29 +167,6 @@ class OperatorPanel:
         self.plane_angle.on_update(typed)
         self.plane_offset.on_update(typed)
 
-        @self.layer.on_update
-        def _(event: viser.GuiEvent) -> None:
-            name = self._layer_by_label.get(self.layer.value)
-            if user(event) and self._view is not None and name in self._view.layers:
-                self._display.set_layer(name)
-
-        @self.show_cloud.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if user(event):
-                self._display.set_cloud_visible(self.show_cloud.value)
-
-        def go_to(target: int) -> None:
-            if self._view is not None and 0 <= target <= self._view.newest_step:
-                self._command(lambda c, s: oc.ShowStep(c, s, target_step=target))
-
-        @self.step.on_update
-        def _(event: viser.GuiEvent) -> None:
-            if user(event):
-                go_to(int(self.step.value))
-
-        self.previous.on_click(lambda _e: go_to(self._view.step - 1) if self._view is not None else None)
-        self.next.on_click(lambda _e: go_to(self._view.step + 1) if self._view is not None else None)
-
     def _confirm_autonomous(self) -> None:
         """Ask before switching to autonomous: the robot would execute every proposal without approval."""
         self.mode.value = "supervised"  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
@@ -322,19 +221,10 @@ class OperatorPanel:
         self._command(lambda c, s: oc.PickQueryPoint(c, s, index=index, gate=view.pending_gate, edit=edit,
                                                      proposal_id=view.proposal_id))
 
-    def show(self, view: ConsoleView, layer: str) -> None:
-        """Bring the controls in line with ``view``; typed plane values are kept while the same proposal
-        stays on screen (a redraw never eats what the operator is typing)."""
+    def show(self, view: ConsoleView) -> None:
+        """Bring the controls in line with the live ``view``; typed plane values are kept while the same
+        proposal stays on screen (a redraw never eats what the operator is typing)."""
         self._view = view
-        self._layer_by_label = {layer_style(name).label: name for name in view.layers}
-        labels = tuple(self._layer_by_label)
-        if self.layer.options != labels:
-            self.layer.options = labels
-        self.select_layer(layer)
-        self.step.max = max(view.newest_step, 1)
-        self.step.value = view.step  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-        self.previous.disabled = view.step == 0
-        self.next.disabled = view.step >= view.newest_step
         if view.mode is not None:
             self.mode.value = view.mode  # type: ignore[misc, assignment]  # viser's value setter; mypy reads it as read-only
         if view.acquisition_function in ACQUISITION_FUNCTIONS:
@@ -369,10 +259,6 @@ class OperatorPanel:
         self.notice.visible = self.dismiss.visible = True
         self._decided = None  # a refused decision may be made again
 
-    def select_layer(self, name: str) -> None:
-        """Show ``name`` as the selected heat-map layer (display only; emits nothing)."""
-        self.layer.value = layer_style(name).label  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-
     def inspect(self, index: int) -> None:
         """Show query point ``index``'s values at this step and its history over the steps seen so far."""
         if self._view is None or not 0 <= index < self._view.n_query_points:
@@ -388,7 +274,7 @@ class OperatorPanel:
             rows.append(f"| {step} | {' | '.join(cells)} |")
         current = ", ".join(f"{layer_style(n).label}: {_fmt(v, index)}" for n, v in view.layers.items())
         self.inspector.content = (
-            f"**Query point {index}** at ({q[0]:.1f}, {q[1]:.1f}) mm  \n{current}\n\n"
+            f"**Point at ({q[0]:.1f}, {q[1]:.1f}) mm** (query point #{index})  \n{current}\n\n"
             "| step | mean | std | acq. | votes |\n|---|---|---|---|---|\n" + "\n".join(rows))
 
 
@@ -405,23 +291,31 @@ def _point_mm(view: ConsoleView, index: int | None) -> str:
     return f"({x:.1f}, {y:.1f}) mm"
 
 
+def _mm(point: np.ndarray) -> str:
+    return f"({point[0] * 1000:.1f}, {point[1] * 1000:.1f}) mm"
+
+
 def _proposal_text(view: ConsoleView) -> str:
-    """What Approve will do now, in words and millimetres."""
+    """What Approve will do now, in words and millimetres (scene frame)."""
     who = "**operator override**" if view.overridden else "planner's proposal"
     if view.executing and view.retraction_plane is not None:
         return (f"**Executing** the approved retraction: exposing q* at {_point_mm(view, view.acquisition_index)}. "
-                "The star and plane show the plan being carried out.")
+                "The star, the green grasp and arrow and the blue region show the plan being carried out.")
     if view.pending_gate == "incision":
         n = len(view.incision_candidates)
-        action = f"cut at the **{n} pink points**" if n else "cut nothing (no candidate; Skip ends the gate)"
-        return f"**Incision** ({who}): Approve will {action}; Skip cuts nothing."
+        action = f"cut at the **{n} magenta points**" if n else "cut nothing (no candidate; Skip ends the gate)"
+        return (f"**Incision** ({who}): Approve will {action}; Skip cuts nothing. The map shown is this step's, "
+                "updated with the observation just made.")
     if view.pending_gate == "retraction" and view.retraction_plane is not None:
         a, b, c = view.retraction_plane
         angle = math.degrees(math.atan2(b, a))
-        lifted = "" if view.lifted_mask is None else f"; {int(np.count_nonzero(view.lifted_mask))} query points lift"
-        return (f"**Retraction** ({who}): Approve will grasp the far edge of the tissue beyond the line "
-                f"at {angle:.1f} deg, offset {c * 1000:.1f} mm, and fold it up 90 deg to expose q* (gold star) at "
-                f"{_point_mm(view, view.acquisition_index)}{lifted}. Skip observes without moving.")
+        lifted = "" if view.lifted_mask is None else f" ({int(np.count_nonzero(view.lifted_mask))} query points)"
+        grasp = "the far edge of the blue region" if view.grasp_point is None else \
+            f"the tissue at {_mm(view.grasp_point)} (green ball)"
+        return (f"**Retraction** ({who}): Approve will grasp {grasp}, pull it along the green arrow and fold "
+                f"the blue region{lifted} up 90 deg about the hinge line at {angle:.1f} deg, offset "
+                f"{c * 1000:.1f} mm, to expose q* (gold star) at {_point_mm(view, view.acquisition_index)}. "
+                "Skip observes without moving.")
     return "Nothing waiting for approval."
 
 

@@ -18,16 +18,14 @@ import viser.transforms as vtf
 
 from bro_console.console import geometry
 from bro_console.console.layers import colorize, layer_style
+from bro_console.console.palette import (ARM_COLOR, CANDIDATE_MAGENTA, CLOUD_GREY, CUT_RED, GOLD, GRASP_GREEN,
+                                         LIFT_BLUE, SURFACE_COLOR, TISSUE_COLOR)
 from bro_console.console.view_state import POSTERIOR_MEAN, ArmLinkMesh, ConsoleView
 
-GOLD = (255, 196, 0)
-INCISION_PINK = (255, 64, 170)
-TISSUE_COLOR = (214, 150, 128)
-SURFACE_COLOR = (196, 200, 206)
-PLANE_COLOR = (70, 140, 255)
-LIFTED_COLOR = (150, 200, 255)
-CUT_COLOR = (120, 0, 20)
-CLOUD_COLOR = (90, 90, 90)
+TISSUE_STYLES = ("wireframe", "translucent", "hidden")
+"""How the tissue is drawn over the heat map: a wireframe keeps the map's colours true to the colour bar."""
+
+CAMERA_PRESETS = ("operator", "top")
 
 PickCallback = Callable[[int, int], None]
 """Called as ``callback(client_id, query_index)`` when a browser clicks the tissue or the surface."""
@@ -42,12 +40,14 @@ class SceneOptions:
         cloud_point_size: observed-cloud point size, metres.
         environment_map: viser HDRI name, or None for plain lights (use None in tests: software WebGL).
         show_cloud: whether the observed cloud starts visible (see :meth:`ConsoleScene.set_cloud_visible`).
+        tissue_style: one of :data:`TISSUE_STYLES`.
     """
 
     tissue_opacity: float = 0.45
     cloud_point_size: float = 0.0015
     environment_map: str | None = None
-    show_cloud: bool = True
+    show_cloud: bool = False
+    tissue_style: str = "wireframe"
 
 
 @dataclass
@@ -56,17 +56,28 @@ class SceneHandles:
 
     surface: viser.MeshHandle
     tissue: viser.MeshHandle
+    tissue_wireframe: viser.MeshHandle
     cloud: viser.PointCloudHandle
     heat_map: viser.ImageHandle
     lifted_region: viser.MeshHandle
     lifted_outline: viser.LineSegmentsHandle
-    retraction_plane: viser.MeshHandle
+    hinge: viser.MeshHandle
     star: viser.MeshHandle
     star_stem: viser.LineSegmentsHandle
+    star_label: viser.LabelHandle
+    grasp: viser.IcosphereHandle
+    grasp_label: viser.LabelHandle
+    pull_arc: viser.LineSegmentsHandle
+    pull_arrow: viser.ArrowsHandle
     incision_candidates: viser.PointCloudHandle
     cut_discs: viser.LineSegmentsHandle
     camera: viser.CameraFrustumHandle
     arm_links: dict[str, viser.MeshHandle]
+
+    def all(self) -> list[viser.SceneNodeHandle]:
+        """Every handle (for removal)."""
+        fixed = [getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "arm_links"]
+        return [*fixed, *self.arm_links.values()]
 
 
 _EMPTY_POINT = np.zeros((1, 3), dtype=np.float32)
@@ -76,17 +87,29 @@ _DEGENERATE_FACES = np.array([[0, 1, 2]], dtype=np.int32)
 
 
 class ConsoleScene:
-    """The console's 3D view: tissue, resection surface, observed cloud, heat map, q*, plane, candidates.
+    """The console's 3D view: tissue, resection surface, observed cloud, heat map, q*, the retraction's grasp,
+    pull and lifted region, incision candidates, cut discs, camera and arm.
 
     Args:
-        server: the viser server to draw into (server scope: all browsers see it).
+        server: the viser server.
         options: appearance.
+        scene: where to draw: the server's scene (every browser; the default) or one client's scene. A
+            client's nodes carry the same names as the server's and so shadow them for that client only
+            (viser's scoping): a client stepping through stored steps sees its own step, the others the
+            live one.
+        clickable: forward clicks on the tissue and the surface to :meth:`on_pick` callbacks.
     """
 
-    def __init__(self, server: viser.ViserServer, *, options: SceneOptions | None = None) -> None:
+    def __init__(self, server: viser.ViserServer, *, options: SceneOptions | None = None,
+                 scene: viser.SceneApi | None = None, clickable: bool = True) -> None:
         self._server = server
+        self._scene = server.scene if scene is None else scene
+        self._clickable = clickable
         self._options = options or SceneOptions()
+        if self._options.tissue_style not in TISSUE_STYLES:
+            raise ValueError(f"tissue_style must be one of {TISSUE_STYLES}, got {self._options.tissue_style!r}")
         self._show_cloud = self._options.show_cloud
+        self._tissue_style = self._options.tissue_style
         self._view: ConsoleView | None = None
         self._layer: str | None = None
         self._handles: SceneHandles | None = None
@@ -94,8 +117,9 @@ class ConsoleScene:
         self._raster: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._heat_colors: np.ndarray | None = None
         self._arm_meshes: dict[str, tuple[int, int]] = {}
-        server.scene.configure_environment_map(self._options.environment_map)  # type: ignore[arg-type]  # a viser HDRI name, checked by viser
-        server.scene.configure_default_lights(True, cast_shadow=False)
+        if scene is None:
+            server.scene.configure_environment_map(self._options.environment_map)  # type: ignore[arg-type]  # a viser HDRI name, checked by viser
+            server.scene.configure_default_lights(True, cast_shadow=False)
 
     @property
     def handles(self) -> SceneHandles:
@@ -179,8 +203,59 @@ class ConsoleScene:
         if self._view is not None:
             self.handles.cloud.visible = visible and self._view.cloud_points is not None
 
+    @property
+    def cloud_visible(self) -> bool:
+        """Whether the observed cloud is shown (when the step has one)."""
+        return self._show_cloud
+
+    @property
+    def tissue_style(self) -> str:
+        """How the tissue is drawn (one of :data:`TISSUE_STYLES`)."""
+        return self._tissue_style
+
+    def set_tissue_style(self, style: str) -> None:
+        """Draw the tissue as a wireframe, a translucent shell, or not at all."""
+        if style not in TISSUE_STYLES:
+            raise ValueError(f"style must be one of {TISSUE_STYLES}, got {style!r}")
+        self._tissue_style = style
+        if self._handles is not None:
+            self._handles.tissue.visible = style == "translucent"
+            self._handles.tissue_wireframe.visible = style == "wireframe"
+
+    def framing(self, preset: str) -> tuple[np.ndarray, np.ndarray]:
+        """(eye, look-at target) of camera ``preset``: "operator" (above the tissue, across from the arm's
+        base) or "top" (straight down)."""
+        if self._view is None:
+            raise RuntimeError("ConsoleScene.framing used before the first draw()")
+        if preset not in CAMERA_PRESETS:
+            raise ValueError(f"preset must be one of {CAMERA_PRESETS}, got {preset!r}")
+        view = self._view
+        lo, hi = self._footprint(view)
+        base = _arm_base_xy(view)
+        return geometry.framing(lo, hi, float(view.query_points[:, 2].mean()), base, top=preset == "top")
+
+    def hide_arm_links(self, names: tuple[str, ...]) -> None:
+        """Hide arm links ``names`` this scene does not draw (a client's scene: the live arm's links,
+        which would otherwise show through on a stored step)."""
+        h = self.handles
+        for name in names:
+            if name not in h.arm_links:
+                h.arm_links[name] = self._scene.add_mesh_simple(f"/arm/{name}", _DEGENERATE_VERTS, _DEGENERATE_FACES,
+                                                                visible=False)
+            h.arm_links[name].visible = False
+
+    def remove(self) -> None:
+        """Remove every node this scene drew (a client's shadowing nodes: the live scene shows again)."""
+        if self._handles is None:
+            return
+        for handle in self._handles.all():
+            handle.remove()
+        self._handles = None
+        self._view = None
+        self._arm_meshes.clear()
+
     def _create(self, view: ConsoleView) -> SceneHandles:
-        s = self._server.scene
+        s = self._scene
         spacing = geometry.grid_spacing(view.query_points)
         lo, hi = self._footprint(view)
         margin = 0.03
@@ -192,71 +267,58 @@ class ConsoleScene:
                                     side="double", cast_shadow=False, receive_shadow=False)
         tissue = s.add_mesh_simple("/tissue", view.tissue_vertices.astype(np.float32),
                                    view.tissue_faces.astype(np.int32), color=TISSUE_COLOR,
-                                   opacity=self._options.tissue_opacity, side="double", cast_shadow=False,
-                                   receive_shadow=False)
-        cloud = s.add_point_cloud("/cloud", _EMPTY_POINT, CLOUD_COLOR, point_size=self._options.cloud_point_size,
+                                   opacity=self._options.tissue_opacity, side="double",
+                                   visible=self._tissue_style == "translucent", cast_shadow=False, receive_shadow=False)
+        wireframe = s.add_mesh_simple("/tissue_wireframe", view.tissue_vertices.astype(np.float32),
+                                      view.tissue_faces.astype(np.int32), color=TISSUE_COLOR, wireframe=True,
+                                      opacity=0.55, visible=self._tissue_style == "wireframe", cast_shadow=False, receive_shadow=False)
+        cloud = s.add_point_cloud("/cloud", _EMPTY_POINT, CLOUD_GREY, point_size=self._options.cloud_point_size,
                                   point_shape="circle", precision="float32")
-        heat_map = s.add_image("/heat_map", np.zeros((2, 2, 4), dtype=np.uint8), 1.0, 1.0, format="png",
-                               cast_shadow=False, receive_shadow=False)
-        lifted = s.add_mesh_simple("/lifted_region", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFTED_COLOR,
-                                   opacity=0.35, side="double", cast_shadow=False, receive_shadow=False)
-        outline = s.add_line_segments("/lifted_outline", _EMPTY_SEGMENT, PLANE_COLOR, thickness=3.0,
+        heat_map = s.add_image("/heat_map", np.zeros((2, 2, 4), dtype=np.uint8), 1.0, 1.0, format="png", cast_shadow=False, receive_shadow=False)
+        lifted = s.add_mesh_simple("/lifted_region", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFT_BLUE,
+                                   opacity=0.22, side="double", cast_shadow=False, receive_shadow=False)
+        outline = s.add_line_segments("/lifted_outline", _EMPTY_SEGMENT, LIFT_BLUE, thickness=3.0,
                                       thickness_units="screen")
-        plane = s.add_mesh_simple("/retraction_plane", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=PLANE_COLOR,
-                                  opacity=0.3, side="double", material="toon3", cast_shadow=False,
-                                  receive_shadow=False)
+        hinge = s.add_mesh_simple("/hinge", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFT_BLUE, opacity=0.45,
+                                  side="double", material="toon3", cast_shadow=False, receive_shadow=False)
         sv, sf = geometry.star_mesh(max(1.6 * spacing, 0.006), thickness=0.0025)
-        star = s.add_mesh_simple("/acquisition_star", sv.astype(np.float32), sf, color=GOLD, flat_shading=True,
-                                 cast_shadow=False, receive_shadow=False)
-        stem = s.add_line_segments("/acquisition_stem", _EMPTY_SEGMENT, GOLD, thickness=3.0,
-                                   thickness_units="screen")
-        candidates = s.add_point_cloud("/incision_candidates", _EMPTY_POINT, INCISION_PINK,
-                                       point_size=0.4 * spacing, point_shape="circle", precision="float32",
+        star = s.add_mesh_simple("/acquisition_star", sv.astype(np.float32), sf, color=GOLD, flat_shading=True, cast_shadow=False, receive_shadow=False)
+        stem = s.add_line_segments("/acquisition_stem", _EMPTY_SEGMENT, GOLD, thickness=3.0, thickness_units="screen")
+        star_label = s.add_label("/acquisition_label", "q*", font_screen_scale=0.8, anchor="bottom-left",
+                                 visible=False)
+        grasp = s.add_icosphere("/grasp_point", radius=max(0.6 * spacing, 0.0022), color=GRASP_GREEN, cast_shadow=False, receive_shadow=False)
+        grasp_label = s.add_label("/grasp_label", "grasp", font_screen_scale=0.8, anchor="top-left", visible=False)
+        arc = s.add_line_segments("/pull_arc", _EMPTY_SEGMENT, GRASP_GREEN, thickness=3.0, thickness_units="screen")
+        arrow = s.add_arrows("/pull_arrow", np.zeros((1, 2, 3), dtype=np.float32), GRASP_GREEN,
+                             shaft_radius=0.0006, head_radius=0.0022, head_length=0.005)
+        candidates = s.add_point_cloud("/incision_candidates", _EMPTY_POINT, CANDIDATE_MAGENTA,
+                                       point_size=0.6 * spacing, point_shape="circle", precision="float32",
                                        point_shading="flat")
-        cuts = s.add_line_segments("/cut_discs", _EMPTY_SEGMENT, CUT_COLOR, thickness=3.0,
-                                   thickness_units="screen")
+        cuts = s.add_line_segments("/cut_discs", _EMPTY_SEGMENT, CUT_RED, thickness=3.0, thickness_units="screen")
         camera = s.add_camera_frustum("/camera", fov=1.0, aspect=4 / 3, scale=0.02, thickness=2.0,
                                       thickness_units="screen", color=(30, 30, 30), visible=False)
-        for clickable in (surface, tissue):
-            clickable.on_click(self._handle_click)
-        return SceneHandles(surface, tissue, cloud, heat_map, lifted, outline, plane, star, stem, candidates, cuts,
-                            camera, {})
+        if self._clickable:
+            for clickable in (surface, tissue, wireframe):
+                clickable.on_click(self._handle_click)
+        return SceneHandles(surface, tissue, wireframe, cloud, heat_map, lifted, outline, hinge, star, stem,
+                            star_label, grasp, grasp_label, arc, arrow, candidates, cuts, camera, {})
 
     def _update(self, view: ConsoleView) -> None:
         h = self.handles
         z0 = float(view.query_points[:, 2].mean())
-        h.tissue.vertices = view.tissue_vertices.astype(np.float32)
-        h.tissue.faces = view.tissue_faces.astype(np.int32)
+        for mesh in (h.tissue, h.tissue_wireframe):
+            mesh.vertices = view.tissue_vertices.astype(np.float32)
+            mesh.faces = view.tissue_faces.astype(np.int32)
 
         if view.cloud_points is not None and len(view.cloud_points):
             h.cloud.points = view.cloud_points.astype(np.float32)
-            h.cloud.colors = (np.asarray(view.cloud_colors, dtype=np.uint8) if view.cloud_colors is not None
-                              else np.tile(np.array(CLOUD_COLOR, dtype=np.uint8), (len(view.cloud_points), 1)))
+            h.cloud.colors = np.tile(np.array(CLOUD_GREY, dtype=np.uint8), (len(view.cloud_points), 1))
             h.cloud.visible = self._show_cloud
         else:
             h.cloud.visible = False
 
         self._paint_heat_map(view, self._layer or "")
-
-        lo, hi = self._footprint(view)
-        pad = 0.5 * geometry.grid_spacing(view.query_points)
-        if view.retraction_plane is not None:
-            poly = geometry.half_plane_polygon(lo - pad, hi + pad, view.retraction_plane)
-            if len(poly) >= 3:
-                ring = np.column_stack([poly, np.full(len(poly), z0 + 0.001)]).astype(np.float32)
-                h.lifted_region.vertices = ring
-                h.lifted_region.faces = geometry.fan_triangles(len(poly))
-                h.lifted_outline.points = np.stack([ring, np.roll(ring, -1, axis=0)], axis=1)
-            h.lifted_region.visible = h.lifted_outline.visible = len(poly) >= 3
-            height = max(0.03, float(np.ptp(view.tissue_vertices[:, 2])) * 1.5)
-            quad = geometry.hinge_quad(lo - pad, hi + pad, view.retraction_plane, height, z0)
-            if quad is not None:
-                h.retraction_plane.vertices = quad[0].astype(np.float32)
-                h.retraction_plane.faces = quad[1]
-            h.retraction_plane.visible = quad is not None
-        else:
-            h.lifted_region.visible = h.lifted_outline.visible = False
-            h.retraction_plane.visible = False
+        self._draw_retraction(view, z0)
 
         if view.acquisition_index is not None:
             q = view.query_points[view.acquisition_index]
@@ -265,14 +327,17 @@ class ConsoleScene:
             z_star = (q[2] if top is None else top[2]) + 0.008
             h.star.position = (float(q[0]), float(q[1]), float(z_star))
             h.star_stem.points = np.array([[[q[0], q[1], q[2]], [q[0], q[1], z_star]]], dtype=np.float32)
-            h.star.visible = h.star_stem.visible = True
+            h.star_label.text = f"q* ({q[0] * 1000:.0f}, {q[1] * 1000:.0f}) mm"
+            h.star_label.position = (float(q[0]), float(q[1]), float(z_star) + 0.003)
+            h.star.visible = h.star_stem.visible = h.star_label.visible = True
         else:
-            h.star.visible = h.star_stem.visible = False
+            h.star.visible = h.star_stem.visible = h.star_label.visible = False
 
         if len(view.incision_candidates):
+            # On top of everything at S: a little above the surface, larger than a grid cell's dot.
             h.incision_candidates.points = (view.query_points[view.incision_candidates]
-                                            + [0, 0, 0.0015]).astype(np.float32)
-            h.incision_candidates.colors = np.tile(np.array(INCISION_PINK, dtype=np.uint8),
+                                            + [0, 0, 0.002]).astype(np.float32)
+            h.incision_candidates.colors = np.tile(np.array(CANDIDATE_MAGENTA, dtype=np.uint8),
                                                    (len(view.incision_candidates), 1))
             h.incision_candidates.visible = True
         else:
@@ -282,7 +347,7 @@ class ConsoleScene:
             centres = np.asarray(view.cut_disc_centres, dtype=np.float64).copy()
             centres[:, 2] = z0 + 0.002
             h.cut_discs.points = geometry.ring_segments(centres, view.cut_disc_radii).astype(np.float32)
-            h.cut_discs.colors = np.array(CUT_COLOR, dtype=np.uint8)
+            h.cut_discs.colors = np.array(CUT_RED, dtype=np.uint8)
             h.cut_discs.visible = True
         else:
             h.cut_discs.visible = False
@@ -300,6 +365,46 @@ class ConsoleScene:
 
         self._place_arm(view.arm_links)
 
+    def _draw_retraction(self, view: ConsoleView, z0: float) -> None:
+        """The proposed (or executing) retraction: the lifted region bounded by the tissue's footprint,
+        the hinge as a low wall, the grasp point and its pull arc up and over the hinge."""
+        h = self.handles
+        plane = view.retraction_plane
+        if plane is None:
+            for node in (h.lifted_region, h.lifted_outline, h.hinge, h.grasp, h.grasp_label, h.pull_arc,
+                         h.pull_arrow):
+                node.visible = False
+            return
+        xy = view.tissue_vertices[:, :2]
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        poly = geometry.half_plane_polygon(lo, hi, plane)
+        if len(poly) >= 3:
+            ring = np.column_stack([poly, np.full(len(poly), z0 + 0.001)]).astype(np.float32)
+            h.lifted_region.vertices = ring
+            h.lifted_region.faces = geometry.fan_triangles(len(poly))
+            h.lifted_outline.points = np.stack([ring, np.roll(ring, -1, axis=0)], axis=1)
+        # The fill only while the retraction is proposed: afterwards it would hide the map it exposed.
+        h.lifted_outline.visible = len(poly) >= 3
+        h.lifted_region.visible = len(poly) >= 3 and view.pending_gate == "retraction"
+        quad = geometry.hinge_quad(lo, hi, plane, 0.006, z0)
+        if quad is not None:
+            h.hinge.vertices = quad[0].astype(np.float32)
+            h.hinge.faces = quad[1]
+        h.hinge.visible = quad is not None
+        grasp = view.grasp_point
+        if grasp is None:
+            for node in (h.grasp, h.grasp_label, h.pull_arc, h.pull_arrow):
+                node.visible = False
+            return
+        arc = geometry.pull_arc(grasp, plane, z0)
+        h.grasp.position = np.asarray(grasp, dtype=np.float64)
+        h.grasp_label.text = f"grasp ({grasp[0] * 1000:.0f}, {grasp[1] * 1000:.0f}) mm"
+        h.grasp_label.position = (float(grasp[0]), float(grasp[1]), float(grasp[2]) - 0.002)
+        h.pull_arc.points = np.stack([arc[:-2], arc[1:-1]], axis=1).astype(np.float32)
+        h.pull_arrow.points = np.array([[arc[-2], arc[-1]]], dtype=np.float32)
+        for node in (h.grasp, h.grasp_label, h.pull_arc, h.pull_arrow):
+            node.visible = True
+
     def _place_arm(self, links: tuple[ArmLinkMesh, ...]) -> None:
         """Pose the arm's links; a link's mesh is only re-sent when a different array is given."""
         h = self.handles
@@ -307,9 +412,9 @@ class ConsoleScene:
         for link in links:
             node = h.arm_links.get(link.name)
             if node is None:
-                node = self._server.scene.add_mesh_simple(
+                node = self._scene.add_mesh_simple(
                     f"/arm/{link.name}", link.vertices.astype(np.float32), link.faces.astype(np.int32),
-                    color=(170, 175, 185), cast_shadow=False, receive_shadow=False)
+                    color=ARM_COLOR, cast_shadow=False, receive_shadow=False)
                 h.arm_links[link.name] = node
             elif self._arm_meshes.get(link.name) != (id(link.vertices), id(link.faces)):
                 node.vertices = link.vertices.astype(np.float32)
@@ -348,16 +453,10 @@ class ConsoleScene:
         return xy.min(axis=0), xy.max(axis=0)
 
     def _frame_camera(self, view: ConsoleView) -> None:
-        """Look at the tissue from the front (-y) and above, far enough to see the whole footprint.
-
-        The look-at point sits right of the footprint's centre, so the tissue appears left of the middle of the
-        canvas, clear of the control panel that floats over its right side.
-        """
-        lo, hi = self._footprint(view)
-        extent = float(np.max(hi - lo))
-        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, float(view.query_points[:, 2].mean())])
-        target = centre + np.array([0.22 * extent, 0.0, 0.0])
-        eye = target + np.array([0.0, -0.75 * extent, 0.9 * extent])
+        """The default view: the "operator" preset (above the tissue, across from the arm's base)."""
+        if self._scene is not self._server.scene:
+            return  # a client's stored step keeps that client's camera
+        eye, target = self.framing("operator")
         cam = self._server.initial_camera
         cam.look_at = tuple(target)
         cam.position = tuple(eye)
@@ -376,3 +475,12 @@ class ConsoleScene:
             return
         for callback in self._pick_callbacks:
             callback(event.client_id, index)
+
+
+def _arm_base_xy(view: ConsoleView) -> np.ndarray | None:
+    """(2,) xy of the arm link farthest from the tissue (its base), or None without an arm."""
+    if not view.arm_links:
+        return None
+    centre = view.query_points[:, :2].mean(axis=0)
+    xy = np.array([link.link_to_scene[:2, 3] for link in view.arm_links])
+    return xy[int(np.argmax(np.linalg.norm(xy - centre, axis=1)))]

@@ -82,6 +82,10 @@ class ConsoleView:
         executing: the q* and plane shown are the retraction being carried out now (approved, not yet
             released), not a proposal.
         paused, emergency_stopped, finished: the loop's run state (what the controls may do).
+        grasp_point: (3,) metres, scene frame: where the arm will grasp for the retraction shown (the far
+            edge of the lifted side, as the loop's trajectory stage picks it), or None.
+        prior: no observation has entered the map yet (the layers are the prior's).
+        stored: a step from the session store shown for step-through (nothing here is live).
     """
 
     step: int
@@ -112,6 +116,9 @@ class ConsoleView:
     paused: bool = False
     emergency_stopped: bool = False
     finished: bool = False
+    grasp_point: np.ndarray | None = None
+    prior: bool = False
+    stored: bool = False
 
     def __post_init__(self) -> None:
         if self.step < 0:
@@ -149,6 +156,9 @@ class ConsoleView:
             a, b, _ = self.retraction_plane
             if abs(np.hypot(a, b) - 1.0) > 1e-6:
                 raise ValueError(f"retraction_plane (a, b) must be a unit vector, got ({a}, {b})")
+        if self.grasp_point is not None and (np.shape(self.grasp_point) != (3,)
+                                             or not np.all(np.isfinite(self.grasp_point))):
+            raise ValueError(f"grasp_point must be a finite (3,) vector, got shape {np.shape(self.grasp_point)}")
         if self.lifted_mask is not None and np.shape(self.lifted_mask) != (n,):
             raise ValueError(f"lifted_mask must have shape ({n},), got {np.shape(self.lifted_mask)}")
         candidates = np.asarray(self.incision_candidates)

@@ -321,6 +321,28 @@ class SBHM:
         mu_a, s2 = self.latent_moments(points)
         return sigmoid(mu_a / np.sqrt(1.0 + np.pi * s2 / 8.0))
 
+    def predict_std(self, points: np.ndarray, n_nodes: int = 96) -> np.ndarray:
+        """Exact marginal std of f = sigmoid(a) at each point, a = w^T phi ~ N(m^T phi, phi^T S phi).
+
+        Var f = E[sigmoid(a)^2] - E[sigmoid(a)]^2, each expectation by Gauss-Hermite quadrature:
+        E[g(a)] = pi^-1/2 sum_i w_i g(mu_a + sqrt(2 s2) x_i). No sampling, so a map that has seen nothing
+        shows its prior spread (about 0.5 everywhere under the wide prior) and no Monte-Carlo texture.
+        The diagonal of :meth:`predict`'s Sigma_f estimates the same quantity from samples.
+
+        Args:
+            points: (n, D) float64, metres.
+            n_nodes: quadrature nodes.
+
+        Returns:
+            (n,) float64 in [0, 0.5].
+        """
+        mu_a, s2 = self.latent_moments(points)
+        x, w = np.polynomial.hermite.hermgauss(n_nodes)
+        f = sigmoid(mu_a[:, None] + np.sqrt(2.0 * np.maximum(s2, 0.0))[:, None] * x[None, :])
+        first = f @ w / np.sqrt(np.pi)
+        second = (f * f) @ w / np.sqrt(np.pi)
+        return np.sqrt(np.clip(second - first * first, 0.0, 0.25))
+
     def predict(
         self, points: np.ndarray, n_samples: int = 500, rng: np.random.Generator | None = None
     ) -> tuple[np.ndarray, np.ndarray]:

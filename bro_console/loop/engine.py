@@ -568,8 +568,9 @@ class DissectionLoop:
         if gate.decision.kind == "approve":
             self._shared.update(executing=retraction)
             with timer.stage("trajectory"):
-                trajectory = stages.plan_trajectory(stages.observe(self.driver, settings.segment_tissue).cloud,
-                                                    retraction, self.kinematics)
+                before = stages.observe(self.driver, settings.segment_tissue)
+                self._publish("observation", {"frame": before.frame, "cloud": before.cloud})
+                trajectory = stages.plan_trajectory(before.cloud, retraction, self.kinematics)
             if trajectory is None:
                 LOG.info("step %d: the plane lifts no observed tissue; q* is in view without a retraction", t)
             else:
@@ -579,6 +580,7 @@ class DissectionLoop:
 
         with timer.stage("observe", "observing"):
             observation = stages.observe(self.driver, settings.segment_tissue)
+        self._publish("observation", {"frame": observation.frame, "cloud": observation.cloud})
         with timer.stage("classify", "classifying"):
             classification = stages.classify(self.classifier, observation.cloud, q,
                                              [settings.seed, t, _PURPOSE["classify"]])

@@ -15,7 +15,7 @@ from typing import Any
 
 LOG = logging.getLogger(__name__)
 
-EVENT_KINDS = ("state", "proposal", "posterior", "step", "decision", "refused", "fault", "finished")
+EVENT_KINDS = ("state", "proposal", "observation", "posterior", "step", "decision", "refused", "fault", "finished")
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ the package asks a driver what it is.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -142,6 +142,29 @@ class RetractionMotion:
     jaw_rad: float
 
 
+@dataclass(frozen=True)
+class MotionFrame:
+    """One settled load step of a retraction while the solve is still running (streamed to a viewer).
+
+    Attributes:
+        index, count: load step ``index`` of ``count`` (1-based; a retried solve starts again at 1).
+        tissue: the tissue's node positions, (V, 3) metres, scene frame.
+        arm_joints: the arm's joints (6,) following the carry waypoint of this load step, or None where
+            it is off the wrist-straight model.
+        jaw_rad: the jaw angle while holding, rad.
+    """
+
+    index: int
+    count: int
+    tissue: np.ndarray
+    arm_joints: np.ndarray | None
+    jaw_rad: float
+
+
+MotionListener = Callable[[MotionFrame], None]
+"""Receives each :class:`MotionFrame` on the thread that runs the retraction; must return quickly."""
+
+
 @runtime_checkable
 class SimulatedBackend(Protocol):
     """What a simulator-backed driver adds to :class:`RobotDriver` (see the module docstring)."""
@@ -161,6 +184,10 @@ class SimulatedBackend(Protocol):
 
     def last_motion(self) -> RetractionMotion | None:
         """The retraction being held, as replayable frames, or None when nothing is held."""
+        ...
+
+    def stream_motion(self, listener: MotionListener | None) -> None:
+        """Send every load step of the following retractions to ``listener`` as it settles (None: stop)."""
         ...
 
     def state_json(self) -> dict[str, Any]:

@@ -20,7 +20,8 @@ import numpy as np
 from bro_console.camera.frames import RGBDFrame
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, GroundTruth, IncisionReport, JointState, RetractionMotion
+from bro_console.robot.driver import (DriverFault, GroundTruth, IncisionReport, JointState, MotionFrame,
+                                     MotionListener, RetractionMotion)
 from bro_console.robot.psm_model import JOINT_NAMES
 from bro_console.robot.trajectory import JAW_OPEN_RAD, RetractionTrajectory
 from bro_console.sim.dissection import SimulatedDissection
@@ -66,6 +67,7 @@ class SimDriver:
         self._jaw = JAW_OPEN_RAD
         self._stopped = threading.Event()
         self._top_nodes = top_surface_nodes(sim.scene.mesh)
+        self._listener: MotionListener | None = None
 
     @property
     def world(self) -> SimulatedDissection:
@@ -81,15 +83,21 @@ class SimDriver:
         if self._held is None:
             return None
         result, trajectory = self._held
+        n = len(result.frames)
+        joints = tuple(self._carry_joints(trajectory, k, n) for k in range(1, n + 1))
+        return RetractionMotion(tuple(result.frames), joints, float(trajectory.jaw_rad[-1]))
+
+    def stream_motion(self, listener: MotionListener | None) -> None:
+        """Send every load step of the following retractions to ``listener`` as it settles (None: stop)."""
+        self._listener = listener
+
+    def _carry_joints(self, trajectory: RetractionTrajectory, k: int, n: int) -> np.ndarray | None:
+        """The arm's joints at load step k of n: the carry waypoint at the same fraction of the arc."""
         carry = trajectory.carry_positions
-        joints: list[np.ndarray | None] = []
-        for k in range(1, len(result.frames) + 1):
-            waypoint = carry[round(k / len(result.frames) * (len(carry) - 1))]
-            try:
-                joints.append(self.kinematics.wrist_straight_joints(waypoint))
-            except ValueError:  # off the wrist-straight model: the viewer keeps the arm where it was
-                joints.append(None)
-        return RetractionMotion(tuple(result.frames), tuple(joints), float(trajectory.jaw_rad[-1]))
+        try:
+            return self.kinematics.wrist_straight_joints(carry[round(k / n * (len(carry) - 1))])
+        except ValueError:  # off the wrist-straight model: the viewer keeps the arm where it was
+            return None
 
     def _check_running(self) -> None:
         if self._stopped.is_set():
@@ -103,8 +111,16 @@ class SimDriver:
         plane = trajectory.plane
         if not np.any(plane.lifted(self._sim.positions[self._top_nodes])):
             raise ValueError(f"the plane {plane.as_tuple()} lifts no tissue")
+        listener = self._listener
+        jaw = float(trajectory.jaw_rad[-1])
+
+        def settled(k: int, n: int, positions: np.ndarray) -> None:
+            if listener is not None:
+                listener(MotionFrame(k, n, positions, self._carry_joints(trajectory, k, n), jaw))
+
         try:
-            result = self._sim.retract(plane, trajectory.angle_rad, should_abort=self._stopped.is_set)
+            result = self._sim.retract(plane, trajectory.angle_rad, should_abort=self._stopped.is_set,
+                                       on_frame=settled)
         except RetractionAborted as stop:
             raise DriverFault(f"emergency stop during the retraction: {stop}") from None
         self._held = (result, trajectory)
@@ -144,6 +160,16 @@ class SimDriver:
     def clear_stop(self) -> None:
         """Accept motion again after an emergency stop."""
         self._stopped.clear()
+
+    @property
+    def stopped(self) -> bool:
+        """Emergency-stopped: no motion until :meth:`clear_stop`."""
+        return self._stopped.is_set()
+
+    @property
+    def holding(self) -> bool:
+        """The arm holds a retracted tissue (between a retraction and the release)."""
+        return self._held is not None
 
     def joint_state(self) -> JointState:
         """The simulated arm's joints (for rendering)."""

@@ -25,7 +25,7 @@ from bro_console.sim.camera import SimCamera, TriangleMesh
 from bro_console.sim.config import SceneConfig
 from bro_console.sim.incision import IncisionResult, incise
 from bro_console.sim.labels import attachment_truth, classifier_labels
-from bro_console.sim.mechanics import RetractionResult, TissueMechanics
+from bro_console.sim.mechanics import FrameCallback, RetractionResult, TissueMechanics
 from bro_console.sim.scene import Scene
 
 
@@ -91,9 +91,10 @@ class SimulatedDissection:
         return self.mechanics.positions, self._faces
 
     def retract(self, plane: RetractionPlane, angle: float = np.pi / 2,
-                should_abort: Callable[[], bool] | None = None) -> RetractionResult:
+                should_abort: Callable[[], bool] | None = None,
+                on_frame: FrameCallback | None = None) -> RetractionResult:
         """Retract about ``plane`` (see :meth:`TissueMechanics.retract`); the tissue stays retracted."""
-        self.last_retraction = self.mechanics.retract(plane, angle, should_abort)
+        self.last_retraction = self.mechanics.retract(plane, angle, should_abort, on_frame)
         return self.last_retraction
 
     def release(self) -> None:

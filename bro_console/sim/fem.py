@@ -257,6 +257,7 @@ class QuasiStaticSolver:
         path: Callable[[float], np.ndarray],
         n_steps: int,
         initial: np.ndarray,
+        on_step: Callable[[int, int, np.ndarray], None] | None = None,
     ) -> list[SolveResult]:
         """Load stepping: settle at path(k / n_steps) for k = 1 .. n_steps, each step warm-started.
 
@@ -266,6 +267,8 @@ class QuasiStaticSolver:
                 carried along an arc). path(0) should match initial[pinned].
             n_steps: number of load steps (>= 1); every settled step is returned (animation frames).
             initial: (V, 3) start state, metres.
+            on_step: called as ``on_step(k, n_steps, positions)`` as soon as load step k has settled (a
+                viewer can show the motion while the solve goes on).
         Returns:
             n_steps SolveResults in order; the last one is the settled end state.
         """
@@ -286,6 +289,8 @@ class QuasiStaticSolver:
                         start = predicted
                 result = self._solve(pinned_k, target, start.copy())
                 results.append(result)
+                if on_step is not None:
+                    on_step(k, int(n_steps), result.positions)
                 previous, x = x, result.positions
         return results
 

@@ -44,6 +44,9 @@ from bro_console.sim.scene import Scene
 
 _TOP_NORMAL_Z = 0.5
 
+FrameCallback = Callable[[int, int, np.ndarray], None]
+"""``on_frame(k, n, positions)``: load step k of n has settled; positions (V, 3) metres (do not modify)."""
+
 
 @dataclass(frozen=True, eq=False)
 class RetractionResult:
@@ -134,15 +137,18 @@ class TissueMechanics:
         )
         return QuasiStaticSolver(self.scene.mesh, self.material, settings)
 
-    def _solve(self, pinned: np.ndarray, path: Callable[[float], np.ndarray]) -> list[SolveResult]:
+    def _solve(self, pinned: np.ndarray, path: Callable[[float], np.ndarray],
+               on_frame: FrameCallback | None = None) -> list[SolveResult]:
         """Load-stepped solve; on failure, one retry with twice the load steps and Newton iterations
-        (about 1 retraction in 100 of the planner's random planes needs it)."""
+        (about 1 retraction in 100 of the planner's random planes needs it; its frames start again
+        from rest)."""
         try:
-            return self.solver.solve_trajectory(pinned, path, self.config.load_steps, self.rest.copy())
+            return self.solver.solve_trajectory(pinned, path, self.config.load_steps, self.rest.copy(), on_frame)
         except SimulationError:
             if self._retry_solver is None:
                 self._retry_solver = self._solver(2 * self.config.max_newton_iterations)
-            return self._retry_solver.solve_trajectory(pinned, path, 2 * self.config.load_steps, self.rest.copy())
+            return self._retry_solver.solve_trajectory(pinned, path, 2 * self.config.load_steps, self.rest.copy(),
+                                                       on_frame)
 
     def pinned_disc_nodes(self) -> np.ndarray:
         """(p,) int64 nodes pinned by the discs still attached."""
@@ -155,13 +161,15 @@ class TissueMechanics:
         self.active_discs = tuple(i for i in self.active_discs if i not in removed)
 
     def retract(
-        self, plane: RetractionPlane, angle: float = np.pi / 2, should_abort: Callable[[], bool] | None = None
+        self, plane: RetractionPlane, angle: float = np.pi / 2, should_abort: Callable[[], bool] | None = None,
+        on_frame: FrameCallback | None = None,
     ) -> RetractionResult:
         """Grasp the lifted side's far edge and carry it ``angle`` radians up the goal-shape arc.
 
         Args:
             should_abort: polled before every load step; when it returns True the retraction stops
                 there (an emergency stop) and the tissue keeps its previous state.
+            on_frame: called as ``on_frame(k, n, positions)`` as each load step settles (streaming).
 
         Raises:
             ValueError: the plane lifts no tissue, or the angle is outside (0, pi].
@@ -184,7 +192,7 @@ class TissueMechanics:
             return np.vstack([rest_discs, goal_shape(rest_grasp, fold, s * angle)])
 
         start = time.perf_counter()
-        steps = self._solve(pinned, path)
+        steps = self._solve(pinned, path, on_frame)
         seconds = time.perf_counter() - start
         positions = steps[-1].positions
         targets = path(1.0)[discs.size :]

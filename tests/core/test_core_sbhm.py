@@ -199,3 +199,28 @@ def test_warm_start_reaches_the_same_fixed_point():
     # The remembered xi survive a save/load round trip.
     restored = SBHM.from_dict(warm.to_dict())
     np.testing.assert_array_equal(restored.xi_values, warm.xi_values)
+
+
+@pytest.mark.parametrize("observed", [False, True])
+def test_exact_std_matches_adaptive_integration(observed):
+    """predict_std against scipy's adaptive quadrature of Var sigmoid(a), a ~ N(mu_a, s2), at the prior
+    (nothing seen: s2 is huge and the std is about 0.5) and after an update."""
+    from scipy.integrate import quad
+    from scipy.stats import norm
+
+    queries = grid(5)
+    sbhm = SBHM(queries)
+    if observed:
+        sbhm.update(*ensemble_data(np.random.default_rng(4), queries))
+    std = sbhm.predict_std(queries)
+    mu_a, s2 = sbhm.latent_moments(queries)
+    for j in (0, 7, 12, 24):
+        sd = np.sqrt(s2[j])
+        density = lambda a: norm.pdf(a, mu_a[j], sd)  # noqa: E731
+        sig = lambda a: 1.0 / (1.0 + np.exp(-a))  # noqa: E731
+        lo, hi = mu_a[j] - 12 * sd, mu_a[j] + 12 * sd
+        m1 = quad(lambda a: sig(a) * density(a), lo, hi, points=[0.0], limit=400)[0]
+        m2 = quad(lambda a: sig(a) ** 2 * density(a), lo, hi, points=[0.0], limit=400)[0]
+        assert std[j] == pytest.approx(np.sqrt(m2 - m1 * m1), abs=2e-3)
+    if not observed:
+        assert np.all(std > 0.49)  # the wide prior: f is nearly a fair coin everywhere, no structure

@@ -1,0 +1,155 @@
+"""The display controls every browser gets, viewer or operator: what to draw, where to look, which step.
+
+Nothing here moves the robot. Layer, tissue style and cloud change the shared 3D view (every browser);
+the camera presets move this browser's camera only; step-through is per browser too: a browser looking
+at a stored step sees that step alone (its own scene nodes shadow the live ones), the others stay live.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import viser
+
+from bro_console.console.layers import layer_style
+from bro_console.console.scene import TISSUE_STYLES
+from bro_console.console.view_state import ConsoleView
+
+CAMERA_BUTTONS = (("Operator view", "operator"), ("Top view", "top"))
+
+
+@dataclass
+class DisplayCallbacks:
+    """What the display panel calls (they move nothing).
+
+    Attributes:
+        set_layer: show heat-map layer ``name`` (every browser).
+        set_cloud_visible: show or hide the observed cloud (every browser).
+        set_tissue_style: draw the tissue as one of :data:`~bro_console.console.scene.TISSUE_STYLES`.
+        show_step: ``show_step(client_id, step)``: this browser shows stored step ``step`` (the live step: back
+            to live).
+        camera_preset: ``camera_preset(client_id, preset)``: move this browser's camera.
+    """
+
+    set_layer: Callable[[str], None]
+    set_cloud_visible: Callable[[bool], None]
+    set_tissue_style: Callable[[str], None]
+    show_step: Callable[[int, int], None]
+    camera_preset: Callable[[int, str], None]
+
+
+class DisplayPanel:
+    """The "View" and "Step-through" folders of one browser tab.
+
+    Args:
+        client: the browser's client handle (controls are local to it).
+        callbacks: what the controls call.
+        view: the view on screen when the panel is built (None: before the first step).
+        layer: the heat-map layer shown.
+        cloud_visible, tissue_style: the shared view's current display settings.
+    """
+
+    def __init__(self, client: viser.ClientHandle, *, callbacks: DisplayCallbacks, view: ConsoleView | None,
+                 layer: str | None, cloud_visible: bool = False, tissue_style: str = "wireframe") -> None:
+        self._client = client
+        self._callbacks = callbacks
+        self._layer_by_label: dict[str, str] = {}
+        self._live: ConsoleView | None = None
+        self.shown: ConsoleView | None = None  # what this tab shows: the live view or a stored step
+        gui = client.gui
+        with gui.add_folder("View", order=-700):
+            self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",))
+            self.tissue = gui.add_dropdown("Tissue", TISSUE_STYLES, initial_value=tissue_style,
+                                           hint="A wireframe keeps the heat map's colours true to the colour bar.")
+            self.show_cloud = gui.add_checkbox("Observed cloud", cloud_visible,
+                                               hint="The camera's point cloud of the step shown (grey).")
+            self.cameras = {preset: gui.add_button(label, icon=viser.Icon.CAMERA) for label, preset in CAMERA_BUTTONS}
+        with gui.add_folder("Step-through", order=-600):
+            self.step = gui.add_slider("Step", 0, 1, 1, 0)
+            self.previous = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT)
+            self.next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
+            self.live = gui.add_button("Back to live", icon=viser.Icon.PLAYER_TRACK_NEXT, visible=False)
+            self.where = gui.add_markdown("")
+        self._wire()
+        if view is not None:
+            self.show(view, layer or next(iter(view.layers)))
+
+    def _wire(self) -> None:
+        client_id = self._client.client_id
+
+        def user(event: viser.GuiEvent) -> bool:  # server-side assignments (show()) carry no client
+            return event.client is not None
+
+        @self.layer.on_update
+        def _(event: viser.GuiEvent) -> None:
+            name = self._layer_by_label.get(self.layer.value)
+            if user(event) and self.shown is not None and name in self.shown.layers:
+                self._callbacks.set_layer(name)
+
+        @self.tissue.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if user(event):
+                self._callbacks.set_tissue_style(self.tissue.value)
+
+        @self.show_cloud.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if user(event):
+                self._callbacks.set_cloud_visible(self.show_cloud.value)
+
+        for preset, button in self.cameras.items():
+            button.on_click(lambda _e, preset=preset: self._callbacks.camera_preset(client_id, preset))  # type: ignore[misc]
+
+        def go_to(target: int) -> None:
+            if self._live is not None and 0 <= target <= self._live.newest_step:
+                self._callbacks.show_step(client_id, target)
+
+        @self.step.on_update
+        def _(event: viser.GuiEvent) -> None:
+            if user(event):
+                go_to(int(self.step.value))
+
+        self.previous.on_click(lambda _e: go_to(self.shown.step - 1) if self.shown is not None else None)
+        self.next.on_click(lambda _e: go_to(self.shown.step + 1) if self.shown is not None else None)
+        self.live.on_click(lambda _e: go_to(self._live.step) if self._live is not None else None)
+
+    def show(self, view: ConsoleView, layer: str, *, live: bool = True) -> None:
+        """Bring the controls in line with ``view`` (the live view, or with ``live=False`` a stored step this
+        tab is looking at)."""
+        if live:
+            self._live = view
+            if self.shown is not None and self.shown.stored:
+                view = self.shown  # this tab keeps its stored step; only the slider's range grows
+        self.shown = view
+        newest = self._live.newest_step if self._live is not None else view.newest_step
+        self._layer_by_label = {layer_style(name).label: name for name in view.layers}
+        labels = tuple(self._layer_by_label)
+        if self.layer.options != labels:
+            self.layer.options = labels
+        self.select_layer(layer)
+        self.step.max = max(newest, 1)
+        self.step.value = view.step  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
+        self.previous.disabled = view.step == 0
+        self.next.disabled = view.step >= newest
+        self.live.visible = view.stored
+        self.where.content = (f"Showing **stored step {view.step}** (nothing re-run); step {newest} is live. "
+                              "Other browsers are not affected." if view.stored else "Showing the live step.")
+
+    def back_to_live(self) -> None:
+        """This tab returns to the live view."""
+        if self.shown is not None and self.shown.stored:
+            self.shown = None
+        if self._live is not None:
+            self.show(self._live, self._layer_by_label.get(self.layer.value) or next(iter(self._live.layers)))
+
+    def select_layer(self, name: str) -> None:
+        """Show ``name`` as the selected heat-map layer (display only)."""
+        self.layer.value = layer_style(name).label  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
+
+    def set_cloud(self, visible: bool) -> None:
+        """Show the shared cloud setting."""
+        self.show_cloud.value = visible  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
+
+    def set_tissue(self, style: str) -> None:
+        """Show the shared tissue style."""
+        self.tissue.value = style  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
