@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +23,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="sim", choices=["sim", "dvrk-emulator", "dvrk"],
                         help="sim: the simulator; dvrk-emulator: DvrkDriver over ROS 1 and the emulated PSM "
                              "(started here), with the simulator as camera and tissue; dvrk: a dVRK arm on the "
-                             "ROS master of ROS_MASTER_URI with a RealSense (--camera-calibration) or a "
-                             "recording (--recorded)")
+                             "ROS master of ROS_MASTER_URI (--calibration) with a RealSense or a recording "
+                             "(--recorded)")
     parser.add_argument("--arm", default="PSM1", help="dVRK arm namespace (--robot dvrk)")
+    parser.add_argument("--calibration", default=None, metavar="FILE",
+                        help="registration file from 'bro-console calibrate': camera_to_scene and the arm's "
+                             "scene_from_arm; required with --robot dvrk; optional with --robot dvrk-emulator "
+                             "(default: the simulator's camera pose and the model's arm placement)")
     parser.add_argument("--camera-calibration", default=None,
-                        help="camera -> scene 4x4 transform (.npy or JSON) for a RealSense (--robot dvrk)")
+                        help="deprecated for a RealSense (--calibration holds the camera pose): a hand-made camera "
+                             "-> scene 4x4 transform (.npy or JSON), still read; the camera pose of a bag")
     parser.add_argument("--camera-serial", default=None, help="RealSense serial number (default: the first)")
     parser.add_argument("--recorded", default=None, metavar="PATH",
                         help="replay a recording as the camera (--robot dvrk), cycling: a folder of depth frames, "
@@ -90,7 +96,7 @@ def _serve_replay(args: argparse.Namespace) -> int:
     from bro_console.sim.dissection import SimulatedDissection
     from bro_console.store import Replay
 
-    refuse(args, (*LOOP_OPTIONS, "robot", "arm", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
+    refuse(args, (*LOOP_OPTIONS, "robot", "arm", "calibration", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
            "with --replay (a stored session is shown as it was recorded)")
     store = open_store("--replay", args.replay, create=False)
     sessions = store.sessions()
@@ -124,7 +130,7 @@ def _check_robot_options(args: argparse.Namespace) -> None:
     """Refuse the options that do not apply to ``--robot``."""
     refuse(args, ("replay_session",), "without --replay")
     if args.robot == "sim":
-        refuse(args, ("arm", *CAMERA_OPTIONS), "with --robot sim (they are for --robot dvrk)")
+        refuse(args, ("arm", "calibration", *CAMERA_OPTIONS), "with --robot sim (they are for --robot dvrk)")
         return
     because = f"with --robot {args.robot}"
     refuse(args, ("psm_urdf",), f"{because} (the arm model is for --robot sim)")
@@ -134,18 +140,35 @@ def _check_robot_options(args: argparse.Namespace) -> None:
     refuse(args, ("scene",), f"{because} (the tissue is what the camera sees)")
     if args.recorded is not None:
         refuse(args, ("camera_serial",), "with --recorded (it is for a RealSense)")
-        if not is_bag_recording(args):
-            return
+        is_bag_recording(args)
     else:
         refuse(args, BAG_TOPIC_OPTIONS, "without a bag (--recorded)")
-    if args.camera_calibration is None:
-        raise UsageError("--robot dvrk needs --camera-calibration FILE (a RealSense) or --recorded PATH")
-    elif not Path(args.camera_calibration).is_file():
+    if args.camera_calibration is not None and not Path(args.camera_calibration).is_file():
         raise UsageError(f"--camera-calibration {args.camera_calibration}: no such file")
+    if args.calibration is None:
+        raise UsageError("--robot dvrk needs --calibration FILE (measure it with 'bro-console calibrate'): without "
+                         "it the arm would be commanded in an assumed frame; nothing was started")
 
 
-def _camera(args: argparse.Namespace) -> Any:
-    """The frame source of ``--robot dvrk``: a recording (cycled) or a RealSense."""
+def _registration(args: argparse.Namespace) -> Any:
+    """The registration of ``--calibration`` (None without it); UsageError naming the flag if unusable."""
+    if args.calibration is None:
+        return None
+    from bro_console.registration.calibration import CalibrationError, load_registration
+
+    try:
+        registration = load_registration(args.calibration)
+    except CalibrationError as error:
+        raise option_error("--calibration", args.calibration, error) from error
+    arm = args.arm if args.robot == "dvrk" else "PSM1"
+    if registration.arm != arm:
+        raise UsageError(f"--calibration {args.calibration}: measured for {registration.arm}, not {arm}")
+    return registration
+
+
+def _camera(args: argparse.Namespace, registration: Any) -> Any:
+    """The frame source of ``--robot dvrk``: a recording (cycled) or a RealSense posed by ``registration``
+    (or, deprecated, by ``--camera-calibration``)."""
     if args.recorded is not None:
         import itertools
 
@@ -155,7 +178,13 @@ def _camera(args: argparse.Namespace) -> Any:
     try:
         from bro_console.camera.realsense import RealSenseCamera
 
-        return RealSenseCamera.open(args.camera_calibration, serial=args.camera_serial).read
+        pose = registration.camera_to_scene
+        if args.camera_calibration is not None:
+            print("bro-console serve: warning: --camera-calibration is deprecated for a RealSense: its hand-made "
+                  "camera_to_scene is used instead of the measured one of --calibration (omit it to use that)",
+                  file=sys.stderr, flush=True)
+            pose = args.camera_calibration
+        return RealSenseCamera.open(pose, serial=args.camera_serial).read
     except ImportError as error:
         raise CommandError(f"a RealSense needs pyrealsense2 ({error})") from error
     except ValueError as error:  # an unreadable calibration
@@ -187,12 +216,13 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
     classifier: Any = None
     weights: Path | None = None
     camera: Any = None
+    registration = _registration(args)
     if args.robot == "sim":
         classifier, weights = simulation_inputs(args, settings)
     else:
         classifier, weights = classifier_of(args, settings)
         if args.robot == "dvrk":
-            camera = _camera(args)
+            camera = _camera(args, registration)
         else:
             scene_config(args)
     _check_port(args.host, args.port)
@@ -209,12 +239,13 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
         if args.robot == "dvrk":
             from bro_console.loop.real_dvrk import dvrk_loop
 
-            session = dvrk_loop(camera, settings, store=store, arm=args.arm, classifier=classifier, weights=weights)
+            session = dvrk_loop(camera, settings, store=store, arm=args.arm, classifier=classifier, weights=weights,
+                                scene_from_arm=registration.scene_from_arm)
         else:
             from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
 
             session = emulated_dvrk_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
-                                         weights=weights)
+                                         weights=weights, registration=registration)
     except (ImportError, OSError, RuntimeError, ValueError) as error:  # no ROS master, no arm, no tissue in view
         raise CommandError(f"--robot {args.robot}: {error}") from error
     return session.loop, store, session

@@ -12,15 +12,17 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from pathlib import Path
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from bro_console.camera.frames import RGBDFrame
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.real_dvrk import notify_listeners
 from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
+from bro_console.registration.calibration import Registration
 
 
 @dataclass
@@ -41,19 +43,37 @@ class EmulatedDvrkSession:
             process.stop()
 
 
+def calibrated_camera(world: Any, registration: Registration) -> tuple[Callable[[], RGBDFrame], np.ndarray]:
+    """The simulator's camera as a calibrated real one would be: each frame carries the registration's
+    ``camera_to_scene`` (not the simulator's true pose), and the tissue centre (2,) moved into that frame."""
+    estimated_from_true = registration.camera_to_scene @ np.linalg.inv(world.camera.camera_to_scene)
+    centre = estimated_from_true @ np.array([*world.tissue_centre(), 0.0, 1.0])
+
+    def observe() -> RGBDFrame:
+        return replace(world.observe(), camera_to_scene=registration.camera_to_scene.copy())
+
+    return observe, centre[:2]
+
+
 def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any | None = None,
                        classifier: Any | None = None, master_uri: str | None = None,
-                       weights: str | Path | None = None) -> EmulatedDvrkSession:
+                       weights: str | Path | None = None,
+                       registration: Registration | None = None) -> EmulatedDvrkSession:
     """Start the emulated PSM (and a ROS master unless ``master_uri`` is given) and a loop on DvrkDriver.
 
     Args:
         scene, seed: the simulated world (camera and tissue) as for :func:`simulated_loop`.
         settings, store, classifier: as for :func:`simulated_loop`.
         master_uri: an already running ROS master (this process may host one rospy node only).
+        registration: a calibration measured on the emulator (``bro-console calibrate --robot
+            dvrk-emulator``): the driver and the planner use its ``scene_from_arm``, the frames its
+            ``camera_to_scene``. None: the simulator's true camera pose and the generated model's placement.
     """
     from bro_console.loop.simulation import load_classifier, weights_record
     from bro_console.perception.ensemble import SHIPPED_PATH
+    from bro_console.robot.dh_kinematics import DhKinematics
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
+    from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
     from bro_console.robot.ros_processes import EmulatorProcess, ros_environment, start_rosmaster
     from bro_console.sim.config import load_scene_config
     from bro_console.sim.dissection import SimulatedDissection
@@ -70,13 +90,18 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         world = SimulatedDissection.sample(load_scene_config(scene), seed)
         listeners: list[Callable[[np.ndarray], None]] = []
         confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
-        driver = DvrkDriver.over_ros1("PSM1", observe_frame=world.observe, confirmation=confirmation)
+        observe: Callable[[], RGBDFrame] = world.observe
+        centre, placement = world.tissue_centre(), DEFAULT_SCENE_FROM_RCM
+        if registration is not None:
+            (observe, centre), placement = calibrated_camera(world, registration), registration.scene_from_arm
+        driver = DvrkDriver.over_ros1("PSM1", observe_frame=observe, confirmation=confirmation,
+                                      scene_from_arm=placement)
         classifier = load_classifier(settings, weights) if classifier is None else classifier
         row = {"world_seed": seed, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
         info = SessionInfo(scene=str(scene), settings=row, seed=settings.seed,
                            robot_backend="dvrk-emulator")
         loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info,
-                              tissue_centre=world.tissue_centre())
+                              tissue_centre=centre, kinematics=DhKinematics(scene_from_base=placement))
     except BaseException:
         emulator.stop()
         for process in owned:

@@ -79,8 +79,13 @@ class RealDvrkSession:
 
 def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: Any | None = None,
               classifier: Any | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
-              margin_m: float = 0.01, weights: str | Path | None = None) -> RealDvrkSession:
+              margin_m: float = 0.01, weights: str | Path | None = None, *,
+              scene_from_arm: np.ndarray) -> RealDvrkSession:
     """A loop on the dVRK arm ``arm`` (ROS_MASTER_URI from the environment) and the camera ``read_frame``.
+
+    ``scene_from_arm`` ((4, 4), the measured placement of the arm's base in the scene frame, from a
+    calibration file) is required: a real arm is never commanded in an assumed frame. The driver and the
+    trajectory planner use it.
 
     Raises:
         ValueError: the first frame shows no tissue.
@@ -88,18 +93,21 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     from bro_console.camera.observed_world import ObservedWorld
     from bro_console.loop.simulation import load_classifier, weights_record
     from bro_console.perception.ensemble import SHIPPED_PATH
+    from bro_console.robot.dh_kinematics import DhKinematics
     from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
 
     frame = read_frame()
     tissue, query_points = first_view(frame, spacing_m, margin_m)
     listeners: list[Callable[[np.ndarray], None]] = []
     confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
-    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation)
+    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation,
+                                  scene_from_arm=scene_from_arm)
     settings = replace(settings, segment_tissue=True)
     classifier = load_classifier(settings, weights) if classifier is None else classifier
     row: dict[str, Any] = {"arm": arm, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
     info = SessionInfo(scene="dvrk", settings=row, seed=settings.seed, robot_backend="dvrk")
     # The paper's planes pass through the tissue's centre: on a real camera, the observed tissue's centroid.
     loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info,
-                          tissue_centre=tissue[:, :2].mean(axis=0))
+                          tissue_centre=tissue[:, :2].mean(axis=0),
+                          kinematics=DhKinematics(scene_from_base=scene_from_arm))
     return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue), confirmation, listeners)

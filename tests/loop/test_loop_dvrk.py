@@ -143,6 +143,7 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
     from bro_console.console.controller import ConsoleController
     from bro_console.loop.gates import Decision
     from bro_console.loop.real_dvrk import dvrk_loop
+    from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
     from bro_console.robot.ros_processes import EmulatorProcess
 
     sim = SimulatedDissection.sample(load_scene_config(tiny_scene), 3)
@@ -154,7 +155,8 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
     try:
         store = SessionStore(tmp_path / "s.db")
         settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1, confirm_empty_incisions=True)
-        session = dvrk_loop(lambda: frames[next(order)], settings, store=store, classifier=untrained_ensemble)
+        session = dvrk_loop(lambda: frames[next(order)], settings, store=store, classifier=untrained_ensemble,
+                            scene_from_arm=DEFAULT_SCENE_FROM_RCM)  # the emulator's placement
         loop = session.loop
         # The grid covers the tissue's footprint (the simulated grid's extent) to within a grid cell.
         lo, hi = loop.query_points[:, :2].min(axis=0), loop.query_points[:, :2].max(axis=0)

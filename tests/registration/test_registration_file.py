@@ -91,3 +91,21 @@ def test_tip_check_warns_beyond_3_mm_and_projection_matches_the_pinhole():
     u, v = project_tool_tip(reg, home, k)
     pixel = k.matrix() @ marker
     assert (u, v) == pytest.approx(tuple(pixel[:2] / pixel[2]), abs=1e-6)
+
+
+def test_serve_on_a_real_dvrk_without_a_calibration_refuses_to_start_naming_the_flag(tmp_path, capsys):
+    from bro_console.cli import main
+
+    assert main(["serve", "--robot", "dvrk", "--port", "0", "--session", str(tmp_path / "s.db")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("bro-console serve: --robot dvrk needs --calibration FILE")
+    assert not (tmp_path / "s.db").exists()
+
+
+def test_serve_reads_the_calibration_file_and_names_it_when_it_is_not_one(tmp_path, capsys):
+    from bro_console.cli import main
+
+    (tmp_path / "old.json").write_text(json.dumps({"camera_to_scene": np.eye(4).tolist()}))
+    assert main(["serve", "--robot", "dvrk", "--port", "0", "--calibration", str(tmp_path / "old.json")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"bro-console serve: --calibration {tmp_path / 'old.json'}: ") and "schema_version" in line
