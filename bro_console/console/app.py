@@ -222,14 +222,15 @@ class Console:
             client.camera.position = eye
             client.camera.look_at = target
 
-    def _add_display(self, client: viser.ClientHandle) -> None:
+    def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> None:
         client_id = client.client_id
         callbacks = DisplayCallbacks(self.set_layer, self.set_cloud_visible, self.set_tissue_style,
                                      self._request_step, self.camera_preset)
         with self._lock:
             self._displays[client_id] = DisplayPanel(
                 client, callbacks=callbacks, view=self.scene.view, layer=self.scene.layer,
-                cloud_visible=self.scene.cloud_visible, tissue_style=self.scene.tissue_style)
+                cloud_visible=self.scene.cloud_visible, tissue_style=self.scene.tissue_style,
+                shared_controls=operator)
 
     def _request_step(self, client_id: int, step: int) -> None:
         """Step-through is display-only: any tab (viewer or operator) may look at a stored step."""
@@ -237,11 +238,11 @@ class Console:
         self._on_command(oc.ShowStep(client_id, 0 if view is None else view.step, target_step=step))
 
     def _add_viewer(self, client: viser.ClientHandle) -> None:
-        self._add_display(client)
+        self._add_display(client, operator=False)
 
     def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
         client_id = client.client_id
-        self._add_display(client)
+        self._add_display(client, operator=True)
         with self._lock:
             panel = OperatorPanel(client, emit=lambda command: self._emit(client_id, command),
                                   view=self.scene.view, history=self._history)

@@ -1,8 +1,9 @@
-"""The display controls every browser gets, viewer or operator: what to draw, where to look, which step.
+"""The display controls: what to draw, where to look, which step.
 
-Nothing here moves the robot. Layer, tissue style and cloud change the shared 3D view (every browser);
-the camera presets move this browser's camera only; step-through is per browser too: a browser looking
-at a stored step sees that step alone (its own scene nodes shadow the live ones), the others stay live.
+Nothing here moves the robot. Layer, tissue style and cloud change the shared 3D view (every browser), so
+only operators get them; the camera presets and step-through are per browser and every browser gets them,
+viewers too: a browser looking at a stored step sees that step alone (its own scene nodes shadow the live
+ones), the others stay live. A viewer's clicks still count against the web guard's small message budget.
 """
 
 from __future__ import annotations
@@ -48,10 +49,13 @@ class DisplayPanel:
         view: the view on screen when the panel is built (None: before the first step).
         layer: the heat-map layer shown.
         cloud_visible, tissue_style: the shared view's current display settings.
+        shared_controls: include the controls that change every browser's view (layer, tissue, cloud):
+            operators only.
     """
 
     def __init__(self, client: viser.ClientHandle, *, callbacks: DisplayCallbacks, view: ConsoleView | None,
-                 layer: str | None, cloud_visible: bool = False, tissue_style: str = "wireframe") -> None:
+                 layer: str | None, cloud_visible: bool = False, tissue_style: str = "wireframe",
+                 shared_controls: bool = True) -> None:
         self._client = client
         self._callbacks = callbacks
         self._layer_by_label: dict[str, str] = {}
@@ -59,10 +63,11 @@ class DisplayPanel:
         self.shown: ConsoleView | None = None  # what this tab shows: the live view or a stored step
         gui = client.gui
         with gui.add_folder("View", order=-700):
-            self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",))
+            self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",), visible=shared_controls)
             self.tissue = gui.add_dropdown("Tissue", TISSUE_STYLES, initial_value=tissue_style,
+                                           visible=shared_controls,
                                            hint="A wireframe keeps the heat map's colours true to the colour bar.")
-            self.show_cloud = gui.add_checkbox("Observed cloud", cloud_visible,
+            self.show_cloud = gui.add_checkbox("Observed cloud", cloud_visible, visible=shared_controls,
                                                hint="The camera's point cloud of the step shown (grey).")
             self.cameras = {preset: gui.add_button(label, icon=viser.Icon.CAMERA) for label, preset in CAMERA_BUTTONS}
         with gui.add_folder("Step-through", order=-600):

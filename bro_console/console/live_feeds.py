@@ -16,10 +16,10 @@ from bro_console.camera.frames import RGBDFrame
 from bro_console.console.camera_image import camera_panel_images
 from bro_console.console.view_state import ConsoleView
 
-RUNNING_STATES = {"trajectory": "planning the arm's path", "retracting": "retracting the tissue",
+RUNNING_STATES = {"planning-path": "planning the arm's path", "retracting": "retracting the tissue",
                   "observing": "taking the camera frame", "classifying": "classifying the query points",
                   "updating": "updating the map (EM)", "predicting": "predicting the map",
-                  "incising": "cutting", "releasing": "releasing the tissue", "plan": "choosing the next q*",
+                  "incising": "cutting", "releasing": "releasing the tissue", "planning": "choosing the next q*",
                   "recording": "recording the step"}
 """Loop states that are work in progress, and how the status line names them."""
 

@@ -19,8 +19,8 @@ from bro_console.console.palette import legend_html
 from bro_console.console.view_state import ConsoleView
 from bro_console.robot.status import ArmReadout
 
-PROGRESS_AFTER_S = 0.3
-"""A stage shows its progress line once it has run this long (stages shorter than that flash by)."""
+PROGRESS_AFTER_S = 0.0
+"""A stage shows its progress line once it has run this long (0: at once, so an approval is answered at once)."""
 
 
 @dataclass(frozen=True)

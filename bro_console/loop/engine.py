@@ -92,8 +92,9 @@ LOG = logging.getLogger(__name__)
 _PURPOSE = {"init": 0, "predict": 1, "acquire": 2, "plan": 3, "classify": 4, "override": 5}
 
 STATES = (
-    "idle", "awaiting-retraction", "retracting", "observing", "classifying", "updating", "predicting",
-    "awaiting-incision", "incising", "releasing", "recording", "paused", "fault", "stopped", "done",
+    "idle", "awaiting-retraction", "planning-path", "retracting", "observing", "classifying", "updating",
+    "predicting", "awaiting-incision", "incising", "releasing", "planning", "recording", "paused", "fault",
+    "stopped", "done",
 )
 
 DECISION_TIMEOUT_S = 10.0
@@ -567,7 +568,7 @@ class DissectionLoop:
         performed = False
         if gate.decision.kind == "approve":
             self._shared.update(executing=retraction)
-            with timer.stage("trajectory"):
+            with timer.stage("trajectory", "planning-path"):
                 before = stages.observe(self.driver, settings.segment_tissue)
                 self._publish("observation", {"frame": before.frame, "cloud": before.cloud})
                 trajectory = stages.plan_trajectory(before.cloud, retraction, self.kinematics)
@@ -619,7 +620,7 @@ class DissectionLoop:
         finished = (gate.decision.kind == "stop" or (after is not None and after.discs_left == 0)
                     or t + 1 >= settings.max_steps)
         acquisition = self.acquisition
-        with timer.stage("plan"):
+        with timer.stage("plan", "planning"):
             if finished:
                 proposed = stages.NextProposal(None, np.zeros(q.shape[0]))
             else:

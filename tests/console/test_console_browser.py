@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import queue
 import time
@@ -172,7 +173,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     on_top = view.query_points[target] + [0.0, 0.0, 0.012]  # the box's top face above the query point
     x, y = _screen_point(app, client_id, on_top, page)
     page.mouse.click(x, y)  # the default mode inspects: the inspector shows the point, nothing is sent
-    page.get_by_text("Query point ").first.wait_for(timeout=20_000)
+    page.get_by_text("(query point #").first.wait_for(timeout=20_000)
     time.sleep(1.0)
     assert not any(isinstance(c, oc.PickQueryPoint) for c in list(commands.queue))
     page.get_by_role("combobox", name="Clicking the tissue").click()
@@ -183,7 +184,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     assert (pick.client_id, pick.gate, pick.edit, pick.proposal_id) == (client_id, "retraction", True, view.proposal_id)
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
-    page.get_by_text(f"Query point {pick.index}").wait_for(timeout=20_000)
+    page.get_by_text(f"query point #{pick.index}").wait_for(timeout=20_000)
     page.get_by_role("combobox", name="Clicking the tissue").click()
     page.get_by_role("option", name="inspects a point").click()
 
@@ -241,13 +242,16 @@ def test_console_viewer_without_token_has_no_controls(console, operator, viewer_
     page.get_by_text("Step 2").wait_for(timeout=LOAD_TIMEOUT_MS)
     page.get_by_role("link", name="Log in as operator").wait_for(timeout=LOAD_TIMEOUT_MS)
     time.sleep(1.0)
-    for label in ("Approve", "Skip", "EMERGENCY STOP", "Pause", "Resume", "Stop session", "Previous step",
-                  "Next step", "Share", "Log out"):
+    for label in ("Approve", "Skip", "EMERGENCY STOP", "Pause", "Resume", "Stop session", "Share", "Log out"):
         assert page.get_by_role("button", name=label).count() == 0, label
-    for label in ("Mode", "Acquisition", "Heat-map layer", "Plane angle (deg)", "Step", "Observed cloud"):
+    for label in ("Mode", "Acquisition", "Heat-map layer", "Plane angle (deg)", "Observed cloud", "Tissue"):
         assert page.get_by_text(label, exact=True).count() == 0, label
-    # No input at all: the token is typed on the console's own login page, never into viser's GUI.
-    assert _inputs(page).count() == 0
+    # A viewer may only look: step through stored steps (its own view) and move its own camera.
+    for label in ("Previous step", "Next step", "Operator view", "Top view"):
+        assert page.get_by_role("button", name=label).count() == 1, label
+    # No input but the step slider (its number box and its track): the token is typed on the console's own
+    # login page, never into viser's GUI.
+    assert _inputs(page).count() == page.locator("[role=slider]:visible").count() * 2
     (viewer_id,) = set(app.server.get_clients()) - {operator_id}
     assert not app.gate.is_operator(viewer_id)
     # A click on the tissue changes nothing (wrong tokens: tests/console/test_console_access_browser.py).
@@ -276,3 +280,46 @@ def test_console_share_tunnel_is_disabled(console) -> None:
     with pytest.raises(ShareTunnelDisabledError):
         app.server.request_share_url()
     assert app.server.get_host() == "127.0.0.1"
+
+
+def _magenta(image: np.ndarray) -> np.ndarray:
+    """Pixels of the candidates' colour (255, 0, 255), allowing for shading and antialiasing."""
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    return (r > 200) & (b > 200) & (g < 90)
+
+
+def test_incision_candidates_are_visible_with_the_default_settings(console, operator, browser) -> None:
+    """At an incision gate, with nothing toggled, the candidates' colour is on screen where they project
+    (a 1600 x 1000 tab, as in docs/console), and nothing else in the view has that colour."""
+    app, _ = console
+    context = browser.new_context(viewport={"width": 1600, "height": 1000})
+    page = context.new_page()
+    before = set(app.server.get_clients())
+    page.goto(f"http://127.0.0.1:{app.port}/")
+    page.get_by_text("Step 2").first.wait_for(timeout=LOAD_TIMEOUT_MS)
+    (client_id,) = set(app.server.get_clients()) - before
+    view = demo_view(2, latest_step=3)
+    candidates = np.flatnonzero(view.layers[POSTERIOR_MEAN] > 0.6)[:25]
+    gate = dataclasses.replace(view, pending_gate="incision", incision_candidates=candidates,
+                               retraction_plane=None, lifted_mask=None, acquisition_index=None)
+    try:
+        app.show(dataclasses.replace(gate, incision_candidates=np.zeros(0, np.int64)))
+        _wait_camera(app, client_id)
+        time.sleep(1.0)
+        assert _magenta(_screenshot(page)).sum() == 0  # no candidates: the colour is nowhere
+        app.show(gate)
+        deadline = time.monotonic() + 20.0
+        while True:
+            image = _screenshot(page)
+            hits = 0
+            for j in candidates:
+                x, y = _screen_point(app, client_id, view.query_points[j] + [0, 0, 0.002], page)
+                patch = image[max(0, int(y) - 4):int(y) + 5, max(0, int(x) - 4):int(x) + 5]
+                hits += bool(_magenta(patch).any())
+            if hits >= 0.8 * len(candidates) or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert hits >= 0.8 * len(candidates), f"only {hits} of {len(candidates)} candidates visible"
+    finally:
+        app.show(view)
+        context.close()

@@ -67,7 +67,7 @@ def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_pat
         planned = loop.pending()[1]
         other = (planned.q_star_index + len(loop.query_points) // 2) % len(loop.query_points)
         controller.console._pick(_tab(controller), other)  # an inspect click (the default mode)
-        page.get_by_text(f"Query point {other}").first.wait_for(timeout=TIMEOUT_MS)  # the inspector shows it
+        page.get_by_text(f"query point #{other}").first.wait_for(timeout=TIMEOUT_MS)  # the inspector shows it
         time.sleep(1.0)
         assert loop.pending()[1] is planned  # ... and nothing else changed
         _move_q_star(page, controller, other)

@@ -133,11 +133,20 @@ def test_console_scene_updates_in_place() -> None:
                                    lifted_mask=None, camera=None, cloud_points=None)
         app.show(bare)
         assert app.scene.handles.tissue is tissue and app.scene.handles.heat_map is heat
-        assert not handles.star.visible and not handles.retraction_plane.visible and not handles.camera.visible
-        assert not handles.cloud.visible
+        assert not handles.star.visible and not handles.hinge.visible and not handles.camera.visible
+        assert not handles.cloud.visible and not handles.grasp.visible and not handles.pull_arrow.visible
         view = demo_view(2)
         app.show(view)
-        assert handles.star.visible and handles.retraction_plane.visible and handles.lifted_region.visible
+        assert handles.star.visible and handles.hinge.visible and handles.lifted_region.visible
+        assert not handles.cloud.visible  # the observed cloud is off by default
+        # The lifted region is bounded by the tissue, not the whole surface.
+        xy = np.asarray(handles.lifted_region.vertices)[:, :2]
+        assert np.all(xy >= view.tissue_vertices[:, :2].min(axis=0) - 1e-6)
+        assert np.all(xy <= view.tissue_vertices[:, :2].max(axis=0) + 1e-6)
+        grasp = np.array([*view.query_points[view.acquisition_index, :2], 0.01])
+        app.show(dataclasses.replace(view, grasp_point=grasp))
+        assert handles.grasp.visible and np.allclose(handles.grasp.position, grasp)
+        assert "mm" in handles.star_label.text and handles.pull_arrow.visible
         assert np.allclose(handles.star.position[:2], view.query_points[view.acquisition_index, :2])
         assert handles.star.position[2] > 0.012  # above the tissue's top
         expected = colorize(layer_style(vs.POSTERIOR_MEAN), view.layers[vs.POSTERIOR_MEAN])
@@ -207,29 +216,33 @@ def test_console_animate_moves_tissue_and_arm_only() -> None:
 
 
 def test_console_operator_panel_follows_the_view() -> None:
-    """What the panel shows for a view, and that syncing it to a view emits no command. The panel is built on
+    """What the panels show for a view, and that syncing them to a view emits no command. They are built on
     the server-scoped GUI API (the same add_* calls as a client's), so no browser is needed here; the browser
-    tests drive the real per-client panel."""
+    tests drive the real per-client panels."""
     import viser
 
-    from bro_console.console.panels import DisplayCallbacks, OperatorPanel
+    from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel
+    from bro_console.console.panels import OperatorPanel
 
     view = demo_view(2, latest_step=3)
     emitted: list = []
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
-        host = type("GuiHost", (), {"gui": server.gui, "client_id": 5})()  # what the panel uses of a client
-        panel = OperatorPanel(host, emit=emitted.append, display=DisplayCallbacks(print, print),
-                              view=view, layer=vs.POSTERIOR_MEAN, history={2: view.layers})
+        host = type("GuiHost", (), {"gui": server.gui, "client_id": 5})()  # what the panels use of a client
+        panel = OperatorPanel(host, emit=emitted.append, view=view, history={2: view.layers})
+        display = DisplayPanel(host, callbacks=DisplayCallbacks(print, print, print, print, print), view=view,
+                               layer=vs.POSTERIOR_MEAN)
         assert not panel.approve.disabled and not panel.plane_angle.disabled
-        assert panel.step.value == 2 and panel.step.max == 3 and not panel.next.disabled
+        assert display.step.value == 2 and display.step.max == 3 and not display.next.disabled
         assert "Retraction" in panel.proposal.content and emitted == []  # syncing the view emits nothing
-        stored = dataclasses.replace(view, step=1, pending_gate=None, mode="autonomous")
-        panel.show(stored, vs.POSTERIOR_STD)
+        stored = dataclasses.replace(view, step=1, pending_gate=None, mode="autonomous", stored=True)
+        panel.show(stored)
+        display.show(stored, vs.POSTERIOR_STD, live=False)
         assert panel.approve.disabled and panel.skip.disabled and panel.plane_angle.disabled
-        assert panel.mode.value == "autonomous" and panel.layer.value == "Posterior std"
+        assert panel.mode.value == "autonomous" and display.layer.value.startswith("Std of p(attached)")
+        assert "stored step 1" in display.where.content and display.live.visible
         assert "Nothing waiting" in panel.proposal.content and emitted == []
         panel.inspect(17)
-        assert "Query point 17" in panel.inspector.content and "| 2 |" in panel.inspector.content
+        assert "query point #17" in panel.inspector.content and "| 2 |" in panel.inspector.content
     finally:
         server.stop()
