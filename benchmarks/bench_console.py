@@ -2,7 +2,9 @@
 
 Times, side by side in one run on the demo step (30 x 30 grid, a subdivided box surface, a cloud of the
 given size): ``Console.show`` (tissue mesh, cloud, heat-map image, plane, star, candidates, panels) with no
-browser connected and with one operator tab in headless Chromium (SwiftShader); ``Console.animate`` (one
+browser connected and with one operator tab in headless Chromium (SwiftShader); the full update the
+controller makes per event: the view plus the camera panel (a 320 x 240 RGB-D frame cropped, q* and the
+candidates projected) and the arm panel (target: <= 100 ms server-side); ``Console.animate`` (one
 solver frame); a heat-map layer switch; and
 the latency from a Playwright click on Approve to the command reaching the ``on_command`` callback.
 
@@ -15,6 +17,7 @@ the latency from a Playwright click on Approve to the command reaching the ``on_
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import queue
 import time
 from pathlib import Path
@@ -50,6 +53,46 @@ def time_animate(app: Console, repeats: int) -> np.ndarray:
         frame = base + [0.0, 0.0, 0.0005 * (i % 5)]
         t0 = time.perf_counter()
         app.animate(frame)
+        app.server.flush()
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
+def _panel_inputs(view):
+    """A synthetic camera frame looking down at the demo grid, and an arm readout of the DH model."""
+    from bro_console.camera.frames import CameraIntrinsics, RGBDFrame, look_at
+    from bro_console.robot.dh_kinematics import DhKinematics
+    from bro_console.robot.status import ArmReadout
+
+    k = CameraIntrinsics.from_fov(320, 240, 58.0)
+    centre = view.query_points.mean(axis=0)
+    pose = look_at(centre + [0.0, -0.12, 0.2], centre)
+    rng = np.random.default_rng(0)
+    frame = RGBDFrame(rng.uniform(0.15, 0.3, (240, 320)).astype(np.float32),
+                      rng.integers(0, 255, (240, 320, 3), dtype=np.uint8), k, pose)
+    kin = DhKinematics()
+    q = np.zeros(6)
+    q[2] = 0.12
+    readout = ArmReadout(tuple(kin.limits.names), q, kin.limits.lower, kin.limits.upper, kin.forward(q), -0.3,
+                         "ENABLED")
+    return frame, readout
+
+
+def time_full_update(app: Console, views: list, repeats: int) -> np.ndarray:
+    """Seconds per full controller update: the view, the camera panel image and the arm panel."""
+    from bro_console.console.camera_image import camera_panel_images
+
+    frame, readout = _panel_inputs(views[0])
+    out = []
+    for i in range(repeats):
+        view = views[i % len(views)]
+        t0 = time.perf_counter()
+        app.show(view)
+        rgb, depth = camera_panel_images(frame, region=view.query_points,
+                                         q_star=view.query_points[view.acquisition_index or 0],
+                                         candidates=view.query_points[view.incision_candidates])
+        app.camera.show(rgb, depth, f"frame {i}")
+        app.arm.show(readout)
         app.server.flush()
         out.append(time.perf_counter() - t0)
     return np.array(out)
@@ -109,6 +152,7 @@ def main() -> None:
     try:
         first = time_show(app, views[:1], 1)[0]
         alone = time_show(app, views, args.repeats)
+        full_alone = time_full_update(app, views, args.repeats)
         switch_alone = time_layer_switch(app, args.repeats)
         animate_alone = time_animate(app, args.repeats)
 
@@ -122,10 +166,14 @@ def main() -> None:
                 approve = page.get_by_role("button", name="Approve")
                 approve.wait_for(timeout=60_000)
                 connected = time_show(app, views, args.repeats)
+                full_connected = time_full_update(app, views, args.repeats)
                 switch_connected = time_layer_switch(app, args.repeats)
                 animate_connected = time_animate(app, args.repeats)
                 latencies = []
-                for _ in range(5):
+                for i in range(5):
+                    app.show(dataclasses.replace(views[0], proposal_id=(100 + i, 0)))  # a fresh proposal: enabled
+                    page.wait_for_function("() => [...document.querySelectorAll('button')].some("
+                                           "b => b.textContent.includes('Approve') && !b.disabled)", timeout=20_000)
                     while not commands.empty():
                         commands.get_nowait()
                     t0 = time.perf_counter()
@@ -146,6 +194,8 @@ def main() -> None:
     print(f"{'first show (creates every scene node)':<44s} {1e3 * first:7.1f} ms")
     row("show, no browser", alone)
     row("show, one operator tab connected", connected)
+    row("full update (view + camera + arm), no browser", full_alone)
+    row("full update (view + camera + arm), one tab", full_connected)
     row("layer switch, no browser", switch_alone)
     row("layer switch, one tab connected", switch_connected)
     row("animate (tissue frame), no browser", animate_alone)
