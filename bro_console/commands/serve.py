@@ -210,8 +210,9 @@ def _wait_forever() -> None:
         pass
 
 
-def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
-    """(loop, store or None, dVRK session or None) of ``--robot``, everything checked before the store opens."""
+def _session(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
+    """(loop, store or None, dVRK session or None, registration or None) of ``--robot``, everything checked
+    before the store opens."""
     settings = settings_from_args(args, args.mode)
     classifier: Any = None
     weights: Path | None = None
@@ -233,7 +234,7 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
 
         loop = simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
                               psm_urdf=args.psm_urdf, weights=weights)
-        return loop, store, None
+        return loop, store, None, None
     session: Any  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
     try:
         if args.robot == "dvrk":
@@ -248,7 +249,7 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any]:
                                          weights=weights, registration=registration)
     except (ImportError, OSError, RuntimeError, ValueError) as error:  # no ROS master, no arm, no tissue in view
         raise CommandError(f"--robot {args.robot}: {error}") from error
-    return session.loop, store, session
+    return session.loop, store, session, registration
 
 
 def run(args: argparse.Namespace) -> int:
@@ -260,7 +261,7 @@ def run(args: argparse.Namespace) -> int:
     _check_robot_options(args)
     from bro_console.console.controller import ConsoleController
 
-    loop, store, session = _session(args)
+    loop, store, session, registration = _session(args)
     holder: dict = {}
     console = None
     controller = None
@@ -268,7 +269,8 @@ def run(args: argparse.Namespace) -> int:
         console = _console(args, lambda c: holder["controller"].on_command(c))
         if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
             controller = ConsoleController(loop, console, store=store, world=session.world,
-                                           confirmation=session.confirmation)
+                                           confirmation=session.confirmation, registration=registration,
+                                           check_registration=args.robot == "dvrk")
             session.incision_listeners.append(lambda _points: controller.refresh_soon())
         else:
             controller = ConsoleController(loop, console, store=store)

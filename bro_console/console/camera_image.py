@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
-from bro_console.console.palette import CANDIDATE_MAGENTA, GOLD, RGB
+from bro_console.console.palette import CANDIDATE_MAGENTA, GOLD, RGB, TOOL_CYAN
 
 
 def project(frame: RGBDFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +75,8 @@ def crop_box(frame: RGBDFrame, region: np.ndarray, margin: float = 0.25) -> tupl
 
 
 def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q_star: np.ndarray | None = None,
-                        candidates: np.ndarray | None = None, min_width: int = 320) -> tuple[np.ndarray, np.ndarray]:
+                        candidates: np.ndarray | None = None, tool_tip_uv: tuple[float, float] | None = None,
+                        min_width: int = 320) -> tuple[np.ndarray, np.ndarray]:
     """The camera panel's RGB image (q* as a gold ring, the candidates as magenta dots) and its depth image
     colour-mapped, both cropped to ``region``'s projection (the tissue) and upscaled (nearest) to at
     least ``min_width`` pixels wide.
@@ -85,6 +86,7 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q
         region: (n, 3) metres, scene frame: what to frame (None: the whole image).
         q_star: (3,) metres, scene frame, or None.
         candidates: (k, 3) metres, scene frame, or None.
+        tool_tip_uv: pixel of the tool tip as the registration predicts it (a cyan cross), or None.
 
     Returns:
         rgb (h, w, 3) uint8, depth (h, w, 3) uint8.
@@ -106,4 +108,17 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q
             centre = (uv[0] - offset + 0.5) * zoom
             _disc(rgb, centre, 4.0 * zoom + 3.0, GOLD, ring=True)
             _disc(rgb, centre, 0.8 * zoom + 1.0, GOLD)
+    if tool_tip_uv is not None:
+        centre = (np.asarray(tool_tip_uv, dtype=np.float64) - offset + 0.5) * zoom
+        _cross(rgb, centre, 5.0 * zoom + 3.0, TOOL_CYAN)
     return np.ascontiguousarray(rgb), np.ascontiguousarray(depth)
+
+
+def _cross(image: np.ndarray, centre: np.ndarray, half: float, color: RGB) -> None:
+    h, w = image.shape[:2]
+    u, v = int(round(centre[0])), int(round(centre[1]))
+    r = int(round(half))
+    if 0 <= v < h:
+        image[v, max(0, u - r):min(w, u + r + 1)] = color
+    if 0 <= u < w:
+        image[max(0, v - r):min(h, v + r + 1), u] = color

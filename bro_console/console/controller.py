@@ -32,6 +32,7 @@ from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
+from bro_console.console.registration_view import StartCheck, registration_markdown, start_check, tool_tip_pixel
 from bro_console.camera.frames import CameraPose
 from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh,
                                             ConsoleView)
@@ -41,6 +42,7 @@ from bro_console.loop.events import LoopEvent
 from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
 from bro_console.loop.shared_state import LoopSnapshot, ResetStop
 from bro_console.records import StepRecord
+from bro_console.registration.calibration import Registration
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.core.retraction import RetractionPlane
 from bro_console.robot.driver import MotionFrame, SimulatedBackend
@@ -83,12 +85,20 @@ class ConsoleController:
             the generated PSM model).
         confirmation: the dVRK driver's incision hand-off; while it waits, Approve means "cut made"
             and Skip "not cut".
+        registration: the camera-arm registration in use on a dVRK (its residuals are shown, and the tool
+            tip it predicts is drawn on the camera image), or None.
+        check_registration: at start, re-detect the tool-tip marker where the arm stands and warn when it
+            is more than 3 mm from the registration's prediction (a real dVRK at its home pose).
     """
 
     def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None,
                  world: SimulatedDissection | ObservedWorld | None = None, arm: ArmMesh | None = None,
-                 confirmation: Any | None = None) -> None:
+                 confirmation: Any | None = None, registration: Registration | None = None,
+                 check_registration: bool = False) -> None:
         self.loop = loop
+        self.registration = registration
+        self._check_registration = check_registration
+        self.start_check: StartCheck | None = None
         self.console = console
         self.store = store
         if world is None and isinstance(loop.driver, SimulatedBackend):
@@ -234,6 +244,11 @@ class ConsoleController:
         return np.unique(np.argmin(np.linalg.norm(q[None, :, :2] - points[:, None, :2], axis=2), axis=1))
 
     def _status(self, snap: LoopSnapshot) -> str:
+        warning = None if self.start_check is None else self.start_check.warning
+        status = self._run_status(snap)
+        return status if warning is None else f"**{warning}**  \n{status}"
+
+    def _run_status(self, snap: LoopSnapshot) -> str:
         step, requested = snap.step_index, self._cut_requested()
         if requested is not None:
             return (f"step {step}: cut at the {len(requested)} pink points, then Approve "
@@ -281,7 +296,8 @@ class ConsoleController:
             self.console.status.show_progress(None, 0.0)
         else:
             self.console.status.show_progress(stage.label, stage.elapsed_s(), stage.fraction)
-        picture = self.camera_feed.image_if_changed(self.console.view)
+        picture = self.camera_feed.image_if_changed(
+            self.console.view, lambda k: tool_tip_pixel(self.registration, self.loop.driver, k))
         if picture is not None:
             self.console.camera.show(*picture)
         self.console.arm.show(read_arm(self.loop.driver, self.loop.kinematics, self.fault))
@@ -458,7 +474,12 @@ class ConsoleController:
 
     # ------------------------------------------------------------------ running
     def start(self) -> None:
-        """Show the first view and run the loop in a background thread."""
+        """Check the registration (if asked), show the first view and run the loop in a background thread."""
+        if self.registration is not None and self._check_registration:
+            self.start_check = start_check(self.registration, self.loop.driver)
+            if self.start_check.warning is not None:
+                LOG.warning("%s", self.start_check.warning)
+        self.console.arm.show_registration(registration_markdown(self.registration, self.start_check))
         self.refresh()
         self._helpers = (threading.Thread(target=self._refresher, name="console-refresh", daemon=True),
                          threading.Thread(target=self._animator, name="console-animation", daemon=True))

@@ -19,7 +19,7 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from bro_console.console import geometry
+from bro_console.console import geometry, palette
 from bro_console.console.layers import colorbar_image, layer_style
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, ConsoleView
@@ -27,14 +27,14 @@ from bro_console.console.view_state import POSTERIOR_MEAN, ConsoleView
 
 @dataclass(frozen=True)
 class DemoPalette:
-    """Glyph colours of an exported demo (RGB, 0..255), the console's colours from issue 13 on."""
+    """Glyph colours of an exported demo (RGB, 0..255): the console's (:mod:`bro_console.console.palette`)."""
 
-    acquisition_point: tuple[int, int, int] = (255, 196, 0)
-    lifted_region: tuple[int, int, int] = (70, 140, 255)
-    incision_candidates: tuple[int, int, int] = (255, 0, 255)
-    cut_discs: tuple[int, int, int] = (120, 0, 20)
-    observed_cloud: tuple[int, int, int] = (110, 110, 110)
-    tissue: tuple[int, int, int] = (214, 150, 128)
+    acquisition_point: tuple[int, int, int] = palette.GOLD
+    lifted_region: tuple[int, int, int] = palette.LIFT_BLUE
+    incision_candidates: tuple[int, int, int] = palette.CANDIDATE_MAGENTA
+    cut_discs: tuple[int, int, int] = palette.CUT_RED
+    observed_cloud: tuple[int, int, int] = palette.CLOUD_GREY
+    tissue: tuple[int, int, int] = palette.TISSUE_COLOR
 
 
 PALETTE = DemoPalette()
@@ -52,7 +52,7 @@ LEGEND_TEXT: dict[str, str] = {
     "incision_candidates": "magenta points: incision candidates",
     "cut_discs": "dark-red rings: discs cut so far",
     "observed_cloud": "grey points: the cloud the camera saw this step (lifted tissue)",
-    "tissue": "salmon mesh: the tissue surface at rest",
+    "tissue": "salmon wireframe: the tissue surface",
     "heat_map": "heat map on S: posterior mean p(attached), 0..1",
 }
 """Legend entry name -> its text; every entry is a label node ``LEGEND_ROOT/<name>/text``."""

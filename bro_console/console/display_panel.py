@@ -17,7 +17,7 @@ from bro_console.console.layers import layer_style
 from bro_console.console.scene import TISSUE_STYLES
 from bro_console.console.view_state import ConsoleView
 
-CAMERA_BUTTONS = (("Operator view", "operator"), ("Top view", "top"))
+CAMERA_BUTTONS = (("Operator view (reset)", "operator"), ("Top view", "top"))
 
 
 @dataclass

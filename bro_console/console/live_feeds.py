@@ -9,10 +9,11 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
-from bro_console.camera.frames import RGBDFrame
+from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.console.camera_image import camera_panel_images
 from bro_console.console.view_state import ConsoleView
 
@@ -77,7 +78,8 @@ class CameraFeed:
             self._frame = frame
             self._frames += 1
 
-    def image_if_changed(self, view: ConsoleView | None) -> tuple[np.ndarray, np.ndarray, str] | None:
+    def image_if_changed(self, view: ConsoleView | None, tool_tip: Callable[[CameraIntrinsics], tuple[float, float] | None]
+                         | None = None) -> tuple[np.ndarray, np.ndarray, str] | None:
         """The camera panel's RGB and depth images and caption for ``view``'s q* and candidates (framed on
         its query grid), or None when nothing changed since the last call."""
         with self._lock:
@@ -91,13 +93,14 @@ class CameraFeed:
                 q_star = view.query_points[view.acquisition_index]
             if len(view.incision_candidates):
                 candidates = view.query_points[view.incision_candidates]
+        uv = None if tool_tip is None else tool_tip(frame.intrinsics)
         key = (count, None if q_star is None else tuple(q_star),
-               None if candidates is None else candidates.tobytes())
+               None if candidates is None else candidates.tobytes(), None if uv is None else (round(uv[0]), round(uv[1])))
         if key == self._drawn_key:
             return None
         self._drawn_key = key
         region = None if view is None else view.query_points
-        rgb, depth = camera_panel_images(frame, region=region, q_star=q_star, candidates=candidates)
+        rgb, depth = camera_panel_images(frame, region=region, q_star=q_star, candidates=candidates, tool_tip_uv=uv)
         k = frame.intrinsics
         caption = (f"Frame {count} ({k.width} x {k.height}, cropped to the tissue): q* gold ring, incision "
                    "candidates magenta. Depth: blue near, red far, black no return.")

@@ -129,7 +129,13 @@ class ArmPanel:
         self.panel = server.gui.add_panel()
         with self.panel.add_tab("Arm", viser.Icon.ROBOT):
             self.table = server.gui.add_html("<i>No reading yet.</i>")
+        with self.panel.add_tab("Registration", viser.Icon.TARGET):
+            self.registration = server.gui.add_markdown("")
         self.readout: ArmReadout | None = None
+
+    def show_registration(self, text: str) -> None:
+        """The Registration tab's text (markdown)."""
+        self.registration.content = text
 
     def show(self, readout: ArmReadout) -> None:
         """Show ``readout``."""

@@ -323,3 +323,28 @@ def test_incision_candidates_are_visible_with_the_default_settings(console, oper
     finally:
         app.show(view)
         context.close()
+
+
+def test_camera_presets_move_only_the_clicking_tab(console, operator, viewer_context) -> None:
+    app, _ = console
+    page, client_id = operator
+    viewer = viewer_context.new_page()
+    before = set(app.server.get_clients())
+    viewer.goto(f"http://127.0.0.1:{app.port}/")
+    viewer.get_by_role("button", name="Top view").wait_for(timeout=LOAD_TIMEOUT_MS)
+    (viewer_id,) = set(app.server.get_clients()) - before
+    _wait_camera(app, viewer_id)
+    eye, target = app.scene.framing("top")
+    page.get_by_role("button", name="Top view").click()
+    deadline = time.monotonic() + 20.0
+    while not np.allclose(app.server.get_clients()[client_id].camera.position, eye, atol=1e-3):
+        assert time.monotonic() < deadline, "the operator's camera did not move to the top view"
+        time.sleep(0.1)
+    assert np.allclose(app.server.get_clients()[client_id].camera.look_at, target, atol=1e-3)
+    assert not np.allclose(app.server.get_clients()[viewer_id].camera.position, eye, atol=1e-3)  # untouched
+    page.get_by_role("button", name="Operator view").click()
+    operator_eye, _ = app.scene.framing("operator")
+    deadline = time.monotonic() + 20.0
+    while not np.allclose(app.server.get_clients()[client_id].camera.position, operator_eye, atol=1e-3):
+        assert time.monotonic() < deadline, "Operator view (reset) did not bring the camera back"
+        time.sleep(0.1)
