@@ -470,6 +470,9 @@ class ConsoleController:
             return
         view = self._record_view(record, None, f"showing stored step {record.index} (nothing re-run); "
                                                 f"step {self.loop.step_index} is live")
+        # Only that step's state: its map and cloud, the tissue at rest (not the live, maybe lifted, one), no arm.
+        if isinstance(self.world, SimulatedDissection):
+            view = replace(view, tissue_vertices=np.asarray(self.world.mechanics.rest))
         self.console.show_stored(command.client_id, replace(view, arm_links=()))
 
     # ------------------------------------------------------------------ running
@@ -480,6 +483,10 @@ class ConsoleController:
             if self.start_check.warning is not None:
                 LOG.warning("%s", self.start_check.warning)
         self.console.arm.show_registration(registration_markdown(self.registration, self.start_check))
+        if isinstance(self.loop.driver, SimulatedBackend):
+            # A simulated camera renders without side effects: show the scene before the first step. (A
+            # real or recorded camera is read by the loop alone; its first frame comes with the first step.)
+            self.camera_feed.on_frame(self.loop.driver.observe())
         self.refresh()
         self._helpers = (threading.Thread(target=self._refresher, name="console-refresh", daemon=True),
                          threading.Thread(target=self._animator, name="console-animation", daemon=True))

@@ -128,6 +128,10 @@ class OperatorPanel:
             if kind is not oc.Revert:
                 self._decided = shown
                 self.approve.disabled = self.skip.disabled = True  # until the next proposal is shown
+            if kind is not oc.Revert:  # answered at once, before the loop has taken it: the click was heard
+                verb = "Approved" if kind is oc.Approve else "Skipped"
+                self.proposal.content = (f"**{verb}** ({gate}): sent to the loop. The status above shows each "
+                                         "stage and its elapsed time as it runs.")
             self._command(lambda c, s: kind(c, s, gate=gate, proposal_id=shown))
 
         self.approve.on_click(lambda _e: decide(oc.Approve))
@@ -249,7 +253,8 @@ class OperatorPanel:
                 angle, offset = _plane_fields(view.retraction_plane)
                 self.plane_angle.value = angle  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
                 self.plane_offset.value = offset  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-        self.proposal.content = _proposal_text(view)
+        if not (view.pending_gate is not None and view.proposal_id == self._decided):
+            self.proposal.content = _proposal_text(view)  # (a decision not yet taken keeps its acknowledgement)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
 

@@ -292,7 +292,7 @@ class ConsoleScene:
         arrow = s.add_arrows("/pull_arrow", np.zeros((1, 2, 3), dtype=np.float32), GRASP_GREEN,
                              shaft_radius=0.0006, head_radius=0.0022, head_length=0.005)
         candidates = s.add_point_cloud("/incision_candidates", _EMPTY_POINT, CANDIDATE_MAGENTA,
-                                       point_size=0.6 * spacing, point_shape="circle", precision="float32",
+                                       point_size=0.4 * spacing, point_shape="circle", precision="float32",
                                        point_shading="flat")
         cuts = s.add_line_segments("/cut_discs", _EMPTY_SEGMENT, CUT_RED, thickness=3.0, thickness_units="screen")
         camera = s.add_camera_frustum("/camera", fov=1.0, aspect=4 / 3, scale=0.02, thickness=2.0,

@@ -66,7 +66,7 @@ class StatusPanel:
 
     def show(self, view: ConsoleView, layer: str, history: Mapping[int, StepMetricsRow]) -> None:
         """Show the status of ``view``, the legend of ``layer`` (a key of ``view.layers``) and ``history``."""
-        line = f"**Step {view.step}** of {view.newest_step}"
+        line = f"**Step {view.step}**" + (" (live)" if view.step == view.newest_step else f" of {view.newest_step}")
         self.status.content = f"{line}  \n{view.status}" if view.status else line
         values = view.layers[layer]
         style = layer_style(layer)

@@ -32,12 +32,14 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
         page.set_viewport_size({"width": 1600, "height": 1000})
         camera = controller.console.camera
         _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
-        assert camera.shown == 0 and not camera.image.visible  # no frame before the first observation
+        _wait(lambda: camera.shown >= 1, what="the simulated camera's frame before the first step")
+        at_rest = camera.image.image.copy()
         approve = page.get_by_role("button", name="Approve")
         approve.click()
         _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
-        _wait(lambda: camera.shown >= 1, what="the first camera image")
+        _wait(lambda: camera.caption.content.startswith("Frame 3"), what="the frame after the retraction")
         first = camera.image.image.copy()
+        assert first.shape != at_rest.shape or np.abs(first.astype(int) - at_rest.astype(int)).max() > 0
         page.get_by_text("cropped to the tissue").first.wait_for(timeout=TIMEOUT_MS)
         # The arm panel shows the arm holding the tissue; its joints are the driver's to 1e-3 rad.
         joints = loop.driver.joint_state()
@@ -56,7 +58,7 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
         _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
         approve.click()
         _wait(lambda: loop.pending()[0] == "incision", what="the second incision gate")
-        _wait(lambda: camera.shown >= 3, what="the images of the second step")
+        _wait(lambda: camera.caption.content.startswith("Frame 5"), what="the frame after the second retraction")
         second = camera.image.image
         assert first.shape != second.shape or np.abs(first.astype(int) - second.astype(int)).max() > 0
         assert store.session(loop.session_id).n_steps == 1  # the first step is recorded, the second pending
@@ -120,6 +122,9 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         clicked = time.monotonic()
         page.get_by_role("button", name="Approve").click()
+        # The click is acknowledged in the panel at once, then the plan being executed is shown.
+        page.get_by_text(re.compile("sent to the loop|Executing")).first.wait_for(timeout=TIMEOUT_MS)
+        acknowledged_after_s = time.monotonic() - clicked
         # The first stage's line (planning the path, then retracting), with its elapsed time.
         page.get_by_text(re.compile(r"(planning the arm's path|retracting the tissue) \(\d+\.\d s")).first.wait_for(
             timeout=TIMEOUT_MS)
@@ -128,4 +133,4 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
         during = [fraction for state, fraction in drawn if state == "retracting"]
         assert during and min(during) < 1.0, "no frame was drawn while the solver was still running"
-        print(f"progress text seen {seen_after_s:.2f} s after the click")
+        print(f"acknowledged {acknowledged_after_s:.2f} s, stage line {seen_after_s:.2f} s after the click")
