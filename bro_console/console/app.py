@@ -239,6 +239,10 @@ class Console:
 
     def _add_viewer(self, client: viser.ClientHandle) -> None:
         self._add_display(client, operator=False)
+        with self._lock:
+            display = self._displays[client.client_id]
+        # The viewer's own display controls (step-through, camera): their own, larger message budget.
+        self.guard.allow_viewer_controls(client.client_id, (c._impl.uuid for c in display.own_controls))
 
     def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
         client_id = client.client_id
@@ -281,6 +285,7 @@ class Console:
             self._panels.pop(client.client_id, None)
             self._displays.pop(client.client_id, None)
             self._stored.pop(client.client_id, None)  # its nodes went with the connection
+        self.guard.allow_viewer_controls(client.client_id, ())
 
     def _pick(self, client_id: int, index: int) -> None:
         with self._lock:

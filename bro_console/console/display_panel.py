@@ -140,6 +140,11 @@ class DisplayPanel:
         self.where.content = (f"Showing **stored step {view.step}** (nothing re-run); step {newest} is live. "
                               "Other browsers are not affected." if view.stored else "Showing the live step.")
 
+    @property
+    def own_controls(self) -> tuple[viser.GuiInputHandle | viser.GuiButtonHandle, ...]:
+        """The controls that change only this tab's view (step-through, camera presets)."""
+        return (self.step, self.previous, self.next, self.live, *self.cameras.values())
+
     def back_to_live(self) -> None:
         """This tab returns to the live view."""
         if self.shown is not None and self.shown.stored:

@@ -21,8 +21,11 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin,
   ``frame-ancestors 'none'``, scripts only viser's own bootstrap by hash); a page load into a frame is
   refused; ``?websocket=`` and ``?playbackPath=`` are redirected away before viser's page can read them.
-- **Viewers' messages**: a viewer has no control, so any GUI or click message from it counts against a
-  small budget; past it the connection is closed. viser's share-URL handlers are removed.
+- **Viewers' messages**: a viewer has no robot control, so any GUI or click message from it counts against
+  a small budget; past it the connection is closed. The display controls a viewer is given (step-through,
+  camera presets: :meth:`WebGuard.allow_viewer_controls`) count against a larger budget of their own, so
+  dragging the step slider is not an attack; a message for any other element still counts against the
+  small one. viser's share-URL handlers are removed.
 - **Bad messages**: websockets logs a failing connection handler with a full traceback; for guarded
   connections that becomes one rate-limited line.
 
@@ -48,7 +51,7 @@ import time
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
 import viser
@@ -176,11 +179,14 @@ class WebGuard:
         bind_host: the interface the console binds (its name is an accepted Host).
         login_rate: (burst, per second) of token-bearing requests, all sources together.
         viewer_budget: (messages, seconds): action messages a viewer may send before it is disconnected.
+        viewer_display_budget: (messages, seconds): the same for messages to the viewer's own display
+            controls (see :meth:`allow_viewer_controls`).
     """
 
     def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
                  bind_host: str = "127.0.0.1", login_rate: tuple[float, float] = (10.0, 1.0),
-                 viewer_budget: tuple[int, float] = (20, 10.0)) -> None:
+                 viewer_budget: tuple[int, float] = (20, 10.0),
+                 viewer_display_budget: tuple[int, float] = (150, 10.0)) -> None:
         self.sessions = sessions
         self.viewers = viewers
         self.max_viewers = max_viewers
@@ -188,10 +194,13 @@ class WebGuard:
         self._names = {"localhost", bind_host.lower()}
         self._logins = TokenBucket(*login_rate)
         self._viewer_budget = viewer_budget
+        self._viewer_display_budget = viewer_display_budget
+        self._display_controls: dict[int, frozenset[str]] = {}  # client id -> GUI uuids it may use
         self._lock = threading.Lock()
         self._session_of: "weakref.WeakKeyDictionary[ServerConnection, Session]" = weakref.WeakKeyDictionary()
         self._viewer_connections: set[ServerConnection] = set()
         self._spent: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
+        self._spent_display: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
         self._tasks: set[asyncio.Task[None]] = set()
         self._server: viser.ViserServer | None = None
         self._installed = False
@@ -294,16 +303,30 @@ class WebGuard:
                 LOG.warning("operator session %s expired; its tabs are viewers now", label)
                 self._close_session_tabs(label)
 
-    def _count_action(self, client_id: int, _message: _messages.Message) -> None:
+    def allow_viewer_controls(self, client_id: int, uuids: Iterable[str]) -> None:
+        """Viewer tab ``client_id``'s own display controls (GUI element uuids): updates of these count against
+        the display budget, not the small one (they change only that tab's view). No uuids: forget the tab."""
+        with self._lock:
+            allowed = frozenset(uuids)
+            if allowed:
+                self._display_controls[client_id] = allowed
+            else:
+                self._display_controls.pop(client_id, None)
+
+    def _count_action(self, client_id: int, message: _messages.Message) -> None:
         """On the event loop, for every action message: a viewer's count against its budget."""
         connection = self._connection(client_id)
         if connection is None or self.session_of(client_id) is not None:
             return
-        limit, window = self._viewer_budget
+        with self._lock:
+            display = (isinstance(message, _messages.GuiUpdateMessage)
+                       and message.uuid in self._display_controls.get(client_id, frozenset()))
+        limit, window = self._viewer_display_budget if display else self._viewer_budget
+        ledger = self._spent_display if display else self._spent
         now = time.monotonic()
         with self._lock:
-            spent = [t for t in self._spent.get(connection, []) if now - t < window] + [now]
-            self._spent[connection] = spent
+            spent = [t for t in ledger.get(connection, []) if now - t < window] + [now]
+            ledger[connection] = spent
         if len(spent) == limit + 1:
             self.events.append(("viewer-budget", str(client_id)))
             LINES.warning("viewer %s sent %d action messages in %.0f s: disconnected", _peer(connection), limit + 1, window)

@@ -318,3 +318,43 @@ def test_no_growth_per_connection(console) -> None:
     gc.collect()
     assert len(guard._session_of) == 0 and len(guard._spent) == 0
     assert not app.server._websock_server._live_connections
+
+
+def test_a_viewer_may_step_through_but_any_other_message_still_costs_its_connection(console) -> None:
+    """A viewer's own display controls (step slider, camera presets) have a budget of their own: 60 step
+    messages in a few seconds keep it connected and reach nothing but its own view; the same viewer then
+    aiming at the operator's controls is disconnected past the small budget, and nothing reached the loop."""
+    app, commands = console
+    port = app.port
+
+    async def browse_then_attack() -> tuple[bool, int | None]:
+        operator = await connect(port, cookie=login_cookie(port, app.token))
+        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
+        (operator_id,) = app._panels
+        before = set(app._displays)
+        viewer = await connect(port)
+        wait_until(lambda: len(set(app._displays) - before) == 1, what="the viewer's display panel")
+        (viewer_id,) = set(app._displays) - before
+        step = app._displays[viewer_id].step._impl.uuid
+        try:
+            for i in range(60):
+                await viewer.send(encode("GuiUpdateMessage", uuid=step, updates={"value": i % 2}))
+            await asyncio.sleep(1.0)
+            alive = viewer_id in app.server.get_clients()
+            for uuid in _panel_uuids(app, operator_id).values():  # now the operator's controls
+                for _ in range(6):
+                    with contextlib.suppress(websockets.ConnectionClosed):
+                        await viewer.send(encode("GuiUpdateMessage", uuid=uuid, updates={"value": True}))
+            code = await until_closed(viewer)
+        finally:
+            await viewer.close()
+            await operator.close()
+        return alive, code
+
+    while not commands.empty():
+        commands.get_nowait()
+    alive, code = asyncio.run(browse_then_attack())
+    assert alive, "a viewer stepping through was disconnected"
+    assert code == web_guard.CLOSE_VIEWER_BUDGET
+    time.sleep(1.0)
+    assert all(isinstance(c, oc.ShowStep) for c in [commands.get_nowait() for _ in range(commands.qsize())])
