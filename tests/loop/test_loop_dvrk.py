@@ -103,6 +103,11 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
         controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))
         wait(lambda: session.confirmation.pending is not None, "the driver to hand the cut to the operator")
         assert "cut at the" in controller.live_view().status
+        # The arm panel follows the emulated arm over CRTK: its operating state and measured joints.
+        controller.refresh_panels()
+        readout = controller.console.arm.readout
+        assert readout is not None and readout.state.startswith("ENABLED") and readout.tool_to_scene is not None
+        np.testing.assert_allclose(readout.joints, loop.driver.joint_state().positions, atol=1e-3)
         controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))  # "the cut is made"
         wait(lambda: store.session(loop.session_id).n_steps == 1, "the step in the store")
         record = store.step(loop.session_id, 0)
