@@ -629,7 +629,8 @@ class DissectionLoop:
                                                _step_rng(settings.seed, t + 1, "plan"))
         record = self._record(t, observation, classification, update, posterior, proposed_incision, proposed,
                               planned_retraction, retraction, performed, decisions, timer.seconds, metrics,
-                              None if outcome is None else incision.indices, cut, acquisition, truth)
+                              None if outcome is None or not outcome.performed else incision.indices, cut,
+                              acquisition, truth)
         return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
 
     def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,

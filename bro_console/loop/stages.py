@@ -92,11 +92,13 @@ class Posterior:
 
 @dataclass(frozen=True, eq=False)
 class IncisionOutcome:
-    """What an incision did: the query points cut now, and its accuracy where the backend knows it."""
+    """What an incision did: the query points cut now (none when the driver reports the cut was not made),
+    whether it was made, and its accuracy where the backend knows it."""
 
     cut_now: np.ndarray
     accuracy: float | None = None
     accuracy_any_disc: float | None = None
+    performed: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,6 +189,8 @@ def incise(driver: RobotDriver, query_points: np.ndarray, proposal: IncisionProp
     """Have the driver cut at the proposal's points; the cut mask and, from a simulator, the accuracy."""
     cut_now = np.zeros(query_points.shape[0], dtype=bool)
     report: IncisionReport = driver.execute_incision(query_points[proposal.indices])
+    if not report.performed:  # the operator said "not cut", or a recording: nothing is marked cut
+        return IncisionOutcome(cut_now, performed=False)
     cut_now[proposal.indices] = True
     if not isinstance(report, ScoredIncision):
         return IncisionOutcome(cut_now)

@@ -283,3 +283,17 @@ def test_closing_the_console_stops_the_loop_and_ends_its_threads(tiny_scene, unt
     finally:
         console.stop()
         loop.events.close()
+
+
+def test_an_incision_the_driver_did_not_make_marks_nothing_cut():
+    """A driver reporting the cut as not made (an operator's "not cut" on a dVRK, or a recording) leaves the
+    cut mask empty and the outcome says so: the map's next steps do not treat the tissue as cut."""
+    from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
+    from bro_console.loop.gates import IncisionProposal
+    from bro_console.robot.recorded_driver import RecordedDriver
+
+    k = CameraIntrinsics(8, 6, 10.0, 10.0, 4.0, 3.0)
+    driver = RecordedDriver([RGBDFrame(np.ones((6, 8), np.float32), np.zeros((6, 8, 3), np.uint8), k, np.eye(4))])
+    q = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.02, 0.0, 0.0]])
+    outcome = stages.incise(driver, q, IncisionProposal(np.array([0, 2]), np.ones(3, bool)))
+    assert not outcome.performed and not outcome.cut_now.any()
