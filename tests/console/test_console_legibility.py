@@ -119,6 +119,20 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
             return animate(*args, **kwargs)
 
         controller.console.animate = recording  # type: ignore[method-assign]  # observe, then draw as before
+        stamps: dict[str, float] = {}
+        on_command, show_progress = controller.on_command, controller.console.status.show_progress
+
+        def command_arrives(command):
+            stamps.setdefault(type(command).__name__, time.monotonic())
+            return on_command(command)
+
+        def progress_shown(stage, *args, **kwargs):
+            if stage is not None:
+                stamps.setdefault("progress", time.monotonic())
+            return show_progress(stage, *args, **kwargs)
+
+        controller.console._on_command = command_arrives  # type: ignore[method-assign]  # the console's callback
+        controller.console.status.show_progress = progress_shown  # type: ignore[method-assign]
         _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         clicked = time.monotonic()
         page.get_by_role("button", name="Approve").click()
@@ -133,4 +147,7 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
         during = [fraction for state, fraction in drawn if state == "retracting"]
         assert during and min(during) < 1.0, "no frame was drawn while the solver was still running"
-        print(f"acknowledged {acknowledged_after_s:.2f} s, stage line {seen_after_s:.2f} s after the click")
+        server_s = stamps["progress"] - stamps["Approve"]
+        assert server_s > 0  # the progress line follows the approval, it is not left over from before
+        print(f"acknowledged {acknowledged_after_s:.2f} s, stage line {seen_after_s:.2f} s after the click; "
+              f"server side: Approve received -> progress line sent {server_s:.3f} s")
