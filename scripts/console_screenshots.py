@@ -13,6 +13,8 @@ import argparse
 import time
 from pathlib import Path
 
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
 from bro_console.console.scene import SceneOptions
@@ -44,6 +46,10 @@ def shoot(scene: str, seed: int, out: Path, browser) -> list[Path]:
         page.goto(console.url)
         approve = page.get_by_role("button", name="Approve")
         approve.wait_for(timeout=60_000)
+        try:  # viser's "software WebGL" notice (headless Chromium has no GPU): cosmetic, close it
+            page.locator(".mantine-Notification-closeButton").first.click(timeout=10_000)
+        except PlaywrightTimeoutError:
+            pass
         _wait(lambda: loop.pending()[0] == "retraction", "the retraction gate")
         time.sleep(2.5)  # let the browser render the scene
         saved.append(out / f"{scene}_retraction.png")
