@@ -42,7 +42,8 @@ class LegendEntry:
 LEGEND: tuple[LegendEntry, ...] = (
     LegendEntry("\u2605", GOLD, "gold star", "q*, the point the retraction is to expose (chosen by the acquisition function)"),
     LegendEntry("\u25cf", GRASP_GREEN, "green ball and arrow", "where the arm grasps, and the way it pulls and lifts"),
-    LegendEntry("\u25a0", LIFT_BLUE, "blue region, line", "the tissue that lifts; it folds up about the blue hinge line"),
+    LegendEntry("\u25a0", LIFT_BLUE, "blue region, line, shell",
+                "the tissue that lifts; it folds up about the blue hinge line to the faint blue shell (the goal shape)"),
     LegendEntry("\u25cf", CANDIDATE_MAGENTA, "magenta points", "incision candidates: what Approve cuts at an incision gate"),
     LegendEntry("\u25cb", CUT_RED, "dark-red rings", "attachment discs already cut"),
     LegendEntry("\u00b7", CLOUD_GREY, "grey points", "the camera's point cloud of this step (View: Observed cloud)"),

@@ -17,6 +17,7 @@ import viser
 import viser.transforms as vtf
 
 from bro_console.console import geometry
+from bro_console.core.retraction import RetractionPlane, goal_shape
 from bro_console.console.layers import colorize, layer_style
 from bro_console.console.palette import (ARM_COLOR, CANDIDATE_MAGENTA, CLOUD_GREY, CUT_RED, GOLD, GRASP_GREEN,
                                          LIFT_BLUE, SURFACE_COLOR, TISSUE_COLOR)
@@ -62,6 +63,7 @@ class SceneHandles:
     lifted_region: viser.MeshHandle
     lifted_outline: viser.LineSegmentsHandle
     hinge: viser.MeshHandle
+    goal_ghost: viser.MeshHandle
     star: viser.MeshHandle
     star_stem: viser.LineSegmentsHandle
     star_label: viser.LabelHandle
@@ -281,6 +283,8 @@ class ConsoleScene:
                                       thickness_units="screen")
         hinge = s.add_mesh_simple("/hinge", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFT_BLUE, opacity=0.45,
                                   side="double", material="toon3", cast_shadow=False, receive_shadow=False)
+        ghost = s.add_mesh_simple("/goal_ghost", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFT_BLUE, opacity=0.16,
+                                  side="double", visible=False, cast_shadow=False, receive_shadow=False)
         sv, sf = geometry.star_mesh(max(1.6 * spacing, 0.006), thickness=0.0025)
         star = s.add_mesh_simple("/acquisition_star", sv.astype(np.float32), sf, color=GOLD, flat_shading=True, cast_shadow=False, receive_shadow=False)
         stem = s.add_line_segments("/acquisition_stem", _EMPTY_SEGMENT, GOLD, thickness=3.0, thickness_units="screen")
@@ -300,7 +304,7 @@ class ConsoleScene:
         if self._clickable:
             for clickable in (surface, tissue, wireframe):
                 clickable.on_click(self._handle_click)
-        return SceneHandles(surface, tissue, wireframe, cloud, heat_map, lifted, outline, hinge, star, stem,
+        return SceneHandles(surface, tissue, wireframe, cloud, heat_map, lifted, outline, hinge, ghost, star, stem,
                             star_label, grasp, grasp_label, arc, arrow, candidates, cuts, camera, {})
 
     def _update(self, view: ConsoleView) -> None:
@@ -371,10 +375,15 @@ class ConsoleScene:
         h = self.handles
         plane = view.retraction_plane
         if plane is None:
-            for node in (h.lifted_region, h.lifted_outline, h.hinge, h.grasp, h.grasp_label, h.pull_arc,
-                         h.pull_arrow):
+            for node in (h.lifted_region, h.lifted_outline, h.hinge, h.goal_ghost, h.grasp, h.grasp_label,
+                         h.pull_arc, h.pull_arrow):
                 node.visible = False
             return
+        if view.pending_gate == "retraction":  # the goal shape (SPEC section 5) as a faint ghost of the fold
+            h.goal_ghost.vertices = goal_shape(view.tissue_vertices, RetractionPlane(plane[:2], plane[2])).astype(
+                np.float32)
+            h.goal_ghost.faces = view.tissue_faces.astype(np.int32)
+        h.goal_ghost.visible = view.pending_gate == "retraction"
         xy = view.tissue_vertices[:, :2]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         poly = geometry.half_plane_polygon(lo, hi, plane)

@@ -143,6 +143,13 @@ def test_console_scene_updates_in_place() -> None:
         xy = np.asarray(handles.lifted_region.vertices)[:, :2]
         assert np.all(xy >= view.tissue_vertices[:, :2].min(axis=0) - 1e-6)
         assert np.all(xy <= view.tissue_vertices[:, :2].max(axis=0) + 1e-6)
+        # The goal shape as a ghost: the lifted side rotated 90 deg about the hinge (core.retraction.goal_shape).
+        from bro_console.core.retraction import RetractionPlane, goal_shape
+
+        a, b, c = view.retraction_plane
+        assert handles.goal_ghost.visible
+        np.testing.assert_allclose(handles.goal_ghost.vertices,
+                                   goal_shape(view.tissue_vertices, RetractionPlane((a, b), c)), atol=1e-6)
         grasp = np.array([*view.query_points[view.acquisition_index, :2], 0.01])
         app.show(dataclasses.replace(view, grasp_point=grasp))
         assert handles.grasp.visible and np.allclose(handles.grasp.position, grasp)
