@@ -54,10 +54,12 @@ class ProgressFeed:
                 self._stage = StageProgress(label, time.monotonic())
 
     def on_load_step(self, index: int, count: int) -> None:
-        """Load step ``index`` of ``count`` of the retraction has settled."""
+        """Load step ``index`` of ``count`` of the retraction has settled (on the solver's thread; it may come
+        before the loop's "retracting" event, which then keeps the fraction)."""
+        label = RUNNING_STATES["retracting"]
         with self._lock:
-            if self._stage is not None:
-                self._stage = StageProgress(self._stage.label, self._stage.started_s, index / count)
+            started = self._stage.started_s if self._stage is not None and self._stage.label == label else time.monotonic()
+            self._stage = StageProgress(label, started, index / count)
 
     def current(self) -> StageProgress | None:
         with self._lock:

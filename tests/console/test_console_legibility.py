@@ -111,13 +111,19 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
                      .replace("load_steps = 10", "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, _settings(), store=store, classifier=untrained_ensemble)
     with _operated(loop, store) as (page, controller):
-        drawn: list[tuple[str, float]] = []
-        animate = controller.console.animate
+        settled: list[tuple[int, int]] = []  # (load step, of) as the solver settles them
+        drawn: list[tuple[str, int, int]] = []  # (loop state, newest settled step, of) at each frame drawn
+        animate, on_frame = controller.console.animate, controller._on_motion_frame
+
+        def settling(frame):
+            settled.append((frame.index, frame.count))
+            return on_frame(frame)
 
         def recording(*args, **kwargs):
-            drawn.append((loop.state, controller.progress.current().fraction if controller.progress.current() else -1))
+            drawn.append((loop.state, *(settled[-1] if settled else (0, 1))))
             return animate(*args, **kwargs)
 
+        loop.driver.stream_motion(settling)  # observe the solver's frames, then hand them on as before
         controller.console.animate = recording  # type: ignore[method-assign]  # observe, then draw as before
         stamps: dict[str, float] = {}
         on_command, show_progress = controller.on_command, controller.console.status.show_progress
@@ -145,8 +151,9 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         seen_after_s = time.monotonic() - clicked
         page.get_by_text(re.compile(r"retracting the tissue \(\d+\.\d s, \d+ %")).first.wait_for(timeout=TIMEOUT_MS)
         _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
-        during = [fraction for state, fraction in drawn if state == "retracting"]
-        assert during and min(during) < 1.0, "no frame was drawn while the solver was still running"
+        # Some frame was drawn while the loop was still retracting and the solver had load steps to go.
+        during = [(index, count) for state, index, count in drawn if state == "retracting" and index < count]
+        assert during, f"no frame was drawn while the solver was still running ({len(drawn)} drawn)"
         server_s = stamps["progress"] - stamps["Approve"]
         assert server_s > 0  # the progress line follows the approval, it is not left over from before
         print(f"acknowledged {acknowledged_after_s:.2f} s, stage line {seen_after_s:.2f} s after the click; "
