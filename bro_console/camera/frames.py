@@ -43,6 +43,19 @@ class CameraIntrinsics:
         """The 3x3 matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def project(self, points_camera: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (u, v) = (f_x x / z + c_x, f_y y / z + c_y) of camera-frame points (OpenCV axes).
+
+        Args:
+            points_camera: (n, 3) metres, camera frame.
+
+        Returns:
+            (n, 2) float64; NaN for points at or behind the camera (z <= 0).
+        """
+        p = np.asarray(points_camera, dtype=np.float64).reshape(-1, 3)
+        z = np.where(p[:, 2] > 1e-9, p[:, 2], np.nan)
+        return np.column_stack([self.fx * p[:, 0] / z + self.cx, self.fy * p[:, 1] / z + self.cy])
+
 
 @dataclass(frozen=True)
 class CameraPose:

@@ -26,10 +26,8 @@ def project(frame: RGBDFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarra
     """
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     scene_to_camera = np.linalg.inv(frame.camera_to_scene)
-    xc = p @ scene_to_camera[:3, :3].T + scene_to_camera[:3, 3]
     k = frame.intrinsics
-    z = np.where(xc[:, 2] > 1e-9, xc[:, 2], np.nan)
-    uv = np.column_stack([k.fx * xc[:, 0] / z + k.cx, k.fy * xc[:, 1] / z + k.cy])
+    uv = k.project(p @ scene_to_camera[:3, :3].T + scene_to_camera[:3, 3])
     inside = (np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < k.width)
               & (uv[:, 1] >= 0) & (uv[:, 1] < k.height))
     return uv, inside

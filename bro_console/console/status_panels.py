@@ -19,9 +19,6 @@ from bro_console.console.palette import legend_html
 from bro_console.console.view_state import ConsoleView
 from bro_console.robot.status import ArmReadout
 
-PROGRESS_AFTER_S = 0.0
-"""A stage shows its progress line once it has run this long (0: at once, so an approval is answered at once)."""
-
 
 @dataclass(frozen=True)
 class StepMetricsRow:
@@ -89,7 +86,7 @@ class StatusPanel:
     def show_progress(self, stage: str | None, elapsed_s: float, fraction: float | None = None) -> None:
         """The stage running and for how long (None: nothing running: hidden). ``fraction`` in [0, 1] fills
         the bar (a retraction's load steps); without it the bar is full and animated."""
-        if stage is None or elapsed_s < PROGRESS_AFTER_S:
+        if stage is None:
             self.stage.visible = self.progress.visible = False
             return
         done = "" if fraction is None else f", {100 * fraction:.0f} %"

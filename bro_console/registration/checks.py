@@ -70,7 +70,5 @@ def project_tool_tip(registration: Registration, tip_pose: np.ndarray,
                      intrinsics: CameraIntrinsics) -> tuple[float, float] | None:
     """Pixel (u, v) of the marker at ``tip_pose`` ((4, 4) measured_cp, arm frame) in the camera image, or
     None when it is behind the camera. May lie outside the image (the caller clips)."""
-    x, y, z = predicted_marker(registration, tip_pose)
-    if z <= 0:
-        return None
-    return float(intrinsics.fx * x / z + intrinsics.cx), float(intrinsics.fy * y / z + intrinsics.cy)
+    u, v = intrinsics.project(predicted_marker(registration, tip_pose)[None])[0]
+    return None if np.isnan(u) else (float(u), float(v))
