@@ -35,7 +35,7 @@ import viser
 from bro_console.console import operator_commands as oc
 from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
 from bro_console.console.estop import EmergencyStopLine
-from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard
+from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard, control_id
 from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel
 from bro_console.console.panels import OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
@@ -87,7 +87,7 @@ class Console:
         dock_left_column(self.camera, self.arm, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
         self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer)
-        self.scene.on_pick(self._pick)
+        self.scene.on_pick(self.pick)
         self.server.on_client_disconnect(self._remove_operator)
         self.host = host
         self.port = self.server.get_port()
@@ -107,6 +107,21 @@ class Console:
     def view(self) -> ConsoleView | None:
         """The view on screen (None before the first :meth:`show`)."""
         return self.scene.view
+
+    def operator_panel(self, client_id: int) -> OperatorPanel | None:
+        """The control panel of operator tab ``client_id`` (None for a viewer or a tab that is gone)."""
+        with self._lock:
+            return self._panels.get(client_id)
+
+    def display_panel(self, client_id: int) -> DisplayPanel | None:
+        """The display panel (layers, step-through, camera presets) of tab ``client_id``, viewer or operator."""
+        with self._lock:
+            return self._displays.get(client_id)
+
+    def display_ids(self) -> frozenset[int]:
+        """The tabs that have a display panel now (every connected tab once it is set up)."""
+        with self._lock:
+            return frozenset(self._displays)
 
     def show(self, view: ConsoleView) -> None:
         """Draw the live ``view`` for every browser (a tab looking at a stored step keeps it) and bring every
@@ -242,7 +257,7 @@ class Console:
         with self._lock:
             display = self._displays[client.client_id]
         # The viewer's own display controls (step-through, camera): their own, larger message budget.
-        self.guard.allow_viewer_controls(client.client_id, (c._impl.uuid for c in display.own_controls))
+        self.guard.allow_viewer_controls(client.client_id, (control_id(c) for c in display.own_controls))
 
     def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
         client_id = client.client_id
@@ -287,7 +302,9 @@ class Console:
             self._stored.pop(client.client_id, None)  # its nodes went with the connection
         self.guard.allow_viewer_controls(client.client_id, ())
 
-    def _pick(self, client_id: int, index: int) -> None:
+    def pick(self, client_id: int, index: int) -> None:
+        """Tab ``client_id`` clicked query point ``index`` in the 3D view (what viser's scene-click callback
+        calls): an operator's panel inspects it, or edits in its edit mode; a viewer's click changes nothing."""
         with self._lock:
             panel = self._panels.get(client_id)
             view = self.scene.view

@@ -50,6 +50,7 @@ import threading
 import time
 import weakref
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 from urllib.parse import parse_qsl, urlencode, urlsplit
@@ -169,6 +170,30 @@ LOGIN_POLICY = ("default-src 'none'; script-src 'self'; style-src 'self'; connec
                 "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
 
 
+def control_id(handle: Any) -> str:
+    """The id viser's wire messages address GUI control ``handle`` by (a ``GuiUpdateMessage``'s ``uuid``)."""
+    return str(handle._impl.uuid)
+
+
+@dataclass(frozen=True)
+class HeldConnections:
+    """What the guard and viser hold for open connections at one instant (all 0 once every client is gone).
+
+    Attributes:
+        viewers: viewer connections counted against ``max_viewers``.
+        tasks: the guard's running per-connection tasks.
+        sessions: connections whose handshake carried an operator session.
+        budgets: connections with a message budget being spent.
+        live: websocket connections viser itself holds.
+    """
+
+    viewers: int
+    tasks: int
+    sessions: int
+    budgets: int
+    live: int
+
+
 class WebGuard:
     """The access layer in front of viser's page and websocket (see the module docstring).
 
@@ -244,6 +269,17 @@ class WebGuard:
     def stop(self) -> None:
         """Stop the session-expiry thread (the caller stops the viser server)."""
         self._stop.set()
+
+    def limit_logins(self, bucket: TokenBucket) -> None:
+        """Limit token-bearing requests (all sources together) by ``bucket`` from now on."""
+        self._logins = bucket
+
+    def held(self) -> HeldConnections:
+        """Count what is held for open connections (a leak shows as a count that does not return to 0)."""
+        live = 0 if self._server is None else len(self._server._websock_server._live_connections)
+        with self._lock:
+            return HeldConnections(len(self._viewer_connections), len(self._tasks), len(self._session_of),
+                                   len(self._spent), live)
 
     def _wrap(self, original: Callable[[ServerConnection, Request], Response | None] | None
               ) -> Callable[[ServerConnection, Request], Response | None]:

@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from bro_console.robot.transport import (
+    CachedStateReads,
+    LatestStates,
     OperatingState,
     TimedJoints,
     TimedPose,
@@ -105,12 +107,11 @@ def _pose_from_msg(msg: Any) -> np.ndarray:
     return xyz_quat_to_pose(np.array([p.x, p.y, p.z]), np.array([o.x, o.y, o.z, o.w]))
 
 
-class Ros1Transport:
+class Ros1Transport(CachedStateReads):
     """CRTK client of one arm over rospy (see :class:`bro_console.robot.transport.CrtkTransport`).
 
-    The cached operating state must not outlive the arm: when ``measured_cp`` resumes after a gap of more
-    than ``outage_s``, a state received before the gap is dropped (the arm may have restarted disabled),
-    so the driver waits for the arm's new state instead of trusting the old one.
+    The latest messages are kept in a :class:`~bro_console.robot.transport.LatestStates` (an operating state
+    from before an outage of ``measured_cp`` is dropped).
 
     Args:
         arm: the arm's namespace, e.g. ``"PSM1"``.
@@ -130,52 +131,30 @@ class Ros1Transport:
         self._rospy = rospy
         self._pose_type, self._joint_type = PoseStamped, JointState
         self._string_type = crtk_message("crtk_msgs/StringStamped")
-        self._latest: dict[str, Any] = {}
-        self._outage_s = outage_s
+        self._latest = LatestStates(outage_s)
         ns = f"/{self.arm}/"
         self._subscribers = [
             rospy.Subscriber(ns + "measured_cp", PoseStamped, self._on_measured_cp),
-            rospy.Subscriber(ns + "measured_js", JointState, self._store("measured_js", self._joints)),
-            rospy.Subscriber(ns + "jaw/measured_js", JointState, self._store("jaw/measured_js", self._joints)),
-            rospy.Subscriber(ns + "operating_state", crtk_message("crtk_msgs/OperatingState"),
-                             self._store("operating_state", self._state)),
+            rospy.Subscriber(ns + "measured_js", JointState, self._on_joints("measured_js")),
+            rospy.Subscriber(ns + "jaw/measured_js", JointState, self._on_joints("jaw/measured_js")),
+            rospy.Subscriber(ns + "operating_state", crtk_message("crtk_msgs/OperatingState"), self._on_state),
         ]
         self._move_cp = rospy.Publisher(ns + "move_cp", PoseStamped, queue_size=10)
         self._jaw_move_jp = rospy.Publisher(ns + "jaw/move_jp", JointState, queue_size=10)
         self._state_command = rospy.Publisher(ns + "state_command", self._string_type, queue_size=10)
 
-    def _store(self, key: str, convert: Callable[[Any, float], Any]) -> Callable[[Any], None]:
+    def _on_measured_cp(self, msg: Any) -> None:
+        self._latest.put_measured_cp(TimedPose(_pose_from_msg(msg), _stamp_s(msg), time.monotonic()))
+
+    def _on_joints(self, topic: str) -> Callable[[Any], None]:
         def callback(msg: Any) -> None:
-            self._latest[key] = convert(msg, time.monotonic())
+            self._latest.put_joints(topic, TimedJoints(tuple(msg.name), np.asarray(msg.position, dtype=np.float64),
+                                                       _stamp_s(msg), time.monotonic()))
         return callback
 
-    def _on_measured_cp(self, msg: Any) -> None:
-        now = time.monotonic()
-        previous, state = self._latest.get("measured_cp"), self._latest.get("operating_state")
-        if previous is not None and now - previous.received_s > self._outage_s and state is not None \
-                and state.received_s < previous.received_s + self._outage_s / 2:
-            del self._latest["operating_state"]
-        self._latest["measured_cp"] = TimedPose(_pose_from_msg(msg), _stamp_s(msg), now)
-
-    @staticmethod
-    def _joints(msg: Any, received_s: float) -> TimedJoints:
-        return TimedJoints(tuple(msg.name), np.asarray(msg.position, dtype=np.float64), _stamp_s(msg), received_s)
-
-    @staticmethod
-    def _state(msg: Any, received_s: float) -> OperatingState:
-        return OperatingState(str(msg.state), bool(msg.is_homed), bool(msg.is_busy), received_s)
-
-    def measured_cp(self) -> TimedPose | None:
-        return self._latest.get("measured_cp")
-
-    def measured_js(self) -> TimedJoints | None:
-        return self._latest.get("measured_js")
-
-    def jaw_measured_js(self) -> TimedJoints | None:
-        return self._latest.get("jaw/measured_js")
-
-    def operating_state(self) -> OperatingState | None:
-        return self._latest.get("operating_state")
+    def _on_state(self, msg: Any) -> None:
+        self._latest.put_operating_state(OperatingState(str(msg.state), bool(msg.is_homed), bool(msg.is_busy),
+                                                        time.monotonic()))
 
     def commands_connected(self) -> bool:
         return all(p.get_num_connections() > 0 for p in (self._move_cp, self._jaw_move_jp, self._state_command))

@@ -9,6 +9,7 @@ ROS 2 / ``crtk.ral`` transport only has to implement :class:`CrtkTransport`.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -102,6 +103,69 @@ class CrtkTransport(Protocol):
     def close(self) -> None:
         """Unregister every publisher and subscriber."""
         ...
+
+
+class LatestStates:
+    """The newest state message of each kind, as a transport keeps them (any thread may write or read).
+
+    The cached operating state must not outlive the arm: when ``measured_cp`` resumes after a gap of more
+    than ``outage_s``, a state received before the gap is dropped (the arm may have restarted disabled),
+    so the driver waits for the arm's new state instead of trusting the old one.
+    """
+
+    def __init__(self, outage_s: float = 0.5) -> None:
+        self.outage_s = outage_s
+        self._lock = threading.Lock()
+        self._pose: TimedPose | None = None
+        self._joints: dict[str, TimedJoints] = {}
+        self._state: OperatingState | None = None
+
+    def put_measured_cp(self, pose: TimedPose) -> None:
+        with self._lock:
+            previous, state = self._pose, self._state
+            if previous is not None and pose.received_s - previous.received_s > self.outage_s and state is not None \
+                    and state.received_s < previous.received_s + self.outage_s / 2:
+                self._state = None
+            self._pose = pose
+
+    def put_joints(self, topic: str, joints: TimedJoints) -> None:
+        """Keep ``joints`` as the newest of ``topic`` (``measured_js`` or ``jaw/measured_js``)."""
+        with self._lock:
+            self._joints[topic] = joints
+
+    def put_operating_state(self, state: OperatingState) -> None:
+        with self._lock:
+            self._state = state
+
+    def measured_cp(self) -> TimedPose | None:
+        with self._lock:
+            return self._pose
+
+    def joints(self, topic: str) -> TimedJoints | None:
+        with self._lock:
+            return self._joints.get(topic)
+
+    def operating_state(self) -> OperatingState | None:
+        with self._lock:
+            return self._state
+
+
+class CachedStateReads:
+    """The read side of :class:`CrtkTransport` over a :class:`LatestStates` kept in ``self._latest``."""
+
+    _latest: LatestStates
+
+    def measured_cp(self) -> TimedPose | None:
+        return self._latest.measured_cp()
+
+    def measured_js(self) -> TimedJoints | None:
+        return self._latest.joints("measured_js")
+
+    def jaw_measured_js(self) -> TimedJoints | None:
+        return self._latest.joints("jaw/measured_js")
+
+    def operating_state(self) -> OperatingState | None:
+        return self._latest.operating_state()
 
 
 def pose_to_xyz_quat(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

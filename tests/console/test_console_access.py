@@ -17,9 +17,10 @@ import websockets
 from bro_console.console import operator_commands as oc
 from bro_console.console import web_guard
 from bro_console.console.access import SessionRegistry, TokenBucket
-from bro_console.console.access_probe import (CAMERA, connect, demo_console, encode, http_get, login_cookie,
-                                              until_closed, wait_until)
+from bro_console.console.access_probe import CAMERA, connect, demo_console, encode, http_get, login_cookie, until_closed
 from bro_console.console.app import Console
+from bro_console.console.web_guard import HeldConnections, control_id
+from waits import taken_until, wait_until
 
 
 class Clock:
@@ -109,7 +110,7 @@ def test_http_login_page_headers_and_redirects(console) -> None:
 def test_login_attempts_are_rate_limited(console) -> None:
     app, _ = console
     clock = Clock()
-    app.guard._logins = TokenBucket(10, 1.0, clock=clock)  # the console's bucket, on a clock of the test's
+    app.guard.limit_logins(TokenBucket(10, 1.0, clock=clock))  # the console's limit, on a clock of the test's
     statuses = [http_get(app.port, "/_bro/session", {"X-Bro-Token": ""})[0] for _ in range(30)]
     assert statuses == [403] * 10 + [429] * 20  # a burst of 10, then 1 per second, all sources together
     status, headers, _ = http_get(app.port, f"/?token={app.token}")
@@ -142,7 +143,7 @@ def test_websocket_handshakes_origin_subprotocol_and_viewer_cap(console) -> None
         finally:
             for c in held:
                 await c.close()
-        await asyncio.sleep(0.3)
+        wait_until(lambda: app.guard.held().viewers == 0, 10.0, "the closed viewers' places to be freed")
         again = await connect(port, register=False)  # a closed viewer frees its place
         await again.close()
         return held
@@ -161,8 +162,25 @@ def test_no_viewers_admits_only_sessions() -> None:
 
 
 def _panel_uuids(app: Console, client_id: int) -> dict[str, str]:
-    panel = app._panels[client_id]
-    return {name: getattr(panel, name)._impl.uuid for name in ("emergency_stop", "approve", "skip", "pause")}
+    panel = app.operator_panel(client_id)
+    assert panel is not None
+    return {"emergency_stop": control_id(panel.emergency_stop), "approve": control_id(panel.approve),
+            "skip": control_id(panel.skip), "pause": control_id(panel.pause)}
+
+
+async def _operator(app: Console):
+    """An operator's raw connection (the session cookie in its handshake), once its panel is built;
+    (connection, client id)."""
+    connection = await connect(app.port, cookie=login_cookie(app.port, app.token))
+    (operator_id,) = wait_until(lambda: app.gate.operator_ids, what="the operator panel")
+    wait_until(lambda: app.operator_panel(operator_id) is not None, what="the operator panel")
+    return connection, operator_id
+
+
+def _commands_until_pause(commands: queue.Queue) -> list:
+    """Every command received up to a Pause the operator sent last (excluded): messages handled before the
+    Pause reached the loop's queue before it."""
+    return taken_until(commands, lambda c: isinstance(c, oc.Pause), "the operator's Pause")[:-1]
 
 
 def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(console) -> None:
@@ -170,9 +188,7 @@ def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(
     port = app.port
 
     async def attack() -> tuple[int | None, int]:
-        operator = await connect(port, cookie=login_cookie(port, app.token))
-        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
-        (operator_id,) = app._panels
+        operator, operator_id = await _operator(app)
         uuids = _panel_uuids(app, operator_id)
         viewer = await connect(port)
         messages = [encode("GuiUpdateMessage", uuid=uuid, updates={"value": True}) for uuid in uuids.values()]
@@ -187,6 +203,7 @@ def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(
                         await viewer.send(message)
                         sent += 1
             code = await until_closed(viewer)
+            await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
         finally:
             await viewer.close()
             await operator.close()
@@ -194,8 +211,7 @@ def test_tokenless_raw_messages_change_nothing_and_cost_a_viewer_its_connection(
 
     code, sent = asyncio.run(attack())
     assert sent > 20 and code == web_guard.CLOSE_VIEWER_BUDGET  # disconnected once past its budget
-    time.sleep(1.0)
-    assert commands.empty()  # nothing reached the loop
+    assert _commands_until_pause(commands) == []  # nothing reached the loop before the operator's Pause
     assert [k for k, _ in app.guard.events].count("viewer-budget") == 1
 
 
@@ -230,32 +246,39 @@ def test_bad_and_huge_messages_close_only_the_sender_with_one_log_line(console, 
     assert not [r for r in caplog.records if r.name.startswith("websockets")]  # no traceback from websockets
 
 
-def test_estop_has_its_own_thread_while_the_worker_pool_is_saturated(console) -> None:
-    app, commands = console
-    port = app.port
+VISER_WORKERS = 32
+"""Threads in viser's worker pool (``ViserServer``'s ``ThreadPoolExecutor(max_workers=32)``)."""
+
+
+def test_estop_has_its_own_thread_while_the_worker_pool_is_saturated() -> None:
+    """Pause clicks whose handling blocks take every worker of viser's pool; the E-STOP still arrives."""
     seen: queue.Queue = queue.Queue()
-    app._on_command = lambda command: seen.put((command, threading.current_thread().name, time.monotonic()))
     release = threading.Event()
 
-    async def press() -> tuple[float, list]:
-        operator = await connect(port, cookie=login_cookie(port, app.token))
-        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
-        (operator_id,) = app._panels
+    def on_command(command: oc.OperatorCommand) -> None:
+        seen.put((command, threading.current_thread().name, time.monotonic()))
+        if not isinstance(command, oc.EmergencyStop):
+            release.wait(30)  # a slow handler holds its worker
+
+    async def press(app: Console) -> tuple[float, list]:
+        operator, operator_id = await _operator(app)
         uuids = _panel_uuids(app, operator_id)
-        for _ in range(40):  # every worker of viser's pool busy (32), and more waiting
-            app.server._thread_executor.submit(release.wait, 30)
+        for _ in range(VISER_WORKERS + 8):  # every worker busy, and more clicks waiting
+            await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
+        wait_until(lambda: seen.qsize() >= VISER_WORKERS, what="every worker of viser's pool in a Pause")
         await operator.send(encode("GuiUpdateMessage", uuid=uuids["approve"], updates={"value": True}))
         t0 = time.monotonic()
         await operator.send(encode("GuiUpdateMessage", uuid=uuids["emergency_stop"], updates={"value": True}))
-        command, thread, at = seen.get(timeout=10)
-        pending = list(seen.queue)
+        received = taken_until(seen, lambda entry: isinstance(entry[0], oc.EmergencyStop), "the E-STOP")
         release.set()
         await operator.close()
-        return at - t0, [command, thread, pending, operator_id]
+        command, thread, at = received[-1]
+        return at - t0, [command, thread, [c for c, _, _ in received[:-1]], operator_id]
 
-    latency, (command, thread, pending, operator_id) = asyncio.run(press())
+    with demo_console(on_command) as app:
+        latency, (command, thread, before, operator_id) = asyncio.run(press(app))
     assert isinstance(command, oc.EmergencyStop) and thread == "console-estop" and latency < 0.5
-    assert pending == []  # the Approve was still waiting for a worker
+    assert before and all(isinstance(c, oc.Pause) for c in before)  # the Approve was still waiting for a worker
     assert command.client_id == operator_id and command.session in app.sessions.labels
     assert command.operator == f"console:{command.session}/tab{operator_id}"
 
@@ -267,8 +290,8 @@ def test_commands_carry_the_session_and_stop_when_it_ends(console) -> None:
     async def run() -> tuple:
         cookie = login_cookie(port, app.token)
         operator = await connect(port, cookie=cookie)
-        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
-        (operator_id,) = app._panels
+        (operator_id,) = wait_until(lambda: app.gate.operator_ids, what="the operator tab")
+        wait_until(lambda: app.operator_panel(operator_id) is not None, what="the operator panel")
         uuids = _panel_uuids(app, operator_id)
         await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
         pause = commands.get(timeout=10)
@@ -312,12 +335,11 @@ def test_no_growth_per_connection(console) -> None:
 
     asyncio.run(churn())
     guard = app.guard
-    wait_until(lambda: not guard._viewer_connections and not guard._tasks, what="viewer bookkeeping released")
+    wait_until(lambda: guard.held().viewers == 0 and guard.held().tasks == 0, what="viewer bookkeeping released")
     import gc
 
     gc.collect()
-    assert len(guard._session_of) == 0 and len(guard._spent) == 0
-    assert not app.server._websock_server._live_connections
+    assert guard.held() == HeldConnections(viewers=0, tasks=0, sessions=0, budgets=0, live=0)
 
 
 def test_a_viewer_may_step_through_but_any_other_message_still_costs_its_connection(console) -> None:
@@ -328,24 +350,27 @@ def test_a_viewer_may_step_through_but_any_other_message_still_costs_its_connect
     port = app.port
 
     async def browse_then_attack() -> tuple[bool, int | None]:
-        operator = await connect(port, cookie=login_cookie(port, app.token))
-        wait_until(lambda: len(app._panels) == 1, what="the operator panel")
-        (operator_id,) = app._panels
-        before = set(app._displays)
+        operator, operator_id = await _operator(app)
+        uuids = _panel_uuids(app, operator_id)
+        before = app.display_ids()
         viewer = await connect(port)
-        wait_until(lambda: len(set(app._displays) - before) == 1, what="the viewer's display panel")
-        (viewer_id,) = set(app._displays) - before
-        step = app._displays[viewer_id].step._impl.uuid
+        (viewer_id,) = wait_until(lambda: app.display_ids() - before, what="the viewer's display panel")
+        display = app.display_panel(viewer_id)
+        assert display is not None
+        step = control_id(display.step)
         try:
             for i in range(60):
                 await viewer.send(encode("GuiUpdateMessage", uuid=step, updates={"value": i % 2}))
-            await asyncio.sleep(1.0)
+            await viewer.send(encode("GuiUpdateMessage", uuid=step, updates={"value": 2}))  # the last one
+            wait_until(lambda: any(isinstance(c, oc.ShowStep) and c.target_step == 2 for c in list(commands.queue)),
+                       what="the viewer's last step-through message handled")
             alive = viewer_id in app.server.get_clients()
-            for uuid in _panel_uuids(app, operator_id).values():  # now the operator's controls
+            for uuid in uuids.values():  # now the operator's controls
                 for _ in range(6):
                     with contextlib.suppress(websockets.ConnectionClosed):
                         await viewer.send(encode("GuiUpdateMessage", uuid=uuid, updates={"value": True}))
             code = await until_closed(viewer)
+            await operator.send(encode("GuiUpdateMessage", uuid=uuids["pause"], updates={"value": True}))
         finally:
             await viewer.close()
             await operator.close()
@@ -356,5 +381,4 @@ def test_a_viewer_may_step_through_but_any_other_message_still_costs_its_connect
     alive, code = asyncio.run(browse_then_attack())
     assert alive, "a viewer stepping through was disconnected"
     assert code == web_guard.CLOSE_VIEWER_BUDGET
-    time.sleep(1.0)
-    assert all(isinstance(c, oc.ShowStep) for c in [commands.get_nowait() for _ in range(commands.qsize())])
+    assert all(isinstance(c, oc.ShowStep) for c in _commands_until_pause(commands))

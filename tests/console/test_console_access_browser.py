@@ -16,12 +16,12 @@ import contextlib
 import http.server
 import socketserver
 import threading
-import time
 from collections.abc import Iterator
 
 import pytest
+from waits import wait_until
 
-from bro_console.console.access_probe import FloodProcess, demo_console, press_emergency_stop, served_loop, wait_until
+from bro_console.console.access_probe import FloodProcess, demo_console, press_emergency_stop, served_loop
 from bro_console.console.app import Console
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
@@ -134,9 +134,9 @@ def test_hostile_websocket_link_does_not_connect_elsewhere(browser, console) -> 
         outcome = page.evaluate("""(port) => new Promise((done) => {
             try { const s = new WebSocket(`ws://127.0.0.1:${port}/`); s.onopen = () => done("open");
                   s.onerror = () => done("error"); } catch (e) { done("blocked: " + e.name); } })""", hostile.port)
-        time.sleep(1.0)
+        wait_until(lambda: any("connect-src" in v for v in violations), 20.0, "the browser's report of the blocked socket")
         assert hostile.seen == [], hostile.seen  # not one connection reached the hostile server
-        assert outcome in ("error", "blocked: SecurityError") and any("connect-src" in v for v in violations)
+        assert outcome in ("error", "blocked: SecurityError")
         readable = _readable_by_script(page)
         assert app.token not in readable
         secrets_held = [c["value"] for c in context.cookies() if c["name"] == app.guard.cookie_name]
@@ -163,14 +163,13 @@ def test_other_port_page_can_neither_frame_nor_connect(browser, console) -> None
     try:
         with _attacker_site(pages) as (port, requested):
             page = context.new_page()
-            page.goto(f"http://127.0.0.1:{port}/frame.html")
-            time.sleep(2.0)
+            page.goto(f"http://127.0.0.1:{port}/frame.html")  # returns once the page and its frame have loaded
+            wait_until(lambda: ("frame", "'iframe'") in app.guard.events, 20.0, "the guard to refuse the frame")
             framed = page.frames[1]
             # The browser refused to show it (the server answered 403 to the frame load, with
             # frame-ancestors 'none'); nothing of the console is in the frame.
             assert framed.url in ("chrome-error://chromewebdata/", "about:blank") or "Forbidden" in framed.content()
             assert framed.locator("button").count() == 0 and framed.locator("canvas").count() == 0
-            assert ("frame", "'iframe'") in app.guard.events
             for origin_host in ("127.0.0.1", "localhost"):
                 page.goto(f"http://{origin_host}:{port}/socket.html")
                 assert page.evaluate("window.outcome") == "closed 1006"  # the handshake failed
@@ -201,8 +200,9 @@ def test_logins_by_url_and_typed_token_reload_logout_and_wrong_token(browser, co
         assert page.get_by_role("button", name="Approve").count() == 0 and label not in app.sessions.labels
         page.reload()
         page.get_by_role("link", name="Log in as operator").wait_for(timeout=TIMEOUT_MS)
-        time.sleep(1.0)
-        assert page.get_by_role("button", name="Approve").count() == 0 and not app.gate.operator_ids
+        page.get_by_role("button", name="Top view").wait_for(timeout=TIMEOUT_MS)  # the viewer's panel is built
+        wait_until(lambda: not app.gate.operator_ids, 20.0, "the logged-out tab to be a viewer on the server")
+        assert page.get_by_role("button", name="Approve").count() == 0
         # A wrong token on the login page: refused, no session, still a viewer.
         page.get_by_role("link", name="Log in as operator").click()
         page.get_by_label("Operator token").fill("not-the-token-" + "x" * 30)

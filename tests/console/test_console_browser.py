@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import queue
-import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from waits import distinct_colours, screenshot, taken_until, visible_text, wait_drawn, wait_until
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console, ShareTunnelDisabledError
@@ -78,27 +77,18 @@ def _drain(commands: queue.Queue) -> None:
         commands.get_nowait()
 
 
+def _commands_until(commands: queue.Queue, kind: type, timeout_s: float = 20.0) -> list[oc.OperatorCommand]:
+    """Every command received up to and including the next ``kind`` one."""
+    return taken_until(commands, lambda c: isinstance(c, kind), f"a {kind.__name__} command", timeout_s)
+
+
 def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 20.0) -> oc.OperatorCommand:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            cmd = commands.get(timeout=max(0.05, deadline - time.monotonic()))
-        except queue.Empty:
-            break
-        if isinstance(cmd, kind):
-            return cmd
-    raise AssertionError(f"no {kind.__name__} command within {timeout_s} s")
+    return _commands_until(commands, kind, timeout_s)[-1]
 
 
 def _inputs(page):
     """Every visible input element of the page (text fields, selects, sliders, checkboxes)."""
     return page.locator("input:visible, textarea:visible, select:visible, [role=slider]:visible")
-
-
-def _screenshot(page) -> np.ndarray:
-    from PIL import Image
-
-    return np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(np.int16)
 
 
 def _scene_region(image: np.ndarray) -> np.ndarray:
@@ -121,25 +111,26 @@ def _screen_point(app: Console, client_id: int, point: np.ndarray, page) -> tupl
 
 def _wait_camera(app: Console, client_id: int, timeout_s: float = 20.0) -> None:
     """Wait until the client's camera reports the framed pose (looking at the grid centre)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        cam = app.server.get_clients()[client_id].camera
-        if np.allclose(cam.look_at, app.server.initial_camera.look_at, atol=1e-3):
-            return
-        time.sleep(0.1)
-    raise AssertionError("the client's camera never reached the framed pose")
+    wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.look_at,
+                                   app.server.initial_camera.look_at, atol=1e-3),
+               timeout_s, "the client's camera at the framed pose")
+
+
+def _gold(region: np.ndarray) -> np.ndarray:
+    """Pixels of the q* star's gold."""
+    return (region[..., 0] > 200) & (region[..., 1] > 140) & (region[..., 2] < 90)
 
 
 def test_console_renders_non_blank_scene(console, operator) -> None:
     app, _ = console
     page, client_id = operator
-    render = app.server.get_clients()[client_id].get_render(height=240, width=320, timeout=30.0)
+    render = wait_drawn(lambda: app.server.get_clients()[client_id].get_render(height=240, width=320, timeout=30.0),
+                        lambda image: image.std() > 10.0, "a render of the scene that is not blank")
     assert render.shape == (240, 320, 3)
-    assert render.std() > 10.0
-    region = _scene_region(_screenshot(page))
-    gold = (region[..., 0] > 200) & (region[..., 1] > 140) & (region[..., 2] < 90)
-    assert gold.sum() > 20, "the gold q* star is not on screen"
-    assert len(np.unique(region.reshape(-1, 3), axis=0)) > 200, "the scene looks blank"
+    region = wait_drawn(lambda: _scene_region(screenshot(page)),
+                        lambda image: _gold(image).sum() > 20 and distinct_colours(image) > 200,
+                        "the gold q* star in a drawn scene on the page")
+    assert _gold(region).sum() > 20 and distinct_colours(region) > 200
 
 
 def test_console_operator_approves_and_steps(console, operator) -> None:
@@ -157,7 +148,7 @@ def test_console_operator_approves_and_steps(console, operator) -> None:
     assert _next_command(commands, oc.ShowStep).target_step == 1
     page.get_by_role("combobox", name="Mode", exact=True).click()
     page.get_by_role("option", name="autonomous").click()
-    page.get_by_text("Switch to autonomous?").first.wait_for(timeout=20_000)  # nothing is sent before confirming
+    visible_text(page, "Switch to autonomous?")  # nothing is sent before confirming
     assert not any(isinstance(c, oc.SetMode) for c in list(commands.queue))
     page.get_by_role("button", name="Switch to autonomous").click()
     assert _next_command(commands, oc.SetMode).mode == "autonomous"
@@ -173,14 +164,14 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     on_top = view.query_points[target] + [0.0, 0.0, 0.012]  # the box's top face above the query point
     x, y = _screen_point(app, client_id, on_top, page)
     page.mouse.click(x, y)  # the default mode inspects: the inspector shows the point, nothing is sent
-    page.get_by_text("(query point #").first.wait_for(timeout=20_000)
-    time.sleep(1.0)
-    assert not any(isinstance(c, oc.PickQueryPoint) for c in list(commands.queue))
+    visible_text(page, "(query point #")
     page.get_by_role("combobox", name="Clicking the tissue").click()
     page.get_by_role("option", name="moves q* (retraction)").click()
-    time.sleep(1.0)
+    wait_until(lambda: app.operator_panel(client_id).click_mode.value == "moves q* (retraction)",
+               what="the edit mode on the server")
     page.mouse.click(x, y)  # in the edit mode the same click proposes the point as q*
-    pick = _next_command(commands, oc.PickQueryPoint)
+    picks = [c for c in _commands_until(commands, oc.PickQueryPoint) if isinstance(c, oc.PickQueryPoint)]
+    (pick,) = picks  # the inspecting click, made first, sent none
     assert (pick.client_id, pick.gate, pick.edit, pick.proposal_id) == (client_id, "retraction", True, view.proposal_id)
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
@@ -202,34 +193,30 @@ def test_console_plane_override_and_refusal_reason(console, operator) -> None:
     assert np.degrees(adjust.angle_rad) == pytest.approx(turned, abs=1e-9)  # exactly the typed angle
     assert np.isclose(adjust.offset_m, round(c * 1000.0, 1) / 1000.0)
     app.refuse(adjust, "q* would not be lifted by this plane")
-    page.get_by_text("q* would not be lifted by this plane").wait_for(timeout=20_000)
-    app.show(app.view)  # a redraw keeps the notice: it stays until dismissed
-    time.sleep(1.0)
-    assert page.get_by_text("q* would not be lifted by this plane").first.is_visible()
+    notice = visible_text(page, "q* would not be lifted by this plane")
+    shown = app.view
+    app.show(dataclasses.replace(shown, status="redrawn with the notice up"))  # a redraw keeps the notice
+    visible_text(page, "redrawn with the notice up")
+    assert notice.is_visible()  # it stays until dismissed
+    app.show(shown)
     page.get_by_role("button", name="Dismiss").click()
-    page.get_by_text("q* would not be lifted by this plane").wait_for(state="hidden", timeout=20_000)
+    notice.wait_for(state="hidden", timeout=20_000)
 
 
 def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
     app, _ = console
     page, _ = operator
     view = app.view
-    before = _scene_region(_screenshot(page))
+    before = _scene_region(screenshot(page))
     page.get_by_role("combobox", name="Heat-map layer").click()
     page.get_by_role("option", name=layer_style(POSTERIOR_STD).label).click()
-    deadline = time.monotonic() + 10.0
-    while app.scene.layer != POSTERIOR_STD and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert app.scene.layer == POSTERIOR_STD
+    wait_until(lambda: app.scene.layer == POSTERIOR_STD, 10.0, "the server's layer to change")
     expected = colorize(layer_style(POSTERIOR_STD), view.layers[POSTERIOR_STD])
     assert np.array_equal(app.scene.heat_map_colors, expected)
-    deadline = time.monotonic() + 20.0  # software WebGL on a loaded machine can take a while to redraw
-    while True:
-        changed = np.abs(_scene_region(_screenshot(page)) - before).max(axis=-1) > 40
-        if changed.mean() > 0.02 or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
-    assert changed.mean() > 0.02, "the heat map in the browser did not change colour"
+    # Software WebGL on a loaded machine can take a while to redraw.
+    wait_drawn(lambda: _scene_region(screenshot(page)),
+               lambda image: (np.abs(image - before).max(axis=-1) > 40).mean() > 0.02,
+               "the heat map in the browser to change colour")
     app.set_layer(POSTERIOR_MEAN)
 
 
@@ -239,16 +226,16 @@ def test_console_viewer_without_token_has_no_controls(console, operator, viewer_
     _drain(commands)
     page = viewer_context.new_page()
     page.goto(f"http://127.0.0.1:{app.port}/")
-    page.get_by_text("Step 2").wait_for(timeout=LOAD_TIMEOUT_MS)
     page.get_by_role("link", name="Log in as operator").wait_for(timeout=LOAD_TIMEOUT_MS)
-    time.sleep(1.0)
+    # A viewer may only look: step through stored steps (its own view) and move its own camera.
+    for label in ("Previous step", "Next step", "Operator view", "Top view"):
+        page.get_by_role("button", name=label).wait_for(timeout=LOAD_TIMEOUT_MS)
+        assert page.get_by_role("button", name=label).count() == 1, label
+    visible_text(page, "Step 2")  # the viewer's panel is built: what is missing now is never sent
     for label in ("Approve", "Skip", "EMERGENCY STOP", "Pause", "Resume", "Stop session", "Share", "Log out"):
         assert page.get_by_role("button", name=label).count() == 0, label
     for label in ("Mode", "Acquisition", "Heat-map layer", "Plane angle (deg)", "Observed cloud", "Tissue"):
         assert page.get_by_text(label, exact=True).count() == 0, label
-    # A viewer may only look: step through stored steps (its own view) and move its own camera.
-    for label in ("Previous step", "Next step", "Operator view", "Top view"):
-        assert page.get_by_role("button", name=label).count() == 1, label
     # No input but the step slider (its number box and its track): the token is typed on the console's own
     # login page, never into viser's GUI.
     assert _inputs(page).count() == page.locator("[role=slider]:visible").count() * 2
@@ -258,8 +245,9 @@ def test_console_viewer_without_token_has_no_controls(console, operator, viewer_
     _wait_camera(app, viewer_id)
     x, y = _screen_point(app, viewer_id, app.view.query_points[400] + [0, 0, 0.012], page)
     page.mouse.click(x, y)
-    time.sleep(1.5)
-    assert commands.empty()
+    page.get_by_role("button", name="Previous step").click()  # then a control of its own, sent after the click
+    received = _commands_until(commands, oc.ShowStep)
+    assert [type(c) for c in received] == [oc.ShowStep] and received[0].client_id == viewer_id  # the click sent none
     assert not app.gate.is_operator(viewer_id)
 
 
@@ -296,30 +284,31 @@ def test_incision_candidates_are_visible_with_the_default_settings(console, oper
     page = context.new_page()
     before = set(app.server.get_clients())
     page.goto(f"http://127.0.0.1:{app.port}/")
-    page.get_by_text("Step 2").first.wait_for(timeout=LOAD_TIMEOUT_MS)
+    visible_text(page, "Step 2")
     (client_id,) = set(app.server.get_clients()) - before
     view = demo_view(2, latest_step=3)
     candidates = np.flatnonzero(view.layers[POSTERIOR_MEAN] > 0.6)[:25]
     gate = dataclasses.replace(view, pending_gate="incision", incision_candidates=candidates,
                                retraction_plane=None, lifted_mask=None, acquisition_index=None)
     try:
-        app.show(dataclasses.replace(gate, incision_candidates=np.zeros(0, np.int64)))
+        app.show(dataclasses.replace(gate, incision_candidates=np.zeros(0, np.int64), status="no candidates"))
         _wait_camera(app, client_id)
-        time.sleep(1.0)
-        assert _magenta(_screenshot(page)).sum() == 0  # no candidates: the colour is nowhere
-        app.show(gate)
-        deadline = time.monotonic() + 20.0
-        while True:
-            image = _screenshot(page)
-            hits = 0
+        visible_text(page, "no candidates")
+        image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(_scene_region(image)) > 200,
+                           "the incision gate drawn without candidates")
+        assert _magenta(image).sum() == 0  # no candidates: the colour is nowhere
+
+        def hits(image: np.ndarray) -> int:
+            found = 0
             for j in candidates:
                 x, y = _screen_point(app, client_id, view.query_points[j] + [0, 0, 0.002], page)
                 patch = image[max(0, int(y) - 4):int(y) + 5, max(0, int(x) - 4):int(x) + 5]
-                hits += bool(_magenta(patch).any())
-            if hits >= 0.8 * len(candidates) or time.monotonic() > deadline:
-                break
-            time.sleep(0.5)
-        assert hits >= 0.8 * len(candidates), f"only {hits} of {len(candidates)} candidates visible"
+                found += bool(_magenta(patch).any())
+            return found
+
+        app.show(gate)
+        wait_drawn(lambda: screenshot(page), lambda image: hits(image) >= 0.8 * len(candidates),
+                   f"at least 80 % of the {len(candidates)} candidates visible")
     finally:
         app.show(view)
         context.close()
@@ -336,15 +325,11 @@ def test_camera_presets_move_only_the_clicking_tab(console, operator, viewer_con
     _wait_camera(app, viewer_id)
     eye, target = app.scene.framing("top")
     page.get_by_role("button", name="Top view").click()
-    deadline = time.monotonic() + 20.0
-    while not np.allclose(app.server.get_clients()[client_id].camera.position, eye, atol=1e-3):
-        assert time.monotonic() < deadline, "the operator's camera did not move to the top view"
-        time.sleep(0.1)
+    wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.position, eye, atol=1e-3), 20.0,
+               "the operator's camera at the top view")
     assert np.allclose(app.server.get_clients()[client_id].camera.look_at, target, atol=1e-3)
     assert not np.allclose(app.server.get_clients()[viewer_id].camera.position, eye, atol=1e-3)  # untouched
     page.get_by_role("button", name="Operator view").click()
     operator_eye, _ = app.scene.framing("operator")
-    deadline = time.monotonic() + 20.0
-    while not np.allclose(app.server.get_clients()[client_id].camera.position, operator_eye, atol=1e-3):
-        assert time.monotonic() < deadline, "Operator view (reset) did not bring the camera back"
-        time.sleep(0.1)
+    wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.position, operator_eye, atol=1e-3),
+               20.0, "Operator view (reset) to bring the camera back")

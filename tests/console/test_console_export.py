@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import functools
 import http.server
-import io
 import json
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,7 @@ import msgspec
 import numpy as np
 import pytest
 import zstandard
+from waits import distinct_colours, screenshot, wait_drawn, wait_until
 
 from bro_console.cli import main
 from bro_console.console.demo_scene import CAPTION_NODE, LEGEND_ROOT, LEGEND_TEXT, cloud_stride
@@ -139,7 +138,6 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
 
 def test_export_writes_a_demo_that_plays_statically(exported):
     pytest.importorskip("playwright")
-    from PIL import Image
     from playwright.sync_api import sync_playwright
 
     out = exported / "demo"
@@ -155,18 +153,13 @@ def test_export_writes_a_demo_that_plays_statically(exported):
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
             page = browser.new_page(viewport={"width": 900, "height": 600})
             page.goto(f"http://127.0.0.1:{server.server_address[1]}/demo.html")
-            deadline = time.monotonic() + 60
-            image = np.zeros((1, 1, 3))
-            while time.monotonic() < deadline:
-                time.sleep(1.0)
-                image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
-                if "/recording.viser" in _Handler.requested and len(np.unique(image.reshape(-1, 3), axis=0)) > 200:
-                    break
+            wait_until(lambda: "/recording.viser" in _Handler.requested, 60, "the page to load the recording")
+            image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(image) > 200,
+                               "the demo page to draw the recording")
             browser.close()
     finally:
         server.shutdown()
-    assert "/recording.viser" in _Handler.requested
-    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 200, "the demo page stayed blank"
+    assert distinct_colours(image) > 200, "the demo page stayed blank"
 
 
 def test_export_refuses_a_missing_session(tmp_path, capsys):

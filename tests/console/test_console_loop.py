@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import contextlib
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from waits import visible_text, wait_until
 
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
@@ -21,21 +22,23 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 TIMEOUT_MS = 60_000
 
 
-def _wait(predicate, timeout_s=60.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
+def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callable[[object], None]:
+    """The console's command callback: ``observe`` (if given) sees each command, then the controller gets it."""
+    def on_command(command: object) -> None:
+        if observe is not None:
+            observe(command)
+        holder["c"].on_command(command)
+    return on_command
 
 
 @contextlib.contextmanager
-def _serving(loop, store):
-    """The console serving ``loop`` (controller started) and a headless Chromium; yields (controller, browser)."""
+def _serving(loop, store, observe: Callable[[object], None] | None = None):
+    """The console serving ``loop`` (controller started) and a headless Chromium; yields (controller, browser).
+    ``observe`` sees every command the console hands to the controller, first."""
     from playwright.sync_api import sync_playwright
 
-    holder = {}
-    console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
+    holder: dict = {}
+    console = Console(on_command=_handed_on(holder, observe), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
     controller = holder["c"] = ConsoleController(loop, console, store=store)
     controller.start()
@@ -53,9 +56,9 @@ def _serving(loop, store):
 
 
 @contextlib.contextmanager
-def _operated(loop, store):
+def _operated(loop, store, observe: Callable[[object], None] | None = None):
     """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
-    with _serving(loop, store) as (controller, browser):
+    with _serving(loop, store, observe) as (controller, browser):
         page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
         page.goto(controller.console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
@@ -69,22 +72,22 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
     with _operated(loop, store) as (page, controller):
         console = controller.console
         approve = page.get_by_role("button", name="Approve")
-        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         assert store.session(loop.session_id).n_steps == 0  # nothing happens before approval
         approve.click()
-        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         approve.click()
-        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+        wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
         record = store.step(loop.session_id, 0)
         (tab,) = console.gate.operator_ids  # decisions carry the operator session and the tab
         assert {d.operator for d in record.decisions} == {f"console:{console.gate.session(tab).label}/tab{tab}"}
         # Step-through shows the stored step (nothing re-run).
-        _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
         page.get_by_role("button", name="EMERGENCY STOP").click()
-        _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-        assert loop.driver._stopped.is_set() and loop.state == "stopped"
+        wait_until(lambda: loop.emergency_stopped, what="the emergency stop")
+        assert loop.driver.stopped and loop.state == "stopped"
         assert store.session(loop.session_id).n_steps == 1
-        page.get_by_text("EMERGENCY STOP - the arm is halted").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "EMERGENCY STOP - the arm is halted")
 
 
 def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_path, untrained_ensemble):
@@ -99,40 +102,42 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
                      .replace("load_steps = 10", "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, settings, store=store, classifier=untrained_ensemble)
     with _operated(loop, store) as (page, controller):
-        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         proposal = loop.pending()[1]
         # Half a millimetre lower offset: q* stays lifted; accepted, the pending plane moves.
         offset = page.get_by_label("Plane offset (mm)")
         lower = round(proposal.plane.offset * 1000.0 - 0.5, 1)
         offset.fill(f"{lower}")
         page.get_by_role("button", name="Apply plane").click()
-        _wait(lambda: loop.pending()[1] is not proposal, what="an accepted plane override")
+        wait_until(lambda: loop.pending()[1] is not proposal, what="an accepted plane override")
         overridden = loop.pending()[1]
         assert overridden.overridden and overridden.plane.offset < proposal.plane.offset
-        _wait(lambda: abs(float(offset.input_value()) - overridden.plane.offset * 1000.0) < 0.06,
-              what="the plane fields showing the accepted override")  # the planned value equals the typed one
+        # The panel redrawn for the accepted override (its plane fields first, then this line): a value typed
+        # before it arrived would be overwritten by it.
+        visible_text(page, "operator override")
+        assert abs(float(offset.input_value()) - overridden.plane.offset * 1000.0) < 0.06  # planned = typed
         # Offset +150 mm: the lifted side a x + b y >= 0.15 m holds no query point, q* included.
         offset.fill("150")
         page.get_by_role("button", name="Apply plane").click()
-        page.get_by_text("does not lift q*").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "does not lift q*")
         assert loop.pending()[1] is overridden  # refused: the proposal is unchanged
         page.get_by_role("button", name="Approve").click()
-        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         page.get_by_role("button", name="Approve").click()
-        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
-        _wait(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
+        wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
         page.get_by_role("button", name="Previous step").click()
-        page.get_by_text("showing stored step 0").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "showing stored step 0")
         assert loop.step_index == 1 and store.session(loop.session_id).n_steps == 1  # nothing re-run
         page.get_by_role("button", name="Next step").click()  # back to the live step
-        page.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "retraction proposed")
         # E-stop while the arm is moving.
         page.get_by_role("button", name="Approve").click()
-        _wait(lambda: loop.state == "retracting" or controller.fault is not None, what="the retraction to start")
+        wait_until(lambda: loop.state == "retracting" or controller.fault is not None, what="the retraction to start")
         assert controller.fault is None, controller.fault
         page.get_by_role("button", name="EMERGENCY STOP").click()
-        _wait(lambda: loop.emergency_stopped, what="the emergency stop")
-        _wait(lambda: controller.fault is not None, what="the interrupted step's fault")
+        wait_until(lambda: loop.emergency_stopped, what="the emergency stop")
+        wait_until(lambda: controller.fault is not None, what="the interrupted step's fault")
         assert store.session(loop.session_id).n_steps == 1  # the interrupted step left nothing
         assert "emergency stop during the retraction" in (controller.fault or "")  # stopped mid-motion
 
@@ -147,21 +152,22 @@ def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_pa
         page = first.new_page()
         page.goto(console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
-        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         proposal = loop.pending()[1]
         first.close()  # the operator's browser goes away mid-proposal
-        time.sleep(1.0)
+        wait_until(lambda: not console.gate.operator_ids and not console.server.get_clients(),
+                   what="the server to see the operator's tab go")
         assert loop.pending() == ("retraction", proposal) and store.session(loop.session_id).n_steps == 0
         viewer = browser.new_context().new_page()
         viewer.goto(f"http://127.0.0.1:{console.port}/")
-        viewer.get_by_text("retraction proposed").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(viewer, "retraction proposed")
         again = browser.new_context().new_page()  # the operator comes back
         again.goto(console.url)
         approve = again.get_by_role("button", name="Approve")
         approve.wait_for(timeout=TIMEOUT_MS)
         approve.click()
-        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate")
+        wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         approve.click()
-        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
+        wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
         assert store.step(loop.session_id, 0).executed.q_star_index == proposal.q_star_index
         assert viewer.get_by_role("button", name="Approve").count() == 0  # the viewer still cannot act

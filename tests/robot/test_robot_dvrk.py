@@ -1,36 +1,39 @@
-"""DvrkDriver against the emulated PSM over a real ROS master: motion, faults, safety, operator hand-off."""
+"""DvrkDriver's logic over the in-memory CRTK transport (no ROS): motion and its limits, faults, timeouts,
+the emergency stop and the operator hand-off. The same driver over ROS 1 and a real master:
+test_robot_dvrk_ros1.py."""
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.core.retraction import RetractionPlane
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, RobotDriver, WorkspaceError
+from bro_console.robot.driver import DriverFault, WorkspaceError
 from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, OperatorConfirmation, WorkspaceBox
-from bro_console.robot.ros1 import crtk_message, import_rospy
+from bro_console.robot.emulator import EmulatorConfig
+from bro_console.robot.memory_transport import InMemoryTransport
+from bro_console.robot.transport import CrtkTransport, LatestStates, OperatingState, TimedPose
 from bro_console.robot.trajectory import JAW_CLOSED_RAD, RetractionTrajectory, plan_retraction_trajectory
 
 CONFIG = DvrkDriverConfig(max_speed_m_s=0.08, max_step_m=0.01, state_timeout_s=0.5, ready_timeout_s=15.0)
+ARM = EmulatorConfig(max_speed_m_s=0.1)  # as the ROS tests run the emulator (--max-speed 0.1)
 
 
 @pytest.fixture
-def transport(ros_master):
-    from bro_console.robot.ros1 import Ros1Transport
-
-    transport = Ros1Transport("PSM1")
+def transport():
+    transport = InMemoryTransport("PSM1", config=ARM)
     yield transport
     transport.close()
 
 
 @pytest.fixture
-def driver(transport, emulator) -> Iterator[DvrkDriver]:
-    yield DvrkDriver(transport, config=CONFIG, confirmation=OperatorConfirmation())
+def driver(transport) -> DvrkDriver:
+    return DvrkDriver(transport, config=CONFIG, confirmation=OperatorConfirmation())
 
 
 @pytest.fixture(scope="module")
@@ -49,70 +52,6 @@ def assert_at_end(driver: DvrkDriver, trajectory: RetractionTrajectory) -> None:
     assert abs(state.jaw_rad - JAW_CLOSED_RAD) < CONFIG.jaw_tolerance_rad
 
 
-def test_robot_dvrk_driver_is_a_robot_driver(ros_master):
-    driver = DvrkDriver.over_ros1("PSM9")
-    try:
-        assert isinstance(driver, RobotDriver) and driver.transport.arm == "PSM9"
-    finally:
-        driver.transport.close()
-
-
-def test_robot_crtk_messages_match_the_crtk_msgs_package():
-    assert crtk_message("crtk_msgs/OperatingState")._md5sum == "b1bd4021639d9d9c5fbfff78d6ff3158"
-    assert crtk_message("crtk_msgs/StringStamped")._md5sum == "5e3e46086181199270f1ac3a28a5977f"
-
-
-class Recorder:
-    """Counts every message on the arm's command topics."""
-
-    def __init__(self) -> None:
-        rospy = import_rospy()
-        from geometry_msgs.msg import PoseStamped
-        from sensor_msgs.msg import JointState
-
-        self.counts = {"move_cp": 0, "jaw/move_jp": 0, "state_command": 0}
-        self.move_cp: list[tuple[float, np.ndarray]] = []  # (receive time, position in the arm frame)
-        types = {"move_cp": PoseStamped, "jaw/move_jp": JointState,
-                 "state_command": crtk_message("crtk_msgs/StringStamped")}
-        self.subscribers = [rospy.Subscriber(f"/PSM1/{name}", types[name], self._count(name)) for name in types]
-
-    def _count(self, name: str):
-        def callback(msg) -> None:
-            self.counts[name] += 1
-            if name == "move_cp":
-                p = msg.pose.position
-                self.move_cp.append((time.monotonic(), np.array([p.x, p.y, p.z])))
-        return callback
-
-    def wait_connected(self, timeout_s: float = 5.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while any(s.get_num_connections() == 0 for s in self.subscribers):
-            assert time.monotonic() < deadline, "recorder never connected"
-            time.sleep(0.02)
-
-    def close(self) -> None:
-        for subscriber in self.subscribers:
-            subscriber.unregister()
-
-
-def test_robot_dvrk_retraction_ends_where_commanded(driver, trajectory):
-    recorder = Recorder()
-    try:
-        recorder.wait_connected()
-        driver.execute_retraction(trajectory)
-        assert_at_end(driver, trajectory)
-        state = driver.transport.operating_state()
-        assert state.state == "ENABLED" and state.is_homed and not state.is_busy
-        # the commanded motion respects the speed limit: short increments, paced
-        times = np.array([t for t, _ in recorder.move_cp])
-        positions = np.array([p for _, p in recorder.move_cp])
-        steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
-        assert len(steps) > 10 and steps.max() <= CONFIG.max_step_m + 1e-9
-        assert steps.sum() / (times[-1] - times[0]) <= CONFIG.max_speed_m_s
-    finally:
-        recorder.close()
-
-
 def run_in_thread(action) -> tuple[threading.Thread, dict]:
     outcome: dict = {}
 
@@ -128,75 +67,123 @@ def run_in_thread(action) -> tuple[threading.Thread, dict]:
 
 
 def wait_until_moving(driver: DvrkDriver, timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not (driver.transport.operating_state() and driver.transport.operating_state().is_homed
-               and driver.transport.jaw_measured_js() and driver.transport.jaw_measured_js().positions[0] > 0.3):
-        assert time.monotonic() < deadline, "the arm never started the retraction"
-        time.sleep(0.01)
+    """Wait until the arm is homed and its jaw opening on the way to the grasp."""
+    def moving() -> bool:
+        state, jaw = driver.transport.operating_state(), driver.transport.jaw_measured_js()
+        return bool(state and state.is_homed and jaw and jaw.positions[0] > 0.3)
+
+    wait_until(moving, timeout_s, "the arm to start the retraction")
 
 
-def test_robot_dvrk_emulator_killed_mid_retraction_faults_then_continues(driver, emulator, trajectory):
+def test_robot_in_memory_transport_is_a_crtk_transport(transport):
+    assert isinstance(transport, CrtkTransport) and transport.arm == "PSM1"
+    state = wait_until(transport.operating_state, 5.0, "the arm's first state")
+    assert (state.state, state.is_homed) == ("DISABLED", False)  # a fresh arm, as a dVRK console starts
+    with pytest.raises(ValueError, match="shape"):
+        transport.move_cp(np.eye(3))
+    with pytest.raises(ValueError, match="rate_hz"):
+        InMemoryTransport(rate_hz=0.0, start=False)
+
+
+def test_robot_latest_states_drop_an_operating_state_from_before_an_outage():
+    latest = LatestStates(outage_s=0.5)
+    latest.put_measured_cp(TimedPose(np.eye(4), 1.0, received_s=10.0))
+    latest.put_operating_state(OperatingState("ENABLED", True, False, received_s=10.0))
+    latest.put_measured_cp(TimedPose(np.eye(4), 1.0, received_s=10.4))  # no gap: the state stands
+    assert latest.operating_state() is not None
+    latest.put_measured_cp(TimedPose(np.eye(4), 1.0, received_s=11.0))  # a 0.6 s gap: the arm may have restarted
+    assert latest.operating_state() is None and latest.measured_cp().received_s == 11.0
+    latest.put_operating_state(OperatingState("DISABLED", False, False, received_s=11.01))
+    latest.put_measured_cp(TimedPose(np.eye(4), 1.0, received_s=11.02))
+    assert latest.operating_state().state == "DISABLED"  # the restarted arm's own state stands
+
+
+def test_robot_dvrk_retraction_ends_where_commanded(driver, transport, trajectory):
+    driver.execute_retraction(trajectory)
+    assert_at_end(driver, trajectory)
+    state = transport.operating_state()
+    assert state.state == "ENABLED" and state.is_homed and not state.is_busy
+    assert [c.value for c in transport.sent if c.kind == "state_command"] == ["enable", "home"]
+    # the commanded motion respects the speed limit: short increments, paced
+    moves = [c for c in transport.sent if c.kind == "move_cp"]
+    times = np.array([c.sent_s for c in moves])
+    positions = np.array([c.pose[:3, 3] for c in moves])
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    assert len(steps) > 10 and steps.max() <= CONFIG.max_step_m + 1e-9
+    assert steps.sum() / (times[-1] - times[0]) <= CONFIG.max_speed_m_s
+    assert all(c.delivered for c in transport.sent)
+
+
+def check_arm_lost_mid_retraction(driver: DvrkDriver, trajectory: RetractionTrajectory, kill, restart) -> None:
+    """``kill`` the arm while the driver carries out ``trajectory``: a stale-state fault within the timeout;
+    after ``restart`` (a restarted dVRK is disabled and not homed) the same command succeeds."""
     thread, outcome = run_in_thread(lambda: driver.execute_retraction(trajectory))
     wait_until_moving(driver)  # the jaw is opening on the way to the grasp
     killed = time.monotonic()
-    emulator.kill()
+    kill()
     thread.join(CONFIG.state_timeout_s + 2.0)
     assert not thread.is_alive()
     assert isinstance(outcome.get("error"), DriverFault) and "stale" in str(outcome["error"])
     latency = outcome["time"] - killed
     assert latency < CONFIG.state_timeout_s + 0.5, latency
-    # the arm comes back (a restarted dVRK is disabled and not homed): the same command now succeeds
-    emulator.start()
+    restart()
     driver.execute_retraction(trajectory)
     assert_at_end(driver, trajectory)
 
 
-def test_robot_dvrk_without_arm_faults_after_timeout(transport, ros_master):
-    config = DvrkDriverConfig(ready_timeout_s=0.5)
-    driver = DvrkDriver(transport, config=config)
+def test_robot_dvrk_arm_lost_mid_retraction_faults_then_continues(driver, transport, trajectory):
+    before: list[int] = []
+
+    def restart() -> None:
+        before.append(len(transport.sent))
+        transport.start_arm()
+
+    check_arm_lost_mid_retraction(driver, trajectory, transport.kill_arm, restart)
+    after = {c.value for c in transport.sent[before[0]:] if c.kind == "state_command"}
+    assert after == {"enable", "home"}  # the fresh arm was enabled and homed again
+
+
+def test_robot_dvrk_without_arm_faults_after_timeout():
+    transport = InMemoryTransport(start=False)
+    driver = DvrkDriver(transport, config=DvrkDriverConfig(ready_timeout_s=0.5))
     start = time.monotonic()
     with pytest.raises(DriverFault, match="is the arm running"):
         driver.release()
     assert time.monotonic() - start < 1.5
+    assert transport.sent == ()  # nothing was sent to an arm that never answered
 
 
-def test_robot_dvrk_out_of_workspace_goals_refused_nothing_sent(driver, trajectory):
-    recorder = Recorder()
-    try:
-        recorder.wait_connected()
-        outside = trajectory.positions.copy()
-        outside[-1] = [0.0, 0.0, 0.2]  # 20 cm above the surface: above the box
-        bad = RetractionTrajectory(trajectory.grasp_point, outside, trajectory.rotations, trajectory.jaw_rad,
-                                   trajectory.grasp_index, trajectory.plane, trajectory.angle_rad)
-        with pytest.raises(WorkspaceError, match="waypoint 10 .* outside the workspace box"):
-            driver.execute_retraction(bad)
-        # a box that excludes the carry arc: also refused up front
-        tight = DvrkDriver(driver.transport, config=DvrkDriverConfig(
-            workspace=WorkspaceBox((-0.1, -0.1, 0.0), (0.1, 0.1, 0.03))))
-        with pytest.raises(WorkspaceError):
-            tight.execute_retraction(trajectory)
-        time.sleep(0.5)
-        assert recorder.counts == {"move_cp": 0, "jaw/move_jp": 0, "state_command": 0}
-        # the recorder does see commands when the driver sends them
-        driver.release()
-        time.sleep(0.3)
-        assert recorder.counts["move_cp"] > 0 and recorder.counts["jaw/move_jp"] == 1
-    finally:
-        recorder.close()
+def test_robot_dvrk_out_of_workspace_goals_refused_nothing_sent(driver, transport, trajectory):
+    outside = trajectory.positions.copy()
+    outside[-1] = [0.0, 0.0, 0.2]  # 20 cm above the surface: above the box
+    bad = RetractionTrajectory(trajectory.grasp_point, outside, trajectory.rotations, trajectory.jaw_rad,
+                               trajectory.grasp_index, trajectory.plane, trajectory.angle_rad)
+    with pytest.raises(WorkspaceError, match="waypoint 10 .* outside the workspace box"):
+        driver.execute_retraction(bad)
+    # a box that excludes the carry arc: also refused up front
+    tight = DvrkDriver(transport, config=DvrkDriverConfig(workspace=WorkspaceBox((-0.1, -0.1, 0.0), (0.1, 0.1, 0.03))))
+    with pytest.raises(WorkspaceError):
+        tight.execute_retraction(trajectory)
+    assert transport.sent == ()
+    driver.release()  # the transport does record commands when the driver sends them
+    kinds = [c.kind for c in transport.sent]
+    assert kinds.count("move_cp") > 0 and kinds.count("jaw/move_jp") == 1
 
 
-def test_robot_dvrk_emergency_stop_from_another_thread(driver, trajectory):
+def test_robot_dvrk_emergency_stop_from_another_thread(driver, transport, trajectory):
     thread, outcome = run_in_thread(lambda: driver.execute_retraction(trajectory))
     wait_until_moving(driver)
-    time.sleep(0.3)
+    wait_until(lambda: len([c for c in transport.sent if c.kind == "move_cp"]) >= 3, 15.0, "the arm moving")
     stopped = time.monotonic()
     driver.stop()
     thread.join(1.0)
     assert isinstance(outcome.get("error"), DriverFault) and outcome["time"] - stopped < 0.25
-    time.sleep(0.3)
-    held = driver.tool_pose()[:3, 3]
-    time.sleep(0.3)
+    sent = len(transport.sent)
+    wait_until(lambda: not transport.operating_state().is_busy, 5.0, "the arm to settle at the hold")
+    held, ticks = driver.tool_pose()[:3, 3], transport.ticks
+    wait_until(lambda: transport.ticks >= ticks + 30, 10.0, "30 more ticks of the arm")
     assert np.linalg.norm(driver.tool_pose()[:3, 3] - held) < 1e-4  # the arm holds still
+    assert len(transport.sent) == sent  # and nothing more was sent after the stop's hold
     with pytest.raises(DriverFault, match="emergency stop"):
         driver.execute_retraction(trajectory)
     driver.clear_stop()
@@ -209,8 +196,7 @@ def test_robot_dvrk_incision_waits_for_the_operator(driver):
     confirmation = driver.confirmation
 
     def operator() -> None:
-        while confirmation.pending is None:
-            time.sleep(0.01)
+        wait_until(lambda: confirmation.pending is not None, 30.0, "the incision to be handed to the operator")
         np.testing.assert_array_equal(confirmation.pending, points)
         confirmation.confirm("cut with scissors")
 
@@ -220,8 +206,12 @@ def test_robot_dvrk_incision_waits_for_the_operator(driver):
     np.testing.assert_array_equal(report.points, points)
     with pytest.raises(ValueError, match="no incision is pending"):
         confirmation.confirm()
-    # a stop while waiting ends the wait with a fault
-    threading.Timer(0.2, driver.stop).start()
+
+    def stop_while_waiting() -> None:  # a stop while the operator is asked ends the wait with a fault
+        wait_until(lambda: confirmation.pending is not None, 30.0, "the second incision to be handed over")
+        driver.stop()
+
+    threading.Thread(target=stop_while_waiting, daemon=True).start()
     with pytest.raises(DriverFault, match="emergency stop"):
         driver.execute_incision(points)
     assert confirmation.pending is None
