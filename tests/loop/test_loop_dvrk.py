@@ -1,7 +1,8 @@
-"""The loop on the dVRK driver over a real ROS master and the emulated PSM: fault, pause, continue.
+"""The loop on the dVRK driver and the emulated PSM: fault, pause, continue (over the in-memory CRTK
+transport); the console driving it and ``serve --robot dvrk``'s loop over a real ROS master.
 
 The camera is the simulator's (the emulated arm moves no tissue); the arm is the emulator, reached only
-through CRTK topics.
+through CRTK.
 """
 
 import shutil
@@ -10,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.loop.engine import DissectionLoop
 from bro_console.records import SessionInfo
@@ -18,7 +20,7 @@ from bro_console.sim.config import load_scene_config
 from bro_console.sim.dissection import SimulatedDissection
 from bro_console.store import SessionStore
 
-pytestmark = pytest.mark.skipif(shutil.which("rosmaster") is None, reason="rosmaster is not installed")
+needs_rosmaster = pytest.mark.skipif(shutil.which("rosmaster") is None, reason="rosmaster is not installed")
 
 
 @pytest.fixture(scope="module")
@@ -28,15 +30,16 @@ def master():
     return shared_rosmaster()  # one per test process (rospy allows one node); stopped at exit
 
 
-def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, master, tiny_scene, untrained_ensemble):
+def test_arm_lost_mid_retraction_faults_pauses_and_continues(tmp_path, tiny_scene, untrained_ensemble):
     from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig
-    from bro_console.robot.ros_processes import EmulatorProcess
+    from bro_console.robot.emulator import EmulatorConfig
+    from bro_console.robot.memory_transport import InMemoryTransport
+    from bro_console.robot.trajectory import JAW_CLOSED_RAD, JAW_OPEN_RAD
 
-    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.1"))
-    emulator.start()
+    emulator = InMemoryTransport("PSM1", config=EmulatorConfig(max_speed_m_s=0.1))
     try:
         sim = SimulatedDissection.sample(load_scene_config(tiny_scene), 3)
-        driver = DvrkDriver.over_ros1("PSM1", observe_frame=sim.observe, config=DvrkDriverConfig())
+        driver = DvrkDriver(emulator, observe_frame=sim.observe, config=DvrkDriverConfig())
         store = SessionStore(tmp_path / "s.db")
         info = SessionInfo(scene="tiny", settings={}, seed=1, robot_backend="dvrk-emulator")
         loop = DissectionLoop(driver, untrained_ensemble, sim.query_points,
@@ -46,11 +49,17 @@ def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, ma
         outcome = {}
         worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
         worker.start()
-        while loop.state != "retracting" and worker.is_alive():
-            time.sleep(0.01)
-        time.sleep(0.5)  # mid-carry
+        jaw: list[float] = []
+
+        def carrying() -> bool:  # retracting, the jaw opened for the grasp and closed on the tissue again
+            assert worker.is_alive(), outcome
+            state = emulator.jaw_measured_js()
+            jaw.append(0.0 if state is None else float(state.positions[0]))
+            return loop.state == "retracting" and max(jaw) > JAW_OPEN_RAD - 0.05 and jaw[-1] < JAW_CLOSED_RAD + 0.05
+
+        wait_until(carrying, 60.0, "the arm carrying the tissue", poll_s=0.01)
         killed = time.monotonic()
-        emulator.kill()
+        emulator.kill_arm()
         worker.join(timeout=30)
         latency = time.monotonic() - killed
         assert not worker.is_alive()
@@ -60,15 +69,16 @@ def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, ma
         assert loop.state == "fault" and loop.step_index == 0 and loop.next_retraction is proposal
         assert store.session(loop.session_id).n_steps == 0  # the session file is intact, nothing half-written
 
-        emulator.start()  # the arm is back: the same step goes through
+        emulator.start_arm()  # the arm is back: the same step goes through
         again = loop.step()
         assert again.record is not None, again.reason
         assert store.session(loop.session_id).n_steps == 1
         assert again.record.executed.q_star_index == proposal.q_star_index
     finally:
-        emulator.stop()
+        emulator.close()
 
 
+@needs_rosmaster
 def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_path, master, tiny_scene,
                                                                            untrained_ensemble):
     from bro_console.console import operator_commands as oc
@@ -87,10 +97,7 @@ def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_p
     session.incision_listeners.append(lambda _points: controller.refresh_soon())
 
     def wait(predicate, what, timeout_s=60.0):
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            assert time.monotonic() < deadline, f"timed out waiting for {what}"
-            time.sleep(0.02)
+        wait_until(predicate, timeout_s, what)
 
     controller.start()
     try:
@@ -139,6 +146,7 @@ def _record_with_table(sim, folder, n_frames=2):
         "camera_to_scene": pose.tolist()}))
 
 
+@needs_rosmaster
 def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, untrained_ensemble):
     """``serve --robot dvrk``'s loop: query grid from the segmented first frame, the arm over CRTK."""
     import itertools
@@ -175,10 +183,11 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
         worker.start()
         try:
             for gate, kind in (("retraction", "approve"), ("incision", "skip")):
-                deadline = time.monotonic() + 60
-                while loop.pending()[0] != gate:
-                    assert time.monotonic() < deadline and worker.is_alive(), f"no {gate} gate"
-                    time.sleep(0.02)
+                def at_gate(gate: str = gate) -> bool:
+                    assert worker.is_alive(), f"the step ended before the {gate} gate"
+                    return loop.pending()[0] == gate
+
+                wait_until(at_gate, 60.0, f"the {gate} gate")
                 assert loop.submit(Decision(gate, kind, "test")).accepted
             worker.join(timeout=60)
             assert store.session(loop.session_id).n_steps == 1

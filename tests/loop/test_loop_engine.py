@@ -1,10 +1,10 @@
 """The dissection loop on the simulator: autonomous runs, scripted supervision, faults, bad input, resume."""
 
 import threading
-import time
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.camera.frames import RGBDFrame
 from bro_console.loop.gates import Decision
@@ -47,16 +47,20 @@ def _drive(loop, script, timeout_s=60.0):
     results, outcome = [], {}
     worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
     worker.start()
-    deadline = time.monotonic() + timeout_s
     script = list(script)
-    while worker.is_alive() and time.monotonic() < deadline:
+
+    def answered_until_done() -> bool:
         gate, proposal = loop.pending()
         if gate is not None and script:
             results.append((script[0], loop.submit(script.pop(0)), proposal))
-        time.sleep(0.01)
-    if worker.is_alive():
-        loop.emergency_stop()  # never leave a thread waiting at a gate
-    worker.join(timeout=5.0)
+        return not worker.is_alive()
+
+    try:
+        wait_until(answered_until_done, timeout_s, "the scripted step to end", poll_s=0.01)
+    finally:
+        if worker.is_alive():
+            loop.emergency_stop()  # never leave a thread waiting at a gate
+        worker.join(timeout=5.0)
     assert not script, f"decisions left unused: {script}"
     return outcome["o"], results
 
@@ -156,8 +160,7 @@ def test_emergency_stop_during_retraction(tmp_path, tiny_scene, untrained_ensemb
     outcome = {}
     worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
     worker.start()
-    while loop.state != "retracting" and worker.is_alive():
-        time.sleep(0.001)
+    wait_until(lambda: loop.state == "retracting" or not worker.is_alive(), 60.0, "the retraction", poll_s=0.001)
     loop.emergency_stop()
     worker.join(timeout=30)
     assert outcome["o"].record is None and "emergency" in outcome["o"].reason.lower()

@@ -4,11 +4,11 @@ operator commands from many threads are applied in order, by the loop thread onl
 from __future__ import annotations
 
 import threading
-import time
 from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.loop import stages
 from bro_console.loop.gates import Decision
@@ -33,10 +33,7 @@ class InjectedFault(RuntimeError):
 
 
 def _wait_for(loop, gate: str, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while loop.pending()[0] != gate:
-        assert time.monotonic() < deadline, f"the {gate} gate never opened"
-        time.sleep(0.02)
+    wait_until(lambda: loop.pending()[0] == gate, timeout_s, f"the {gate} gate")
 
 
 @contextmanager

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import shutil
 import threading
-import time
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.camera.frames import depth_to_cloud
 from bro_console.core.retraction import RetractionPlane
@@ -58,13 +58,16 @@ def test_a_calibrated_retraction_grasps_within_2_mm_of_the_plan_in_truth(untrain
         samples: list[tuple[np.ndarray, float]] = []
         worker = threading.Thread(target=session.loop.step)
         worker.start()
-        while worker.is_alive():
+
+        def sampled_until_done() -> bool:  # the arm's tool tip and jaw, every 5 ms while the step runs
             pose, jaw = transport.measured_cp(), transport.jaw_measured_js()
             if pose is not None and jaw is not None:
                 samples.append((pose.pose[:3, 3].copy(), float(jaw.positions[0])))
             if session.confirmation.pending is not None:
                 session.confirmation.reject("test: the retraction is what is measured")
-            time.sleep(0.005)
+            return not worker.is_alive()
+
+        wait_until(sampled_until_done, 300.0, "the step with the registered arm", poll_s=0.005)
         worker.join()
         record = session.loop.last_record
         assert record is not None and record.executed.performed

@@ -8,16 +8,16 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 from store_factory import make_info, make_record
+from waits import wait_until
 
 from bro_console.store import SessionNotFoundError, SessionStore, StepNotFoundError
 
 WRITER = textwrap.dedent(
     """
-    import pathlib, sys, time
+    import pathlib, signal, sys
     sys.path.insert(0, {factory_dir!r})
     from store_factory import make_info, make_record
     from bro_console.store import SessionStore
@@ -28,7 +28,7 @@ WRITER = textwrap.dedent(
     def before_commit():
         if state["index"] == hang_at:
             marker.write_text("inside the transaction of step %d" % hang_at)
-            time.sleep(120)
+            signal.pause()  # hang inside the transaction until killed
 
     store = SessionStore(path, before_commit=before_commit)
     session_id = store.create_session(make_info())
@@ -50,13 +50,11 @@ def start_writer(tmp_path: Path, n_steps: int, hang_at: int) -> tuple[subprocess
 
 
 def wait_for(marker: Path, process: subprocess.Popen, timeout_s: float = 60.0) -> str:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if marker.exists() and marker.read_text():
-            return marker.read_text()
+    def reached() -> str:
         assert process.poll() is None, f"writer exited early with {process.returncode}"
-        time.sleep(0.05)
-    raise AssertionError("writer did not reach the marker in time")
+        return marker.read_text() if marker.exists() else ""
+
+    return wait_until(reached, timeout_s, "the writer to reach the marker", poll_s=0.05)
 
 
 def test_kill_inside_the_step_transaction_leaves_no_partial_row(tmp_path):
@@ -92,20 +90,21 @@ def test_reader_sees_whole_steps_while_another_process_writes(tmp_path):
     process, db, marker = start_writer(tmp_path, n_steps=n_steps, hang_at=-1)
     seen: set[int] = set()
     try:
-        while not db.exists():
-            assert process.poll() is None
-            time.sleep(0.01)
-        reader = None
+        def opened() -> SessionStore | None:
+            assert process.poll() is None, f"writer exited early with {process.returncode}"
+            if not db.exists():
+                return None
+            store = SessionStore(db, create=False)
+            try:
+                store.session(1)
+            except SessionNotFoundError:  # the writer has not created its session row yet
+                store.close()
+                return None
+            return store
+
+        reader = wait_until(opened, 60.0, "the writer's session row", poll_s=0.01)
         while True:
             finished = marker.exists() and marker.read_text() == "done"
-            if reader is None:
-                try:
-                    reader = SessionStore(db, create=False)
-                    reader.session(1)
-                except SessionNotFoundError:  # the writer has not created its session row yet
-                    reader = None
-                    time.sleep(0.01)
-                    continue
             stored = reader.session(1)
             summaries = reader.step_summaries(1)
             # two reads, two snapshots: the second may see more steps, never a gap or a partial step
