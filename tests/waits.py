@@ -4,7 +4,8 @@ No test sleeps a fixed time. A test waits for the loop's state, the store, a fut
 something did *not* happen waits for a later thing that proves the first would have happened by then (the
 refusal shown, the command in the loop's audit trail) and then asserts.
 
-``tests/conftest.py`` puts this folder on ``sys.path``, so any test module can ``from waits import ...``.
+pytest puts ``tests/`` on ``sys.path`` (it imports ``tests/conftest.py`` in its default "prepend" mode), so any test
+module can ``from waits import ...``.
 """
 
 from __future__ import annotations
@@ -109,3 +110,9 @@ def wait_drawn(capture: Callable[[], np.ndarray], drawn: Callable[[np.ndarray], 
 
     wait_until(ready, timeout_s, what, poll_s=0.2)
     return frames[-1]
+
+
+def close_contexts(browser: Any) -> None:
+    """Close every context (tab, profile) a test opened in the module's Playwright ``browser``."""
+    for context in list(browser.contexts):
+        context.close()

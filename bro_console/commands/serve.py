@@ -126,7 +126,7 @@ def _serve_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_robot_options(args: argparse.Namespace) -> None:
+def check_robot_options(args: argparse.Namespace) -> None:
     """Refuse the options that do not apply to ``--robot``."""
     refuse(args, ("replay_session",), "without --replay")
     if args.robot == "sim":
@@ -166,7 +166,7 @@ def _registration(args: argparse.Namespace) -> Any:
     return registration
 
 
-def _camera(args: argparse.Namespace, registration: Any) -> Any:
+def camera_source(args: argparse.Namespace, registration: Any) -> Any:
     """The frame source of ``--robot dvrk``: a recording (cycled) or a RealSense posed by ``registration``
     (or, deprecated, by ``--camera-calibration``)."""
     if args.recorded is not None:
@@ -223,7 +223,7 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
     else:
         classifier, weights = classifier_of(args, settings)
         if args.robot == "dvrk":
-            camera = _camera(args, registration)
+            camera = camera_source(args, registration)
         else:
             scene_config(args)
     _check_port(args.host, args.port)
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.replay is not None:
         return _serve_replay(args)
-    _check_robot_options(args)
+    check_robot_options(args)
     from bro_console.console.controller import ConsoleController
 
     loop, store, session, registration = _session(args)

@@ -87,10 +87,10 @@ def test_serve_recorded_takes_a_bag_with_its_calibration_and_topics(tmp_path, fr
 
     def parse(*argv):
         args = parser.parse_args(["serve", "--robot", "dvrk", "--calibration", "arm.json", *argv])
-        serve._check_robot_options(args)
+        serve.check_robot_options(args)
         return args
 
-    read = serve._camera(parse("--recorded", str(bag), "--camera-calibration", str(calibration),
+    read = serve.camera_source(parse("--recorded", str(bag), "--camera-calibration", str(calibration),
                                "--depth-topic", REALSENSE_DEPTH_TOPIC), None)  # a bag's pose is its own
     first, second = read(), read()
     np.testing.assert_array_equal(first.color, frames[0].color)
@@ -100,5 +100,5 @@ def test_serve_recorded_takes_a_bag_with_its_calibration_and_topics(tmp_path, fr
     with pytest.raises(UsageError, match="--depth-topic"):
         parse("--recorded", str(tmp_path), "--depth-topic", "/d")  # a folder has no topics
     with pytest.raises(UsageError, match="/nope"):
-        serve._camera(parse("--recorded", str(bag), "--camera-calibration", str(calibration), "--info-topic", "/nope"),
+        serve.camera_source(parse("--recorded", str(bag), "--camera-calibration", str(calibration), "--info-topic", "/nope"),
                       None)

@@ -18,7 +18,7 @@ import msgspec
 import numpy as np
 import pytest
 import zstandard
-from waits import distinct_colours, screenshot, wait_drawn, wait_until
+from waits import close_contexts, distinct_colours, screenshot, wait_drawn, wait_until
 
 from bro_console.cli import main
 from bro_console.console.demo_scene import CAPTION_NODE, LEGEND_ROOT, LEGEND_TEXT, cloud_stride
@@ -27,8 +27,6 @@ from bro_console.loop.simulation import simulated_loop
 from bro_console.store import Replay, SessionStore
 
 TINY_SCENE = Path(__file__).parents[1] / "loop" / "tiny_box.toml"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +134,7 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
         _Handler.requested.append(self.path)
 
 
-def test_export_writes_a_demo_that_plays_statically(exported):
-    pytest.importorskip("playwright")
-    from playwright.sync_api import sync_playwright
-
+def test_export_writes_a_demo_that_plays_statically(exported, browser):
     out = exported / "demo"
     meta = json.loads((out / "demo.json").read_text())
     assert [s["step"] for s in meta["steps"]] == [0, 1, 2]
@@ -149,15 +144,13 @@ def test_export_writes_a_demo_that_plays_statically(exported):
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
-            page = browser.new_page(viewport={"width": 900, "height": 600})
-            page.goto(f"http://127.0.0.1:{server.server_address[1]}/demo.html")
-            wait_until(lambda: "/recording.viser" in _Handler.requested, 60, "the page to load the recording")
-            image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(image) > 200,
-                               "the demo page to draw the recording")
-            browser.close()
+        page = browser.new_page(viewport={"width": 900, "height": 600})
+        page.goto(f"http://127.0.0.1:{server.server_address[1]}/demo.html")
+        wait_until(lambda: "/recording.viser" in _Handler.requested, 60, "the page to load the recording")
+        image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(image) > 200,
+                           "the demo page to draw the recording")
     finally:
+        close_contexts(browser)
         server.shutdown()
     assert distinct_colours(image) > 200, "the demo page stayed blank"
 

@@ -81,10 +81,11 @@ def _pid(loop) -> tuple[int, int]:
     return snap.gate_id, snap.revision
 
 
-def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_path, tiny_scene, untrained_ensemble):
+def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_path, tiny_scene, untrained_ensemble,
+                                                                         browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         planned = loop.pending()[1]
         other = (planned.q_star_index + len(loop.query_points) // 2) % len(loop.query_points)
@@ -106,10 +107,10 @@ def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_pat
         assert approve.payload["gate_id"] == 1 and approve.payload["revision"] == 2  # the proposal id it named
 
 
-def test_typed_offset_is_the_offset_executed(tmp_path, tiny_scene, untrained_ensemble):
+def test_typed_offset_is_the_offset_executed(tmp_path, tiny_scene, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         q = loop.query_points[loop.pending()[1].q_star_index, :2]
         angle_deg = round(math.degrees(math.atan2(q[1], q[0])), 1)
@@ -140,10 +141,11 @@ def test_typed_offset_is_the_offset_executed(tmp_path, tiny_scene, untrained_ens
         assert math.degrees(math.atan2(b, a)) == pytest.approx(angle_deg, abs=1e-9)
 
 
-def test_a_plane_that_misses_q_star_is_refused_in_mm_and_the_refusal_stays(tmp_path, tiny_scene, untrained_ensemble):
+def test_a_plane_that_misses_q_star_is_refused_in_mm_and_the_refusal_stays(tmp_path, tiny_scene, untrained_ensemble,
+                                                                           browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         planned = loop.pending()[1]
         page.get_by_label("Plane offset (mm)").fill("150")
@@ -156,10 +158,10 @@ def test_a_plane_that_misses_q_star_is_refused_in_mm_and_the_refusal_stays(tmp_p
         assert loop.pending()[1] is planned and store.session(loop.session_id).n_steps == 0
 
 
-def test_autonomous_needs_confirmation_and_pause_blocks_approval(tmp_path, tiny_scene, untrained_ensemble):
+def test_autonomous_needs_confirmation_and_pause_blocks_approval(tmp_path, tiny_scene, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(max_steps=2), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         _choose(page, "Mode", "autonomous")
         question = visible_text(page, "Switch to autonomous?")
@@ -186,10 +188,10 @@ def test_autonomous_needs_confirmation_and_pause_blocks_approval(tmp_path, tiny_
         wait_until(lambda: store.session(loop.session_id).n_steps == 2, what="the autonomous steps")
 
 
-def test_after_e_stop_nothing_moves_until_reset_and_resume(tmp_path, tiny_scene, untrained_ensemble):
+def test_after_e_stop_nothing_moves_until_reset_and_resume(tmp_path, tiny_scene, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         page.get_by_role("button", name="EMERGENCY STOP").click()
         wait_until(lambda: loop.emergency_stopped, what="the emergency stop")
@@ -210,13 +212,13 @@ def test_after_e_stop_nothing_moves_until_reset_and_resume(tmp_path, tiny_scene,
         assert store.step(loop.session_id, 0).index == 0  # the interrupted step ran again as step 0
 
 
-def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untrained_ensemble):
+def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     scene = tmp_path / "slow_box.toml"  # the box preset with many load steps: a retraction slow enough to watch
     scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text().replace("load_steps = 10",
                                                                                              "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         planned = loop.pending()[1]
         under = np.flatnonzero(loop.driver.world.scene.in_footprint(loop.query_points))
@@ -240,13 +242,13 @@ def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untraine
               what="the end of the motion", timeout_s=180)
 
 
-def test_an_approve_made_on_gate_a_never_approves_gate_b(tmp_path, tiny_scene, untrained_ensemble):
+def test_an_approve_made_on_gate_a_never_approves_gate_b(tmp_path, tiny_scene, untrained_ensemble, browser):
     """A slow server: the operator's Approve for the retraction is handled only after the incision gate
     opened. It names the retraction's proposal id, so it is refused, and the incision stays pending."""
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(confirm_empty_incisions=True), store=store,
                           classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         shown = _pid(loop)
         tab = _tab(controller)
@@ -271,7 +273,7 @@ def test_an_approve_made_on_gate_a_never_approves_gate_b(tmp_path, tiny_scene, u
 
 
 def test_sessions_show_json_lists_what_the_operator_saw_decided_and_the_robot_did(tmp_path, tiny_scene,
-                                                                                  untrained_ensemble, capsys):
+                                                                                  untrained_ensemble, capsys, browser):
     import json
 
     from bro_console.cli import main
@@ -279,7 +281,7 @@ def test_sessions_show_json_lists_what_the_operator_saw_decided_and_the_robot_di
     path = tmp_path / "s.db"
     store = SessionStore(path)
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         planned = loop.pending()[1]
         other = (planned.q_star_index + 7) % len(loop.query_points)

@@ -27,10 +27,10 @@ def _settings(**overrides) -> LoopSettings:
 
 
 def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_driver(tmp_path, tiny_scene,
-                                                                                  untrained_ensemble):
+                                                                                  untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         page.set_viewport_size({"width": 1600, "height": 1000})
         camera = controller.console.camera
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
@@ -65,10 +65,10 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
         assert store.session(loop.session_id).n_steps == 1  # the first step is recorded, the second pending
 
 
-def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, untrained_ensemble):
+def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         console = controller.console
         approve = page.get_by_role("button", name="Approve")
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
@@ -108,7 +108,7 @@ def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, un
         wait_until(lambda: console.showing_stored(a_id) is None, what="tab A back to live")
 
 
-def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp_path, untrained_ensemble):
+def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp_path, untrained_ensemble, browser):
     """The box scene with 60 load steps: after Approve the status shows the stage with its elapsed time
     while the solver runs, and the tissue on screen moves before the solve has finished."""
     store = SessionStore(tmp_path / "s.db")
@@ -121,7 +121,7 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
     def command_arrives(command) -> None:  # the console hands each command on: the time it arrived
         stamps.setdefault(type(command).__name__, time.monotonic())
 
-    with _operated(loop, store, observe=command_arrives) as (page, controller):
+    with _operated(loop, store, browser, observe=command_arrives) as (page, controller):
         drawn: list[tuple[str, float | None]] = []  # (loop state, fraction of load steps settled) per frame drawn
         animate, show_progress = controller.console.animate, controller.console.status.show_progress
 

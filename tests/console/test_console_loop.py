@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-from waits import visible_text, wait_until
+from waits import close_contexts, visible_text, wait_until
 
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
@@ -17,8 +17,6 @@ from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
 
 pytest.importorskip("playwright")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 TIMEOUT_MS = 60_000
 
 
@@ -32,23 +30,20 @@ def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callab
 
 
 @contextlib.contextmanager
-def _serving(loop, store, observe: Callable[[object], None] | None = None):
-    """The console serving ``loop`` (controller started) and a headless Chromium; yields (controller, browser).
-    ``observe`` sees every command the console hands to the controller, first."""
-    from playwright.sync_api import sync_playwright
-
+def _serving(loop, store, browser, observe: Callable[[object], None] | None = None):
+    """The console serving ``loop`` (controller started) for the module's headless Chromium; yields
+    (controller, browser) and closes every tab opened in it. ``observe`` sees every command the console
+    hands to the controller, first."""
     holder: dict = {}
     console = Console(on_command=_handed_on(holder, observe), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
     controller = holder["c"] = ConsoleController(loop, console, store=store)
     controller.start()
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
-            try:
-                yield controller, browser
-            finally:
-                browser.close()
+        try:
+            yield controller, browser
+        finally:
+            close_contexts(browser)
     finally:
         controller.close()  # e-stops the loop and joins its threads
         console.stop()
@@ -56,20 +51,20 @@ def _serving(loop, store, observe: Callable[[object], None] | None = None):
 
 
 @contextlib.contextmanager
-def _operated(loop, store, observe: Callable[[object], None] | None = None):
+def _operated(loop, store, browser, observe: Callable[[object], None] | None = None):
     """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
-    with _serving(loop, store, observe) as (controller, browser):
+    with _serving(loop, store, browser, observe) as (controller, browser):
         page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
         page.goto(controller.console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)
         yield page, controller
 
 
-def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble):
+def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, untrained_ensemble, browser):
     store = SessionStore(tmp_path / "s.db")
     settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=2, confirm_empty_incisions=True)
     loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         console = controller.console
         approve = page.get_by_role("button", name="Approve")
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
@@ -90,7 +85,7 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
         visible_text(page, "EMERGENCY STOP - the arm is halted")
 
 
-def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_path, untrained_ensemble):
+def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_path, untrained_ensemble, browser):
     """On the box scene: a plane that does not lift q* is refused with its reason shown; a valid plane
     moves the proposal; after a committed step the step-through shows it; an e-stop during the
     retraction motion aborts the step with nothing committed."""
@@ -101,7 +96,7 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
     scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text()
                      .replace("load_steps = 10", "load_steps = 60"))
     loop = simulated_loop(str(scene), 4, settings, store=store, classifier=untrained_ensemble)
-    with _operated(loop, store) as (page, controller):
+    with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         proposal = loop.pending()[1]
         # Half a millimetre lower offset: q* stays lifted; accepted, the pending plane moves.
@@ -142,11 +137,12 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
         assert "emergency stop during the retraction" in (controller.fault or "")  # stopped mid-motion
 
 
-def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_path, tiny_scene, untrained_ensemble):
+def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_path, tiny_scene, untrained_ensemble,
+                                                                          browser):
     store = SessionStore(tmp_path / "s.db")
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2, confirm_empty_incisions=True)
     loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
-    with _serving(loop, store) as (controller, browser):
+    with _serving(loop, store, browser) as (controller, browser):
         console = controller.console
         first = browser.new_context()
         page = first.new_page()
