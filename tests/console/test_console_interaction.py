@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import TIMEOUT_MS, _operated
+from test_console_loop import TIMEOUT_MS, _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.console import operator_commands as oc
@@ -74,11 +74,6 @@ def _redrawn_keeps(page, controller, notice) -> None:
     controller.console.show(dataclasses.replace(controller.live_view(), status="redrawn with the notice up"))
     visible_text(page, "redrawn with the notice up")
     assert notice.is_visible()
-
-
-def _pid(loop) -> tuple[int, int]:
-    snap = loop.snapshot()
-    return snap.gate_id, snap.revision
 
 
 def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_path, tiny_scene, untrained_ensemble,

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import _operated
+from test_console_loop import _operated, _pid, _serving
 from waits import visible_count, visible_text, wait_until
 
+from bro_console.console import operator_commands as oc
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -27,37 +28,39 @@ def _settings(**overrides) -> LoopSettings:
 
 
 def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_driver(tmp_path, tiny_scene,
-                                                                                  untrained_ensemble, browser):
+                                                                                  untrained_ensemble):
+    """Without a browser: what the console sends for the camera and arm panels (the panels' server-side
+    content), the approvals handed to the controller as the console hands on a click."""
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
-    with _operated(loop, store, browser) as (page, controller):
-        page.set_viewport_size({"width": 1600, "height": 1000})
-        camera = controller.console.camera
+    with _serving(loop, store) as (controller, _):
+        camera, arm = controller.console.camera, controller.console.arm
+
+        def approve(gate: str) -> None:
+            wait_until(lambda: loop.pending()[0] == gate, what=f"the {gate} gate")
+            controller.on_command(oc.Approve(1, loop.step_index, gate=gate, proposal_id=_pid(loop)))
+
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         wait_until(lambda: camera.shown >= 1, what="the simulated camera's frame before the first step")
         at_rest = camera.image.image.copy()
-        approve = page.get_by_role("button", name="Approve")
-        approve.click()
+        approve("retraction")
         wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         wait_until(lambda: camera.caption.content.startswith("Frame 3"), what="the frame after the retraction")
         first = camera.image.image.copy()
         assert first.shape != at_rest.shape or np.abs(first.astype(int) - at_rest.astype(int)).max() > 0
-        visible_text(page, "cropped to the tissue")
+        assert "cropped to the tissue" in camera.caption.content
         # The arm panel shows the arm holding the tissue; its joints are the driver's to 1e-3 rad.
         joints = loop.driver.joint_state()
-
-        def arm_panel_text() -> str:
-            text = page.locator("body").inner_text()
-            return text if "HOLDING" in text and all(name in text for name in joints.names) else ""
-
-        text = wait_until(arm_panel_text, 30, "the arm panel holding the tissue, with every joint")
+        wait_until(lambda: arm.readout is not None and arm.readout.state.startswith("HOLDING"), 30,
+                   "the arm panel holding the tissue")
+        html = arm.table.content
+        assert "HOLDING" in html
         for name, q in zip(joints.names, joints.positions):
-            match = re.search(rf"{name}\s+(-?\d+\.\d+)\s*(rad|m)", text)
+            match = re.search(rf'data-joint="{name}"[^>]*>(-?\d+\.\d+) (rad|m)', html)
             assert match, f"{name} not in the arm panel"
             assert abs(float(match.group(1)) - q) <= 1e-3, (name, match.group(1), q)
-        approve.click()
-        wait_until(lambda: loop.pending()[0] == "retraction", what="the next retraction gate")
-        approve.click()
+        approve("incision")
+        approve("retraction")
         wait_until(lambda: loop.pending()[0] == "incision", what="the second incision gate")
         wait_until(lambda: camera.caption.content.startswith("Frame 5"), what="the frame after the second retraction")
         second = camera.image.image

@@ -20,6 +20,12 @@ pytest.importorskip("playwright")
 TIMEOUT_MS = 60_000
 
 
+def _pid(loop) -> tuple[int, int]:
+    """The id (gate, revision) of the proposal pending now, as the console's commands name it."""
+    snap = loop.snapshot()
+    return snap.gate_id, snap.revision
+
+
 def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callable[[object], None]:
     """The console's command callback: ``observe`` (if given) sees each command, then the controller gets it."""
     def on_command(command: object) -> None:
@@ -30,8 +36,8 @@ def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callab
 
 
 @contextlib.contextmanager
-def _serving(loop, store, browser, observe: Callable[[object], None] | None = None):
-    """The console serving ``loop`` (controller started) for the module's headless Chromium; yields
+def _serving(loop, store, browser=None, observe: Callable[[object], None] | None = None):
+    """The console serving ``loop`` (controller started) for the module's headless Chromium (or none); yields
     (controller, browser) and closes every tab opened in it. ``observe`` sees every command the console
     hands to the controller, first."""
     holder: dict = {}
@@ -43,7 +49,8 @@ def _serving(loop, store, browser, observe: Callable[[object], None] | None = No
         try:
             yield controller, browser
         finally:
-            close_contexts(browser)
+            if browser is not None:
+                close_contexts(browser)
     finally:
         controller.close()  # e-stops the loop and joins its threads
         console.stop()

@@ -13,7 +13,7 @@ from pathlib import Path
 from store_factory import make_info, make_record
 from waits import wait_until
 
-from bro_console.store import SessionNotFoundError, SessionStore, StepNotFoundError
+from bro_console.store import SessionStore, StepNotFoundError
 
 WRITER = textwrap.dedent(
     """
@@ -32,6 +32,7 @@ WRITER = textwrap.dedent(
 
     store = SessionStore(path, before_commit=before_commit)
     session_id = store.create_session(make_info())
+    marker.write_text("session created")
     for index in range(n_steps):
         state["index"] = index
         store.append_step(session_id, make_record(index))
@@ -49,18 +50,22 @@ def start_writer(tmp_path: Path, n_steps: int, hang_at: int) -> tuple[subprocess
     return process, db, marker
 
 
-def wait_for(marker: Path, process: subprocess.Popen, timeout_s: float = 60.0) -> str:
+def wait_for(marker: Path, process: subprocess.Popen, *texts: str, timeout_s: float = 60.0) -> str:
+    """Wait until the writer's marker holds one of ``texts``; its whole content."""
     def reached() -> str:
-        assert process.poll() is None, f"writer exited early with {process.returncode}"
-        return marker.read_text() if marker.exists() else ""
+        content = marker.read_text() if marker.exists() else ""
+        if any(text in content for text in texts):
+            return content
+        assert process.poll() is None, f"writer exited with {process.returncode} before {texts}"
+        return ""
 
-    return wait_until(reached, timeout_s, "the writer to reach the marker", poll_s=0.05)
+    return wait_until(reached, timeout_s, f"the writer's marker {texts}", poll_s=0.05)
 
 
 def test_kill_inside_the_step_transaction_leaves_no_partial_row(tmp_path):
     process, db, marker = start_writer(tmp_path, n_steps=3, hang_at=2)
     try:
-        assert "step 2" in wait_for(marker, process)
+        assert "step 2" in wait_for(marker, process, "inside the transaction")
         # while the writer holds the write transaction, a reader sees the two committed steps only
         reader = SessionStore(db, create=False)
         assert reader.session(1).n_steps == 2 and reader.last_step(1).index == 1
@@ -90,21 +95,13 @@ def test_reader_sees_whole_steps_while_another_process_writes(tmp_path):
     process, db, marker = start_writer(tmp_path, n_steps=n_steps, hang_at=-1)
     seen: set[int] = set()
     try:
-        def opened() -> SessionStore | None:
-            assert process.poll() is None, f"writer exited early with {process.returncode}"
-            if not db.exists():
-                return None
-            store = SessionStore(db, create=False)
-            try:
-                store.session(1)
-            except SessionNotFoundError:  # the writer has not created its session row yet
-                store.close()
-                return None
-            return store
-
-        reader = wait_until(opened, 60.0, "the writer's session row", poll_s=0.01)
+        # Opened once the writer has its session (opening while it creates the file can meet its schema lock).
+        wait_for(marker, process, "session created", "done")
+        reader = SessionStore(db, create=False)
         while True:
-            finished = marker.exists() and marker.read_text() == "done"
+            exited = process.poll() is not None
+            finished = marker.read_text() == "done"  # (written before the writer exits)
+            assert finished or not exited, f"writer exited early with {process.returncode}"
             stored = reader.session(1)
             summaries = reader.step_summaries(1)
             # two reads, two snapshots: the second may see more steps, never a gap or a partial step
