@@ -20,7 +20,7 @@ import numpy as np
 
 T = TypeVar("T")
 POLL_S = 0.02
-BROWSER_TIMEOUT_S = 60.0
+BROWSER_TIMEOUT_S = 90.0  # deadlines only bound a failure: generous for a busy 2-core machine
 
 
 def wait_until(predicate: Callable[[], T], timeout_s: float = 60.0, what: str = "the condition",

@@ -143,7 +143,7 @@ def test_websocket_handshakes_origin_subprotocol_and_viewer_cap(console) -> None
         finally:
             for c in held:
                 await c.close()
-        wait_until(lambda: app.guard.held().viewers == 0, 10.0, "the closed viewers' places to be freed")
+        wait_until(lambda: app.guard.held().viewers == 0, 60.0, "the closed viewers' places to be freed")
         again = await connect(port, register=False)  # a closed viewer frees its place
         await again.close()
         return held

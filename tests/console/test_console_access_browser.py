@@ -119,7 +119,8 @@ def test_hostile_websocket_link_does_not_connect_elsewhere(browser, console) -> 
         outcome = page.evaluate("""(port) => new Promise((done) => {
             try { const s = new WebSocket(`ws://127.0.0.1:${port}/`); s.onopen = () => done("open");
                   s.onerror = () => done("error"); } catch (e) { done("blocked: " + e.name); } })""", hostile.port)
-        wait_until(lambda: any("connect-src" in v for v in violations), 20.0, "the browser's report of the blocked socket")
+        wait_until(lambda: any("connect-src" in v for v in violations), 60.0,
+                   "the browser's report of the blocked socket")
         assert hostile.seen == [], hostile.seen  # not one connection reached the hostile server
         assert outcome in ("error", "blocked: SecurityError")
         readable = _readable_by_script(page)
@@ -149,7 +150,7 @@ def test_other_port_page_can_neither_frame_nor_connect(browser, console) -> None
         with _attacker_site(pages) as (port, requested):
             page = context.new_page()
             page.goto(f"http://127.0.0.1:{port}/frame.html")  # returns once the page and its frame have loaded
-            wait_until(lambda: ("frame", "'iframe'") in app.guard.events, 20.0, "the guard to refuse the frame")
+            wait_until(lambda: ("frame", "'iframe'") in app.guard.events, 60.0, "the guard to refuse the frame")
             framed = page.frames[1]
             # The browser refused to show it (the server answered 403 to the frame load, with
             # frame-ancestors 'none'); nothing of the console is in the frame.
@@ -186,7 +187,7 @@ def test_logins_by_url_and_typed_token_reload_logout_and_wrong_token(browser, co
         page.reload()
         page.get_by_role("link", name="Log in as operator").wait_for(timeout=TIMEOUT_MS)
         page.get_by_role("button", name="Top view").wait_for(timeout=TIMEOUT_MS)  # the viewer's panel is built
-        wait_until(lambda: not app.gate.operator_ids, 20.0, "the logged-out tab to be a viewer on the server")
+        wait_until(lambda: not app.gate.operator_ids, 60.0, "the logged-out tab to be a viewer on the server")
         assert page.get_by_role("button", name="Approve").count() == 0
         # A wrong token on the login page: refused, no session, still a viewer.
         page.get_by_role("link", name="Log in as operator").click()

@@ -19,7 +19,7 @@ from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
 
 pytest.importorskip("playwright")
 VIEWPORT = {"width": 1100, "height": 720}
-LOAD_TIMEOUT_MS = 45_000
+LOAD_TIMEOUT_MS = 90_000  # a page load of viser under software WebGL on a busy 2-core machine
 
 
 @pytest.fixture(scope="module")
@@ -62,12 +62,12 @@ def _drain(commands: queue.Queue) -> None:
         commands.get_nowait()
 
 
-def _commands_until(commands: queue.Queue, kind: type, timeout_s: float = 20.0) -> list[oc.OperatorCommand]:
+def _commands_until(commands: queue.Queue, kind: type, timeout_s: float = 60.0) -> list[oc.OperatorCommand]:
     """Every command received up to and including the next ``kind`` one."""
     return taken_until(commands, lambda c: isinstance(c, kind), f"a {kind.__name__} command", timeout_s)
 
 
-def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 20.0) -> oc.OperatorCommand:
+def _next_command(commands: queue.Queue, kind: type, timeout_s: float = 60.0) -> oc.OperatorCommand:
     return _commands_until(commands, kind, timeout_s)[-1]
 
 
@@ -94,7 +94,7 @@ def _screen_point(app: Console, client_id: int, point: np.ndarray, page) -> tupl
             box["y"] + box["height"] / 2 + f * p_cam[1] / p_cam[2])
 
 
-def _wait_camera(app: Console, client_id: int, timeout_s: float = 20.0) -> None:
+def _wait_camera(app: Console, client_id: int, timeout_s: float = 60.0) -> None:
     """Wait until the client's camera reports the framed pose (looking at the grid centre)."""
     wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.look_at,
                                    app.server.initial_camera.look_at, atol=1e-3),
@@ -160,7 +160,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     assert (pick.client_id, pick.gate, pick.edit, pick.proposal_id) == (client_id, "retraction", True, view.proposal_id)
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
-    page.get_by_text(f"query point #{pick.index}").wait_for(timeout=20_000)
+    visible_text(page, f"query point #{pick.index}")
     page.get_by_role("combobox", name="Clicking the tissue").click()
     page.get_by_role("option", name="inspects a point").click()
 
@@ -185,7 +185,7 @@ def test_console_plane_override_and_refusal_reason(console, operator) -> None:
     assert notice.is_visible()  # it stays until dismissed
     app.show(shown)
     page.get_by_role("button", name="Dismiss").click()
-    notice.wait_for(state="hidden", timeout=20_000)
+    notice.wait_for(state="hidden", timeout=LOAD_TIMEOUT_MS)
 
 
 def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
@@ -195,7 +195,7 @@ def test_console_layer_selector_recolours_heat_map(console, operator) -> None:
     before = _scene_region(screenshot(page))
     page.get_by_role("combobox", name="Heat-map layer").click()
     page.get_by_role("option", name=layer_style(POSTERIOR_STD).label).click()
-    wait_until(lambda: app.scene.layer == POSTERIOR_STD, 10.0, "the server's layer to change")
+    wait_until(lambda: app.scene.layer == POSTERIOR_STD, 60.0, "the server's layer to change")
     expected = colorize(layer_style(POSTERIOR_STD), view.layers[POSTERIOR_STD])
     assert np.array_equal(app.scene.heat_map_colors, expected)
     # Software WebGL on a loaded machine can take a while to redraw.
@@ -310,11 +310,11 @@ def test_camera_presets_move_only_the_clicking_tab(console, operator, viewer_con
     _wait_camera(app, viewer_id)
     eye, target = app.scene.framing("top")
     page.get_by_role("button", name="Top view").click()
-    wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.position, eye, atol=1e-3), 20.0,
+    wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.position, eye, atol=1e-3), 60.0,
                "the operator's camera at the top view")
     assert np.allclose(app.server.get_clients()[client_id].camera.look_at, target, atol=1e-3)
     assert not np.allclose(app.server.get_clients()[viewer_id].camera.position, eye, atol=1e-3)  # untouched
     page.get_by_role("button", name="Operator view").click()
     operator_eye, _ = app.scene.framing("operator")
     wait_until(lambda: np.allclose(app.server.get_clients()[client_id].camera.position, operator_eye, atol=1e-3),
-               20.0, "Operator view (reset) to bring the camera back")
+               60.0, "Operator view (reset) to bring the camera back")

@@ -17,7 +17,7 @@ from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
 
 pytest.importorskip("playwright")
-TIMEOUT_MS = 60_000
+TIMEOUT_MS = 90_000
 
 
 def _pid(loop) -> tuple[int, int]:
