@@ -9,14 +9,13 @@ on the page.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import TIMEOUT_MS, _operated, _pid
+from test_console_loop import TIMEOUT_MS, _caught_up, _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.console import operator_commands as oc
@@ -69,10 +68,10 @@ def _applied(loop, kind: type) -> None:
 
 
 def _redrawn_keeps(page, controller, notice) -> None:
-    """Redraw every panel of the live view (as any new loop state does); the page shows the redraw, and
-    ``notice`` is still visible after it."""
-    controller.console.show(dataclasses.replace(controller.live_view(), status="redrawn with the notice up"))
-    visible_text(page, "redrawn with the notice up")
+    """Redraw every panel of the live view (as any new loop state does); once the page has applied it,
+    ``notice`` is still visible."""
+    controller.refresh()
+    _caught_up(page, controller.console, _tab(controller))
     assert notice.is_visible()
 
 

@@ -3,14 +3,13 @@ panel, per-tab step-through, and progress while a retraction is solved (issue 13
 
 from __future__ import annotations
 
-import dataclasses
 import re
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import _operated, _pid, _serving
+from test_console_loop import _caught_up, _operated, _pid, _serving
 from waits import visible_count, visible_text, wait_until
 
 from bro_console.console import operator_commands as oc
@@ -83,9 +82,9 @@ def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, un
         viewers = []
         for _ in range(2):
             before = set(console.server.get_clients())
-            viewer = page.context.browser.new_context().new_page()
+            viewer = browser.new_page()
             viewer.goto(f"http://127.0.0.1:{console.port}/")
-            visible_text(viewer, "Showing the live step.")
+            viewer.get_by_role("button", name="Previous step").wait_for(timeout=90_000)  # its display panel
             (client_id,) = set(console.server.get_clients()) - before
             viewers.append((viewer, client_id))
         (a, a_id), (b, b_id) = viewers
@@ -93,12 +92,9 @@ def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, un
         visible_text(a, "stored step 0")
         wait_until(lambda: console.showing_stored(a_id) == 0, what="tab A on stored step 0")
         assert console.showing_stored(b_id) is None and console.showing_stored(min(console.gate.operator_ids)) is None
-        # A redraw for every tab, sent after A's step-through: once B and the operator show it, they have
-        # everything the server sent them before.
-        console.show(dataclasses.replace(controller.live_view(), status="redrawn after tab A stepped back"))
-        for tab in (b, page):
-            visible_text(tab, "redrawn after tab A stepped back")
-        assert visible_count(b, "Showing the live step.") >= 1 and visible_count(b, "stored step 0") == 0
+        for tab, tab_id in ((b, b_id), (page, min(console.gate.operator_ids))):
+            _caught_up(tab, console, tab_id)  # B and the operator have applied all that was sent before
+        assert b.get_by_text("Showing the live step.").count() >= 1 and visible_count(b, "stored step 0") == 0
         assert visible_count(page, "stored step 0") == 0  # the operator's tab stays live too
         assert loop.step_index == 1 and store.session(loop.session_id).n_steps == 1  # nothing re-run
         # The operator moves on; A keeps its stored step, B follows the loop.

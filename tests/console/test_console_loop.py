@@ -6,6 +6,7 @@ import contextlib
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 from waits import close_contexts, visible_text, wait_until
 
@@ -24,6 +25,16 @@ def _pid(loop) -> tuple[int, int]:
     """The id (gate, revision) of the proposal pending now, as the console's commands name it."""
     snap = loop.snapshot()
     return snap.gate_id, snap.revision
+
+
+def _caught_up(page, console: Console, client_id: int) -> None:
+    """Wait until tab ``client_id`` (``page``) has applied everything the server sent it so far: it presses its
+    own "Top view" and the server sees its camera arrive there (a tab applies messages in order, so its
+    camera report follows every update sent before the camera move)."""
+    eye, _ = console.scene.framing("top")
+    page.get_by_role("button", name="Top view").click()
+    wait_until(lambda: np.allclose(console.server.get_clients()[client_id].camera.position, eye, atol=1e-3),
+               what=f"tab {client_id} to report the top view's camera")
 
 
 def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callable[[object], None]:
