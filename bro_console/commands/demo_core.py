@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from bro_console.core.acquisition import select_acquisition_point
+    from bro_console.core.acquisition import select_acquisition_point_from_moments
     from bro_console.core.incision import incision_candidates
     from bro_console.core.metrics import auprc
     from bro_console.core.retraction import plan_retraction
@@ -39,14 +39,15 @@ def run(args: argparse.Namespace) -> int:
         votes = np.repeat(truth[visible], args.members)
         noisy = np.where(rng.random(votes.size) < 0.15, 1 - votes, votes)
         result = sbhm.update(np.repeat(queries[visible], args.members, axis=0), noisy, n_iter=20)
-        mu, cov = sbhm.predict(queries, n_samples=500, rng=np.random.default_rng(step))
+        moments = sbhm.predictive_moments(queries)
+        mu = moments.mu
         candidates = incision_candidates(queries, mu, visible)
-        q_star = select_acquisition_point(args.acq, mu, cov, rng)
+        q_star = select_acquisition_point_from_moments(args.acq, moments, rng)
         plan = plan_retraction(queries, mu, q_star, rng=rng)
         print(
             f"step {step}: {result.n_observations} labels at {result.n_unique_points} points, "
             f"AUPRC {auprc(truth, mu):.3f}, p(attached) at the disc centre "
-            f"{mu[np.argmin(np.linalg.norm(queries - centre, axis=1))]:.3f}, max std {np.sqrt(cov.diagonal().max()):.3f}, "
+            f"{mu[np.argmin(np.linalg.norm(queries - centre, axis=1))]:.3f}, max std {moments.std.max():.3f}, "
             f"{candidates.sum()} incision candidates, q* = {np.round(queries[q_star], 3)} m, "
             f"plane (a, b, c) = {tuple(round(v, 3) for v in plan.plane.as_tuple())} lifting "
             f"{plan.lifted_mask.sum()} points (cost {plan.cost:.2f})"

@@ -11,8 +11,9 @@ import numpy as np
 
 from bro_console.camera.frames import CameraPose
 from bro_console.console import view_state as vs
-from bro_console.core.acquisition import acquisition_values
+from bro_console.core.acquisition import acquisition_values_from_moments
 from bro_console.core.retraction import RetractionPlane
+from bro_console.core.sbhm import SBHM, PredictiveMoments
 from bro_console.records import StepRecord
 
 
@@ -20,8 +21,9 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
                   ground_truth: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The heat-map layers of one step (N,) each.
 
-    - posterior mean: mu_f; posterior std: sqrt(diag Sigma_f) (SPEC section 2);
-    - acquisition: the named function's value on the grid (SPEC section 5; zeros for "random");
+    - posterior mean: mu_f; posterior std: the exact marginal std of f (:func:`record_moments`);
+    - acquisition: the named function's value on the grid from the same exact moments (SPEC section 5;
+      zeros for "random");
     - classifier votes: fraction of ensemble members whose argmax class is "attached" (SPEC section 3);
     - occlusion: 1 where the ensemble's mean p(occluded) > 0.5 (the points dropped from D), else 0;
     - ground truth (simulation only): ``ground_truth`` (N,) bool/0-1, y_t.
@@ -30,12 +32,13 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
         record: the step.  acquisition: one of ``ACQUISITION_FUNCTIONS``.
         ground_truth: (N,) attachment labels y_t, or None (real robot).
     """
-    mu, cov = record.mu_f, record.sigma_f
+    mu = record.mu_f
+    moments = record_moments(record)
     votes = np.argmax(record.probabilities, axis=2)
     layers = {
         vs.POSTERIOR_MEAN: mu,
-        vs.POSTERIOR_STD: np.sqrt(np.clip(np.diag(cov), 0.0, None)),
-        vs.ACQUISITION: acquisition_values(acquisition, mu, cov),
+        vs.POSTERIOR_STD: moments.std,
+        vs.ACQUISITION: acquisition_values_from_moments(acquisition, moments),
         vs.CLASSIFIER_VOTES: np.mean(votes == 1, axis=0),
         vs.OCCLUSION: (record.probabilities[:, :, 2].mean(axis=0) > 0.5).astype(np.float64),
     }
@@ -45,6 +48,19 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
             raise ValueError(f"ground_truth must have shape {mu.shape}, got {truth.shape}")
         layers[vs.GROUND_TRUTH] = truth.astype(np.float64)
     return layers
+
+
+def record_moments(record: StepRecord) -> PredictiveMoments:
+    """The step's exact predictive moments, recomputed from its map (the ones the loop decided on).
+
+    A record whose map state lacks the hinge points (a hand-built one) falls back to (mu_f, Sigma_f).
+    """
+    state = record.sbhm_state
+    if "hinge_points" in state and "gamma" in state and "prior_variance" in state:
+        sbhm = SBHM.from_dict(state)
+        if sbhm.hinge_points.shape[0] == record.mu_f.shape[0]:
+            return sbhm.predictive_moments(sbhm.hinge_points)
+    return PredictiveMoments.from_covariance(record.mu_f, record.sigma_f)
 
 
 def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,

@@ -17,9 +17,14 @@ EI = sigma h(z), h(z) = psi(z) + z Phi(z). Because the paper's eps = 1 pushes z 
 the acquisition point is chosen on log EI (:func:`log_expected_improvement_from_moments`), which has the
 same argmax but does not underflow to a tie of zeros.
 
-"bald" (not in the paper, issue 7) is computed in :mod:`bro_console.core.information`: from the Monte-Carlo
-draws of f when the caller passes them (``samples``, (S, N)), otherwise from (mu_f, diag Sigma_f) by a Beta
-moment match; it has no eps.
+"bald" (not in the paper, issue 7) is computed in :mod:`bro_console.core.information`; it has no eps.
+
+Every function is evaluated on :class:`~bro_console.core.sbhm.PredictiveMoments` (issue 21): sigma(q)^2 is
+its ``variance``, sigma_hat(q)^2 its ``difference_variance`` and BALD uses its latent moments. From
+``SBHM.predictive_moments`` all of them are exact marginals (quadrature, no sampling), so the same data
+gives the same q* whatever generator is passed; only "random" draws from it. The (mu, cov) functions
+read the same moments off a covariance matrix (:meth:`PredictiveMoments.from_covariance`): BALD then uses
+``samples`` (S, N) when given, else a Beta moment match of (mu, diag cov).
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import erfcx, ndtr
 
-from bro_console.core.information import bald_from_moments, bald_from_samples
+from bro_console.core.information import bald_from_latent, bald_from_moments, bald_from_samples
+from bro_console.core.sbhm import PredictiveMoments
 
 _SQRT_HALF_PI = np.sqrt(np.pi / 2.0)
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
@@ -152,25 +158,43 @@ def information_gain(mu: np.ndarray, cov: np.ndarray, samples: np.ndarray | None
         samples: optional (S, N) Monte-Carlo draws of f (``information.posterior_samples``).
     """
     mu, cov = _check_moments(mu, cov)
-    if samples is None:
-        return bald_from_moments(np.clip(mu, 0.0, 1.0), np.diag(cov))
-    samples = np.asarray(samples, dtype=np.float64)
-    if samples.ndim != 2 or samples.shape[1] != mu.shape[0]:
-        raise ValueError(f"samples must have shape (n_samples, {mu.shape[0]}), got {samples.shape}")
-    return bald_from_samples(samples)
+    return _information_gain(PredictiveMoments.from_covariance(mu, cov), samples)
 
 
-Scores = Callable[[np.ndarray, np.ndarray, float, "np.ndarray | None"], np.ndarray]
-"""(mu, cov, eps, samples) -> (N,) values; eps is ignored by functions without one."""
+def _information_gain(moments: PredictiveMoments, samples: np.ndarray | None) -> np.ndarray:
+    """Exact BALD from the latent moments when present, else from ``samples``, else the Beta match."""
+    if samples is not None:
+        samples = np.asarray(samples, dtype=np.float64)
+        if samples.ndim != 2 or samples.shape[1] != moments.mu.shape[0]:
+            raise ValueError(f"samples must have shape (n_samples, {moments.mu.shape[0]}), got {samples.shape}")
+        return bald_from_samples(samples)
+    if moments.latent_mean is not None and moments.latent_variance is not None:
+        return bald_from_latent(moments.latent_mean, moments.latent_variance)
+    return bald_from_moments(np.clip(moments.mu, 0.0, 1.0), moments.variance)
 
 
-def _log_ei_scores(noisy: bool) -> Scores:
-    def scores(mu: np.ndarray, cov: np.ndarray, eps: float, samples: np.ndarray | None) -> np.ndarray:
-        best = int(np.argmax(mu))
-        sigma = noisy_sigma(cov, best) if noisy else _std(np.diag(cov))
-        return log_expected_improvement_from_moments(mu - mu[best] - eps, sigma)
+Scores = Callable[[PredictiveMoments, float, "np.ndarray | None"], np.ndarray]
+"""(moments, eps, samples) -> (N,) values; eps is ignored by functions without one, samples by all but BALD."""
+
+
+def _ei_values(noisy: bool, log: bool) -> Scores:
+    def scores(moments: PredictiveMoments, eps: float, samples: np.ndarray | None) -> np.ndarray:
+        mu = moments.mu
+        sigma = _std(moments.difference_variance if noisy else moments.variance)
+        improvement = mu - mu[moments.best_index] - eps
+        if log:
+            return log_expected_improvement_from_moments(improvement, sigma)
+        return expected_improvement_from_moments(improvement, sigma)
 
     return scores
+
+
+def _ucb_values(moments: PredictiveMoments, eps: float, samples: np.ndarray | None) -> np.ndarray:
+    return moments.mu + eps * _std(moments.variance)
+
+
+def _bald_values(moments: PredictiveMoments, eps: float, samples: np.ndarray | None) -> np.ndarray:
+    return _information_gain(moments, samples)
 
 
 @dataclass(frozen=True)
@@ -181,8 +205,8 @@ class AcquisitionSpec:
         name: the name used in settings, the CLI, the store and the study ("ei", ...).
         label: how people read it ("EI", "noisy EI", ...).
         default_eps: the paper's eps (EI 1.0, nEI 1.0, UCB 2.0); None for functions without one.
-        values: (mu, cov, eps, samples) -> the function's value on the grid (what the console draws).
-        ranking: (mu, cov, eps, samples) -> the score q* maximises (log EI for EI and nEI: the same
+        values: (moments, eps, samples) -> the function's value on the grid (what the console draws).
+        ranking: (moments, eps, samples) -> the score q* maximises (log EI for EI and nEI: the same
             argmax without underflow); None for the random baseline (q* uniform over the grid).
         in_paper: whether the paper evaluates it (BALD is our addition).
         colour: matplotlib colour of its curves in the study's figures.
@@ -203,23 +227,20 @@ class AcquisitionSpec:
         return 0.0 if self.default_eps is None else self.default_eps
 
 
-def _zeros(mu: np.ndarray, cov: np.ndarray, eps: float, samples: np.ndarray | None) -> np.ndarray:
-    return np.zeros_like(mu)
+def _zeros(moments: PredictiveMoments, eps: float, samples: np.ndarray | None) -> np.ndarray:
+    return np.zeros_like(moments.mu)
 
 
 ACQUISITIONS: dict[str, AcquisitionSpec] = {
     spec.name: spec
     for spec in (
-        AcquisitionSpec("ei", "EI", 1.0, lambda mu, cov, eps, _: expected_improvement(mu, cov, eps),
-                        _log_ei_scores(noisy=False), True, "tab:blue"),
-        AcquisitionSpec("nei", "noisy EI", 1.0, lambda mu, cov, eps, _: noisy_expected_improvement(mu, cov, eps),
-                        _log_ei_scores(noisy=True), True, "tab:orange"),
-        AcquisitionSpec("ucb", "UCB", 2.0, lambda mu, cov, eps, _: upper_confidence_bound(mu, cov, eps),
-                        lambda mu, cov, eps, _: upper_confidence_bound(mu, cov, eps), True, "tab:green"),
+        AcquisitionSpec("ei", "EI", 1.0, _ei_values(noisy=False, log=False), _ei_values(noisy=False, log=True),
+                        True, "tab:blue"),
+        AcquisitionSpec("nei", "noisy EI", 1.0, _ei_values(noisy=True, log=False), _ei_values(noisy=True, log=True),
+                        True, "tab:orange"),
+        AcquisitionSpec("ucb", "UCB", 2.0, _ucb_values, _ucb_values, True, "tab:green"),
         AcquisitionSpec("random", "random (no acquisition)", None, _zeros, None, True, "tab:gray"),
-        AcquisitionSpec("bald", "BALD (information gain)", None,
-                        lambda mu, cov, _, samples: information_gain(mu, cov, samples),
-                        lambda mu, cov, _, samples: information_gain(mu, cov, samples), False, "tab:red"),
+        AcquisitionSpec("bald", "BALD (information gain)", None, _bald_values, _bald_values, False, "tab:red"),
     )
 }
 """The acquisition registry: the one place an acquisition function is named and described."""
@@ -238,13 +259,31 @@ def acquisition_spec(name: str) -> AcquisitionSpec:
 def acquisition_values(
     name: str, mu: np.ndarray, cov: np.ndarray, eps: float | None = None, samples: np.ndarray | None = None
 ) -> np.ndarray:
-    """The named acquisition function on the grid: EI, nEI, UCB or BALD values (zeros for "random").
-
-    ``samples`` (S, N), optional, is used by "bald" only (see :func:`information_gain`).
+    """The named acquisition function on the grid from (mu, Sigma_f): EI, nEI, UCB or BALD values (zeros
+    for "random"). ``samples`` (S, N), optional, is used by "bald" only (see :func:`information_gain`).
+    The loop uses :func:`acquisition_values_from_moments` with the map's exact moments.
     """
-    spec = acquisition_spec(name)
     mu, cov = _check_moments(mu, cov)
-    return spec.values(mu, cov, spec.eps_or_default(eps), samples)
+    return acquisition_values_from_moments(name, PredictiveMoments.from_covariance(mu, cov), eps, samples)
+
+
+def acquisition_values_from_moments(name: str, moments: PredictiveMoments, eps: float | None = None,
+                                    samples: np.ndarray | None = None) -> np.ndarray:
+    """The named acquisition function on the grid from predictive moments (``SBHM.predictive_moments``)."""
+    spec = acquisition_spec(name)
+    return spec.values(_checked(moments), spec.eps_or_default(eps), samples)
+
+
+def _checked(moments: PredictiveMoments) -> PredictiveMoments:
+    n = moments.mu.shape[0] if moments.mu.ndim == 1 else 0
+    if n == 0:
+        raise ValueError(f"moments.mu must have shape (N,) with N >= 1, got {moments.mu.shape}")
+    arrays = [moments.mu, moments.variance, moments.difference_variance]
+    if any(a.shape != (n,) for a in arrays) or not 0 <= moments.best_index < n:
+        raise ValueError(f"moments must hold (N,) = ({n},) arrays and a best_index in [0, {n})")
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise ValueError("moments must be finite")
+    return moments
 
 
 def select_acquisition_point(
@@ -256,30 +295,52 @@ def select_acquisition_point(
     allowed: np.ndarray | None = None,
     samples: np.ndarray | None = None,
 ) -> int:
-    """Index of q* = argmax over the grid of the named acquisition function (exhaustive search).
-
-    "random" is the paper's no-acquisition baseline: q* uniform over the (allowed) grid. EI and nEI are
-    ranked on log EI (same argmax, no underflow); if the ranking score is nowhere finite (EI exactly zero
-    everywhere: all sigma = 0 and no improvement) the highest mu breaks the tie. Ties resolve to the
-    lowest index.
+    """Index of q* = argmax of the named acquisition function from (mu, Sigma_f); see
+    :func:`select_acquisition_point_from_moments` (the loop's path, with the map's exact moments).
 
     Args:
         name: a registry name (:data:`ACQUISITION_FUNCTIONS`).
         mu: (N,) predictive mean; cov: (N, N) predictive covariance.
+        rng, eps, allowed: as in :func:`select_acquisition_point_from_moments`.
+        samples: optional (S, N) Monte-Carlo draws of f, used by "bald" only (else its moment form).
+    """
+    mu, cov = _check_moments(mu, cov)
+    return select_acquisition_point_from_moments(name, PredictiveMoments.from_covariance(mu, cov), rng, eps,
+                                                 allowed, samples)
+
+
+def select_acquisition_point_from_moments(
+    name: str,
+    moments: PredictiveMoments,
+    rng: np.random.Generator,
+    eps: float | None = None,
+    allowed: np.ndarray | None = None,
+    samples: np.ndarray | None = None,
+) -> int:
+    """Index of q* = argmax over the grid of the named acquisition function (exhaustive search).
+
+    "random" is the paper's no-acquisition baseline: q* uniform over the (allowed) grid; it is the only
+    function that draws from ``rng``. EI and nEI are ranked on log EI (same argmax, no underflow); if the
+    ranking score is nowhere finite (EI exactly zero everywhere: all sigma = 0 and no improvement) the
+    highest mu breaks the tie. Ties resolve to the lowest index.
+
+    Args:
+        name: a registry name (:data:`ACQUISITION_FUNCTIONS`).
+        moments: predictive moments over the N query points (``SBHM.predictive_moments``).
         rng: random generator (used only by "random").
         eps: exploration parameter; default the paper's (EI 1.0, nEI 1.0, UCB 2.0).
         allowed: optional (N,) bool mask of eligible query points.
-        samples: optional (S, N) Monte-Carlo draws of f, used by "bald" only (else its moment form).
+        samples: optional (S, N) Monte-Carlo draws of f, used by "bald" only.
     """
     spec = acquisition_spec(name)
-    mu, cov = _check_moments(mu, cov)
-    mask = np.ones(mu.shape[0], dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
-    if mask.shape != mu.shape or not mask.any():
+    moments = _checked(moments)
+    mask = np.ones(moments.mu.shape[0], dtype=bool) if allowed is None else np.asarray(allowed, dtype=bool)
+    if mask.shape != moments.mu.shape or not mask.any():
         raise ValueError(f"allowed must be a (N,) bool mask with at least one True, got shape {mask.shape}")
     candidates = np.flatnonzero(mask)
     if spec.ranking is None:
         return int(rng.choice(candidates))
-    scores = spec.ranking(mu, cov, spec.eps_or_default(eps), samples)[candidates]
+    scores = spec.ranking(moments, spec.eps_or_default(eps), samples)[candidates]
     if not np.isfinite(scores).any():
-        scores = mu[candidates]
+        scores = moments.mu[candidates]
     return int(candidates[int(np.argmax(scores))])

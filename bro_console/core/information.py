@@ -10,7 +10,11 @@ weights w,
 in nats, >= 0. It is large where the map is uncertain *because the weights are* (epistemic), and small
 both where the map is confident and where every weight sample agrees on p = 0.5 (aleatoric noise).
 
-Two estimators:
+Three estimators:
+
+* :func:`bald_from_latent` -- exact (to quadrature) from the latent marginal a(q) ~ N(m^T phi, phi^T S phi):
+  both terms are one-dimensional expectations over a(q), computed by quadrature. No
+  sampling: the loop ranks BALD by this one (issue 21).
 
 * :func:`bald_from_samples` -- the Monte-Carlo estimate from S posterior draws f_s = sigmoid(Phi w_s),
   w_s ~ N(m, S) (:func:`posterior_samples` draws exactly the w_s that ``SBHM.predict`` draws from the
@@ -30,7 +34,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.special import digamma, xlogy
 
-from bro_console.core.sbhm import SBHM, sigmoid
+from bro_console.core.sbhm import SBHM, sigmoid, sigmoid_gaussian_expectations
 
 _MAX_CONCENTRATION = 1e12  # beyond this a Beta is a point mass to double precision: I = 0
 
@@ -63,6 +67,17 @@ def bald_from_samples(samples: np.ndarray) -> np.ndarray:
     return np.maximum(binary_entropy(p.mean(axis=0)) - binary_entropy(p).mean(axis=0), 0.0)
 
 
+def _paired(mean: np.ndarray, variance: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Two finite (N,) float arrays of equal shape, or a ValueError naming them."""
+    mean = np.asarray(mean, dtype=np.float64)
+    variance = np.asarray(variance, dtype=np.float64)
+    if mean.ndim != 1 or variance.shape != mean.shape:
+        raise ValueError(f"{name} and variance must be (N,) arrays of equal shape, got {mean.shape} and {variance.shape}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(variance))):
+        raise ValueError(f"{name} and variance must be finite")
+    return mean, variance
+
+
 def bald_from_moments(mu: np.ndarray, variance: np.ndarray) -> np.ndarray:
     """Mutual information I(y; w | q) of a Beta moment-matched to f(q) (module docstring).
 
@@ -74,12 +89,7 @@ def bald_from_moments(mu: np.ndarray, variance: np.ndarray) -> np.ndarray:
     Returns:
         (N,) float64 >= 0, nats.
     """
-    mu = np.asarray(mu, dtype=np.float64)
-    variance = np.asarray(variance, dtype=np.float64)
-    if mu.ndim != 1 or variance.shape != mu.shape:
-        raise ValueError(f"mu and variance must be (N,) arrays of equal shape, got {mu.shape} and {variance.shape}")
-    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(variance))):
-        raise ValueError("mu and variance must be finite")
+    mu, variance = _paired(mu, variance, "mu")
     if mu.size and (mu.min() < 0.0 or mu.max() > 1.0):
         raise ValueError("mu must lie in [0, 1]")
     bernoulli_variance = mu * (1.0 - mu)
@@ -93,6 +103,21 @@ def bald_from_moments(mu: np.ndarray, variance: np.ndarray) -> np.ndarray:
     expected_entropy = np.where(nu > 0.0, expected_entropy, 0.0)
     gain = np.maximum(binary_entropy(mu) - expected_entropy, 0.0)
     return np.where(informative & (nu < _MAX_CONCENTRATION), gain, 0.0)
+
+
+def bald_from_latent(mean: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """I(y; w | q) = H[E sigmoid(a)] - E H[sigmoid(a)] for a ~ N(mean, variance), by quadrature
+    (:func:`bro_console.core.sbhm.sigmoid_gaussian_expectations`; accurate for any variance).
+
+    Args:
+        mean, variance: (N,) latent moments (``PredictiveMoments.latent_mean`` / ``latent_variance``).
+
+    Returns:
+        (N,) float64 >= 0, nats.
+    """
+    mean, variance = _paired(mean, variance, "mean")
+    first, _, entropy = sigmoid_gaussian_expectations(mean, variance)
+    return np.maximum(binary_entropy(np.clip(first, 0.0, 1.0)) - entropy, 0.0)
 
 
 def posterior_samples(sbhm: SBHM, points: np.ndarray, n_samples: int, rng: np.random.Generator) -> np.ndarray:

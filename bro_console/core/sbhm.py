@@ -29,10 +29,12 @@ Predictive mean (probit approximation, Bishop PRML eq. 4.154; the paper's square
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, cho_solve, cholesky, solve_triangular
+from scipy.special import ndtr, ndtri
 
 _ARRAY_KEYS = ("hinge_points", "mean", "precision")
 
@@ -54,6 +56,158 @@ class SBHMUpdateResult:
     iterations: int
     max_xi_change: float
     converged: bool
+
+
+@dataclass(frozen=True, eq=False)
+class PredictiveMoments:
+    """Deterministic predictive moments of f(q) = sigmoid(a(q)), a(q) = w^T phi(q), at N query points.
+
+    Everything EI, UCB, BALD and nEI need, deterministic (:meth:`SBHM.predictive_moments`):
+
+    Attributes:
+        mu: (N,) probit-approximated predictive mean (paper; what the incision rule thresholds).
+        variance: (N,) exact marginal Var f(q) (Gauss-Hermite quadrature over a(q)).
+        best_index: q+ = argmax mu over all N points.
+        difference_variance: (N,) Var[f(q) - f(q+)], nEI's sigma_hat^2 (fixed quasi-Monte-Carlo over the
+            exact bivariate latent: common random numbers, no generator; 0 at q+).
+        latent_mean, latent_variance: (N,) m^T phi and phi^T S phi, or None when the moments were built
+            from a covariance matrix (:meth:`from_covariance`), i.e. without the map.
+    """
+
+    mu: np.ndarray
+    variance: np.ndarray
+    best_index: int
+    difference_variance: np.ndarray
+    latent_mean: np.ndarray | None = None
+    latent_variance: np.ndarray | None = None
+
+    @property
+    def std(self) -> np.ndarray:
+        """sqrt(variance), (N,)."""
+        return np.sqrt(np.maximum(self.variance, 0.0))
+
+    @classmethod
+    def from_covariance(cls, mu: np.ndarray, cov: np.ndarray) -> "PredictiveMoments":
+        """Moments read off a predictive mean and an (N, N) covariance of f (e.g. a Monte-Carlo one)."""
+        mu = np.asarray(mu, dtype=np.float64)
+        cov = np.asarray(cov, dtype=np.float64)
+        best = int(np.argmax(mu))
+        diag = np.diag(cov).copy()
+        return cls(mu, diag, best, diag + diag[best] - 2.0 * cov[:, best])
+
+
+_NODES_PER_PIECE = 64
+_REMAINDER_SUPPORT = 40.0  # |sigmoid(a) - step(a)| < e^-40 beyond
+_TAIL_SDS = 10.0  # the normal's mass beyond 10 sd is below 1e-23
+_QMC_POINTS = 2048
+_QMC_SEED = 20210
+_JOINT_CHUNK = 256
+
+
+def sigmoid_gaussian_expectations(mean: np.ndarray, variance: np.ndarray,
+                                  n_nodes: int = _NODES_PER_PIECE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """E[sigmoid(a)], E[sigmoid(a)^2] and E[H(sigmoid(a))] for a ~ N(mean, variance), elementwise.
+
+    Each g in {sigmoid, sigmoid^2, H o sigmoid} is split into its step limit and a remainder that is
+    smooth on each side of 0 and below e^-40 beyond |a| = 40:
+
+        E g(a) = g(+inf) Phi(m / s) + g(-inf) Phi(-m / s) + int r(a) N(a; m, s^2) da,
+
+    the last integral by Gauss-Legendre with ``n_nodes`` nodes on each of [lo, 0] and [0, hi],
+    lo = max(m - 10 s, -40), hi = min(m + 10 s, 40). Unlike Gauss-Hermite this stays accurate when s is
+    far larger than sigmoid's unit width (a map that has seen nothing has s of order 100). s < 1e-6
+    returns g(m).
+
+    Returns:
+        (N,) each.
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    sd = np.sqrt(np.maximum(np.asarray(variance, dtype=np.float64), 0.0))
+    t, w = np.polynomial.legendre.leggauss(n_nodes)
+    lo = np.maximum(mean - _TAIL_SDS * sd, -_REMAINDER_SUPPORT)
+    hi = np.minimum(mean + _TAIL_SDS * sd, _REMAINDER_SUPPORT)
+    upper = ndtr(mean / np.where(sd > 0, sd, 1.0))
+    first = upper.copy()
+    second = upper.copy()
+    entropy = np.zeros_like(mean)
+    for start, stop in ((lo, np.minimum(hi, 0.0)), (np.maximum(lo, 0.0), hi)):
+        half = np.maximum(stop - start, 0.0) / 2.0
+        a = (start + half)[:, None] + half[:, None] * t[None, :]
+        density = np.exp(-0.5 * ((a - mean[:, None]) / np.where(sd > 0, sd, 1.0)[:, None]) ** 2)
+        weight = half[:, None] * w[None, :] * density / (np.sqrt(2.0 * np.pi) * np.where(sd > 0, sd, 1.0))[:, None]
+        right = a > 0
+        tail = sigmoid(-np.abs(a))  # sigmoid(a) on the left, 1 - sigmoid(a) on the right: no cancellation
+        first += np.sum(weight * np.where(right, -tail, tail), axis=1)
+        second += np.sum(weight * np.where(right, -tail * (2.0 - tail), tail * tail), axis=1)
+        entropy += np.sum(weight * _logistic_entropy(a), axis=1)
+    point = sd < 1e-6
+    if point.any():
+        p = sigmoid(mean[point])
+        first[point], second[point], entropy[point] = p, p * p, _logistic_entropy(mean[point])
+    return first, second, entropy
+
+
+def _logistic_entropy(a: np.ndarray) -> np.ndarray:
+    """H(sigmoid(a)) = sigmoid(a) softplus(-a) + sigmoid(-a) softplus(a), in nats, free of log(0)."""
+    return sigmoid(a) * np.logaddexp(0.0, -a) + sigmoid(-a) * np.logaddexp(0.0, a)
+
+
+def sigmoid_gaussian_moments(mean: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """E[sigmoid(a)] and Var[sigmoid(a)] in [0, 0.25] for a ~ N(mean, variance), elementwise
+    (:func:`sigmoid_gaussian_expectations`)."""
+    first, second, _ = sigmoid_gaussian_expectations(mean, variance)
+    return first, np.clip(second - first * first, 0.0, 0.25)
+
+
+def sigmoid_gaussian_difference_variance(mean: np.ndarray, variance: np.ndarray, cross: np.ndarray,
+                                          best: int) -> np.ndarray:
+    """Var[sigmoid(a_j) - sigmoid(a_b)] for jointly Gaussian latents, each j against one point b = ``best``.
+
+    With a_b = m_b + s_b z_1 and a_j = m_j + (c_j / s_b) z_1 + sqrt(s_j^2 - c_j^2 / s_b^2) z_2
+    (z_1, z_2 independent standard normal, c_j = Cov(a_j, a_b)), the variance of the difference is the
+    sample variance over a fixed set of 2048 scrambled-Sobol points (z_1, z_2): randomised quasi-Monte-Carlo
+    with one fixed scramble, i.e. common random numbers for every point, every step and every run. The same
+    latent moments therefore give bit-identical values (no generator is involved), exactly 0 at j = b.
+
+    Args:
+        mean, variance: (N,) latent moments; cross: (N,) Cov(a_j, a_b); best: index b.
+    """
+    z = _joint_normal_points()
+    s_b = float(np.sqrt(max(variance[best], 0.0)))
+    f_b = sigmoid(mean[best] + s_b * z[:, 0])
+    loading = cross / s_b if s_b > 0 else np.zeros_like(cross)
+    residual = np.sqrt(np.maximum(variance - loading**2, 0.0))
+    result = np.empty(mean.shape[0])
+    for start in range(0, mean.shape[0], _JOINT_CHUNK):  # (chunk, points) at a time: bounded memory
+        rows = slice(start, start + _JOINT_CHUNK)
+        a = mean[rows, None] + loading[rows, None] * z[None, :, 0] + residual[rows, None] * z[None, :, 1]
+        result[rows] = np.var(sigmoid(a) - f_b[None, :], axis=1)
+    result[best] = 0.0
+    return result
+
+
+@functools.lru_cache(maxsize=1)
+def _joint_normal_points() -> np.ndarray:
+    """(2048, 2) standard-normal quasi-random points: one fixed scrambled Sobol sequence."""
+    from scipy.stats import qmc
+
+    uniform = qmc.Sobol(d=2, scramble=True, seed=_QMC_SEED).random(_QMC_POINTS)
+    return ndtri(np.clip(uniform, 1e-12, 1.0 - 1e-12))
+
+
+def with_marginal_variances(cov: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """D R D: the correlations R of ``cov`` (e.g. Monte-Carlo) with ``variance`` on the diagonal.
+
+    Positive semi-definite when ``cov`` is; a row whose own variance is 0 keeps only its diagonal.
+
+    Args:
+        cov: (N, N) covariance.  variance: (N,) exact marginal variances (``PredictiveMoments.variance``).
+    """
+    diag = np.diag(cov)
+    scale = np.where(diag > 0.0, np.sqrt(np.maximum(variance, 0.0) / np.where(diag > 0.0, diag, 1.0)), 0.0)
+    result = cov * scale[:, None] * scale[None, :]
+    np.fill_diagonal(result, np.maximum(variance, 0.0))
+    return result
 
 
 def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
@@ -321,27 +475,45 @@ class SBHM:
         mu_a, s2 = self.latent_moments(points)
         return sigmoid(mu_a / np.sqrt(1.0 + np.pi * s2 / 8.0))
 
-    def predict_std(self, points: np.ndarray, n_nodes: int = 96) -> np.ndarray:
+    def predict_std(self, points: np.ndarray) -> np.ndarray:
         """Exact marginal std of f = sigmoid(a) at each point, a = w^T phi ~ N(m^T phi, phi^T S phi).
 
-        Var f = E[sigmoid(a)^2] - E[sigmoid(a)]^2, each expectation by Gauss-Hermite quadrature:
-        E[g(a)] = pi^-1/2 sum_i w_i g(mu_a + sqrt(2 s2) x_i). No sampling, so a map that has seen nothing
-        shows its prior spread (about 0.5 everywhere under the wide prior) and no Monte-Carlo texture.
-        The diagonal of :meth:`predict`'s Sigma_f estimates the same quantity from samples.
+        Var f = E[sigmoid(a)^2] - E[sigmoid(a)]^2, each expectation by quadrature
+        (:func:`sigmoid_gaussian_expectations`, accurate for any latent variance). No sampling, so a map
+        that has seen nothing shows its prior spread (about 0.5 everywhere under the wide prior) and no
+        Monte-Carlo texture. The diagonal of :meth:`predict`'s Sigma_f estimates the same quantity from
+        samples.
 
         Args:
             points: (n, D) float64, metres.
-            n_nodes: quadrature nodes.
 
         Returns:
             (n,) float64 in [0, 0.5].
         """
         mu_a, s2 = self.latent_moments(points)
-        x, w = np.polynomial.hermite.hermgauss(n_nodes)
-        f = sigmoid(mu_a[:, None] + np.sqrt(2.0 * np.maximum(s2, 0.0))[:, None] * x[None, :])
-        first = f @ w / np.sqrt(np.pi)
-        second = (f * f) @ w / np.sqrt(np.pi)
-        return np.sqrt(np.clip(second - first * first, 0.0, 0.25))
+        return np.sqrt(sigmoid_gaussian_moments(mu_a, s2)[1])
+
+    def predictive_moments(self, points: np.ndarray) -> PredictiveMoments:
+        """The deterministic moments behind every acquisition function (issue 21; no sampling).
+
+        mu is the probit mean of :meth:`predict_mean`, variance the exact marginal of :meth:`predict_std`,
+        and difference_variance Var[f(q) - f(q+)] for nEI, from the exact latent cross-covariance
+        Phi S phi(q+) and a fixed quasi-Monte-Carlo rule (:func:`sigmoid_gaussian_difference_variance`). The same map gives
+        bit-identical moments, so the same data gives the same q* whatever generator the loop holds.
+
+        Args:
+            points: (n, D) float64, metres.
+        """
+        phi = self.features(points)
+        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        latent_mean = phi @ self.mean
+        latent_variance = np.einsum("ij,ij->j", projected, projected)
+        mu = sigmoid(latent_mean / np.sqrt(1.0 + np.pi * latent_variance / 8.0))
+        variance = sigmoid_gaussian_moments(latent_mean, latent_variance)[1]
+        best = int(np.argmax(mu))
+        cross = projected.T @ projected[:, best]
+        difference = sigmoid_gaussian_difference_variance(latent_mean, latent_variance, cross, best)
+        return PredictiveMoments(mu, variance, best, difference, latent_mean, latent_variance)
 
     def predict(
         self, points: np.ndarray, n_samples: int = 500, rng: np.random.Generator | None = None

@@ -591,7 +591,7 @@ class DissectionLoop:
                 update = stages.update_map(committed.sbhm, data, settings)
             with timer.stage("predict", "predicting"):
                 posterior = stages.predict(update.sbhm, q, settings, _step_rng(settings.seed, t, "predict"))
-        self._publish("posterior", {"mu": posterior.mu, "cov_diag": np.diag(posterior.cov).copy(), "visible": data.visible})
+        self._publish("posterior", {"mu": posterior.mu, "cov_diag": posterior.moments.variance.copy(), "visible": data.visible})
 
         truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)

@@ -18,11 +18,11 @@ import numpy as np
 
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
-from bro_console.core.acquisition import acquisition_values, select_acquisition_point
+from bro_console.core.acquisition import acquisition_values_from_moments, select_acquisition_point_from_moments
 from bro_console.core.incision import IncisionRule, candidates_with_rule
 from bro_console.core.metrics import auprc
 from bro_console.core.retraction import plan_retraction
-from bro_console.core.sbhm import SBHM
+from bro_console.core.sbhm import SBHM, PredictiveMoments, with_marginal_variances
 from bro_console.loop.gates import IncisionProposal, RetractionProposal
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import Observations, observations
@@ -84,10 +84,20 @@ class MapUpdate:
 
 @dataclass(frozen=True, eq=False)
 class Posterior:
-    """The predictive f ~ N(mu_f, Sigma_f) over the query grid."""
+    """The predictive distribution of f over the query grid.
 
-    mu: np.ndarray
+    ``moments`` are the map's exact marginal moments (no sampling): every decision (incision candidates,
+    q*, the acquisition values) uses them, so the same data gives the same decision. ``cov`` is Sigma_f for
+    the record: the Monte-Carlo correlations with the exact marginal variances on the diagonal.
+    """
+
+    moments: PredictiveMoments
     cov: np.ndarray
+
+    @property
+    def mu(self) -> np.ndarray:
+        """mu_f, the probit-approximated predictive mean (N,)."""
+        return self.moments.mu
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,9 +183,11 @@ def update_map(sbhm: SBHM, data: Observations, settings: LoopSettings) -> MapUpd
 
 
 def predict(sbhm: SBHM, query_points: np.ndarray, settings: LoopSettings, rng: np.random.Generator) -> Posterior:
-    """mu_f (probit-approximated predictive mean) and the Monte-Carlo Sigma_f over the grid."""
-    mu, cov = sbhm.predict(query_points, n_samples=settings.mc_samples, rng=rng)
-    return Posterior(mu, cov)
+    """The exact predictive moments over the grid and Sigma_f for the record (``rng`` draws only Sigma_f's
+    correlations)."""
+    moments = sbhm.predictive_moments(query_points)
+    _, cov = sbhm.predict(query_points, n_samples=settings.mc_samples, rng=rng)
+    return Posterior(moments, with_marginal_variances(cov, moments.variance))
 
 
 def propose_incision(query_points: np.ndarray, posterior: Posterior, visible: np.ndarray, cut: np.ndarray,
@@ -224,6 +236,6 @@ def propose_next(acquisition: str, posterior: Posterior, query_points: np.ndarra
                  tissue_centre: np.ndarray, acquire_rng: np.random.Generator,
                  plan_rng: np.random.Generator) -> NextProposal:
     """q*_{t+1} = argmax of the acquisition function and the plane that exposes it (paper Sec. BRO)."""
-    q_star = select_acquisition_point(acquisition, posterior.mu, posterior.cov, acquire_rng, eps=settings.eps)
-    values = acquisition_values(acquisition, posterior.mu, posterior.cov, settings.eps)
+    q_star = select_acquisition_point_from_moments(acquisition, posterior.moments, acquire_rng, eps=settings.eps)
+    values = acquisition_values_from_moments(acquisition, posterior.moments, settings.eps)
     return NextProposal(plan(query_points, posterior.mu, q_star, settings, tissue_centre, plan_rng), values)
