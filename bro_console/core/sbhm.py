@@ -30,6 +30,7 @@ Predictive mean (probit approximation, Bishop PRML eq. 4.154; the paper's square
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,13 @@ class SBHMUpdateResult:
         iterations: EM iterations run (E-step followed by M-step).
         max_xi_change: largest |xi_new - xi_old| in the last M-step (inf if no M-step ran).
         converged: True when ``tol`` was given and ``max_xi_change < tol`` stopped the loop.
+        elbo: the evidence lower bound L(xi) of each iteration's E-step posterior (Bishop PRML eq. 10.159,
+            the prior being this update's N(m_{t-1}, S_{t-1})); EM never decreases it. The last entry is
+            the committed posterior's:
+
+                L = 1/2 ln(|S| / |S_{t-1}|) + 1/2 m^T S^-1 m - 1/2 m_{t-1}^T S_{t-1}^-1 m_{t-1}
+                    + sum_i [ln sigmoid(xi_i) - xi_i / 2 + lambda(xi_i) xi_i^2].
+        mean_norm: ||m|| of each iteration's E-step posterior mean (the weights' growth).
     """
 
     n_observations: int
@@ -56,6 +64,8 @@ class SBHMUpdateResult:
     iterations: int
     max_xi_change: float
     converged: bool
+    elbo: tuple[float, ...] = ()
+    mean_norm: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,6 +218,22 @@ def with_marginal_variances(cov: np.ndarray, variance: np.ndarray) -> np.ndarray
     result = cov * scale[:, None] * scale[None, :]
     np.fill_diagonal(result, np.maximum(variance, 0.0))
     return result
+
+
+@dataclass(frozen=True, eq=False)
+class _EMIterate:
+    """One E+M step: the new xi, and the E-step posterior's parts of the bound (see :func:`_bound_constant`)."""
+
+    xi: np.ndarray
+    log_det_ratio: float  # log |S| - log |S_0|
+    rhs_dot_mean: float  # rhs^T m = m^T S^-1 m
+    mean_norm: float  # ||m||
+
+
+def _bound_constant(xi: np.ndarray) -> np.ndarray:
+    """ln sigmoid(xi) - xi / 2 + lambda(xi) xi^2 per observation (Bishop PRML eq. 10.159's sum)."""
+    xi = np.abs(np.asarray(xi, dtype=np.float64))
+    return -np.logaddexp(0.0, -xi) - xi / 2.0 + jaakkola_lambda(xi) * xi**2
 
 
 def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
@@ -365,14 +391,14 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        mean, precision, chol, iterations, change, converged, xi = self._em(
+        mean, precision, chol, iterations, change, converged, xi, elbo, norms = self._em(
             self._features(unique), counts, ones, n_iter, tol, xi_init
         )
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
         self.xi_points, self.xi_values = unique, xi
         self.n_updates += 1
-        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged)
+        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged, elbo, norms)
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
         """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
@@ -387,22 +413,28 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray, tuple[float, ...], tuple[float, ...]]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
         xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
+        prior_quadratic = float(self.mean @ prior_precision @ self.mean)
         xi = xi_init
         change, converged = np.inf, False
+        elbo: list[float] = []
+        norms: list[float] = []
         for iteration in range(1, n_iter + 1):
-            xi_new = xi_step(2.0 * counts * jaakkola_lambda(xi))
-            change = float(np.max(np.abs(xi_new - xi)))
-            xi_previous, xi = xi, xi_new
+            iterate = xi_step(2.0 * counts * jaakkola_lambda(xi))
+            elbo.append(0.5 * (iterate.log_det_ratio + iterate.rhs_dot_mean - prior_quadratic)
+                        + float(counts @ _bound_constant(xi)))
+            norms.append(iterate.mean_norm)
+            change = float(np.max(np.abs(iterate.xi - xi)))
+            xi_previous, xi = xi, iterate.xi
             if tol is not None and change < tol:
                 converged = True
                 break
         # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
         mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
-        return mean, precision, chol, iteration, change, converged, xi
+        return mean, precision, chol, iteration, change, converged, xi, tuple(elbo), tuple(norms)
 
     def _posterior(
         self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray
@@ -415,17 +447,21 @@ class SBHM:
         precision = np.tril(precision_lower) + np.tril(precision_lower, -1).T
         return mean, precision, chol
 
-    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray):
-        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2."""
+    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
+        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2, and
+        log |S| / |S_0| = 2 sum log diag L_0 - 2 sum log diag L."""
+        prior_log_det = 2.0 * float(np.sum(np.log(np.diag(self.cholesky_factor()))))
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             mean, _, chol = self._posterior(phi, rhs, weights)
             projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
-            return np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            xi = np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            log_det_ratio = prior_log_det - 2.0 * float(np.sum(np.log(np.diag(chol))))
+            return _EMIterate(xi, log_det_ratio, float(rhs @ mean), float(np.linalg.norm(mean)))
 
         return step
 
-    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray):
+    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
         """The same E+M step in the u-dimensional data space (u distinct points < d), by Woodbury.
 
         With the prior covariance S_0 = (L_0 L_0^T)^-1, B = L_0^-1 Phi^T, K = Phi S_0 Phi^T = B^T B,
@@ -434,21 +470,32 @@ class SBHM:
             Phi S Phi^T = K - X^T X,   Phi m = k - X^T y,
             X = L_M^-1 W^1/2 K,   y = L_M^-1 W^1/2 k,   L_M L_M^T = I + W^1/2 K W^1/2,
 
-        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once.
+        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once. For the
+        bound: log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - ||y||^2 and
+        m = S_0 rhs - S_0 Phi^T W^1/2 L_M^-T y.
         """
-        b = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        chol0 = self.cholesky_factor()
+        b = solve_triangular(chol0, phi.T, lower=True, check_finite=False)
         kernel = b.T @ b
         kernel_diag = np.einsum("ij,ij->j", b, b)
-        k_rhs = b.T @ solve_triangular(self.cholesky_factor(), rhs, lower=True, check_finite=False)
+        whitened_rhs = solve_triangular(chol0, rhs, lower=True, check_finite=False)
+        k_rhs = b.T @ whitened_rhs
+        prior_mean_part = solve_triangular(chol0, whitened_rhs, lower=True, trans="T", check_finite=False)
+        prior_phi_part = solve_triangular(chol0, b, lower=True, trans="T", check_finite=False)  # S_0 Phi^T
+        rhs_prior_rhs = float(whitened_rhs @ whitened_rhs)
         identity = np.eye(phi.shape[0])
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             root = np.sqrt(weights)
             chol = cholesky(identity + root[:, None] * kernel * root[None, :], lower=True, check_finite=False)
             x = solve_triangular(chol, root[:, None] * kernel, lower=True, check_finite=False)
             y = solve_triangular(chol, root * k_rhs, lower=True, check_finite=False)
             variance = np.maximum(kernel_diag - np.einsum("ij,ij->j", x, x), 0.0)
-            return np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
+            xi = np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
+            back = root * solve_triangular(chol, y, lower=True, trans="T", check_finite=False)
+            mean = prior_mean_part - prior_phi_part @ back
+            return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(y @ y),
+                              float(np.linalg.norm(mean)))
 
         return step
 

@@ -224,3 +224,38 @@ def test_exact_std_matches_adaptive_integration(observed):
         assert std[j] == pytest.approx(np.sqrt(m2 - m1 * m1), abs=2e-3)
     if not observed:
         assert np.all(std > 0.49)  # the wide prior: f is nearly a fair coin everywhere, no structure
+
+
+def naive_elbo_trace(m_old, s_old, phi_rows, labels, n_iter):
+    """Bishop PRML eq. 10.159 per row, explicit inverses and log-determinants: L(xi) of each E-step."""
+    s_old_inv = np.linalg.inv(s_old)
+    xi = np.zeros(len(labels))
+    trace = []
+    for _ in range(n_iter):
+        lam = np.where(xi == 0, 0.125, (1.0 / (1.0 + np.exp(-xi)) - 0.5) / (2.0 * np.where(xi == 0, 1, xi)))
+        precision = s_old_inv + 2.0 * (phi_rows * lam[:, None]).T @ phi_rows
+        s_new = np.linalg.inv(precision)
+        m_new = s_new @ (s_old_inv @ m_old + phi_rows.T @ (labels - 0.5))
+        bound = (0.5 * (np.linalg.slogdet(s_new)[1] - np.linalg.slogdet(s_old)[1])
+                 + 0.5 * m_new @ precision @ m_new - 0.5 * m_old @ s_old_inv @ m_old
+                 + np.sum(np.log(1.0 / (1.0 + np.exp(-xi))) - xi / 2.0 + lam * xi**2))
+        trace.append(bound)
+        xi = np.array([np.sqrt(phi @ (s_new + np.outer(m_new, m_new)) @ phi) for phi in phi_rows])
+    return np.array(trace)
+
+
+@pytest.mark.parametrize("hinge_stride", [1, 3])  # 1: data-space form (u < d); 3: weight-space form
+def test_elbo_trace_matches_naive_bound_and_never_decreases(hinge_stride):
+    queries = grid(6)
+    hinges = queries[::hinge_stride]
+    rng = np.random.default_rng(8)
+    pts, labels = ensemble_data(rng, queries, members=3)
+    first = SBHM(hinges, prior_variance=30.0)
+    first.update(pts[: len(pts) // 2], labels[: len(pts) // 2])
+    second = SBHM.from_dict(first.to_dict())
+    result = second.update(pts[len(pts) // 2:], labels[len(pts) // 2:], n_iter=12)
+    phi = naive_features(pts[len(pts) // 2:], hinges, 1e4)
+    want = naive_elbo_trace(first.mean, first.covariance(), phi, labels[len(pts) // 2:], 12)
+    np.testing.assert_allclose(result.elbo, want, rtol=1e-7, atol=1e-6)
+    assert np.all(np.diff(result.elbo) >= -1e-7)
+    assert result.mean_norm[-1] == pytest.approx(np.linalg.norm(second.mean), rel=1e-9)
