@@ -33,6 +33,8 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prior-variance", type=real(above=0.0), default=1e4, help="SBHM prior variance (default 1e4)")
     parser.add_argument("--em-iterations", type=integer(1), default=20, help="EM iterations per update (default 20)")
     parser.add_argument("--em-tol", type=real(above=0.0), default=None, help="EM stopping tolerance on xi (default none)")
+    parser.add_argument("--em-accelerate", action="store_true",
+                        help="SQUAREM-accelerated EM (same fixed point in fewer iterations; use with --em-tol)")
     parser.add_argument("--incision-preset", default="simulation", choices=["simulation", "real-world"])
     parser.add_argument("--classifier", default="ensemble", choices=["ensemble", "single-noisy"],
                         help="the shipped ensemble, or member 0 with logit noise (noise study)")
@@ -47,7 +49,7 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
                         help="arm model for rendering and occlusion (default: the generated scenes/psm/psm.urdf)")
 
 
-LOOP_OPTIONS = ("scene", "seed", "acq", "eps", "gamma", "prior_variance", "em_iterations", "em_tol",
+LOOP_OPTIONS = ("scene", "seed", "acq", "eps", "gamma", "prior_variance", "em_iterations", "em_tol", "em_accelerate",
                 "incision_preset", "classifier", "noise_std", "weights", "steps", "plane_family", "psm_urdf")
 """The options of :func:`add_loop_arguments` (what a new dissection is made of)."""
 
@@ -63,7 +65,8 @@ def settings_from_args(args: argparse.Namespace, mode: str) -> LoopSettings:
     try:
         return LoopSettings(
             acquisition=args.acq, eps=args.eps, gamma=args.gamma, prior_variance=args.prior_variance,
-            em_iterations=args.em_iterations, em_tol=args.em_tol, incision_preset=args.incision_preset,
+            em_iterations=args.em_iterations, em_tol=args.em_tol, em_accelerate=args.em_accelerate,
+            incision_preset=args.incision_preset,
             classifier=args.classifier, logit_noise_std=args.noise_std, max_steps=args.steps, mode=mode,
             plane_family=args.plane_family, seed=args.seed,
         )

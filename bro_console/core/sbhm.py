@@ -52,11 +52,13 @@ class SBHMUpdateResult:
         converged: True when ``tol`` was given and ``max_xi_change < tol`` stopped the loop.
         elbo: the evidence lower bound L(xi) of each iteration's E-step posterior (Bishop PRML eq. 10.159,
             the prior being this update's N(m_{t-1}, S_{t-1})); EM never decreases it. The last entry is
-            the committed posterior's:
+            the committed posterior's (see ``bound``):
 
                 L = 1/2 ln(|S| / |S_{t-1}|) + 1/2 m^T S^-1 m - 1/2 m_{t-1}^T S_{t-1}^-1 m_{t-1}
                     + sum_i [ln sigmoid(xi_i) - xi_i / 2 + lambda(xi_i) xi_i^2].
         mean_norm: ||m|| of each iteration's E-step posterior mean (the weights' growth).
+        bound: L of the committed posterior (the last ``elbo`` entry, except after a rejected
+            extrapolation of the accelerated EM, which falls back to an earlier iterate).
     """
 
     n_observations: int
@@ -66,6 +68,41 @@ class SBHMUpdateResult:
     converged: bool
     elbo: tuple[float, ...] = ()
     mean_norm: tuple[float, ...] = ()
+    bound: float = float("nan")
+
+
+@dataclass(frozen=True)
+class EMSettings:
+    """How a map is set up and updated: the initial prior and the EM of every update (issue 21).
+
+    Attributes:
+        prior_variance: sigma of the initial prior S_0 = sigma I.
+        max_iterations: EM iterations per update (the budget when ``tol`` is set).
+        tol: stop once max |xi_new - xi_old| < tol; None runs ``max_iterations`` (the paper's method).
+        accelerate: SQUAREM extrapolation of the EM map (same fixed point, fewer iterations).
+        warm_start: start xi from the previous update's values (see :meth:`SBHM.update`).
+    """
+
+    prior_variance: float = 1e4
+    max_iterations: int = 20
+    tol: float | None = None
+    accelerate: bool = False
+    warm_start: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.prior_variance) and self.prior_variance > 0):
+            raise ValueError(f"EMSettings: prior_variance must be positive, got {self.prior_variance}")
+        if self.max_iterations < 1 or (self.tol is not None and not self.tol > 0):
+            raise ValueError("EMSettings: max_iterations must be >= 1 and tol None or positive")
+
+
+EM_PRESETS: dict[str, EMSettings] = {
+    # The paper's method: 20 iterations from xi = 0 under the wide prior of public BHM code; not converged.
+    "paper": EMSettings(),
+    # Converged EM under the prior variance the evidence chooses (docs/results/em_settings.md).
+    "converged": EMSettings(prior_variance=1.0, max_iterations=500, tol=1e-3, accelerate=True),
+}
+"""Named EM settings: ``paper`` reproduces the paper, ``converged`` is ours (issue 21)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,6 +267,78 @@ class _EMIterate:
     mean_norm: float  # ||m||
 
 
+class _EMRun:
+    """Book-keeping of one EM run: the trace, the iteration budget and the convergence test."""
+
+    def __init__(self, max_iterations: int, tol: float | None) -> None:
+        self.max_iterations, self.tol = max_iterations, tol
+        self.elbo: list[float] = []
+        self.norms: list[float] = []
+        self.change, self.converged, self.bound = np.inf, False, -np.inf
+        self.posterior_xi = self.xi = np.zeros(0)
+
+    @property
+    def iterations(self) -> int:
+        return len(self.elbo)
+
+    @property
+    def done(self) -> bool:
+        return self.converged or self.iterations >= self.max_iterations
+
+    def record(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float, norm: float) -> None:
+        self.elbo.append(bound)
+        self.norms.append(norm)
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+        self.converged = self.tol is not None and self.change < self.tol
+
+    def revert(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float) -> None:
+        """Back to an earlier iterate (a rejected extrapolation): its posterior is the one kept."""
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+
+
+EMMap = Callable[[np.ndarray], tuple[np.ndarray, float]]
+
+
+def _plain_em(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """xi_{k+1} = F(xi_k) until the budget or the tolerance (the paper's EM)."""
+    while not run.done:
+        xi, _ = em_map(xi)
+
+
+def _squarem(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """SQUAREM (Varadhan & Roland 2008, scheme S3) on the EM map F of xi, safeguarded by the bound.
+
+    From xi_0: xi_1 = F(xi_0), xi_2 = F(xi_1), r = xi_1 - xi_0, v = xi_2 - 2 xi_1 + xi_0,
+    alpha = min(-||r|| / ||v||, -1), xi' = |xi_0 - 2 alpha r + alpha^2 v| (the bound depends on xi^2 only),
+    then one stabilising step F(xi'). The extrapolation is kept only when L(xi') >= L(xi_1), which plain
+    EM already reached; otherwise the cycle falls back to xi_2. So the bound never ends below plain EM's
+    after as many cycles, and the fixed point (xi = F(xi)) is the same; only its iterations are fewer.
+    Every F counts as one iteration and every F runs the convergence test.
+    """
+    while not run.done:
+        xi_1, _ = em_map(xi)
+        if run.done:
+            return
+        xi_2, bound_1 = em_map(xi_1)
+        if run.done:
+            return
+        r, v = xi_1 - xi, xi_2 - 2.0 * xi_1 + xi
+        v_norm = float(np.linalg.norm(v))
+        if v_norm == 0.0:
+            xi = xi_2
+            continue
+        alpha = min(-float(np.linalg.norm(r)) / v_norm, -1.0)
+        extrapolated = np.abs(xi - 2.0 * alpha * r + alpha**2 * v)
+        stabilised, bound = em_map(extrapolated)
+        if bound >= bound_1:
+            xi = stabilised
+        else:
+            run.revert(xi_1, xi_2, bound_1)
+            xi = xi_2
+
+
 def _bound_constant(xi: np.ndarray) -> np.ndarray:
     """ln sigmoid(xi) - xi / 2 + lambda(xi) xi^2 per observation (Bishop PRML eq. 10.159's sum)."""
     xi = np.abs(np.asarray(xi, dtype=np.float64))
@@ -349,6 +458,7 @@ class SBHM:
         n_iter: int = 20,
         tol: float | None = None,
         warm_start: bool = False,
+        accelerate: bool = False,
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -360,6 +470,8 @@ class SBHM:
             warm_start: start xi at each point from its final value in the previous update (0 for points
                 not seen before) instead of 0. With ``tol`` this reaches the same fixed point in fewer
                 iterations; it is not the paper's 20-iteration method (which starts from 0).
+            accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
+                fewer iterations; meant with ``tol`` (not the paper's method).
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -391,14 +503,13 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        mean, precision, chol, iterations, change, converged, xi, elbo, norms = self._em(
-            self._features(unique), counts, ones, n_iter, tol, xi_init
-        )
+        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate)
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
-        self.xi_points, self.xi_values = unique, xi
+        self.xi_points, self.xi_values = unique, run.xi
         self.n_updates += 1
-        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged, elbo, norms)
+        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
+                                tuple(run.elbo), tuple(run.norms), run.bound)
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
         """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
@@ -413,28 +524,25 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray, tuple[float, ...], tuple[float, ...]]:
+        accelerate: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, "_EMRun"]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
         xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
         prior_quadratic = float(self.mean @ prior_precision @ self.mean)
-        xi = xi_init
-        change, converged = np.inf, False
-        elbo: list[float] = []
-        norms: list[float] = []
-        for iteration in range(1, n_iter + 1):
+        run = _EMRun(n_iter, tol)
+
+        def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
+            """One E+M step from xi: (the new xi, L(xi) of the E-step posterior built from xi)."""
             iterate = xi_step(2.0 * counts * jaakkola_lambda(xi))
-            elbo.append(0.5 * (iterate.log_det_ratio + iterate.rhs_dot_mean - prior_quadratic)
-                        + float(counts @ _bound_constant(xi)))
-            norms.append(iterate.mean_norm)
-            change = float(np.max(np.abs(iterate.xi - xi)))
-            xi_previous, xi = xi, iterate.xi
-            if tol is not None and change < tol:
-                converged = True
-                break
+            bound = 0.5 * (iterate.log_det_ratio + iterate.rhs_dot_mean - prior_quadratic) + float(counts @ _bound_constant(xi))
+            run.record(xi, iterate.xi, bound, iterate.mean_norm)
+            return iterate.xi, bound
+
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
         # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
-        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
-        return mean, precision, chol, iteration, change, converged, xi, tuple(elbo), tuple(norms)
+        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(run.posterior_xi))
+        return mean, precision, chol, run
 
     def _posterior(
         self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray

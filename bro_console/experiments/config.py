@@ -97,7 +97,11 @@ class ExperimentConfig:
         noise_study: also run the single-noisy-classifier dissections.
         logit_noise_std: the noise study's logit noise (paper: 2).
         mc_samples: Monte-Carlo draws for Sigma_f (loop default 500).
-        em_iterations: SBHM EM iterations per update (paper: 20).
+        em_iterations: SBHM EM iterations per update (paper: 20); the budget when ``em_tol`` is set.
+        prior_variance: SBHM initial prior variance (paper: 1e4).
+        em_tol: EM stopping tolerance on xi (paper: None, run all iterations).
+        em_accelerate: SQUAREM-accelerated EM (paper: False). ``core.sbhm.EM_PRESETS["converged"]`` holds
+            our choice of these four (docs/results/em_settings.md).
         plane_samples: candidate retraction planes per step (loop default 2000).
         plane_family: retraction planes, "centre" (the paper's half-planes through the tissue centre) or
             "free" (the offset optimised too); see :mod:`bro_console.core.retraction`.
@@ -112,6 +116,9 @@ class ExperimentConfig:
     logit_noise_std: float = 2.0
     mc_samples: int = 500
     em_iterations: int = 20
+    prior_variance: float = 1e4
+    em_tol: float | None = None
+    em_accelerate: bool = False
     plane_samples: int = 2000
     plane_family: str = "centre"
 
@@ -189,6 +196,9 @@ class TrialUnit:
             logit_noise_std=self.config.logit_noise_std,
             mc_samples=self.config.mc_samples,
             em_iterations=self.config.em_iterations,
+            prior_variance=self.config.prior_variance,
+            em_tol=self.config.em_tol,
+            em_accelerate=self.config.em_accelerate,
             plane_samples=self.config.plane_samples,
             plane_family=self.config.plane_family,
             max_steps=self.config.steps,

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.core.incision import PRESETS, IncisionRule
 from bro_console.core.retraction import PLANE_FAMILIES
+from bro_console.core.sbhm import EMSettings
 
 GATE_MODES = ("autonomous", "supervised")
 CLASSIFIERS = ("ensemble", "single-noisy")
@@ -25,6 +26,9 @@ class LoopSettings:
         em_iterations: EM iterations per update (the paper's method: 20).
         em_tol: optional EM stopping tolerance on xi (a different posterior; see SPEC section 2).
         em_warm_start: start each update's xi from the previous update's values (see ``SBHM.update``).
+        em_accelerate: SQUAREM-accelerated EM (see ``SBHM.update``; meant with ``em_tol``).
+            ``core.sbhm.EM_PRESETS`` names the paper's and our settings of these five fields
+            (:meth:`with_em`).
         incision_preset: "simulation" (0.9, 50 %) or "real-world" (0.83, 41 %).
         classifier: "ensemble" (all members) or "single-noisy" (member 0 with Gaussian logit noise).
         logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).
@@ -53,6 +57,7 @@ class LoopSettings:
     em_iterations: int = 20
     em_tol: float | None = None
     em_warm_start: bool = False
+    em_accelerate: bool = False
     incision_preset: str = "simulation"
     classifier: str = "ensemble"
     logit_noise_std: float = 2.0
@@ -84,6 +89,16 @@ class LoopSettings:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"LoopSettings: {message}")
+
+    @property
+    def em_settings(self) -> EMSettings:
+        """The map's prior and EM settings as one value."""
+        return EMSettings(self.prior_variance, self.em_iterations, self.em_tol, self.em_accelerate, self.em_warm_start)
+
+    def with_em(self, em: EMSettings) -> "LoopSettings":
+        """These settings with the map's prior and EM replaced by ``em`` (e.g. ``EM_PRESETS["converged"]``)."""
+        return replace(self, prior_variance=em.prior_variance, em_iterations=em.max_iterations, em_tol=em.tol,
+                       em_accelerate=em.accelerate, em_warm_start=em.warm_start)
 
     @property
     def incision_rule(self) -> IncisionRule:

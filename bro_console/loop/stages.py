@@ -178,7 +178,7 @@ def update_map(sbhm: SBHM, data: Observations, settings: LoopSettings) -> MapUpd
     """The SBHM after the variational EM update on D (SPEC section 2), computed on a copy of ``sbhm``."""
     updated = SBHM.from_dict(sbhm.to_dict())
     result = updated.update(data.points, data.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
-                            warm_start=settings.em_warm_start)
+                            warm_start=settings.em_warm_start, accelerate=settings.em_accelerate)
     return MapUpdate(updated, int(result.iterations))
 
 

@@ -259,3 +259,39 @@ def test_elbo_trace_matches_naive_bound_and_never_decreases(hinge_stride):
     np.testing.assert_allclose(result.elbo, want, rtol=1e-7, atol=1e-6)
     assert np.all(np.diff(result.elbo) >= -1e-7)
     assert result.mean_norm[-1] == pytest.approx(np.linalg.norm(second.mean), rel=1e-9)
+
+
+def test_accelerated_em_reaches_plain_ems_fixed_point_in_fewer_iterations():
+    """SQUAREM changes the path, not the fixed point: both stopped at a tight tolerance give the same map."""
+    queries = grid(7)  # nearly separable labels (3 % flipped): plain EM needs hundreds of iterations
+    truth = (np.linalg.norm(queries - queries.mean(0), axis=1) < 0.008).astype(int)
+    rng = np.random.default_rng(3)
+    seen = rng.random(len(queries)) < 0.8
+    pts, labels = np.repeat(queries[seen], 5, axis=0), np.repeat(truth[seen], 5)
+    labels = np.where(rng.random(len(labels)) < 0.03, 1 - labels, labels)
+    plain, fast = SBHM(queries, prior_variance=10.0), SBHM(queries, prior_variance=10.0)
+    slow_result = plain.update(pts, labels, n_iter=20000, tol=1e-9)
+    fast_result = fast.update(pts, labels, n_iter=20000, tol=1e-9, accelerate=True)
+    assert slow_result.converged and fast_result.converged
+    assert fast_result.iterations < slow_result.iterations / 3
+    np.testing.assert_allclose(fast.mean, plain.mean, atol=1e-6)
+    np.testing.assert_allclose(fast.predict_mean(queries), plain.predict_mean(queries), atol=1e-7)
+    assert fast_result.bound == pytest.approx(slow_result.bound, abs=1e-6)
+
+
+def test_accelerated_em_never_ends_below_plain_em_on_the_bound():
+    queries = grid(7)
+    pts, labels = ensemble_data(np.random.default_rng(12), queries, members=8)
+    for budget in (3, 7, 30):
+        plain, fast = SBHM(queries), SBHM(queries)
+        bound_plain = plain.update(pts, labels, n_iter=budget).bound
+        bound_fast = fast.update(pts, labels, n_iter=budget, accelerate=True).bound
+        assert bound_fast >= bound_plain - 1e-6
+
+
+def test_em_presets_keep_the_papers_setting():
+    from bro_console.core.sbhm import EM_PRESETS, EMSettings
+
+    assert EM_PRESETS["paper"] == EMSettings(prior_variance=1e4, max_iterations=20, tol=None, accelerate=False)
+    with pytest.raises(ValueError, match="prior_variance"):
+        EMSettings(prior_variance=0.0)
