@@ -34,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import blas, cho_solve, cholesky, solve_triangular
+from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import ndtr, ndtri
 
 _ARRAY_KEYS = ("hinge_points", "mean", "precision")
@@ -572,20 +572,23 @@ class SBHM:
     def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
         """The same E+M step in the u-dimensional data space (u distinct points < d), by Woodbury.
 
-        With the prior covariance S_0 = (L_0 L_0^T)^-1, B = L_0^-1 Phi^T, K = Phi S_0 Phi^T = B^T B,
-        k = Phi S_0 rhs and W = diag(weights), the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
+        With the prior covariance S_0 = (L_0 L_0^T)^-1, K = Phi S_0 Phi^T, k = Phi S_0 rhs, W = diag(w) and
+        M = I + W^1/2 K W^1/2 = L_M L_M^T, the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
 
-            Phi S Phi^T = K - X^T X,   Phi m = k - X^T y,
-            X = L_M^-1 W^1/2 K,   y = L_M^-1 W^1/2 k,   L_M L_M^T = I + W^1/2 K W^1/2,
+            Phi S Phi^T = K - K W^1/2 M^-1 W^1/2 K,   Phi m = k - K W^1/2 M^-1 W^1/2 k.
 
-        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once. For the
-        bound: log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - ||y||^2 and
-        m = S_0 rhs - S_0 Phi^T W^1/2 L_M^-T y.
+        Since K W^1/2 = W^-1/2 (M - I), both collapse to (w > 0 always: lambda > 0)
+
+            (Phi S Phi^T)_ii = (1 - (M^-1)_ii) / w_i,   (Phi m)_i = (M^-1 W^1/2 k)_i / sqrt(w_i),
+
+        so an iteration needs only L_M (u^3 / 3) and L_M^-1 (u^3 / 3, for diag M^-1): (2/3) u^3 instead of
+        2 u d^2 + d^3 / 3 in weight space. K and k are computed once. For the bound:
+        log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - z^T M^-1 z (z = W^1/2 k) and
+        m = S_0 rhs - S_0 Phi^T W^1/2 M^-1 z.
         """
         chol0 = self.cholesky_factor()
         b = solve_triangular(chol0, phi.T, lower=True, check_finite=False)
         kernel = b.T @ b
-        kernel_diag = np.einsum("ij,ij->j", b, b)
         whitened_rhs = solve_triangular(chol0, rhs, lower=True, check_finite=False)
         k_rhs = b.T @ whitened_rhs
         prior_mean_part = solve_triangular(chol0, whitened_rhs, lower=True, trans="T", check_finite=False)
@@ -596,13 +599,16 @@ class SBHM:
         def step(weights: np.ndarray) -> _EMIterate:
             root = np.sqrt(weights)
             chol = cholesky(identity + root[:, None] * kernel * root[None, :], lower=True, check_finite=False)
-            x = solve_triangular(chol, root[:, None] * kernel, lower=True, check_finite=False)
-            y = solve_triangular(chol, root * k_rhs, lower=True, check_finite=False)
-            variance = np.maximum(kernel_diag - np.einsum("ij,ij->j", x, x), 0.0)
-            xi = np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
-            back = root * solve_triangular(chol, y, lower=True, trans="T", check_finite=False)
-            mean = prior_mean_part - prior_phi_part @ back
-            return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(y @ y),
+            inverse_chol, info = lapack.dtrtri(chol, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+            diag_inverse = np.einsum("ij,ij->j", inverse_chol, inverse_chol)
+            z = root * k_rhs
+            solved = cho_solve((chol, True), z, check_finite=False)  # M^-1 z
+            variance = np.maximum((1.0 - diag_inverse) / weights, 0.0)
+            xi = np.sqrt(variance + (solved / root) ** 2)
+            mean = prior_mean_part - prior_phi_part @ (root * solved)
+            return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(z @ solved),
                               float(np.linalg.norm(mean)))
 
         return step
