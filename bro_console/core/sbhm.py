@@ -584,15 +584,13 @@ class SBHM:
         so an iteration needs only L_M (u^3 / 3) and L_M^-1 (u^3 / 3, for diag M^-1): (2/3) u^3 instead of
         2 u d^2 + d^3 / 3 in weight space. K and k are computed once. For the bound:
         log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - z^T M^-1 z (z = W^1/2 k) and
-        m = S_0 rhs - S_0 Phi^T W^1/2 M^-1 z.
+        m = S_0 (rhs - Phi^T W^1/2 M^-1 z) (two triangular solves with L_0: O(d^2)).
         """
         chol0 = self.cholesky_factor()
         b = solve_triangular(chol0, phi.T, lower=True, check_finite=False)
         kernel = b.T @ b
         whitened_rhs = solve_triangular(chol0, rhs, lower=True, check_finite=False)
         k_rhs = b.T @ whitened_rhs
-        prior_mean_part = solve_triangular(chol0, whitened_rhs, lower=True, trans="T", check_finite=False)
-        prior_phi_part = solve_triangular(chol0, b, lower=True, trans="T", check_finite=False)  # S_0 Phi^T
         rhs_prior_rhs = float(whitened_rhs @ whitened_rhs)
         identity = np.eye(phi.shape[0])
 
@@ -607,7 +605,8 @@ class SBHM:
             solved = cho_solve((chol, True), z, check_finite=False)  # M^-1 z
             variance = np.maximum((1.0 - diag_inverse) / weights, 0.0)
             xi = np.sqrt(variance + (solved / root) ** 2)
-            mean = prior_mean_part - prior_phi_part @ (root * solved)
+            whitened_mean = solve_triangular(chol0, rhs - phi.T @ (root * solved), lower=True, check_finite=False)
+            mean = solve_triangular(chol0, whitened_mean, lower=True, trans="T", check_finite=False)
             return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(z @ solved),
                               float(np.linalg.norm(mean)))
 
