@@ -11,7 +11,7 @@ Results are cached per data set (``--cache``), so an interrupted run resumes. Wr
 reliability figure.
 
 Run: ``python scripts/em_settings.py --data /work/results/em_step0 --cache /work/results/em_settings
---markdown docs/results/em_settings_table.md --figure docs/results/em_settings_reliability.png --trials 10``.
+--markdown /tmp/em_table.md --figure docs/results/em_settings_reliability.png --trials 10``.
 """
 
 from __future__ import annotations
@@ -160,6 +160,40 @@ def reliability_figure(results: dict[str, dict[str, dict]], names: list[str], pa
     fig.savefig(path, dpi=110)
 
 
+def trace_figure(path_in: Path, path_out: Path, iterations: int = 300) -> list[str]:
+    """ELBO and ||m|| per EM iteration on one data set: plain EM under priors 1e4 and 1, and SQUAREM."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    queries, points, labels, _ = load(path_in)
+    fig, (ax_bound, ax_norm) = plt.subplots(1, 2, figsize=(11, 4))
+    lines = [f"EM traces on `{path_in.stem}` ({iterations} iterations at most):", ""]
+    with threadpool_limits(1):
+        for prior, accelerate in ((1e4, False), (1e4, True), (1.0, False), (1.0, True)):
+            result = SBHM(queries, prior_variance=prior).update(points, labels, n_iter=iterations,
+                                                                 tol=1e-3 if accelerate else None, accelerate=accelerate)
+            label = f"prior {prior:g}, {'SQUAREM, tol 1e-3' if accelerate else 'plain EM'}"
+            ax_bound.plot(np.arange(1, result.iterations + 1), result.elbo, label=label)
+            ax_norm.plot(np.arange(1, result.iterations + 1), result.mean_norm, label=label)
+            lines.append(f"- {label}: {result.iterations} iterations, final bound {result.bound:.1f}, "
+                         f"||m|| after 20 {result.mean_norm[min(19, result.iterations - 1)]:.1f}, at the end "
+                         f"{result.mean_norm[-1]:.1f}, last max |dxi| {result.max_xi_change:.1e}")
+    ax_bound.set_xscale("log")
+    ax_bound.set_ylim(bottom=-1600.0)
+    ax_bound.set_xlabel("EM iteration")
+    ax_bound.set_ylabel("evidence lower bound")
+    ax_norm.set_xscale("log")
+    ax_norm.set_yscale("log")
+    ax_norm.set_xlabel("EM iteration")
+    ax_norm.set_ylabel("||m|| (posterior mean weights)")
+    ax_bound.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path_out, dpi=110)
+    return lines + [""]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
@@ -167,11 +201,14 @@ def main() -> None:
     parser.add_argument("--markdown", type=Path, required=True)
     parser.add_argument("--figure", type=Path, required=True)
     parser.add_argument("--trials", type=int, default=10)
+    parser.add_argument("--trace-figure", type=Path, default=None, help="also plot ELBO / ||m|| traces on one box data set")
     args = parser.parse_args()
     results = evaluate(args.data, args.cache, args.trials)
     lines = table(results, "choose") + table(results, "test")
     lines += paired(results, "test", "converged, prior 1", SETTINGS[0].name)
     lines += paired(results, "test", SETTINGS[1].name, SETTINGS[0].name)
+    if args.trace_figure is not None:
+        lines += trace_figure(args.data / "choose-box-000.npz", args.trace_figure)
     args.markdown.write_text("\n".join(lines) + "\n")
     reliability_figure(results, [SETTINGS[0].name, SETTINGS[1].name, "converged, prior 1"], args.figure)
     print("\n".join(lines))
