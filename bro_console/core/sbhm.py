@@ -38,6 +38,7 @@ from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import ndtr, ndtri
 
 _ARRAY_KEYS = ("hinge_points", "mean", "precision")
+SOLVERS = ("auto", "data", "weight")
 
 
 @dataclass(frozen=True)
@@ -401,6 +402,7 @@ class SBHM:
         self.precision = np.eye(d) / self.prior_variance
         self.n_updates = 0
         self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+        self._initial_prior = True  # mean 0, precision I / sigma: no update has changed them
         # xi at the distinct points of the last update (for warm starts).
         self.xi_points = np.zeros((0, hinges.shape[1]))
         self.xi_values = np.zeros(0)
@@ -459,6 +461,7 @@ class SBHM:
         tol: float | None = None,
         warm_start: bool = False,
         accelerate: bool = False,
+        solver: str = "auto",
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -472,6 +475,10 @@ class SBHM:
                 iterations; it is not the paper's 20-iteration method (which starts from 0).
             accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
                 fewer iterations; meant with ``tol`` (not the paper's method).
+            solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
+                weight-space form, 2 u d^2 + d^3 / 3: the reference) or "auto" (data space when the update
+                has fewer distinct points u than weights d, else weight space: the cheaper one). Both are
+                exact; they agree to rounding.
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -495,6 +502,8 @@ class SBHM:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ValueError(f"labels must be 0 or 1, got {y[i]} at index {i}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if pts.shape[0] == 0:
             return SBHMUpdateResult(0, 0, 0, 0.0, False)
 
@@ -503,9 +512,12 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate)
+        data_space = solver == "data" or (solver == "auto" and unique.shape[0] < self.dim)
+        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate,
+                                              data_space)
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
+        self._initial_prior = False
         self.xi_points, self.xi_values = unique, run.xi
         self.n_updates += 1
         return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
@@ -524,11 +536,12 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
-        accelerate: bool = False,
+        accelerate: bool,
+        data_space: bool,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, "_EMRun"]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
-        xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
+        xi_step = self._xi_in_data_space(phi, rhs) if data_space else self._xi_in_weight_space(phi, rhs)
         prior_quadratic = float(self.mean @ prior_precision @ self.mean)
         run = _EMRun(n_iter, tol)
 
@@ -586,10 +599,10 @@ class SBHM:
         log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - z^T M^-1 z (z = W^1/2 k) and
         m = S_0 (rhs - Phi^T W^1/2 M^-1 z) (two triangular solves with L_0: O(d^2)).
         """
-        chol0 = self.cholesky_factor()
-        b = solve_triangular(chol0, phi.T, lower=True, check_finite=False)
+        whiten, unwhiten = self._prior_whitening()
+        b = whiten(phi.T)
         kernel = b.T @ b
-        whitened_rhs = solve_triangular(chol0, rhs, lower=True, check_finite=False)
+        whitened_rhs = whiten(rhs)
         k_rhs = b.T @ whitened_rhs
         rhs_prior_rhs = float(whitened_rhs @ whitened_rhs)
         identity = np.eye(phi.shape[0])
@@ -605,12 +618,21 @@ class SBHM:
             solved = cho_solve((chol, True), z, check_finite=False)  # M^-1 z
             variance = np.maximum((1.0 - diag_inverse) / weights, 0.0)
             xi = np.sqrt(variance + (solved / root) ** 2)
-            whitened_mean = solve_triangular(chol0, rhs - phi.T @ (root * solved), lower=True, check_finite=False)
-            mean = solve_triangular(chol0, whitened_mean, lower=True, trans="T", check_finite=False)
+            mean = unwhiten(whiten(rhs - phi.T @ (root * solved)))
             return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(z @ solved),
                               float(np.linalg.norm(mean)))
 
         return step
+
+    def _prior_whitening(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+        """x -> L_0^-1 x and x -> L_0^-T x for the current prior's Cholesky factor L_0 (S_0^-1 = L_0 L_0^T); a
+        scaling by sqrt(sigma) while the map still holds its initial prior S_0 = sigma I (the first update)."""
+        if self._initial_prior:
+            root = np.sqrt(self.prior_variance)
+            return (lambda x: x * root), (lambda x: x * root)
+        chol = self.cholesky_factor()
+        return (lambda x: solve_triangular(chol, x, lower=True, check_finite=False),
+                lambda x: solve_triangular(chol, x, lower=True, trans="T", check_finite=False))
 
     # ------------------------------------------------------------------ prediction
     def covariance(self) -> np.ndarray:
@@ -729,6 +751,7 @@ class SBHM:
             raise ValueError(
                 f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
             )
+        sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
         sbhm.mean, sbhm.precision = mean, precision
         sbhm.n_updates = int(state.get("n_updates", 0))
         if "xi_points" in state:

@@ -295,3 +295,21 @@ def test_em_presets_keep_the_papers_setting():
     assert EM_PRESETS["paper"] == EMSettings(prior_variance=1e4, max_iterations=20, tol=None, accelerate=False)
     with pytest.raises(ValueError, match="prior_variance"):
         EMSettings(prior_variance=0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_data_and_weight_space_solvers_agree_on_random_problems(seed):
+    """The two exact forms of the E+M step on random grids, priors, label noise and a sequential second update."""
+    rng = np.random.default_rng(seed)
+    queries = grid(int(rng.integers(5, 9)), spacing=float(rng.uniform(0.003, 0.006)))
+    prior = float(10.0 ** rng.uniform(-1, 4))
+    maps = {name: SBHM(queries, prior_variance=prior) for name in ("data", "weight")}
+    for _ in range(2):
+        pts, labels = ensemble_data(rng, queries, members=int(rng.integers(1, 6)), visible=float(rng.uniform(0.3, 0.9)))
+        results = {name: sbhm.update(pts, labels, n_iter=15, solver=name) for name, sbhm in maps.items()}
+    np.testing.assert_allclose(maps["data"].mean, maps["weight"].mean, rtol=1e-6, atol=1e-6 * np.abs(maps["weight"].mean).max())
+    np.testing.assert_allclose(maps["data"].predict_mean(queries), maps["weight"].predict_mean(queries), atol=1e-9)
+    np.testing.assert_allclose(maps["data"].predict_std(queries), maps["weight"].predict_std(queries), atol=1e-9)
+    np.testing.assert_allclose(results["data"].elbo, results["weight"].elbo, rtol=1e-8)
+    with pytest.raises(ValueError, match="solver"):
+        maps["data"].update(pts, labels, solver="sparse")
