@@ -13,7 +13,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "bro_console"
 
 LAYERS: dict[str, int] = {
-    "__init__": 0, "records": 0, "provenance": 0, "core": 0,
+    "__init__": 0, "records": 0, "provenance": 0, "untrusted": 0, "core": 0,
     "camera": 1, "sim": 1,
     "perception": 2, "robot": 2,
     "store": 3, "registration": 3,

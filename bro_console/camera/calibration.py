@@ -7,10 +7,14 @@ to the scene frame, whose z = 0 plane is the resection surface (see :mod:`bro_co
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
+
+from bro_console.untrusted import read_json, read_npy
+
+_MAX_BYTES = 2**20
+"""Largest calibration file read (a 4x4 matrix is about 200 bytes of JSON)."""
 
 
 def check_rigid_transform(matrix: np.ndarray, name: str = "camera_to_scene", *, atol: float = 1e-6) -> np.ndarray:
@@ -30,16 +34,22 @@ def check_rigid_transform(matrix: np.ndarray, name: str = "camera_to_scene", *, 
 
 
 def load_camera_to_scene(path: str | Path) -> np.ndarray:
-    """Read a calibration file (``.npy`` or JSON, see the module docstring) -> (4, 4) float64."""
+    """Read a calibration file (``.npy`` or JSON, see the module docstring) -> (4, 4) float64.
+
+    The file is untrusted: size, JSON depth and the ``.npy`` header are checked before it is parsed;
+    ValueError (one line naming the file) for anything that is not a rigid 4x4 transform."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"calibration file {path} does not exist")
     try:
         if path.suffix == ".npy":
-            matrix = np.load(path, allow_pickle=False)
+            matrix = read_npy(path, max_bytes=_MAX_BYTES)
         else:
-            content = json.loads(path.read_text())
+            content = read_json(path, max_bytes=_MAX_BYTES)
             matrix = content["camera_to_scene"] if isinstance(content, dict) else content
     except (ValueError, KeyError, OSError) as error:
         raise ValueError(f"calibration file {path} is not a 4x4 .npy or JSON calibration: {error!r}") from None
-    return check_rigid_transform(matrix, f"camera_to_scene in {path}")
+    try:
+        return check_rigid_transform(matrix, f"camera_to_scene in {path}")
+    except (TypeError, OverflowError) as error:  # e.g. rows of strings or of objects
+        raise ValueError(f"camera_to_scene in {path} must be a finite 4x4 matrix: {error}") from None

@@ -18,12 +18,13 @@ Cloud folder (:class:`RecordedClouds`, yields ``(points, colors)``)::
                          taken to be in the scene frame already
 
 Files are ordered by the number in their name. Missing pieces are reported when the folder is opened;
-a corrupt file is reported, with its path, when it is read.
+a corrupt file is reported, with its path, when it is read. A recording is untrusted input: its files must
+be regular files in the folder (a symlink is refused), camera.json has size and depth limits, and an image
+or array is size-checked on its header before it is decoded (:mod:`bro_console.untrusted`).
 """
 
 from __future__ import annotations
 
-import json
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -34,9 +35,26 @@ import numpy as np
 
 from bro_console.camera.calibration import check_rigid_transform, load_camera_to_scene
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
+from bro_console.untrusted import (
+    MAX_IMAGE_PIXELS,
+    UntrustedInputError,
+    check_image_size,
+    folder_member,
+    read_json,
+    read_npy,
+    regular_file_size,
+)
 
 T = TypeVar("T")
+MAX_CLOUD_BYTES = 2**30
+"""Largest point-cloud file read (a 1280 x 720 cloud of float64 xyz + colour is 44 MB)."""
+_CAMERA_JSON_BYTES = 2**20
 _NUMBERED = re.compile(r"^(depth|color|cloud)_(\d+)\.(png|npy|ply)$")
+
+
+def _npy_bytes(shape: tuple[int, int], per_pixel: int) -> int:
+    """Most bytes a ``.npy`` image of ``shape`` with ``per_pixel`` bytes per pixel may take (+ its header)."""
+    return shape[0] * shape[1] * per_pixel + 4096
 
 
 class RecordingError(ValueError):
@@ -48,11 +66,14 @@ class RecordingExhaustedError(IndexError):
 
 
 def _numbered(folder: Path, kind: str, suffixes: tuple[str, ...]) -> dict[int, Path]:
+    """The ``<kind>_NNNN.<suffix>`` files of ``folder`` by number; each must be a regular file there, not a
+    symlink (RecordingError otherwise: a recording never reads a file outside its folder)."""
     found: dict[int, Path] = {}
     for path in folder.iterdir():
         match = _NUMBERED.match(path.name)
         if not match or match.group(1) != kind or match.group(3) not in suffixes:
             continue
+        _member(folder, path)
         number = int(match.group(2))
         if number in found:
             raise RecordingError(f"{folder}: two {kind} files for frame {number}: {found[number].name}, {path.name}")
@@ -60,22 +81,34 @@ def _numbered(folder: Path, kind: str, suffixes: tuple[str, ...]) -> dict[int, P
     return dict(sorted(found.items()))
 
 
-def _read_png(path: Path) -> np.ndarray:
+def _member(folder: Path, path: Path) -> Path:
+    try:
+        return folder_member(folder, path)
+    except UntrustedInputError as error:
+        raise RecordingError(str(error)) from None
+
+
+def _read_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """The PNG ``path``; its header must declare ``shape`` (height, width), checked before it is decoded."""
     from PIL import Image, UnidentifiedImageError
 
     try:
         with Image.open(path) as image:
+            check_image_size(image, str(path))
+            if image.size != (shape[1], shape[0]):
+                raise RecordingError(f"{path} is {image.size[0]} x {image.size[1]} pixels; camera.json says "
+                                     f"{shape[1]} x {shape[0]}")
             image.load()
             return np.asarray(image)
-    except (OSError, UnidentifiedImageError, SyntaxError) as error:
+    except (OSError, UnidentifiedImageError, SyntaxError, Image.DecompressionBombError, UntrustedInputError) as error:
         raise RecordingError(f"{path} is not a readable PNG: {error}") from None
 
 
-def _read_npy(path: Path) -> np.ndarray:
+def _read_npy(path: Path, max_bytes: int) -> np.ndarray:
     try:
-        return np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as error:
-        raise RecordingError(f"{path} is not a readable .npy: {error}") from None
+        return read_npy(path, max_bytes)
+    except UntrustedInputError as error:
+        raise RecordingError(str(error)) from None
 
 
 class _Recording(ABC, Generic[T]):
@@ -136,16 +169,19 @@ class RecordedFrames(_Recording[RGBDFrame]):
         if not path.is_file():
             raise RecordingError(f"{self.folder} has no camera.json (intrinsics and camera_to_scene)")
         try:
-            content = json.loads(path.read_text())
+            content = read_json(_member(self.folder, path), max_bytes=_CAMERA_JSON_BYTES)
             k = content["intrinsics"]
             intrinsics = CameraIntrinsics(int(k["width"]), int(k["height"]), float(k["fx"]), float(k["fy"]),
                                           float(k["cx"]), float(k["cy"]))
             transform = check_rigid_transform(content["camera_to_scene"], f"camera_to_scene in {path}")
             depth_scale_m = float(content.get("depth_scale_m", 0.001))
-        except (ValueError, KeyError, TypeError) as error:
+        except (ValueError, KeyError, TypeError, OverflowError) as error:
             raise RecordingError(f"{path} is malformed: {error!r}") from None
         if intrinsics.width < 1 or intrinsics.height < 1 or intrinsics.fx <= 0 or intrinsics.fy <= 0:
             raise RecordingError(f"{path}: intrinsics must have positive size and focal lengths, got {intrinsics}")
+        if intrinsics.width * intrinsics.height > MAX_IMAGE_PIXELS:
+            raise RecordingError(f"{path}: {intrinsics.width} x {intrinsics.height} pixels is over the limit of "
+                                 f"{MAX_IMAGE_PIXELS}")
         if not depth_scale_m > 0:
             raise RecordingError(f"{path}: depth_scale_m must be > 0, got {depth_scale_m}")
         return intrinsics, transform, depth_scale_m
@@ -157,12 +193,12 @@ class RecordedFrames(_Recording[RGBDFrame]):
         number, path = self._depth[self._check_index(index)]
         shape = (self.intrinsics.height, self.intrinsics.width)
         if path.suffix == ".png":
-            raw = _read_png(path)
+            raw = _read_png(path, shape)
             if raw.ndim != 2 or raw.dtype not in (np.uint16, np.int32) or raw.min() < 0 or raw.max() >= 2**16:
                 raise RecordingError(f"{path} must be a 16-bit single-channel PNG, got {raw.dtype} {raw.shape}")
             depth_m = raw.astype(np.float32) * np.float32(self.depth_scale_m)
         else:
-            depth_m = _read_npy(path)
+            depth_m = _read_npy(path, _npy_bytes(shape, 8))
             if depth_m.dtype.kind != "f":
                 raise RecordingError(f"{path} must hold float depth in metres, got {depth_m.dtype}")
             depth_m = depth_m.astype(np.float32)
@@ -170,7 +206,8 @@ class RecordedFrames(_Recording[RGBDFrame]):
             raise RecordingError(f"{path} has shape {depth_m.shape}; camera.json says {shape}")
         if number in self._colors:
             color_path = self._colors[number]
-            color = _read_png(color_path) if color_path.suffix == ".png" else _read_npy(color_path)
+            color = (_read_png(color_path, shape) if color_path.suffix == ".png"
+                     else _read_npy(color_path, _npy_bytes(shape, 3)))
             if color.shape != (*shape, 3) or color.dtype != np.uint8:
                 raise RecordingError(f"{color_path} must be {shape[0]}x{shape[1]} 8-bit RGB, got {color.dtype} "
                                      f"{color.shape}")
@@ -195,8 +232,9 @@ class RecordedClouds(_Recording[tuple[np.ndarray, "np.ndarray | None"]]):
         self._clouds = list(_numbered(self.folder, "cloud", ("npy", "ply")).values())
         if not self._clouds:
             raise RecordingError(f"{self.folder} holds no cloud_NNNN.npy / cloud_NNNN.ply files")
-        calibration = [p for p in (self.folder / "camera_to_scene.json", self.folder / "camera_to_scene.npy")
-                       if p.is_file()]
+        calibration = [_member(self.folder, p)
+                       for p in (self.folder / "camera_to_scene.json", self.folder / "camera_to_scene.npy")
+                       if p.is_file() or p.is_symlink()]
         if len(calibration) > 1:
             raise RecordingError(f"{self.folder} has both camera_to_scene.json and camera_to_scene.npy")
         self.camera_to_scene = load_camera_to_scene(calibration[0]) if calibration else np.eye(4)
@@ -207,7 +245,7 @@ class RecordedClouds(_Recording[tuple[np.ndarray, "np.ndarray | None"]]):
     def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray | None]:
         path = self._clouds[self._check_index(index)]
         if path.suffix == ".npy":
-            data = _read_npy(path)
+            data = _read_npy(path, MAX_CLOUD_BYTES)
             if data.ndim != 2 or data.shape[1] not in (3, 6) or data.dtype.kind not in "fiu":
                 raise RecordingError(f"{path} must be an (n, 3) or (n, 6) numeric array, got {data.dtype} {data.shape}")
             points = data[:, :3].astype(np.float64)
@@ -227,6 +265,10 @@ class RecordedClouds(_Recording[tuple[np.ndarray, "np.ndarray | None"]]):
     def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         import open3d as o3d
 
+        try:
+            regular_file_size(path, MAX_CLOUD_BYTES)
+        except UntrustedInputError as error:
+            raise RecordingError(str(error)) from None
         with path.open("rb") as file:
             magic = file.read(3)
         if magic != b"ply":

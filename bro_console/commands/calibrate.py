@@ -10,7 +10,6 @@ bead, depth noise, wrong detections); the recovered placement is compared with t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Callable
@@ -93,14 +92,15 @@ def _check(args: argparse.Namespace) -> None:
 def _placement(args: argparse.Namespace) -> np.ndarray:
     from bro_console.camera.calibration import check_rigid_transform
     from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
+    from bro_console.untrusted import read_json
 
     if args.arm_placement is None:
         return DEFAULT_SCENE_FROM_RCM
     try:
-        content = json.loads(Path(args.arm_placement).read_text())
+        content = read_json(args.arm_placement, max_bytes=2**20)
         matrix = content["scene_from_arm"] if isinstance(content, dict) else content
         return check_rigid_transform(matrix, "scene_from_arm")
-    except (OSError, ValueError, KeyError, TypeError) as error:
+    except (OSError, ValueError, KeyError, TypeError, OverflowError) as error:
         raise option_error("--arm-placement", args.arm_placement, error) from error
 
 

@@ -1,4 +1,10 @@
-"""``bro-console sessions``: list, show and export the runs recorded in a session store file."""
+"""``bro-console sessions``: list, show and export the runs recorded in a session store file, or migrate one.
+
+A session file may come from another lab, so ``list``, ``show`` and ``export`` open it read-only (nothing is
+written to or beside it), check its schema first and print its text with control characters escaped; a
+file they cannot read is refused with one line and exit code 2 (issue 24). ``migrate`` is the only action
+that writes to the file, after a backup.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +16,9 @@ from typing import Any
 import numpy as np
 
 from bro_console.cli import UsageError
+from bro_console.untrusted import printable
 
-HELP = "List, show or export recorded sessions (SQLite session store)."
+HELP = "List, show, export or migrate recorded sessions (SQLite session store)."
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     export.add_argument("--format", choices=("folder", "mcap"), default="folder",
                         help="folder: JSON + npz per step (default); mcap: one MCAP file with Foxglove schemas")
     export.add_argument("--json", action="store_true", help="print the written paths as JSON")
+    migrate = actions.add_parser("migrate", help="upgrade a file of an older schema in place, after copying it "
+                                                 "to DB.v<old>.bak")
+    migrate.add_argument("db", help="session store file")
 
 
 def _session_id(store: Any, text: str) -> int:
@@ -63,9 +73,10 @@ def _list(store: Any, as_json: bool) -> None:
             print(json.dumps(session_json(stored)))
         else:
             created = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(stored.info.created_s))
-            print(f"{stored.id:>4}  {created}Z  {stored.info.scene:<10} seed={stored.info.seed:<6} "
-                  f"{stored.info.robot_backend:<6} steps={stored.n_steps:<3} "
-                  f"code={stored.info.code_version}@{(stored.info.git_commit or '?')[:12]}")
+            info = stored.info
+            print(f"{stored.id:>4}  {created}Z  {printable(info.scene):<10} seed={info.seed:<6} "
+                  f"{printable(info.robot_backend):<6} steps={stored.n_steps:<3} "
+                  f"code={printable(info.code_version)}@{printable((info.git_commit or '?')[:12])}")
 
 
 def _show(store: Any, session_id: int, as_json: bool) -> None:
@@ -76,17 +87,19 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
         print(json.dumps({"session": session_json(stored), "steps": [s.to_json() for s in summaries]}))
         return
     info = stored.info
-    print(f"session {stored.id}: scene {info.scene}, seed {info.seed}, backend {info.robot_backend}, "
-          f"code {info.code_version}@{info.git_commit or '?'}")
-    print(f"settings: {json.dumps(info.settings, sort_keys=True)}")
+    print(f"session {stored.id}: scene {printable(info.scene)}, seed {info.seed}, "
+          f"backend {printable(info.robot_backend)}, code {printable(info.code_version)}@"
+          f"{printable(info.git_commit or '?')}")
+    print(f"settings: {json.dumps(info.settings, sort_keys=True)}")  # json.dumps escapes control characters
     print(f"{'step':>4} {'q* done':>7} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} {'points':>7} "
           f"{'seconds':>8} {'MB':>6}  decisions")
     for s in summaries:
         executed = s.details.get("executed_retraction")
-        print(f"{s.index:>4} {'-' if executed is None else executed['q_star']:>7} "
+        q_star = "-" if not isinstance(executed, dict) else printable(executed.get("q_star"))
+        print(f"{s.index:>4} {q_star:>7} "
               f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
               f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
-              f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")
+              f"{s.stored_bytes / 1e6:>6.2f}  {printable(' '.join(s.decisions)) or '-'}")
 
 
 def _known_poses(info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -125,17 +138,50 @@ def _export_mcap(store: Any, session_id: int, out: str, as_json: bool) -> int:
         print(f"exported session {session_id} to {result.path}: "
               + ", ".join(f"{topic} {count}" for topic, count in result.messages.items()))
         for reason in result.omitted:
-            print(f"omitted {reason}")
+            print(f"omitted {printable(reason)}")
+    return 0
+
+
+_MALFORMED = (ValueError, TypeError, KeyError, IndexError, AttributeError, LookupError, OverflowError)
+"""What reading a session file of the wrong content raises (exit 2: the file given is unusable)."""
+
+
+def _migrate(path: str) -> int:
+    from bro_console.store.session_store import SCHEMA_VERSION, migrate_store
+
+    try:
+        old, backup = migrate_store(path)
+    except (OSError, ValueError) as error:
+        raise UsageError(printable(error)) from error
+    if backup is None:
+        print(f"{path} already has schema version {SCHEMA_VERSION}; nothing written")
+    else:
+        print(f"migrated {path} from schema version {old} to {SCHEMA_VERSION}; the old file is {backup}")
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from bro_console.store import SessionStore
 
+    if args.action == "migrate":
+        return _migrate(args.db)
     try:
-        store = SessionStore(args.db, create=False)
+        store = SessionStore(args.db, read_only=True)
     except (OSError, ValueError) as error:
-        raise UsageError(str(error)) from error
+        raise UsageError(printable(error)) from error
+    try:
+        return _act(store, args)
+    except UsageError:
+        raise
+    except FileExistsError as error:
+        raise UsageError(printable(error)) from error
+    except _MALFORMED as error:
+        raise UsageError(f"{printable(args.db)}: {printable(error)}") from error
+    finally:
+        store.close()
+
+
+def _act(store: Any, args: argparse.Namespace) -> int:
     if args.action == "list":
         _list(store, args.json)
         return 0

@@ -25,8 +25,11 @@ import numpy as np
 
 from bro_console.camera.calibration import check_rigid_transform
 from bro_console.core.registration import RigidFitConfig, plane_frame, robust_rigid_transform
+from bro_console.untrusted import read_json
 
 SCHEMA_VERSION = 1
+MAX_FILE_BYTES = 4 * 2**20
+"""Largest calibration file read (a registration of 12 poses is about 10 kB); checked before it is parsed."""
 KIND = "bro-console registration"
 
 
@@ -202,7 +205,7 @@ def load_registration(path: str | Path) -> Registration:
     if not path.is_file():
         raise CalibrationError(f"calibration file {path} does not exist")
     try:
-        content = json.loads(path.read_text())
+        content = read_json(path, max_bytes=MAX_FILE_BYTES)
     except (OSError, ValueError) as error:
         raise CalibrationError(f"calibration file {path} is not JSON: {error}") from None
     if not is_registration_file(content):
@@ -223,5 +226,5 @@ def load_registration(path: str | Path) -> Registration:
             str(content["arm"]), content["camera_serial"], str(content["created"]),
             Residuals(float(r["rms_mm"]), float(r["max_mm"]), tuple(r["per_point_mm"]), tuple(r["inliers"])),
             inputs, SolveConfig(float(s["inlier_threshold_m"]), int(s["min_inliers"]), float(s["max_rms_m"])))
-    except (KeyError, TypeError, ValueError) as error:
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError, AttributeError) as error:
         raise CalibrationError(f"calibration file {path} is malformed: {error!r}") from None

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import io
 import json
+import struct
 import zipfile
+import zlib
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,7 @@ from bro_console.records import (
     StepMetrics,
     StepRecord,
 )
+from bro_console.untrusted import check_npy_header, parse_json
 
 _TRIU = "~triu"
 SYMMETRIC_KEYS = frozenset({"sigma_f", "precision"})
@@ -58,17 +61,54 @@ def pack_arrays(arrays: dict[str, np.ndarray], *, compress: bool = False) -> byt
     return buffer.getvalue()
 
 
-def unpack_arrays(blob: bytes) -> dict[str, np.ndarray]:
-    """Inverse of :func:`pack_arrays`; CorruptBlobError if ``blob`` is not such an npz."""
+MAX_ARRAY_BYTES = 512 * 2**20
+"""Most bytes a stored blob may decode to (the npz members' sizes, checked before any is inflated)."""
+
+_DEFLATE_MAX_RATIO = 1032
+"""deflate cannot expand data more than about 1032:1, so a member claiming more is a forged header."""
+
+
+def _member_arrays(archive: zipfile.ZipFile, max_bytes: int) -> dict[str, np.ndarray]:
+    """The arrays of an npz, every member's declared size checked before it is read (see :func:`unpack_arrays`)."""
+    infos = archive.infolist()
+    if (total := sum(info.file_size for info in infos)) > max_bytes:
+        raise CorruptBlobError(f"stored array blob declares {total} bytes; the limit is {max_bytes}")
+    stored: dict[str, np.ndarray] = {}
+    for info in infos:
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED) or not info.filename.endswith(".npy"):
+            raise CorruptBlobError(f"stored array blob has a member {info.filename[:80]!r} that is not a plain .npy")
+        ratio_limit = 1 if info.compress_type == zipfile.ZIP_STORED else _DEFLATE_MAX_RATIO
+        if info.file_size > ratio_limit * info.compress_size + 1024:
+            raise CorruptBlobError(f"stored array blob member {info.filename[:80]!r} declares {info.file_size} bytes "
+                                   f"from {info.compress_size}")
+        key = info.filename[: -len(".npy")]
+        if key in stored:
+            raise CorruptBlobError(f"stored array blob has two members {key[:80]!r}")
+        with archive.open(info) as member:
+            check_npy_header(member, info.file_size, f"stored array {key[:80]!r}")
+            stored[key] = np.lib.format.read_array(member, allow_pickle=False)
+    return stored
+
+
+def unpack_arrays(blob: bytes, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]:
+    """Inverse of :func:`pack_arrays`; CorruptBlobError if ``blob`` is not such an npz, or declares more than
+    ``max_bytes`` (checked on the zip directory and each array's header before anything is inflated)."""
+    if not isinstance(blob, bytes):
+        raise CorruptBlobError(f"stored array blob is {type(blob).__name__}, not bytes")
     try:
-        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
-            stored = {key: npz[key] for key in npz.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+            stored = _member_arrays(archive, max_bytes)
+    except CorruptBlobError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, struct.error, NotImplementedError,
+            KeyError, IndexError, OverflowError) as error:
         raise CorruptBlobError(f"stored array blob is corrupt: {error}") from None
     arrays: dict[str, np.ndarray] = {}
     for key, value in stored.items():
         if key.endswith(_TRIU):
             n = int(round((np.sqrt(8 * len(value) + 1) - 1) / 2))
+            if value.ndim != 1 or n * (n + 1) // 2 != len(value):
+                raise CorruptBlobError(f"stored triangle {key[:80]!r} has {value.shape} values, not n(n+1)/2")
             rows, cols = np.triu_indices(n)
             matrix = np.empty((n, n), dtype=value.dtype)
             matrix[rows, cols] = value
@@ -195,8 +235,12 @@ def step_row(record: StepRecord, *, compress: bool = False) -> dict[str, Any]:
     }
 
 
-def record_from_row(row: dict[str, Any]) -> StepRecord:
-    """Rebuild the :class:`StepRecord` stored in ``row`` (a mapping of the ``steps`` columns)."""
+def record_from_row(row: dict[str, Any], what: str = "step") -> StepRecord:
+    """Rebuild the :class:`StepRecord` stored in ``row`` (a mapping of the ``steps`` columns); ``what`` names
+    the row in errors. Its JSON columns are parsed with size and depth limits (:func:`parse_json`)."""
+    def parsed(column: str) -> Any:
+        return parse_json(row[column], f"{what} {column}")
+
     arrays = unpack_arrays(row["arrays"])
     plane = None if row["plane_a"] is None else np.array([row["plane_a"], row["plane_b"], row["plane_c"]])
     return StepRecord(
@@ -210,10 +254,10 @@ def record_from_row(row: dict[str, Any]) -> StepRecord:
         mu_f=arrays["mu_f"],
         sigma_f=arrays["sigma_f"],
         proposal=Proposal(row["acquisition_index"], plane, arrays["proposal.incision_indices"]),
-        rng_state=json.loads(row["rng_state"]),
-        decisions=tuple(OperatorDecision(**d) for d in json.loads(row["decisions"])),
-        timings_s=json.loads(row["timings"]),
-        driver_state=json.loads(row["driver_state"]),
+        rng_state=parsed("rng_state"),
+        decisions=tuple(OperatorDecision(**d) for d in parsed("decisions")),
+        timings_s=parsed("timings"),
+        driver_state=parsed("driver_state"),
         metrics=StepMetrics(row["auprc"], row["discs_left"], row["incision_accuracy"],
                             row.get("incision_accuracy_any_disc")),
         cloud_colors=arrays.get("cloud_colors"),

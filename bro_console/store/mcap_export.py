@@ -27,6 +27,8 @@ Every step message is logged at the step's ``created_s``; a decision at its ``ti
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -365,8 +367,9 @@ def export_mcap(
     Args:
         store: the session store.
         session_id: the session.
-        path: the output file; FileExistsError (nothing written) if it exists. A failure part-way
-            removes the partial file.
+        path: the output file; FileExistsError (nothing written) if it exists. It is written as a
+            temporary file beside ``path`` and linked into place only when complete, so a failure part-way
+            leaves nothing behind.
         camera_to_scene: (4, 4) camera pose in the scene frame, for ``/tf`` (sessions do not store it).
         scene_from_arm_base: (4, 4) pose of the arm's base (its RCM frame) in the scene frame, for ``/tf``.
         joint_names: names of the ``driver_state["joints"]`` entries (``joint_<i>`` if empty or of
@@ -388,17 +391,21 @@ def export_mcap(
         omitted.append("/sbhm/*, /acquisition, /plan/*: the session has no query points")
     elif messages.layout is None:
         omitted.append("/sbhm/*, /acquisition: the query points do not form a regular grid")
-    with path.open("xb") as stream:
-        try:
+    if path.exists() or path.is_symlink():
+        raise FileExistsError(f"{path} exists")
+    descriptor, partial_name = tempfile.mkstemp(prefix=f".{path.name}.partial-", dir=path.parent)
+    partial = Path(partial_name)
+    try:
+        with os.fdopen(descriptor, "wb") as stream:
             writer = Writer(stream, compression=CompressionType.ZSTD)
             writer.start(profile="", library="bro-console")
             channels = _Channels(writer)
             for record in store.steps(session_id):
                 _write_step(channels, messages, record, frames, joint_names)
             writer.finish()
-        except BaseException:
-            path.unlink()
-            raise
+        os.link(partial, path)  # into place only when complete; FileExistsError if one appeared meanwhile
+    finally:
+        partial.unlink()
     return McapExport(path, dict(channels.counts), tuple(omitted))
 
 

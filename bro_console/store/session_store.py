@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import sqlite3
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -32,12 +34,13 @@ from bro_console.store.codec import (
     step_row,
     unpack_arrays,
 )
+from bro_console.untrusted import parse_json
 
 SCHEMA_VERSION = 3
 """1: the first schema. 2: ``steps.incision_accuracy_any_disc`` and ``steps.acquisition``. 3: ``steps.details``
 (JSON: the planned and executed retraction, the proposed and executed incision, the next proposal).
-An older file is migrated in place when it is opened; its old rows read NULL in the new columns (their
-details are then decoded from the step's arrays)."""
+An older file is never migrated when it is opened: read-only it reads as it is (its missing columns read NULL,
+details then decoded from the step's arrays); ``bro-console sessions migrate`` upgrades it after a backup."""
 
 _MIGRATIONS = {
     1: "ALTER TABLE steps ADD COLUMN incision_accuracy_any_disc REAL; ALTER TABLE steps ADD COLUMN acquisition TEXT;",
@@ -136,18 +139,168 @@ class StepSummary:
         }
 
 
+MAX_TEXT_BYTES = 4 * 2**20
+"""Largest text column read from a store (settings, decisions, timings, states, details: a few kB each);
+checked by SQLite (``length``) before the value is fetched."""
+
+MAX_BLOB_BYTES = 512 * 2**20
+"""Largest stored array blob fetched from a store (a 30 x 30 grid's step is 6.8 MB)."""
+
+_TEXT_COLUMNS = frozenset({"scene", "settings", "robot_backend", "code_version", "git_commit", "decisions",
+                           "timings", "driver_state", "rng_state", "acquisition", "details"})
+_BLOB_COLUMNS = frozenset({"query_points", "arrays", "sbhm"})
+_SESSION_COLUMNS = ("id", "created_s", "updated_s", "scene", "settings", "seed", "robot_backend", "code_version",
+                    "git_commit", "query_points", "n_steps")
+_ADDED_COLUMNS = {2: ("incision_accuracy_any_disc", "acquisition"), 3: ("details",)}
+"""Columns of ``steps`` added by each schema version (a file of an older version reads them as NULL)."""
+
+SQLITE_MAGIC = b"SQLite format 3\0"
+
+
+class CorruptRowError(ValueError):
+    """A stored row could not be decoded: a value of the wrong type or shape, or too large."""
+
+
+def _file_uri(path: Path) -> str:
+    """A read-only SQLite URI for ``path`` that writes nothing beside it.
+
+    Without a ``-wal`` file beside it the file is opened ``immutable`` (no lock, no ``-shm``/``-wal`` created);
+    with one (a writer has it open, or crashed before a checkpoint) it is opened ``mode=ro``, which reads the
+    committed steps in that WAL through the writer's own ``-shm``.
+    """
+    mode = "mode=ro" if Path(f"{path}-wal").exists() else "immutable=1"
+    return f"{path.resolve().as_uri().replace('file://', 'file:', 1)}?{mode}"
+
+
+def _check_schema(conn: sqlite3.Connection, path: Path, version: int, *, read_only: bool) -> frozenset[str]:
+    """Check that ``conn`` holds a session store of schema ``version``; returns the columns of ``steps``.
+
+    Raises ValueError (one line naming the file and what is wrong) before any row is read.
+    """
+    if not 0 <= version <= SCHEMA_VERSION:
+        raise ValueError(f"{path} has schema version {version}; this code reads 1..{SCHEMA_VERSION}")
+    tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    if version == 0:
+        if read_only or tables:
+            raise ValueError(f"{path} is not a session store (user_version 0; tables: "
+                             f"{', '.join(sorted(tables)) or 'none'})")
+        return frozenset(_STEP_COLUMNS)
+    if not read_only and version < SCHEMA_VERSION:
+        raise ValueError(f"{path} has the older schema version {version}; upgrade it with "
+                         f"bro-console sessions migrate {path} (keeps a backup)")
+    if missing := sorted({"sessions", "steps"} - tables):
+        raise ValueError(f"{path} (schema version {version}) has no table {', '.join(missing)}")
+    step_columns = frozenset(row[1] for row in conn.execute("PRAGMA table_info(steps)"))
+    session_columns = frozenset(row[1] for row in conn.execute("PRAGMA table_info(sessions)"))
+    added = {c for v, names in _ADDED_COLUMNS.items() if v > version for c in names}
+    wanted = {"steps": set(_STEP_COLUMNS) - added, "sessions": set(_SESSION_COLUMNS)}
+    for table, columns in (("steps", step_columns), ("sessions", session_columns)):
+        if missing := sorted(wanted[table] - columns):
+            raise ValueError(f"{path} (schema version {version}): table {table} lacks column(s) {', '.join(missing)}")
+    return step_columns
+
+
+def _checked_open(path: Path, *, read_only: bool) -> tuple[sqlite3.Connection, int, frozenset[str]]:
+    """Connect to ``path`` and check its header, version and schema (see :func:`_check_schema`)."""
+    if path.exists():
+        with path.open("rb") as file:
+            head = file.read(len(SQLITE_MAGIC))
+        if head and head != SQLITE_MAGIC:
+            raise ValueError(f"{path} is not a usable session store: not a SQLite file")
+    target = _file_uri(path) if read_only else str(path)
+    conn = sqlite3.connect(target, uri=read_only, timeout=30.0, isolation_level=None, check_same_thread=False)
+    conn.row_factory = sqlite3.Row
+    try:
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        columns = _check_schema(conn, path, version, read_only=read_only)
+    except sqlite3.DatabaseError as error:
+        conn.close()
+        raise ValueError(f"{path} is not a usable session store: {error}") from None
+    except ValueError:
+        conn.close()
+        raise
+    return conn, version, columns
+
+
+def _bounded(column: str, present: frozenset[str]) -> str:
+    """SELECT expression of ``column``: NULL if the file's schema lacks it; a text or blob column only when
+    SQLite says it is within its limit (``<column>__bytes`` then gives its length, checked by the caller)."""
+    if column not in present:
+        return f"NULL AS {column}, 0 AS {column}__bytes"
+    if column in _TEXT_COLUMNS or column in _BLOB_COLUMNS:
+        limit = MAX_TEXT_BYTES if column in _TEXT_COLUMNS else MAX_BLOB_BYTES
+        return (f"CASE WHEN length({column}) <= {limit} THEN {column} END AS {column}, "
+                f"coalesce(length({column}), 0) AS {column}__bytes")
+    return f"{column}, 0 AS {column}__bytes"
+
+
+def _row_values(row: sqlite3.Row, what: str) -> dict[str, Any]:
+    """The values of a row selected with :func:`_bounded`; CorruptRowError if a value was over its limit."""
+    values = dict(row)
+    for column in [c for c in values if c.endswith("__bytes")]:
+        size, name = values.pop(column), column.removesuffix("__bytes")
+        limit = MAX_TEXT_BYTES if name in _TEXT_COLUMNS else MAX_BLOB_BYTES
+        if size > limit:
+            raise CorruptRowError(f"{what}: {name} is {size} bytes; the limit is {limit}")
+    return values
+
+
+_MALFORMED = (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError)
+"""What decoding a row of the wrong types or shapes raises (turned into a CorruptRowError)."""
+
+
+def migrate_store(path: str | Path) -> tuple[int, Path | None]:
+    """Upgrade the session store ``path`` to :data:`SCHEMA_VERSION`, after copying it to a backup.
+
+    The backup ``<path>.v<old>.bak`` is a consistent copy (SQLite's backup API, committed WAL steps included)
+    and must not exist yet. Returns (the old version, the backup path), or (version, None) when the file is
+    already current (nothing written). ValueError (nothing written) for a file that is not a session store.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no session store at {path}")
+    reader, version, _ = _checked_open(path, read_only=True)
+    if version == SCHEMA_VERSION:
+        reader.close()
+        return version, None
+    backup = path.with_name(f"{path.name}.v{version}.bak")
+    if backup.exists():
+        reader.close()
+        raise FileExistsError(f"backup {backup} exists; move it away first")
+    target = sqlite3.connect(backup)
+    try:
+        reader.backup(target)
+    finally:
+        target.close()
+        reader.close()
+    conn = sqlite3.connect(path, timeout=30.0, isolation_level=None)
+    try:
+        for old in range(version, SCHEMA_VERSION):
+            conn.executescript(f"BEGIN; {_MIGRATIONS[old]} PRAGMA user_version={old + 1}; COMMIT;")
+    finally:
+        conn.close()
+    return version, backup
+
+
 class SessionStore:
     """Sessions and their steps in one SQLite file.
 
     Args:
         path: the database file; created (with its schema) unless ``create`` is False.
         create: False to refuse a missing file (FileNotFoundError) instead of creating one.
+        read_only: open for reading only (``sessions list/show/export``): nothing is ever written to or beside
+            the file, and a file of an older schema is read as it is (its missing columns read NULL).
+            A writable store refuses an older schema: :func:`migrate_store` upgrades it, with a backup.
         compress: store arrays with ``np.savez_compressed`` (True) or ``np.savez`` (False, the default):
             the SBHM precision and Sigma_f are full-entropy float64 that deflate only to about 0.88 of
             their size, at 8x the write time (30 x 30 grid: 6.8 vs 7.7 MB, 860 vs 110 ms per step; see
             ``benchmarks/bench_store.py``). Either way the round trip is bit-exact.
         before_commit: fault-injection hook for tests, called inside the step transaction just before
             COMMIT (e.g. to kill the process there).
+
+    Every file is checked before a row is read: the SQLite header, ``user_version``, the tables and their
+    columns (ValueError, one line). Text and blob values over :data:`MAX_TEXT_BYTES` / :data:`MAX_BLOB_BYTES`
+    are refused before they are fetched, and a value of the wrong type or shape is a :class:`CorruptRowError`.
 
     Thread-safe: one connection guarded by a lock. Open one store per process.
     """
@@ -157,22 +310,23 @@ class SessionStore:
         path: str | Path,
         *,
         create: bool = True,
+        read_only: bool = False,
         compress: bool = False,
         before_commit: Callable[[], None] | None = None,
     ) -> None:
         self.path = Path(path)
-        if not create and not self.path.is_file():
+        self.read_only = read_only
+        if (read_only or not create) and not self.path.is_file():
             raise FileNotFoundError(f"no session store at {self.path}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not read_only:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         self.compress = compress
         self._before_commit = before_commit
         self._lock = threading.Lock()
-        self._conn = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
-        self._conn.row_factory = sqlite3.Row
+        self._conn, version, self._step_columns = _checked_open(self.path, read_only=read_only)
+        if read_only:
+            return
         try:
-            version = self._conn.execute("PRAGMA user_version").fetchone()[0]
-            if version > SCHEMA_VERSION:
-                raise ValueError(f"{self.path} has schema version {version}; this code reads {SCHEMA_VERSION}")
             mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
             if mode != "wal":
                 raise sqlite3.OperationalError(f"could not switch {self.path} to WAL mode (got {mode})")
@@ -180,9 +334,6 @@ class SessionStore:
             self._conn.execute("PRAGMA foreign_keys=ON")
             if version == 0:
                 self._conn.executescript(f"BEGIN; {_SCHEMA} PRAGMA user_version={SCHEMA_VERSION}; COMMIT;")
-            else:
-                for old in range(version, SCHEMA_VERSION):
-                    self._conn.executescript(f"BEGIN; {_MIGRATIONS[old]} PRAGMA user_version={old + 1}; COMMIT;")
         except sqlite3.DatabaseError as error:
             self._conn.close()
             raise ValueError(f"{self.path} is not a usable session store: {error}") from None
@@ -216,10 +367,14 @@ class SessionStore:
             assert cursor.lastrowid is not None
             return int(cursor.lastrowid)
 
+    def _session_select(self) -> str:
+        present = frozenset(_SESSION_COLUMNS)
+        return f"SELECT {', '.join(_bounded(c, present) for c in _SESSION_COLUMNS)} FROM sessions"
+
     def session(self, session_id: int) -> StoredSession:
         """The session row ``session_id``; SessionNotFoundError if there is none."""
         with self._lock:
-            row = self._conn.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
+            row = self._conn.execute(f"{self._session_select()} WHERE id = ?", (session_id,)).fetchone()
         if row is None:
             raise SessionNotFoundError(f"no session {session_id} in {self.path}")
         return self._stored_session(row)
@@ -227,18 +382,25 @@ class SessionStore:
     def sessions(self) -> list[StoredSession]:
         """All sessions, oldest first."""
         with self._lock:
-            rows = self._conn.execute("SELECT * FROM sessions ORDER BY id").fetchall()
+            rows = self._conn.execute(f"{self._session_select()} ORDER BY id").fetchall()
         return [self._stored_session(row) for row in rows]
 
-    @staticmethod
-    def _stored_session(row: sqlite3.Row) -> StoredSession:
-        query_points = None if row["query_points"] is None else unpack_arrays(row["query_points"])["query_points"]
-        info = SessionInfo(
-            scene=row["scene"], settings=json.loads(row["settings"]), seed=row["seed"],
-            robot_backend=row["robot_backend"], query_points=query_points, code_version=row["code_version"],
-            git_commit=row["git_commit"], created_s=row["created_s"],
-        )
-        return StoredSession(id=row["id"], info=info, n_steps=row["n_steps"], updated_s=row["updated_s"])
+    def _stored_session(self, row: sqlite3.Row) -> StoredSession:
+        what = f"{self.path}: session {row['id']!r}"
+        values = _row_values(row, what)
+        try:
+            query_points = (None if values["query_points"] is None
+                            else unpack_arrays(values["query_points"])["query_points"])
+            info = SessionInfo(
+                scene=values["scene"], settings=parse_json(values["settings"], f"{what} settings"),
+                seed=values["seed"], robot_backend=values["robot_backend"], query_points=query_points,
+                code_version=values["code_version"], git_commit=_optional_text(values["git_commit"]),
+                created_s=float(values["created_s"]),
+            )
+            return StoredSession(id=int(values["id"]), info=info, n_steps=_count(values["n_steps"]),
+                                 updated_s=float(values["updated_s"]))
+        except _MALFORMED as error:
+            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
 
     # -- steps -----------------------------------------------------------------------------------------
 
@@ -285,15 +447,22 @@ class SessionStore:
 
     def step(self, session_id: int, index: int) -> StepRecord:
         """Step ``index`` of ``session_id``; StepNotFoundError (or SessionNotFoundError) if missing."""
+        present = self._step_columns
         with self._lock:
             row = self._conn.execute(
-                f"SELECT {', '.join(_STEP_COLUMNS)} FROM steps WHERE session_id = ? AND step_index = ?",
+                f"SELECT {', '.join(_bounded(c, present) for c in _STEP_COLUMNS)} FROM steps"
+                " WHERE session_id = ? AND step_index = ?",
                 (session_id, index),
             ).fetchone()
         if row is None:
             self.session(session_id)
             raise StepNotFoundError(f"session {session_id} has no step {index}")
-        return record_from_row(dict(row))
+        what = f"{self.path}: session {session_id} step {index}"
+        values = _row_values(row, what)
+        try:
+            return record_from_row(values, what)
+        except _MALFORMED as error:
+            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
 
     def last_step(self, session_id: int) -> StepRecord | None:
         """The last committed step of ``session_id`` (what a resumed run continues from), or None."""
@@ -309,32 +478,45 @@ class SessionStore:
         """One :class:`StepSummary` per step, without decoding any array (except for rows written before
         schema 3, whose details are decoded from their arrays)."""
         self.session(session_id)
+        present = self._step_columns
+        columns = ", ".join(_bounded(c, present) for c in (*_SUMMARY_COLUMNS, "details"))
+        stored = "length(arrays) + length(sbhm)"
         with self._lock:
             rows = self._conn.execute(
-                f"SELECT {', '.join(_SUMMARY_COLUMNS)}, details, length(arrays) + length(sbhm) AS stored_bytes"
-                " FROM steps WHERE session_id = ? ORDER BY step_index",
+                f"SELECT {columns}, {stored} AS stored_bytes FROM steps WHERE session_id = ? ORDER BY step_index",
                 (session_id,),
             ).fetchall()
-        return [
-            StepSummary(
-                details=json.loads(row["details"]) if row["details"] is not None else
-                step_details(self.step(session_id, row["step_index"])),
-                index=row["step_index"], created_s=row["created_s"], acquisition_index=row["acquisition_index"],
-                n_points=row["n_points"], n_candidates=row["n_candidates"],
-                decisions=tuple(f"{d['gate']}:{d['kind']}" for d in json.loads(row["decisions"])),
-                decision_log=tuple(json.loads(row["decisions"])),
-                seconds=float(sum(json.loads(row["timings"]).values())), auprc=row["auprc"],
-                discs_left=row["discs_left"], incision_accuracy=row["incision_accuracy"],
-                stored_bytes=row["stored_bytes"],
+        return [self._summary(session_id, row) for row in rows]
+
+    def _summary(self, session_id: int, row: sqlite3.Row) -> StepSummary:
+        what = f"{self.path}: session {session_id} step {row['step_index']!r}"
+        values = _row_values(row, what)
+        try:
+            decisions = parse_json(values["decisions"], f"{what} decisions")
+            timings = parse_json(values["timings"], f"{what} timings")
+            details = (parse_json(values["details"], f"{what} details") if values["details"] is not None
+                       else step_details(self.step(session_id, values["step_index"])))
+            if not isinstance(details, dict) or not isinstance(decisions, list) or not isinstance(timings, dict):
+                raise TypeError("details and timings must be JSON objects, decisions a JSON list")
+            return StepSummary(
+                details=details, index=_count(values["step_index"]), created_s=float(values["created_s"]),
+                acquisition_index=values["acquisition_index"], n_points=_count(values["n_points"]),
+                n_candidates=_count(values["n_candidates"]),
+                decisions=tuple(f"{d['gate']}:{d['kind']}" for d in decisions), decision_log=tuple(decisions),
+                seconds=float(sum(float(t) for t in timings.values())), auprc=values["auprc"],
+                discs_left=values["discs_left"], incision_accuracy=values["incision_accuracy"],
+                stored_bytes=_count(values["stored_bytes"]),
             )
-            for row in rows
-        ]
+        except _MALFORMED as error:
+            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
 
     def export(self, session_id: int, directory: str | Path) -> list[Path]:
         """Write ``session.json`` (+ ``session.npz`` with the query points) and, per step,
         ``step_NNNN.npz`` (every array; the SBHM state under ``sbhm.<key>``) and ``step_NNNN.json``
         (everything else) into ``directory``.
 
+        Everything is written into a temporary folder beside ``directory``, which is moved into place only
+        once every step has been written: a failure (a corrupt step, a full disk) leaves nothing behind.
         Refuses (FileExistsError, nothing written) a directory that exists and is not empty.
         Returns the written paths.
         """
@@ -342,20 +524,52 @@ class SessionStore:
         directory = Path(directory)
         if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
             raise FileExistsError(f"export directory {directory} exists and is not an empty directory")
-        directory.mkdir(parents=True, exist_ok=True)
-        written = [directory / "session.json"]
-        written[0].write_text(json.dumps(session_json(stored), indent=2, allow_nan=False))
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        partial = Path(tempfile.mkdtemp(prefix=f".{directory.name}.partial-", dir=directory.parent))
+        try:
+            names = self._export_into(stored, partial)
+            if directory.exists():
+                directory.rmdir()  # empty (checked above); os.rename needs it gone
+            partial.rename(directory)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        return [directory / name for name in names]
+
+    def _export_into(self, stored: StoredSession, folder: Path) -> list[str]:
+        """Write the export of ``stored`` into the (empty) ``folder``; the file names written."""
+        names = ["session.json"]
+        (folder / names[0]).write_text(json.dumps(session_json(stored), indent=2, allow_nan=False))
         if stored.info.query_points is not None:
-            written.append(directory / "session.npz")
-            np.savez_compressed(written[-1], query_points=stored.info.query_points)
-        for record in self.steps(session_id):
-            stem = directory / f"step_{record.index:04d}"
+            names.append("session.npz")
+            np.savez_compressed(folder / names[-1], query_points=stored.info.query_points)
+        for record in self.steps(stored.id):
+            stem = f"step_{record.index:04d}"
             arrays = step_arrays(record)
             arrays.update({f"sbhm.{key}": value for key, value in state_arrays(record.sbhm_state).items()})
-            np.savez_compressed(stem.with_suffix(".npz"), **arrays)  # type: ignore[arg-type]
-            stem.with_suffix(".json").write_text(json.dumps(step_json(record), indent=2, allow_nan=False))
-            written += [stem.with_suffix(".npz"), stem.with_suffix(".json")]
-        return written
+            np.savez_compressed(folder / f"{stem}.npz", **arrays)  # type: ignore[arg-type]
+            (folder / f"{stem}.json").write_text(json.dumps(step_json(record), indent=2, allow_nan=False))
+            names += [f"{stem}.npz", f"{stem}.json"]
+        return names
+
+
+def _count(value: Any) -> int:
+    """A stored count or index: an integer >= 0 (TypeError otherwise)."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise TypeError(f"expected an integer >= 0, got {value!r}")
+    return value
+
+
+def _optional_text(value: Any) -> str | None:
+    if value is not None and not isinstance(value, str):
+        raise TypeError(f"expected text, got {type(value).__name__}")
+    return value
+
+
+def _reason(error: BaseException) -> str:
+    """An exception as one short line (a KeyError's message is just the key)."""
+    text = " ".join(str(error).split())[:200]
+    return f"{type(error).__name__}: {text}" if isinstance(error, (KeyError, IndexError, TypeError)) else text
 
 
 def session_json(stored: StoredSession) -> dict[str, Any]:

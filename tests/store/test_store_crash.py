@@ -102,7 +102,8 @@ def test_reader_sees_whole_steps_while_another_process_writes(tmp_path):
                 try:
                     reader = SessionStore(db, create=False)
                     reader.session(1)
-                except SessionNotFoundError:  # the writer has not created its session row yet
+                except (SessionNotFoundError, ValueError) as error:  # no schema or session row from the writer yet
+                    assert isinstance(error, SessionNotFoundError) or "user_version 0" in str(error)
                     reader = None
                     time.sleep(0.01)
                     continue
