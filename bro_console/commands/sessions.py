@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
 import time
 from typing import Any
 
@@ -142,7 +143,8 @@ def _export_mcap(store: Any, session_id: int, out: str, as_json: bool) -> int:
     return 0
 
 
-_MALFORMED = (ValueError, TypeError, KeyError, IndexError, AttributeError, LookupError, OverflowError)
+_MALFORMED = (ValueError, TypeError, KeyError, IndexError, AttributeError, LookupError, OverflowError,
+              sqlite3.DatabaseError)
 """What reading a session file of the wrong content raises (exit 2: the file given is unusable)."""
 
 
@@ -176,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
     except FileExistsError as error:
         raise UsageError(printable(error)) from error
     except _MALFORMED as error:
-        raise UsageError(f"{printable(args.db)}: {printable(error)}") from error
+        named = str(error) if str(args.db) in str(error) else f"{args.db}: {error}"
+        raise UsageError(printable(named)) from error
     finally:
         store.close()
 

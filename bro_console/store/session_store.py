@@ -26,6 +26,7 @@ import numpy as np
 from bro_console.provenance import code_git_commit
 from bro_console.records import SessionInfo, StepRecord, StoredSession
 from bro_console.store.codec import (
+    CorruptBlobError,
     pack_arrays,
     step_details,
     record_from_row,
@@ -34,7 +35,7 @@ from bro_console.store.codec import (
     step_row,
     unpack_arrays,
 )
-from bro_console.untrusted import parse_json
+from bro_console.untrusted import UntrustedInputError, parse_json
 
 SCHEMA_VERSION = 3
 """1: the first schema. 2: ``steps.incision_accuracy_any_disc`` and ``steps.acquisition``. 3: ``steps.details``
@@ -400,7 +401,7 @@ class SessionStore:
             return StoredSession(id=int(values["id"]), info=info, n_steps=_count(values["n_steps"]),
                                  updated_s=float(values["updated_s"]))
         except _MALFORMED as error:
-            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
+            raise _malformed(what, error) from None
 
     # -- steps -----------------------------------------------------------------------------------------
 
@@ -462,7 +463,7 @@ class SessionStore:
         try:
             return record_from_row(values, what)
         except _MALFORMED as error:
-            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
+            raise _malformed(what, error) from None
 
     def last_step(self, session_id: int) -> StepRecord | None:
         """The last committed step of ``session_id`` (what a resumed run continues from), or None."""
@@ -508,7 +509,7 @@ class SessionStore:
                 stored_bytes=_count(values["stored_bytes"]),
             )
         except _MALFORMED as error:
-            raise CorruptRowError(f"{what} is malformed: {_reason(error)}") from None
+            raise _malformed(what, error) from None
 
     def export(self, session_id: int, directory: str | Path) -> list[Path]:
         """Write ``session.json`` (+ ``session.npz`` with the query points) and, per step,
@@ -566,10 +567,13 @@ def _optional_text(value: Any) -> str | None:
     return value
 
 
-def _reason(error: BaseException) -> str:
-    """An exception as one short line (a KeyError's message is just the key)."""
+def _malformed(what: str, error: BaseException) -> CorruptRowError:
+    """The error for row ``what`` that could not be decoded because of ``error``, as one short line."""
+    if isinstance(error, (UntrustedInputError, CorruptBlobError)):  # these already name what they read
+        return CorruptRowError(str(error) if isinstance(error, UntrustedInputError) else f"{what}: {error}")
     text = " ".join(str(error).split())[:200]
-    return f"{type(error).__name__}: {text}" if isinstance(error, (KeyError, IndexError, TypeError)) else text
+    kind = f"{type(error).__name__}: " if isinstance(error, (KeyError, IndexError, TypeError)) else ""
+    return CorruptRowError(f"{what} is malformed: {kind}{text}")
 
 
 def session_json(stored: StoredSession) -> dict[str, Any]:
