@@ -20,6 +20,7 @@ import json
 import os
 import re
 import stat
+import tokenize
 import unicodedata
 from pathlib import Path
 from typing import IO, Any
@@ -34,6 +35,9 @@ MAX_JSON_DEPTH = 32
 
 MAX_IMAGE_PIXELS = 40_000_000
 """Largest image accepted (width x height), checked on the header before decoding (a RealSense frame is 0.9 M)."""
+
+_MAX_NPY_HEADER = 10000
+"""numpy's own limit on a .npy header (``max_header_size``), checked here before the header is read."""
 
 _STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
 _NOT_BRACKET = re.compile(r"[^\[\]{}]")
@@ -110,11 +114,16 @@ def check_npy_header(file: IO[bytes], available: int, what: str) -> None:
     start = file.tell()
     try:
         version = np.lib.format.read_magic(file)
-        if version == (1, 0):
-            shape, _, dtype = np.lib.format.read_array_header_1_0(file)
-        else:
-            shape, _, dtype = np.lib.format.read_array_header_2_0(file)
-    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as error:
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"format version {version} is not 1.0 or 2.0")
+        size_field = file.read(2 if version == (1, 0) else 4)
+        header_length = int.from_bytes(size_field, "little")
+        if header_length > min(available, _MAX_NPY_HEADER):
+            raise ValueError(f"its header declares {header_length} bytes")
+        file.seek(start + 8)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read_header(file)
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError, tokenize.TokenError, MemoryError) as error:
         raise UntrustedInputError(f"{what} is not a readable .npy array: {error}") from None
     data_bytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
     header_bytes = file.tell() - start

@@ -10,7 +10,8 @@ image's size, i.e. be aligned to it, or be left out (``camera_topic=None``: blac
 Frames follow the depth images in time order (header stamps), one frame per depth image; each takes the
 colour image with the nearest stamp, which must lie within ``max_skew_s``. The bag carries no camera
 pose the loop can trust, so ``camera_to_scene`` is given (a calibration, as in ``camera.json``). The
-whole recording is decoded when it is opened, so any problem is reported then.
+whole recording is decoded when it is opened, so any problem is reported then; the sizes a bag declares are
+checked against the file before it is read (:mod:`bro_console.camera.bag_sizes`).
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from bro_console.camera.bag_sizes import check_declared_sizes
 from bro_console.camera.calibration import check_rigid_transform
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.camera.recorded import RecordingError, _Recording
+from bro_console.untrusted import printable
 
 REALSENSE_CAMERA_TOPIC = "/camera/color/image_raw"
 REALSENSE_DEPTH_TOPIC = "/camera/aligned_depth_to_color/image_raw"
@@ -86,6 +89,7 @@ def read_topics(path: Path, topics: dict[str, str], optional: tuple[str, ...] = 
     found: dict[str, list[tuple[float, Any]]] = {kind: [] for kind in topics}
     kinds = {topic: kind for kind, topic in topics.items()}
     try:
+        check_declared_sizes(path)
         with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
             present = {c.topic for c in reader.connections}
             required = [topic for kind, topic in topics.items() if kind not in optional]
@@ -98,7 +102,8 @@ def read_topics(path: Path, topics: dict[str, str], optional: tuple[str, ...] = 
     except RecordingError:
         raise
     except Exception as error:  # rosbags raises its own error types per format, and struct/EOF errors on truncation
-        raise RecordingError(f"{path} is not a readable bag: {type(error).__name__}: {error}") from None
+        reason = printable(" ".join(str(error).split()))[:300]  # rosbags' messages may quote the file's text
+        raise RecordingError(f"{path} is not a readable bag: {type(error).__name__}: {reason}") from None
     for kind, topic in topics.items():
         if not found[kind] and kind not in optional:
             raise RecordingError(f"{path}: topic {topic} holds no messages")

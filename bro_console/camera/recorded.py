@@ -25,6 +25,7 @@ or array is size-checked on its header before it is decoded (:mod:`bro_console.u
 
 from __future__ import annotations
 
+import io
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
@@ -40,6 +41,7 @@ from bro_console.untrusted import (
     UntrustedInputError,
     check_image_size,
     folder_member,
+    read_bounded,
     read_json,
     read_npy,
     regular_file_size,
@@ -89,18 +91,25 @@ def _member(folder: Path, path: Path) -> Path:
 
 
 def _read_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """The PNG ``path``; its header must declare ``shape`` (height, width), checked before it is decoded."""
+    """The PNG ``path``; its header must declare ``shape`` (height, width), checked before it is decoded.
+
+    The file is read into memory first (at most 8 bytes a pixel + 64 kB), so that a chunk declaring a huge
+    length cannot make PIL allocate it.
+    """
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as image:
+        data = read_bounded(path, _npy_bytes(shape, 8) + 2**16)
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as image:
             check_image_size(image, str(path))
             if image.size != (shape[1], shape[0]):
                 raise RecordingError(f"{path} is {image.size[0]} x {image.size[1]} pixels; camera.json says "
                                      f"{shape[1]} x {shape[0]}")
             image.load()
             return np.asarray(image)
-    except (OSError, UnidentifiedImageError, SyntaxError, Image.DecompressionBombError, UntrustedInputError) as error:
+    except (Image.DecompressionBombError, UntrustedInputError) as error:  # PIL's own check, on the header too
+        raise RecordingError(f"{path} is refused before decoding: {error}") from None
+    except (OSError, UnidentifiedImageError, SyntaxError) as error:
         raise RecordingError(f"{path} is not a readable PNG: {error}") from None
 
 

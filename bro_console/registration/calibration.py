@@ -206,8 +206,8 @@ def load_registration(path: str | Path) -> Registration:
         raise CalibrationError(f"calibration file {path} does not exist")
     try:
         content = read_json(path, max_bytes=MAX_FILE_BYTES)
-    except (OSError, ValueError) as error:
-        raise CalibrationError(f"calibration file {path} is not JSON: {error}") from None
+    except ValueError as error:  # the message names the file: too large, too deep, not JSON
+        raise CalibrationError(f"calibration file {error}") from None
     if not is_registration_file(content):
         raise CalibrationError(f"{path} is not a registration file (no schema_version); make one with "
                                f"bro-console calibrate")
