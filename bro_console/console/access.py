@@ -17,6 +17,7 @@ control at all, and viser routes GUI messages per client, so a viewer cannot tri
 from __future__ import annotations
 
 import hashlib
+import logging
 import secrets
 import threading
 import time
@@ -30,6 +31,34 @@ if TYPE_CHECKING:
     from bro_console.console.web_guard import WebGuard
 
 DEFAULT_SESSION_TTL_S = 12 * 3600.0
+LOG = logging.getLogger("bro_console.console.web_guard")
+"""The console's access log (the front door's refusals, closed connections, failed tab set-ups)."""
+
+
+class RateLimitedLog:
+    """At most ``lines`` log lines per ``window_s``; the count of the ones held back is logged next."""
+
+    def __init__(self, logger: logging.Logger, lines: int = 10, window_s: float = 10.0) -> None:
+        self._logger, self._lines, self._window = logger, lines, window_s
+        self._start, self._count, self._held = 0.0, 0, 0
+        self._lock = threading.Lock()
+
+    def warning(self, message: str, *args: object) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if now - self._start > self._window:
+                if self._held:
+                    self._logger.warning("%d similar lines held back in the last %.0f s", self._held, self._window)
+                self._start, self._count, self._held = now, 0, 0
+            self._count += 1
+            if self._count > self._lines:
+                self._held += 1
+                return
+        self._logger.warning(message, *args)
+
+
+LINES = RateLimitedLog(LOG)
+"""The access log, at most 10 lines per 10 s: what a client causes never floods it."""
 
 
 def new_token() -> str:
@@ -182,17 +211,24 @@ class AccessGate:
         on_operator: called with the client handle and its session when an operator tab connects (build its
             controls).
         on_viewer: called with the client handle when a tab without a live session connects.
+        on_leave: called with the client handle when a tab that was built disconnects (forget its state).
+
+    ``on_operator``/``on_viewer`` and ``on_leave`` never overlap and never run for a tab that has already
+    gone (see :meth:`_connect`).
     """
 
     def __init__(self, server: viser.ViserServer, guard: "WebGuard", *,
                  on_operator: Callable[[viser.ClientHandle, Session], None],
-                 on_viewer: Callable[[viser.ClientHandle], None] | None = None) -> None:
+                 on_viewer: Callable[[viser.ClientHandle], None] | None = None,
+                 on_leave: Callable[[viser.ClientHandle], None] | None = None) -> None:
         self._server = server
         self._guard = guard
         self._on_operator = on_operator
         self._on_viewer = on_viewer
+        self._on_leave = on_leave
         self._operators: dict[int, Session] = {}
         self._lock = threading.Lock()
+        self._lifecycle = threading.Lock()
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
 
@@ -219,8 +255,30 @@ class AccessGate:
             ids = tuple(self._operators)
         return frozenset(i for i in ids if self.session(i) is not None)
 
+    def connection_tables(self) -> dict[str, int]:
+        """Entries of the gate's per-tab table (for leak tests: 0 once every tab has gone)."""
+        with self._lock:
+            return {"operators": len(self._operators)}
+
     def _connect(self, client: viser.ClientHandle) -> None:
-        # Runs on a viser worker thread; decides from what the handshake carried, waits on nothing.
+        """On a viser worker thread: build the tab of ``client`` (viewer or operator), decided from what its
+        handshake carried, waiting on nothing.
+
+        Arriving and leaving are one owner's operations: both run under ``_lifecycle``, and a tab that
+        viser no longer lists (it closed before this ran; viser unlists a client before its disconnect
+        callbacks) is not built, so nothing of it is left behind. A failure is one rate-limited log line.
+        """
+        with self._lifecycle:
+            if client.client_id not in self._server.get_clients():
+                return
+            try:
+                self._build(client)
+            except Exception as error:  # never a traceback through viser's worker pool
+                LINES.warning("could not set up tab %d: %s: %s", client.client_id, type(error).__name__,
+                              ascii(str(error)[:100]))
+                self._leave(client)
+
+    def _build(self, client: viser.ClientHandle) -> None:
         session = self._guard.session_of(client.client_id)
         if session is None:
             self._show_login(client)
@@ -248,5 +306,15 @@ class AccessGate:
             self._guard.end_session(session.label)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self._lifecycle:
+            try:
+                self._leave(client)
+            except Exception as error:
+                LINES.warning("could not tear down tab %d: %s: %s", client.client_id, type(error).__name__,
+                              ascii(str(error)[:100]))
+
+    def _leave(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._operators.pop(client.client_id, None)
+        if self._on_leave is not None:
+            self._on_leave(client)

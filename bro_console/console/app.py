@@ -86,9 +86,9 @@ class Console:
         self.arm = ArmPanel(self.server)
         dock_left_column(self.camera, self.arm, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
-        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer)
+        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer,
+                               on_leave=self._remove_client)
         self.scene.on_pick(self._pick)
-        self.server.on_client_disconnect(self._remove_operator)
         self.host = host
         self.port = self.server.get_port()
         if host not in ("127.0.0.1", "localhost", "::1"):
@@ -222,15 +222,17 @@ class Console:
             client.camera.position = eye
             client.camera.look_at = target
 
-    def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> None:
+    def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> DisplayPanel:
         client_id = client.client_id
         callbacks = DisplayCallbacks(self.set_layer, self.set_cloud_visible, self.set_tissue_style,
                                      self._request_step, self.camera_preset)
         with self._lock:
-            self._displays[client_id] = DisplayPanel(
+            display = DisplayPanel(
                 client, callbacks=callbacks, view=self.scene.view, layer=self.scene.layer,
                 cloud_visible=self.scene.cloud_visible, tissue_style=self.scene.tissue_style,
                 shared_controls=operator)
+            self._displays[client_id] = display
+        return display
 
     def _request_step(self, client_id: int, step: int) -> None:
         """Step-through is display-only: any tab (viewer or operator) may look at a stored step."""
@@ -238,9 +240,8 @@ class Console:
         self._on_command(oc.ShowStep(client_id, 0 if view is None else view.step, target_step=step))
 
     def _add_viewer(self, client: viser.ClientHandle) -> None:
-        self._add_display(client, operator=False)
-        with self._lock:
-            display = self._displays[client.client_id]
+        """A viewer tab arrived (called by the gate, never at the same time as :meth:`_remove_client`)."""
+        display = self._add_display(client, operator=False)
         # The viewer's own display controls (step-through, camera): their own, larger message budget.
         self.guard.allow_viewer_controls(client.client_id, (c._impl.uuid for c in display.own_controls))
 
@@ -280,12 +281,19 @@ class Console:
         self._on_command(oc.EmergencyStop(client_id, 0 if view is None else view.step,
                                           session="" if session is None else session.label))
 
-    def _remove_operator(self, client: viser.ClientHandle) -> None:
+    def _remove_client(self, client: viser.ClientHandle) -> None:
+        """A tab left (called by the gate once per tab it built): forget everything kept for it."""
         with self._lock:
             self._panels.pop(client.client_id, None)
             self._displays.pop(client.client_id, None)
             self._stored.pop(client.client_id, None)  # its nodes went with the connection
         self.guard.allow_viewer_controls(client.client_id, ())
+
+    def connection_tables(self) -> dict[str, int]:
+        """Entries of every per-tab table (the console's, the gate's and the guard's), for leak tests."""
+        with self._lock:
+            tables = {"panels": len(self._panels), "displays": len(self._displays), "stored": len(self._stored)}
+        return {**tables, **self.gate.connection_tables(), **self.guard.connection_tables()}
 
     def _pick(self, client_id: int, index: int) -> None:
         with self._lock:

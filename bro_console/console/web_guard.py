@@ -62,9 +62,8 @@ from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
 from bro_console.console import login_page
-from bro_console.console.access import Session, SessionRegistry, TokenBucket
+from bro_console.console.access import LINES, LOG, RateLimitedLog, Session, SessionRegistry, TokenBucket
 
-LOG = logging.getLogger(__name__)
 
 PAGE_PATHS = ("/", "/index.html")
 UNFOLLOWED_PARAMS = ("websocket", "playbackPath")  # viser's page would connect to / load from these
@@ -74,6 +73,11 @@ ACTION_MESSAGES: tuple[type[_messages.Message], ...] = (
     _messages.GuiFormDirtyMessage, _messages.FileTransferStartUpload, _messages.FileTransferPart,
     _messages.CommandTriggerMessage, _messages.SceneNodeClickMessage, _messages.ScenePointerMessage,
     _messages.ShareUrlRequest, _messages.ShareUrlDisconnect)
+CAMERA_MESSAGES: tuple[type[_messages.Message], ...] = (_messages.ViewerCameraMessage,)
+OTHER_MESSAGES: tuple[type[_messages.Message], ...] = tuple(sorted(
+    (c for c in vars(_messages).values() if isinstance(c, type) and issubclass(c, _messages.Message)
+     and c is not _messages.Message and c not in ACTION_MESSAGES + CAMERA_MESSAGES), key=lambda c: c.__name__))
+"""Every other message type viser knows: a viewer's count against a budget of their own too."""
 CLOSE_SESSION_ENDED = 4001
 CLOSE_VIEWER_BUDGET = 4002
 
@@ -81,29 +85,6 @@ _START_LOCK = threading.Lock()
 _GUARDED: "weakref.WeakSet[ServerConnection]" = weakref.WeakSet()
 
 
-class RateLimitedLog:
-    """At most ``lines`` log lines per ``window_s``; the count of the ones held back is logged next."""
-
-    def __init__(self, logger: logging.Logger, lines: int = 10, window_s: float = 10.0) -> None:
-        self._logger, self._lines, self._window = logger, lines, window_s
-        self._start, self._count, self._held = 0.0, 0, 0
-        self._lock = threading.Lock()
-
-    def warning(self, message: str, *args: object) -> None:
-        with self._lock:
-            now = time.monotonic()
-            if now - self._start > self._window:
-                if self._held:
-                    self._logger.warning("%d similar lines held back in the last %.0f s", self._held, self._window)
-                self._start, self._count, self._held = now, 0, 0
-            self._count += 1
-            if self._count > self._lines:
-                self._held += 1
-                return
-        self._logger.warning(message, *args)
-
-
-LINES = RateLimitedLog(LOG)
 
 
 class _OneLineHandlerErrors(logging.Filter):
@@ -181,26 +162,31 @@ class WebGuard:
         viewer_budget: (messages, seconds): action messages a viewer may send before it is disconnected.
         viewer_display_budget: (messages, seconds): the same for messages to the viewer's own display
             controls (see :meth:`allow_viewer_controls`).
+        viewer_camera_budget: (messages, seconds): camera messages (a browser sends one per frame while its
+            view is dragged, at most about 60 a second).
+        viewer_other_budget: (messages, seconds): every other message type.
     """
 
     def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
                  bind_host: str = "127.0.0.1", login_rate: tuple[float, float] = (10.0, 1.0),
                  viewer_budget: tuple[int, float] = (20, 10.0),
-                 viewer_display_budget: tuple[int, float] = (150, 10.0)) -> None:
+                 viewer_display_budget: tuple[int, float] = (150, 10.0),
+                 viewer_camera_budget: tuple[int, float] = (1200, 10.0),
+                 viewer_other_budget: tuple[int, float] = (100, 10.0)) -> None:
         self.sessions = sessions
         self.viewers = viewers
         self.max_viewers = max_viewers
         self.cookie_name = f"bro_console_{secrets.token_hex(4)}"  # per instance: two consoles on one host
         self._names = {"localhost", bind_host.lower()}
         self._logins = TokenBucket(*login_rate)
-        self._viewer_budget = viewer_budget
-        self._viewer_display_budget = viewer_display_budget
+        self._budgets = {"action": viewer_budget, "display": viewer_display_budget, "camera": viewer_camera_budget,
+                         "other": viewer_other_budget}
         self._display_controls: dict[int, frozenset[str]] = {}  # client id -> GUI uuids it may use
         self._lock = threading.Lock()
         self._session_of: "weakref.WeakKeyDictionary[ServerConnection, Session]" = weakref.WeakKeyDictionary()
         self._viewer_connections: set[ServerConnection] = set()
-        self._spent: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
-        self._spent_display: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
+        self._open: set[ServerConnection] = set()  # admitted, not yet closed (each has a release task)
+        self._spent: dict[str, dict[ServerConnection, deque[float]]] = {kind: {} for kind in self._budgets}
         self._tasks: set[asyncio.Task[None]] = set()
         self._server: viser.ViserServer | None = None
         self._installed = False
@@ -238,6 +224,10 @@ class WebGuard:
         infra.unregister_handler(_messages.ShareUrlDisconnect)
         for message_class in ACTION_MESSAGES:
             infra.register_handler(message_class, self._count_action)
+        for message_class in CAMERA_MESSAGES:
+            infra.register_handler(message_class, functools.partial(self._count, "camera"))
+        for message_class in OTHER_MESSAGES:
+            infra.register_handler(message_class, functools.partial(self._count, "other"))
         threading.Thread(target=self._expire_sessions, name="console-sessions", daemon=True).start()
         return server
 
@@ -313,23 +303,44 @@ class WebGuard:
             else:
                 self._display_controls.pop(client_id, None)
 
+    def connection_tables(self) -> dict[str, int]:
+        """How many entries each of the guard's per-connection tables holds (for leak tests: all 0 once every
+        connection has closed)."""
+        with self._lock:
+            tables = {"display_controls": len(self._display_controls), "viewer_connections": len(self._viewer_connections),
+                      "open_connections": len(self._open), "sessions_of": len(self._session_of),
+                      "release_tasks": len(self._tasks)}
+            tables.update({f"spent_{kind}": len(ledger) for kind, ledger in self._spent.items()})
+        return tables
+
     def _count_action(self, client_id: int, message: _messages.Message) -> None:
-        """On the event loop, for every action message: a viewer's count against its budget."""
-        connection = self._connection(client_id)
-        if connection is None or self.session_of(client_id) is not None:
-            return
+        """On the event loop, for every action message: a viewer's count against its budget (the display
+        budget for an update of one of its own display controls)."""
         with self._lock:
             display = (isinstance(message, _messages.GuiUpdateMessage)
                        and message.uuid in self._display_controls.get(client_id, frozenset()))
-        limit, window = self._viewer_display_budget if display else self._viewer_budget
-        ledger = self._spent_display if display else self._spent
+        self._count("display" if display else "action", client_id, message)
+
+    def _count(self, kind: str, client_id: int, _message: _messages.Message) -> None:
+        """On the event loop: one message of budget ``kind`` from ``client_id``; a viewer past the budget
+        (messages in a sliding window) is disconnected."""
+        connection = self._connection(client_id)
+        if connection is None or self.session_of(client_id) is not None:
+            return
+        limit, window = self._budgets[kind]
         now = time.monotonic()
         with self._lock:
-            spent = [t for t in ledger.get(connection, []) if now - t < window] + [now]
-            ledger[connection] = spent
-        if len(spent) == limit + 1:
-            self.events.append(("viewer-budget", str(client_id)))
-            LINES.warning("viewer %s sent %d action messages in %.0f s: disconnected", _peer(connection), limit + 1, window)
+            if connection not in self._open:
+                return  # already released (a message that arrived as it closed)
+            spent = self._spent[kind].setdefault(connection, deque())
+            spent.append(now)
+            while now - spent[0] >= window:
+                spent.popleft()
+            count = len(spent)
+        if count == limit + 1:
+            self.events.append((f"viewer-budget-{kind}" if kind != "action" else "viewer-budget", str(client_id)))
+            LINES.warning("viewer %s sent %d %s messages in %.0f s: disconnected", _peer(connection), limit + 1, kind,
+                          window)
             self._close(connection, CLOSE_VIEWER_BUDGET, "viewers have no controls")
 
     # ------------------------------------------------------------------ requests
@@ -390,21 +401,28 @@ class WebGuard:
                     self._viewer_connections.add(connection)
             if full:
                 return self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-cap", _peer(connection))
-            task = asyncio.get_running_loop().create_task(self._release_viewer(connection))
-            self._tasks.add(task)
-            task.add_done_callback(self._tasks.discard)
         else:
             with self._lock:
                 self._session_of[connection] = session
+        with self._lock:
+            self._open.add(connection)
+        task = asyncio.get_running_loop().create_task(self._release(connection))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
         _GUARDED.add(connection)
         return None
 
-    async def _release_viewer(self, connection: ServerConnection) -> None:
+    async def _release(self, connection: ServerConnection) -> None:
+        """Once ``connection`` has closed (or failed its handshake): drop it from every table of the guard."""
         try:
             await connection.wait_closed()
         finally:
             with self._lock:
+                self._open.discard(connection)
                 self._viewer_connections.discard(connection)
+                self._session_of.pop(connection, None)
+                for ledger in self._spent.values():
+                    ledger.pop(connection, None)
 
     def _cookie_session(self, request: Request) -> Session | None:
         for header in request.headers.get_all("Cookie"):

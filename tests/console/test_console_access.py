@@ -312,11 +312,7 @@ def test_no_growth_per_connection(console) -> None:
 
     asyncio.run(churn())
     guard = app.guard
-    wait_until(lambda: not guard._viewer_connections and not guard._tasks, what="viewer bookkeeping released")
-    import gc
-
-    gc.collect()
-    assert len(guard._session_of) == 0 and len(guard._spent) == 0
+    wait_until(lambda: not any(guard.connection_tables().values()), what="guard bookkeeping released")
     assert not app.server._websock_server._live_connections
 
 

@@ -1,0 +1,109 @@
+"""Connections come and go without races (issue 24, section 2): a tab that registers and closes at once leaves
+nothing behind in any per-tab table and no traceback in the log; every message type a viewer can send
+has a budget, camera messages included. Real console, raw websocket clients (``access_probe``)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import queue
+
+import pytest
+import websockets
+
+from bro_console.console import web_guard
+from bro_console.console.access_probe import CAMERA, connect, demo_console, encode, login_cookie, until_closed, wait_until
+
+N_CYCLES = 1000
+EMPTY = {"panels": 0, "displays": 0, "stored": 0, "operators": 0, "display_controls": 0, "viewer_connections": 0,
+         "open_connections": 0, "sessions_of": 0,
+         "release_tasks": 0, "spent_action": 0, "spent_display": 0, "spent_camera": 0, "spent_other": 0}
+
+
+@pytest.fixture
+def console():
+    commands: queue.Queue = queue.Queue()
+    with demo_console(commands.put, max_viewers=64) as app:
+        yield app, commands
+
+
+def _tables(app) -> dict[str, int]:
+    return app.connection_tables()
+
+
+def test_a_thousand_tabs_that_register_and_close_at_once_leave_nothing_behind(console, caplog, capfd):
+    app, _ = console
+    caplog.set_level(logging.WARNING)
+    outcomes = {"registered": 0, "refused": 0}
+
+    async def cycle() -> None:
+        try:
+            connection = await connect(app.port, register=False)
+        except websockets.InvalidStatus:
+            outcomes["refused"] += 1  # over the viewer cap at that moment
+            return
+        await connection.send(CAMERA)  # viser builds the tab now; it closes before that is done
+        await connection.close()
+        outcomes["registered"] += 1
+
+    async def cycles() -> None:
+        for _ in range(N_CYCLES // 20):
+            await asyncio.gather(*(cycle() for _ in range(20)))
+
+    asyncio.run(cycles())
+    print(f"\n{N_CYCLES} connections: {outcomes}")
+    assert outcomes["registered"] >= N_CYCLES // 2
+    wait_until(lambda: not app.server.get_clients() and _tables(app) == EMPTY, 120.0, "every table empty")
+    assert _tables(app) == EMPTY
+    errors = capfd.readouterr().err
+    assert "Traceback" not in errors and "KeyError" not in errors
+    assert not [r for r in caplog.records if r.exc_info is not None]
+
+
+def test_tables_hold_exactly_the_tabs_connected(console):
+    app, _ = console
+
+    async def scenario() -> dict[str, int]:
+        operator = await connect(app.port, cookie=login_cookie(app.port, app.token))
+        viewers = [await connect(app.port) for _ in range(3)]
+        wait_until(lambda: app.connection_tables()["displays"] == 4, 60.0, "four tabs built")
+        during = _tables(app)
+        for viewer in viewers:
+            await viewer.close()
+        await operator.close()
+        return during
+
+    during = asyncio.run(scenario())
+    assert during["displays"] == 4 and during["panels"] == 1 and during["operators"] == 1
+    assert during["display_controls"] == 3 and during["viewer_connections"] == 3
+    wait_until(lambda: _tables(app) == EMPTY, 60.0, "every table empty")
+
+
+@pytest.mark.parametrize("kind, message, budget", [
+    ("camera", CAMERA, 1200),
+    ("other", encode("FileTransferPartAck", source_component_uuid=None, transfer_uuid="x", transferred_bytes=0,
+                     total_bytes=1), 100),
+])
+def test_every_message_type_from_a_viewer_has_a_budget(console, kind, message, budget):
+    app, commands = console
+
+    async def flood() -> tuple[int | None, int, bool]:
+        operator = await connect(app.port, cookie=login_cookie(app.port, app.token))
+        viewer = await connect(app.port)
+        sent = 0
+        with contextlib.suppress(websockets.ConnectionClosed):
+            for _ in range(budget + 200):
+                await viewer.send(message)
+                await operator.send(message)  # an operator's messages have no budget
+                sent += 1
+        code = await until_closed(viewer)
+        operator_open = operator.state is websockets.State.OPEN
+        await operator.close()
+        return code, sent, operator_open
+
+    code, sent, operator_open = asyncio.run(flood())
+    assert code == web_guard.CLOSE_VIEWER_BUDGET and sent > budget
+    assert operator_open
+    assert [k for k, _ in app.guard.events].count(f"viewer-budget-{kind}") == 1
+    assert commands.empty()
