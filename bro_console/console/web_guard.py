@@ -21,6 +21,9 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin,
   ``frame-ancestors 'none'``, scripts only viser's own bootstrap by hash); a page load into a frame is
   refused; ``?websocket=`` and ``?playbackPath=`` are redirected away before viser's page can read them.
+  Which page a request is for is decided by :func:`served_file`, viser's own rule, for every decision: every
+  spelling of the page path (``//``, ``/./``, ``/%69ndex.html``, ...) gets the redirect, the frame check and
+  the CSP.
 - **Viewers' messages**: a viewer has no robot control, so any GUI or click message from it counts against
   a small budget; past it the connection is closed. The display controls a viewer is given (step-through,
   camera presets: :meth:`WebGuard.allow_viewer_controls`) count against a larger budget of their own, so
@@ -52,7 +55,7 @@ import weakref
 from collections import deque
 from pathlib import Path
 from typing import Any, Callable, Iterable
-from urllib.parse import parse_qsl, urlencode, urlsplit
+from urllib.parse import parse_qsl, unquote, urlencode
 
 import viser
 import websockets.asyncio.server as ws_server
@@ -65,7 +68,8 @@ from bro_console.console import login_page
 from bro_console.console.access import LINES, LOG, RateLimitedLog, Session, SessionRegistry, TokenBucket
 
 
-PAGE_PATHS = ("/", "/index.html")
+PAGE_FILE = "index.html"
+"""The file viser serves as its page (for ``/`` and every other spelling of it, see :func:`served_file`)."""
 UNFOLLOWED_PARAMS = ("websocket", "playbackPath")  # viser's page would connect to / load from these
 # Messages a tab sends only when it acts on something; a viewer has nothing to act on.
 ACTION_MESSAGES: tuple[type[_messages.Message], ...] = (
@@ -103,6 +107,28 @@ class _OneLineHandlerErrors(logging.Filter):
 
 _FILTER = _OneLineHandlerErrors()
 logging.getLogger("websockets.server").addFilter(_FILTER)
+
+
+def served_file(target: str) -> str | None:
+    """The file (relative to viser's build folder) that viser 1.1.1 serves for the request target ``target``,
+    by viser's own rule, or None when viser answers 404 for a ``..`` segment.
+
+    viser cuts the query at the first ``?``, percent-decodes, turns ``\\`` into ``/``, drops empty and
+    ``.`` segments and serves ``index.html`` for none: so ``/``, ``//``, ``/./``, ``/%69ndex.html`` and
+    ``/index.html/`` are all its page. Every decision of the guard about a path is made on this name, so
+    the guard and viser never disagree about which page a request gets.
+    """
+    path = unquote(target.partition("?")[0]).replace("\\", "/")
+    segments = [segment for segment in path.split("/") if segment and segment != "."]
+    if ".." in segments:
+        return None
+    return "/".join(segments) or PAGE_FILE
+
+
+def request_query(target: str) -> list[tuple[str, str]]:
+    """The query of request target ``target`` as viser's page reads it (``URLSearchParams`` of
+    ``location.search``: after the first ``?``, split on ``&``, ``+`` and percent escapes decoded)."""
+    return parse_qsl(target.partition("?")[2].partition("#")[0], keep_blank_values=True)
 
 
 def _peer(connection: ServerConnection) -> str:
@@ -352,9 +378,10 @@ class WebGuard:
         host = hosts[0].lower()
         if request.headers.get("Upgrade", "").lower() == "websocket":
             return self._handshake(connection, request, host)
-        url = urlsplit(request.path)
-        query = parse_qsl(url.query, keep_blank_values=True)
-        path = url.path
+        served = served_file(request.path)
+        query = request_query(request.path)
+        path = "" if served is None else f"/{served}"
+        page = served == PAGE_FILE
         if path == login_page.LOGIN_PATH:
             return _response(http.HTTPStatus.OK, login_page.login_page(dict(query).get("m", "")),
                              "text/html; charset=utf-8", policy=LOGIN_POLICY)
@@ -365,7 +392,7 @@ class WebGuard:
             return _response(http.HTTPStatus.OK, login_page.STYLE, "text/css; charset=utf-8", policy=LOGIN_POLICY)
         if path == login_page.SESSION_PATH:
             return self._typed_login(request)
-        if path in PAGE_PATHS:
+        if page:
             if request.headers.get("Sec-Fetch-Dest", "document") not in ("document", "empty"):
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "frame",
                                     ascii(request.headers.get("Sec-Fetch-Dest", "")[:20]), policy=page_policy(host))
@@ -377,11 +404,11 @@ class WebGuard:
                 return _redirect(_without(query, UNFOLLOWED_PARAMS))
             if not self.viewers and self._cookie_session(request) is None:
                 return _redirect(f"{login_page.LOGIN_PATH}?m=required")
-        if original is None:
+        if original is None or served is None:
             return _response(http.HTTPStatus.NOT_FOUND, "not found\n")
         response = original(connection, request)
         if response is not None:
-            _secure(response.headers, page_policy(host) if path in PAGE_PATHS else LOGIN_POLICY)
+            _secure(response.headers, page_policy(host) if page else LOGIN_POLICY)
         return response
 
     def _handshake(self, connection: ServerConnection, request: Request, host: str) -> Response | None:

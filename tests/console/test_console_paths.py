@@ -1,0 +1,49 @@
+"""One normalised path for every guard decision, the one viser serves (issue 24, section 3): every spelling of
+the page path is redirected away from ``?websocket=``, refused in a frame and served with the CSP."""
+
+from __future__ import annotations
+
+import queue
+from pathlib import Path
+
+import pytest
+import viser
+
+from bro_console.console.access_probe import demo_console, http_get
+from bro_console.console.web_guard import PAGE_FILE, served_file
+
+PAGE = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes()
+SPELLINGS = ("/", "/index.html", "//", "/./", "/.//index.html", "/%69ndex.html", "/%2e/", "//index.html",
+             "/index.html/", "/%5Cindex.html", "/./%2E//index.html", "/%2F")
+
+
+@pytest.fixture(scope="module")
+def console():
+    with demo_console(queue.Queue().put) as app:
+        yield app
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+def test_every_spelling_of_the_page_is_the_page_to_viser_and_to_the_guard(console, spelling):
+    assert served_file(spelling) == PAGE_FILE
+    status, headers, body = http_get(console.port, spelling, {"Accept-Encoding": "identity"})
+    assert status == 200 and body == PAGE  # viser serves its page for it...
+    assert "frame-ancestors 'none'" in headers["Content-Security-Policy"]  # ...and the guard knows it is the page
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+def test_websocket_parameter_is_redirected_away_for_every_spelling(console, spelling):
+    for query in ("?websocket=ws://evil.example/", "?%77ebsocket=ws://evil.example/&x=1",
+                  "?playbackPath=http://evil.example/r.viser"):
+        status, headers, _ = http_get(console.port, spelling + query)
+        assert status == 303 and "evil" not in headers["Location"], (spelling, query)
+
+
+@pytest.mark.parametrize("spelling", SPELLINGS)
+def test_the_page_is_refused_in_a_frame_for_every_spelling(console, spelling):
+    status, _, body = http_get(console.port, spelling, {"Sec-Fetch-Dest": "iframe"})
+    assert status == 403 and body != PAGE
+
+
+def test_traversal_is_404_for_both():
+    assert served_file("/../etc/passwd") is None and served_file("/%2e%2e/x") is None
