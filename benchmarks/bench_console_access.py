@@ -5,17 +5,22 @@ a console, opens the operator URL in headless Chromium, waits for the retraction
 STOP; the latency is from the browser's pointerdown on the button to ``loop.emergency_stopped`` (and, for
 reference, from Playwright's ``click`` call, which first waits for the button to be stable). With the
 flood (a process of its own, as an attacker's would be), 40 tokenless websocket clients (the console's own
-Origin: the most a web page can do) connect, idle and reconnect every 10 s, and 500 empty login attempts
-are fired at the moment of the click. The two
-conditions alternate, ``--repeats`` trials each.
+Origin: the most a web page can do) connect and reconnect every 10 s, and 500 empty login attempts are fired
+at the moment of the click. With ``--register`` (issue 24) the clients are tabs that register: each sends a
+camera message, so viser builds it a tab and streams it the scene, which it reads like a browser, and a
+refused one retries after 50 ms, and a third condition runs the same flood against a console without the
+viewer admission limit (``viewer_admissions`` unbounded: every retry admitted up to the cap, as before issue
+24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
+alternate, ``--repeats`` trials each.
 
-    python benchmarks/bench_console_access.py [--repeats 3] [--viewers 40] [--logins 500]
+    python benchmarks/bench_console_access.py [--repeats 3] [--viewers 40] [--logins 500] [--register]
 """
 
 from __future__ import annotations
 
 import argparse
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +34,18 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 TINY_SCENE = Path(__file__).parents[1] / "tests" / "loop" / "tiny_box.toml"
 
 
-def trial(browser, classifier, *, flood: bool, viewers: int, logins: int) -> tuple[StopTiming, dict[str, int]]:
-    """One E-STOP press; (its timing, the flood's outcomes)."""
+UNLIMITED = (1e9, 1e9)
+"""viewer_admissions without a limit (the console before issue 24)."""
+
+
+def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
+          register: bool, admissions: tuple[float, float] | None = None) -> tuple[StopTiming, dict[str, int]]:
+    """One E-STOP press; (its timing, the flood's outcomes). ``admissions``: the console's viewer_admissions
+    (None: its default)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
-    with served_loop(loop) as (console, _controller):
+    options = {} if admissions is None else {"viewer_admissions": admissions}
+    with served_loop(loop, **options) as (console, _controller):
         attack = FloodProcess(console.port) if flood else None
         context = browser.new_context(viewport={"width": 1100, "height": 720})
         try:
@@ -43,8 +55,10 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int) -> tup
             wait_until(lambda: loop.pending()[0] == "retraction", 120.0, "the retraction gate")
             bursts: list[threading.Thread] = []
             if attack is not None:
-                attack.idle_viewers(viewers, every_s=10.0)
+                attack.idle_viewers(viewers, every_s=10.0, register=register)
                 wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
+                if register:
+                    time.sleep(3.0)  # the tabs built, streamed to and refused and retrying by the click
             timing = press_emergency_stop(
                 page, loop, console,
                 before_click=None if attack is None else lambda: bursts.append(attack.logins_now(logins)))
@@ -62,6 +76,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--viewers", type=int, default=40)
     parser.add_argument("--logins", type=int, default=500)
+    parser.add_argument("--register", action="store_true", help="the clients register as tabs (issue 24)")
     args = parser.parse_args()
 
     from playwright.sync_api import sync_playwright
@@ -70,32 +85,48 @@ def main() -> None:
     from bro_console.perception.model import AttachmentNet, ModelConfig
 
     classifier = AttachmentEnsemble(AttachmentNet(ModelConfig(), [0, 1, 2]))
-    timings: dict[bool, list[StopTiming]] = {False: [], True: []}
+    conditions = [("none", False, None), ("flood", True, None)] + ([("unlimited", True, UNLIMITED)] if args.register else [])
+    timings: dict[str, list[StopTiming]] = {name: [] for name, _, _ in conditions}
     outcomes: dict[str, int] = {}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
         try:
             for i in range(args.repeats):
-                for flood in (False, True):
-                    timing, seen = trial(browser, classifier, flood=flood, viewers=args.viewers, logins=args.logins)
-                    timings[flood].append(timing)
+                for name, flood, admissions in conditions:
+                    timing, seen = trial(browser, classifier, flood=flood, viewers=args.viewers, logins=args.logins,
+                                         register=args.register, admissions=admissions)
+                    timings[name].append(timing)
                     for k, v in seen.items():
-                        outcomes[k] = outcomes.get(k, 0) + v
-                    print(f"trial {i + 1} {'flood   ' if flood else 'no flood'}: loop stopped "
+                        outcomes[f"{name}: {k}"] = outcomes.get(f"{name}: {k}", 0) + v
+                    print(f"trial {i + 1} {name:<9}: loop stopped "
                           f"{timing.from_pointerdown * 1000:7.1f} ms after the browser's click, "
                           f"{timing.from_server * 1000:6.1f} ms after the press reached the console "
-                          f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call)", flush=True)
+                          f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call); status "
+                          f"{_ms(timing.status_from_pointerdown)} after the click", flush=True)
         finally:
             browser.close()
     print()
-    for flood, label in ((False, "without the flood"), (True, f"with the flood ({args.viewers} tokenless clients, "
-                                                               f"{args.logins} empty logins)")):
+    clients = f"{args.viewers} tokenless {'tabs that register' if args.register else 'clients'}"
+    labels = {"none": "without the flood", "flood": f"with the flood ({clients}, {args.logins} empty logins)",
+              "unlimited": "with the same flood, viewer admissions unlimited (before issue 24)"}
+    for flood, label in labels.items():
+        if flood not in timings:
+            continue
         for name, title in (("from_pointerdown", "browser click -> loop stopped"),
                             ("from_server", "press at the console -> loop stopped")):
             values = np.array([getattr(t, name) for t in timings[flood]]) * 1000
             print(f"E-STOP {label}, {title}: median {np.median(values):.1f} ms, max {values.max():.1f} ms "
                   f"({len(values)} presses)")
+        shown = [t.status_from_pointerdown for t in timings[flood]]
+        seen = np.array([v for v in shown if v is not None]) * 1000
+        if len(seen):
+            print(f"E-STOP {label}, browser click -> status shows the stop: median {np.median(seen):.1f} ms, "
+                  f"max {seen.max():.1f} ms ({len(seen)} of {len(shown)} seen)")
     print("flood outcomes (all trials):", ", ".join(f"{k}: {v}" for k, v in sorted(outcomes.items())))
+
+
+def _ms(seconds: float | None) -> str:
+    return "not seen" if seconds is None else f"{seconds * 1000:.1f} ms"
 
 
 if __name__ == "__main__":

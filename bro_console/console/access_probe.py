@@ -55,15 +55,16 @@ def demo_console(on_command: Callable[[Any], None], **options: Any) -> Iterator[
 
 
 @contextlib.contextmanager
-def served_loop(loop: Any) -> Iterator[tuple[Any, Any]]:
-    """``loop`` behind a console (controller started); yields (console, controller); stops it all at exit."""
+def served_loop(loop: Any, **options: Any) -> Iterator[tuple[Any, Any]]:
+    """``loop`` behind a console (controller started, ``options`` for :class:`Console`); yields (console,
+    controller); stops it all at exit."""
     from bro_console.console.app import Console
     from bro_console.console.controller import ConsoleController
     from bro_console.console.scene import SceneOptions
 
     holder: dict[str, Any] = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
-                      scene_options=SceneOptions(environment_map=None))
+                      scene_options=SceneOptions(environment_map=None), **options)
     controller = holder["c"] = ConsoleController(loop, console)
     controller.start()
     try:
@@ -83,6 +84,18 @@ class StopTiming:
     from_pointerdown: float
     from_server: float
     from_click_call: float
+    status_from_pointerdown: float | None = None
+    """From the browser's pointerdown to the page's status line showing the stop (None: not seen in 30 s)."""
+
+
+STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
+_WATCH_STATUS = f"""() => {{
+    window.statusAt = null;
+    const seen = () => document.body.innerText.includes({STOPPED_STATUS!r});
+    new MutationObserver((_, observer) => {{
+        if (window.statusAt === null && seen()) {{ window.statusAt = Date.now(); observer.disconnect(); }}
+    }}).observe(document.body, {{subtree: true, childList: true, characterData: true}});
+}}"""
 
 
 def press_emergency_stop(page: Any, loop: Any, console: Any,
@@ -111,6 +124,7 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         button.wait_for(timeout=120_000)
         page.evaluate("document.addEventListener('pointerdown', () => { window.pressedAt = Date.now(); }, "
                       "{capture: true, once: true})")
+        page.evaluate(_WATCH_STATUS)
         if before_click is not None:
             before_click()
         t0 = time.time()
@@ -120,8 +134,12 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         line.press, loop.emergency_stop = press, emergency_stop
     if not (stopped and received and loop.emergency_stopped):
         raise TimeoutError("the loop did not stop within 30 s of the click")
-    return StopTiming(stopped[0] - page.evaluate("window.pressedAt") / 1000.0, stopped[0] - received[0],
-                      stopped[0] - t0)
+    pressed_at = page.evaluate("window.pressedAt") / 1000.0
+    with contextlib.suppress(Exception):  # Playwright's TimeoutError: the status never showed it
+        page.wait_for_function("() => window.statusAt !== null", timeout=30_000)
+    status_at = page.evaluate("window.statusAt")
+    return StopTiming(stopped[0] - pressed_at, stopped[0] - received[0], stopped[0] - t0,
+                      None if status_at is None else status_at / 1000.0 - pressed_at)
 
 
 def http_get(port: int, path: str, headers: dict[str, str] | None = None,
@@ -205,9 +223,12 @@ class Flood:
         self._thread = threading.Thread(target=self._loop.run_forever, name="flood", daemon=True)
         self._thread.start()
 
-    def idle_viewers(self, n: int, every_s: float = 10.0) -> None:
+    def idle_viewers(self, n: int, every_s: float = 10.0, register: bool = False) -> None:
+        """``n`` tokenless clients that connect, stay ``every_s`` and reconnect. ``register``: each sends a
+        camera message (so viser builds it a tab and streams it the scene, which it reads as a browser
+        would) and retries at once when refused, as an aggressive page would."""
         for _ in range(n):
-            asyncio.run_coroutine_threadsafe(self._viewer(every_s), self._loop)
+            asyncio.run_coroutine_threadsafe(self._viewer(every_s, register), self._loop)
 
     def logins(self, n: int, timeout_s: float = 60.0) -> Counter[str]:
         """``n`` empty login attempts at once; waits for their answers (status -> count)."""
@@ -225,19 +246,20 @@ class Flood:
         time.sleep(0.005)
         return thread
 
-    async def _viewer(self, every_s: float) -> None:
+    async def _viewer(self, every_s: float, register: bool) -> None:
+        retry_s = 0.05 if register else every_s
         while True:
             try:
-                connection = await connect(self.port, register=False)
+                connection = await connect(self.port, register=register)
             except websockets.InvalidStatus as refused:
                 self.outcomes[f"viewer refused {refused.response.status_code}"] += 1
-                await asyncio.sleep(every_s)
+                await asyncio.sleep(retry_s)
                 continue
             except (OSError, asyncio.TimeoutError):
                 self.outcomes["viewer error"] += 1
-                await asyncio.sleep(every_s)
+                await asyncio.sleep(retry_s)
                 continue
-            self.outcomes["viewer accepted"] += 1
+            self.outcomes["tab registered" if register else "viewer accepted"] += 1
             drain = asyncio.ensure_future(until_closed(connection))
             try:
                 await asyncio.sleep(every_s)
@@ -278,8 +300,8 @@ class FloodProcess:
                 raise TimeoutError(f"the flood process did not answer {request[0]!r} (exit code {self._process.exitcode})")
             return self._pipe.recv()
 
-    def idle_viewers(self, n: int, every_s: float = 10.0) -> None:
-        self._ask("idle_viewers", n, every_s)
+    def idle_viewers(self, n: int, every_s: float = 10.0, register: bool = False) -> None:
+        self._ask("idle_viewers", n, every_s, register)
 
     @property
     def outcomes(self) -> Counter[str]:

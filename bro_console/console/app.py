@@ -60,12 +60,15 @@ class Console:
         viewers: admit browsers without an operator session as read-only viewers (False: operators only).
         max_viewers: viewers connected at once (more are refused).
         session_ttl_s: lifetime of an operator session (the server ends it then; log in again).
+        viewer_admissions: (burst, per second) of viewers admitted (see
+            :class:`~bro_console.console.web_guard.WebGuard`).
     """
 
     def __init__(self, *, on_command: oc.CommandCallback, host: str = "127.0.0.1", port: int = 8080,
                  token: str | None = None, scene_options: SceneOptions | None = None,
                  print_url: bool = True, viewers: bool = True, max_viewers: int = 8,
-                 session_ttl_s: float = DEFAULT_SESSION_TTL_S) -> None:
+                 session_ttl_s: float = DEFAULT_SESSION_TTL_S,
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5)) -> None:
         self._on_command = on_command
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
@@ -75,7 +78,8 @@ class Console:
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
         self.sessions = SessionRegistry(self.token, ttl_s=session_ttl_s)
-        self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host)
+        self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host,
+                              viewer_admissions=viewer_admissions)
         self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
         self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")

@@ -14,7 +14,9 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **Host**: ``localhost``, the bind name or an IP literal, so a DNS-rebinding page cannot be same-origin.
 - **Websocket handshakes**: ``Origin`` must be the console's own (``http://`` + Host); viser's subprotocol
   must be offered; the session cookie makes the tab an operator's, otherwise it is a viewer, admitted only
-  while fewer than ``max_viewers`` viewers are connected (and never with ``viewers=False``).
+  while fewer than ``max_viewers`` viewers are connected, at a bounded rate (``viewer_admissions``: each
+  admission replays the whole scene on the event loop that carries the E-STOP), and never with
+  ``viewers=False``.
 - **Login**: ``/?token=`` (the printed URL) and ``/_bro/session`` (the login page's request, token in a
   header) are rate-limited together (a token bucket); a good token sets an HttpOnly, SameSite=Strict
   cookie and the URL form redirects to ``/``, so the token leaves the address bar.
@@ -191,6 +193,10 @@ class WebGuard:
         viewer_camera_budget: (messages, seconds): camera messages (a browser sends one per frame while its
             view is dragged, at most about 60 a second).
         viewer_other_budget: (messages, seconds): every other message type.
+        viewer_admissions: (burst, per second) of viewer handshakes admitted, all sources together. Each
+            admitted viewer costs a replay of the whole scene, serialised on viser's event loop, which
+            also carries the operator's E-STOP click: tabs that connect, register and reconnect must not
+            be able to keep that loop busy, so past this rate a viewer handshake is refused (503).
     """
 
     def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
@@ -198,13 +204,15 @@ class WebGuard:
                  viewer_budget: tuple[int, float] = (20, 10.0),
                  viewer_display_budget: tuple[int, float] = (150, 10.0),
                  viewer_camera_budget: tuple[int, float] = (1200, 10.0),
-                 viewer_other_budget: tuple[int, float] = (100, 10.0)) -> None:
+                 viewer_other_budget: tuple[int, float] = (100, 10.0),
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5)) -> None:
         self.sessions = sessions
         self.viewers = viewers
         self.max_viewers = max_viewers
         self.cookie_name = f"bro_console_{secrets.token_hex(4)}"  # per instance: two consoles on one host
         self._names = {"localhost", bind_host.lower()}
         self._logins = TokenBucket(*login_rate)
+        self._viewer_admissions = TokenBucket(*viewer_admissions)
         self._budgets = {"action": viewer_budget, "display": viewer_display_budget, "camera": viewer_camera_budget,
                          "other": viewer_other_budget}
         self._display_controls: dict[int, frozenset[str]] = {}  # client id -> GUI uuids it may use
@@ -424,10 +432,15 @@ class WebGuard:
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "no-viewers", _peer(connection))
             with self._lock:
                 full = len(self._viewer_connections) >= self.max_viewers
-                if not full:
+                admitted = not full and self._viewer_admissions.take()
+                if admitted:
                     self._viewer_connections.add(connection)
             if full:
                 return self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-cap", _peer(connection))
+            if not admitted:
+                response = self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-rate", _peer(connection))
+                response.headers["Retry-After"] = str(max(1, round(self._viewer_admissions.wait_s())))
+                return response
         else:
             with self._lock:
                 self._session_of[connection] = session

@@ -33,7 +33,7 @@ class Clock:
 @pytest.fixture()
 def console():
     commands: queue.Queue = queue.Queue()
-    with demo_console(commands.put, max_viewers=3) as app:
+    with demo_console(commands.put, max_viewers=3, viewer_admissions=(1000.0, 1000.0)) as app:
         yield app, commands
 
 

@@ -24,7 +24,7 @@ EMPTY = {"panels": 0, "displays": 0, "stored": 0, "operators": 0, "display_contr
 @pytest.fixture
 def console():
     commands: queue.Queue = queue.Queue()
-    with demo_console(commands.put, max_viewers=64) as app:
+    with demo_console(commands.put, max_viewers=64, viewer_admissions=(1000.0, 1000.0)) as app:
         yield app, commands
 
 
@@ -107,3 +107,20 @@ def test_every_message_type_from_a_viewer_has_a_budget(console, kind, message, b
     assert operator_open
     assert [k for k, _ in app.guard.events].count(f"viewer-budget-{kind}") == 1
     assert commands.empty()
+
+
+def test_viewer_admissions_are_rate_limited():
+    """Each admitted viewer costs a scene replay on the event loop that carries the E-STOP: a burst of 20
+    viewer handshakes gets the burst of 8 in, the rest are refused (503, Retry-After) until tokens refill."""
+    with demo_console(queue.Queue().put, max_viewers=64, viewer_admissions=(8.0, 0.5)) as app:
+        async def burst() -> tuple[int, list[int]]:
+            results = await asyncio.gather(*(connect(app.port) for _ in range(20)), return_exceptions=True)
+            admitted = [r for r in results if not isinstance(r, BaseException)]
+            refused = [r.response.status_code for r in results if isinstance(r, websockets.InvalidStatus)]
+            for connection in admitted:
+                await connection.close()
+            return len(admitted), refused
+
+        admitted, refused = asyncio.run(burst())
+        assert admitted == 8 and refused == [503] * 12
+        assert [k for k, _ in app.guard.events].count("viewer-rate") == 12
