@@ -88,8 +88,11 @@ class StopTiming:
     """From the browser's pointerdown to the page's status line showing the stop (None: not seen in 30 s)."""
 
 
-STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
-_WATCH_STATUS = f"""() => {{
+def _watch_status_script() -> str:
+    """Page script: ``window.statusAt`` becomes the time the page first shows the stopped status."""
+    from bro_console.console.app import STOPPED_STATUS
+
+    return f"""() => {{
     window.statusAt = null;
     const seen = () => document.body.innerText.includes({STOPPED_STATUS!r});
     new MutationObserver((_, observer) => {{
@@ -124,7 +127,7 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         button.wait_for(timeout=120_000)
         page.evaluate("document.addEventListener('pointerdown', () => { window.pressedAt = Date.now(); }, "
                       "{capture: true, once: true})")
-        page.evaluate(_WATCH_STATUS)
+        page.evaluate(_watch_status_script())
         if before_click is not None:
             before_click()
         t0 = time.time()

@@ -43,6 +43,10 @@ from bro_console.console.status_panels import ArmPanel, CameraPanel, StatusPanel
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 
 
+STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
+"""What every tab's status line says once the loop has stopped (the controller's status says the same)."""
+
+
 class ShareTunnelDisabledError(RuntimeError):
     """Raised when anything asks the console's server for a public share URL."""
 
@@ -125,6 +129,13 @@ class Console:
                 panel.show(view)
             for display in self._displays.values():
                 display.show(view, layer)
+
+    def show_stopped(self) -> None:
+        """Put the E-STOP on every tab's status line at once: one small message, queued ahead of the full
+        redraw that follows it, so the operator sees the stop without waiting for the scene to be sent.
+        Takes no lock (the caller is the E-STOP's path; a redraw may hold the console's lock)."""
+        view = self.scene.view
+        self.status.status.content = f"step {0 if view is None else view.step}: {STOPPED_STATUS}"
 
     def show_stored(self, client_id: int, view: ConsoleView) -> None:
         """Tab ``client_id`` alone shows the stored step ``view`` (its scene nodes shadow the live ones)."""

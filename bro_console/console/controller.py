@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.console import operator_commands as oc
-from bro_console.console.app import Console
+from bro_console.console.app import STOPPED_STATUS, Console
 from bro_console.console.from_record import view_from_record
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.console.registration_view import StartCheck, registration_markdown, start_check, tool_tip_pixel
@@ -254,7 +254,7 @@ class ConsoleController:
             return (f"step {step}: cut at the {len(requested)} pink points, then Approve "
                     "(Skip if they were not cut)")
         if snap.emergency_stopped:
-            return f"step {step}: EMERGENCY STOP - the arm is halted"
+            return f"step {step}: {STOPPED_STATUS}"
         if snap.finished:
             return self._summary(step)
         if snap.gate is not None:
@@ -391,6 +391,7 @@ class ConsoleController:
         loop = self.loop
         if isinstance(command, oc.EmergencyStop):
             loop.emergency_stop()
+            self.console.show_stopped()  # the status line first, ahead of the full redraw
             self.refresh()
             return
         if isinstance(command, (oc.Approve, oc.Skip)) and self.confirmation is not None and self._cut_requested() is not None:
