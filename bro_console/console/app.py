@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import threading
+import time
 
 import numpy as np
 import viser
@@ -130,12 +131,15 @@ class Console:
             for display in self._displays.values():
                 display.show(view, layer)
 
-    def show_stopped(self) -> None:
-        """Put the E-STOP on every tab's status line at once: one small message, queued ahead of the full
-        redraw that follows it, so the operator sees the stop without waiting for the scene to be sent.
-        Takes no lock (the caller is the E-STOP's path; a redraw may hold the console's lock)."""
+    def show_stopped(self, alone_s: float = 0.05) -> None:
+        """Put the E-STOP on every tab's status line at once: one small message, flushed and given
+        ``alone_s`` to leave in a window of its own before the caller queues the full redraw, so no tab
+        waits for the scene to be serialised (or parsed) to see the stop. Called after the loop has
+        stopped; takes no lock (a redraw may hold the console's)."""
         view = self.scene.view
         self.status.status.content = f"step {0 if view is None else view.step}: {STOPPED_STATUS}"
+        self.server.flush()
+        time.sleep(alone_s)
 
     def show_stored(self, client_id: int, view: ConsoleView) -> None:
         """Tab ``client_id`` alone shows the stored step ``view`` (its scene nodes shadow the live ones)."""
