@@ -9,8 +9,8 @@ Origin: the most a web page can do) connect and reconnect every 10 s, and 500 em
 at the moment of the click. With ``--register`` (issue 24) the clients are tabs that register: each sends a
 camera message, so viser builds it a tab and streams it the scene, which it reads like a browser, and a
 refused one retries after 50 ms, and a third condition runs the same flood against a console without the
-viewer admission limit (``viewer_admissions`` unbounded: every retry admitted up to the cap, as before issue
-24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
+viewer admission limit and refusal delay (every retry admitted up to the cap, refusals answered at once, as
+before issue 24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
 alternate, ``--repeats`` trials each.
 
     python benchmarks/bench_console_access.py [--repeats 3] [--viewers 40] [--logins 500] [--register]
@@ -34,18 +34,17 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 TINY_SCENE = Path(__file__).parents[1] / "tests" / "loop" / "tiny_box.toml"
 
 
-UNLIMITED = (1e9, 1e9)
-"""viewer_admissions without a limit (the console before issue 24)."""
+UNLIMITED = {"viewer_admissions": (1e9, 1e9), "refusal_delay_s": 0.0}
+"""Viewer admissions without a limit and refusals answered at once (the console before issue 24)."""
 
 
 def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
-          register: bool, admissions: tuple[float, float] | None = None) -> tuple[StopTiming, dict[str, int]]:
-    """One E-STOP press; (its timing, the flood's outcomes). ``admissions``: the console's viewer_admissions
-    (None: its default)."""
+          register: bool, admissions: dict[str, object] | None = None) -> tuple[StopTiming, dict[str, int]]:
+    """One E-STOP press; (its timing, the flood's outcomes). ``admissions``: the console's viewer admission
+    options (None: its defaults)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
-    options = {} if admissions is None else {"viewer_admissions": admissions}
-    with served_loop(loop, **options) as (console, _controller):
+    with served_loop(loop, **(admissions or {})) as (console, _controller):
         attack = FloodProcess(console.port) if flood else None
         context = browser.new_context(viewport={"width": 1100, "height": 720})
         try:
@@ -108,7 +107,7 @@ def main() -> None:
     print()
     clients = f"{args.viewers} tokenless {'tabs that register' if args.register else 'clients'}"
     labels = {"none": "without the flood", "flood": f"with the flood ({clients}, {args.logins} empty logins)",
-              "unlimited": "with the same flood, viewer admissions unlimited (before issue 24)"}
+              "unlimited": "with the same flood, admissions unlimited, refusals at once (before issue 24)"}
     for flood, label in labels.items():
         if flood not in timings:
             continue

@@ -65,7 +65,8 @@ class Console:
         viewers: admit browsers without an operator session as read-only viewers (False: operators only).
         max_viewers: viewers connected at once (more are refused).
         session_ttl_s: lifetime of an operator session (the server ends it then; log in again).
-        viewer_admissions: (burst, per second) of viewers admitted (see
+        viewer_admissions: (burst, per second) of viewers admitted, and
+        refusal_delay_s: how long a refused viewer waits for its 503 (both: see
             :class:`~bro_console.console.web_guard.WebGuard`).
     """
 
@@ -73,7 +74,7 @@ class Console:
                  token: str | None = None, scene_options: SceneOptions | None = None,
                  print_url: bool = True, viewers: bool = True, max_viewers: int = 8,
                  session_ttl_s: float = DEFAULT_SESSION_TTL_S,
-                 viewer_admissions: tuple[float, float] = (8.0, 0.5)) -> None:
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0) -> None:
         self._on_command = on_command
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
@@ -84,7 +85,7 @@ class Console:
         self.token = token or new_token()
         self.sessions = SessionRegistry(self.token, ttl_s=session_ttl_s)
         self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host,
-                              viewer_admissions=viewer_admissions)
+                              viewer_admissions=viewer_admissions, refusal_delay_s=refusal_delay_s)
         self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
         self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")

@@ -56,7 +56,7 @@ import time
 import weakref
 from collections import deque
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Awaitable, Callable, Iterable
 from urllib.parse import parse_qsl, unquote, urlencode
 
 import viser
@@ -197,6 +197,8 @@ class WebGuard:
             admitted viewer costs a replay of the whole scene, serialised on viser's event loop, which
             also carries the operator's E-STOP click: tabs that connect, register and reconnect must not
             be able to keep that loop busy, so past this rate a viewer handshake is refused (503).
+        refusal_delay_s: a refused viewer handshake (503) is answered after this delay (see
+            :meth:`_after_delay`).
     """
 
     def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
@@ -205,7 +207,7 @@ class WebGuard:
                  viewer_display_budget: tuple[int, float] = (150, 10.0),
                  viewer_camera_budget: tuple[int, float] = (1200, 10.0),
                  viewer_other_budget: tuple[int, float] = (100, 10.0),
-                 viewer_admissions: tuple[float, float] = (8.0, 0.5)) -> None:
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0) -> None:
         self.sessions = sessions
         self.viewers = viewers
         self.max_viewers = max_viewers
@@ -213,6 +215,7 @@ class WebGuard:
         self._names = {"localhost", bind_host.lower()}
         self._logins = TokenBucket(*login_rate)
         self._viewer_admissions = TokenBucket(*viewer_admissions)
+        self.refusal_delay_s = refusal_delay_s
         self._budgets = {"action": viewer_budget, "display": viewer_display_budget, "camera": viewer_camera_budget,
                          "other": viewer_other_budget}
         self._display_controls: dict[int, frozenset[str]] = {}  # client id -> GUI uuids it may use
@@ -270,14 +273,24 @@ class WebGuard:
         self._stop.set()
 
     def _wrap(self, original: Callable[[ServerConnection, Request], Response | None] | None
-              ) -> Callable[[ServerConnection, Request], Response | None]:
-        def process_request(connection: ServerConnection, request: Request) -> Response | None:
+              ) -> Callable[[ServerConnection, Request], Response | None | Awaitable[Response]]:
+        def process_request(connection: ServerConnection, request: Request) -> Response | None | Awaitable[Response]:
             try:
-                return self._handle(connection, request, original)
+                response = self._handle(connection, request, original)
             except Exception as error:  # never a traceback per request
                 LINES.warning("request %s failed: %s", ascii(request.path[:80]), type(error).__name__)
                 return _response(http.HTTPStatus.INTERNAL_SERVER_ERROR, "internal error\n")
+            if response is not None and response.status_code == http.HTTPStatus.SERVICE_UNAVAILABLE:
+                return self._after_delay(response)  # a refused viewer waits: its retries cost the loop less
+            return response
         return process_request
+
+    async def _after_delay(self, response: Response) -> Response:
+        """``response`` after :attr:`refusal_delay_s`: a page that retries as soon as it is refused (a viewer
+        over the cap or the admission rate) then retries once per delay, not as fast as the event loop
+        can refuse it (each handshake is parsed on the loop that reads the operator's E-STOP)."""
+        await asyncio.sleep(self.refusal_delay_s)
+        return response
 
     # ------------------------------------------------------------------ sessions and tabs
     def session_of(self, client_id: int) -> Session | None:
