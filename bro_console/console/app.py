@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import threading
+import time
 
 import numpy as np
 import viser
@@ -41,6 +42,10 @@ from bro_console.console.panels import OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.status_panels import ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, dock_left_column
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
+
+
+STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
+"""What every tab's status line says once the loop has stopped (the controller's status says the same)."""
 
 
 class ShareTunnelDisabledError(RuntimeError):
@@ -60,12 +65,16 @@ class Console:
         viewers: admit browsers without an operator session as read-only viewers (False: operators only).
         max_viewers: viewers connected at once (more are refused).
         session_ttl_s: lifetime of an operator session (the server ends it then; log in again).
+        viewer_admissions: (burst, per second) of viewers admitted, and
+        refusal_delay_s: how long a refused viewer waits for its 503 (both: see
+            :class:`~bro_console.console.web_guard.WebGuard`).
     """
 
     def __init__(self, *, on_command: oc.CommandCallback, host: str = "127.0.0.1", port: int = 8080,
                  token: str | None = None, scene_options: SceneOptions | None = None,
                  print_url: bool = True, viewers: bool = True, max_viewers: int = 8,
-                 session_ttl_s: float = DEFAULT_SESSION_TTL_S) -> None:
+                 session_ttl_s: float = DEFAULT_SESSION_TTL_S,
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0) -> None:
         self._on_command = on_command
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
@@ -75,7 +84,8 @@ class Console:
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
         self.sessions = SessionRegistry(self.token, ttl_s=session_ttl_s)
-        self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host)
+        self.guard = WebGuard(self.sessions, viewers=viewers, max_viewers=max_viewers, bind_host=host,
+                              viewer_admissions=viewer_admissions, refusal_delay_s=refusal_delay_s)
         self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
         self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
@@ -86,9 +96,9 @@ class Console:
         self.arm = ArmPanel(self.server)
         dock_left_column(self.camera, self.arm, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
-        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer)
+        self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer,
+                               on_leave=self._remove_client)
         self.scene.on_pick(self.pick)
-        self.server.on_client_disconnect(self._remove_operator)
         self.host = host
         self.port = self.server.get_port()
         if host not in ("127.0.0.1", "localhost", "::1"):
@@ -136,6 +146,16 @@ class Console:
                 panel.show(view)
             for display in self._displays.values():
                 display.show(view, layer)
+
+    def show_stopped(self, alone_s: float = 0.05) -> None:
+        """Put the E-STOP on every tab's status line at once: one small message, flushed and given
+        ``alone_s`` to leave in a window of its own before the caller queues the full redraw, so no tab
+        waits for the scene to be serialised (or parsed) to see the stop. Called after the loop has
+        stopped; takes no lock (a redraw may hold the console's)."""
+        view = self.scene.view
+        self.status.status.content = f"step {0 if view is None else view.step}: {STOPPED_STATUS}"
+        self.server.flush()
+        time.sleep(alone_s)
 
     def show_stored(self, client_id: int, view: ConsoleView) -> None:
         """Tab ``client_id`` alone shows the stored step ``view`` (its scene nodes shadow the live ones)."""
@@ -237,15 +257,17 @@ class Console:
             client.camera.position = eye
             client.camera.look_at = target
 
-    def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> None:
+    def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> DisplayPanel:
         client_id = client.client_id
         callbacks = DisplayCallbacks(self.set_layer, self.set_cloud_visible, self.set_tissue_style,
                                      self._request_step, self.camera_preset)
         with self._lock:
-            self._displays[client_id] = DisplayPanel(
+            display = DisplayPanel(
                 client, callbacks=callbacks, view=self.scene.view, layer=self.scene.layer,
                 cloud_visible=self.scene.cloud_visible, tissue_style=self.scene.tissue_style,
                 shared_controls=operator)
+            self._displays[client_id] = display
+        return display
 
     def _request_step(self, client_id: int, step: int) -> None:
         """Step-through is display-only: any tab (viewer or operator) may look at a stored step."""
@@ -253,9 +275,8 @@ class Console:
         self._on_command(oc.ShowStep(client_id, 0 if view is None else view.step, target_step=step))
 
     def _add_viewer(self, client: viser.ClientHandle) -> None:
-        self._add_display(client, operator=False)
-        with self._lock:
-            display = self._displays[client.client_id]
+        """A viewer tab arrived (called by the gate, never at the same time as :meth:`_remove_client`)."""
+        display = self._add_display(client, operator=False)
         # The viewer's own display controls (step-through, camera): their own, larger message budget.
         self.guard.allow_viewer_controls(client.client_id, (control_id(c) for c in display.own_controls))
 
@@ -295,12 +316,19 @@ class Console:
         self._on_command(oc.EmergencyStop(client_id, 0 if view is None else view.step,
                                           session="" if session is None else session.label))
 
-    def _remove_operator(self, client: viser.ClientHandle) -> None:
+    def _remove_client(self, client: viser.ClientHandle) -> None:
+        """A tab left (called by the gate once per tab it built): forget everything kept for it."""
         with self._lock:
             self._panels.pop(client.client_id, None)
             self._displays.pop(client.client_id, None)
             self._stored.pop(client.client_id, None)  # its nodes went with the connection
         self.guard.allow_viewer_controls(client.client_id, ())
+
+    def connection_tables(self) -> dict[str, int]:
+        """Entries of every per-tab table (the console's, the gate's and the guard's), for leak tests."""
+        with self._lock:
+            tables = {"panels": len(self._panels), "displays": len(self._displays), "stored": len(self._stored)}
+        return {**tables, **self.gate.connection_tables(), **self.guard.connection_tables()}
 
     def pick(self, client_id: int, index: int) -> None:
         """Tab ``client_id`` clicked query point ``index`` in the 3D view (what viser's scene-click callback

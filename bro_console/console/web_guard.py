@@ -14,13 +14,18 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **Host**: ``localhost``, the bind name or an IP literal, so a DNS-rebinding page cannot be same-origin.
 - **Websocket handshakes**: ``Origin`` must be the console's own (``http://`` + Host); viser's subprotocol
   must be offered; the session cookie makes the tab an operator's, otherwise it is a viewer, admitted only
-  while fewer than ``max_viewers`` viewers are connected (and never with ``viewers=False``).
+  while fewer than ``max_viewers`` viewers are connected, at a bounded rate (``viewer_admissions``: each
+  admission replays the whole scene on the event loop that carries the E-STOP), and never with
+  ``viewers=False``.
 - **Login**: ``/?token=`` (the printed URL) and ``/_bro/session`` (the login page's request, token in a
   header) are rate-limited together (a token bucket); a good token sets an HttpOnly, SameSite=Strict
   cookie and the URL form redirects to ``/``, so the token leaves the address bar.
 - **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin,
   ``frame-ancestors 'none'``, scripts only viser's own bootstrap by hash); a page load into a frame is
   refused; ``?websocket=`` and ``?playbackPath=`` are redirected away before viser's page can read them.
+  Which page a request is for is decided by :func:`served_file`, viser's own rule, for every decision: every
+  spelling of the page path (``//``, ``/./``, ``/%69ndex.html``, ...) gets the redirect, the frame check and
+  the CSP.
 - **Viewers' messages**: a viewer has no robot control, so any GUI or click message from it counts against
   a small budget; past it the connection is closed. The display controls a viewer is given (step-through,
   camera presets: :meth:`WebGuard.allow_viewer_controls`) count against a larger budget of their own, so
@@ -52,8 +57,8 @@ import weakref
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
-from urllib.parse import parse_qsl, urlencode, urlsplit
+from typing import Any, Awaitable, Callable, Iterable
+from urllib.parse import parse_qsl, unquote, urlencode
 
 import viser
 import websockets.asyncio.server as ws_server
@@ -63,11 +68,11 @@ from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
 from bro_console.console import login_page
-from bro_console.console.access import Session, SessionRegistry, TokenBucket
+from bro_console.console.access import LINES, LOG, RateLimitedLog, Session, SessionRegistry, TokenBucket
 
-LOG = logging.getLogger(__name__)
 
-PAGE_PATHS = ("/", "/index.html")
+PAGE_FILE = "index.html"
+"""The file viser serves as its page (for ``/`` and every other spelling of it, see :func:`served_file`)."""
 UNFOLLOWED_PARAMS = ("websocket", "playbackPath")  # viser's page would connect to / load from these
 # Messages a tab sends only when it acts on something; a viewer has nothing to act on.
 ACTION_MESSAGES: tuple[type[_messages.Message], ...] = (
@@ -75,6 +80,11 @@ ACTION_MESSAGES: tuple[type[_messages.Message], ...] = (
     _messages.GuiFormDirtyMessage, _messages.FileTransferStartUpload, _messages.FileTransferPart,
     _messages.CommandTriggerMessage, _messages.SceneNodeClickMessage, _messages.ScenePointerMessage,
     _messages.ShareUrlRequest, _messages.ShareUrlDisconnect)
+CAMERA_MESSAGES: tuple[type[_messages.Message], ...] = (_messages.ViewerCameraMessage,)
+OTHER_MESSAGES: tuple[type[_messages.Message], ...] = tuple(sorted(
+    (c for c in vars(_messages).values() if isinstance(c, type) and issubclass(c, _messages.Message)
+     and c is not _messages.Message and c not in ACTION_MESSAGES + CAMERA_MESSAGES), key=lambda c: c.__name__))
+"""Every other message type viser knows: a viewer's count against a budget of their own too."""
 CLOSE_SESSION_ENDED = 4001
 CLOSE_VIEWER_BUDGET = 4002
 
@@ -82,29 +92,6 @@ _START_LOCK = threading.Lock()
 _GUARDED: "weakref.WeakSet[ServerConnection]" = weakref.WeakSet()
 
 
-class RateLimitedLog:
-    """At most ``lines`` log lines per ``window_s``; the count of the ones held back is logged next."""
-
-    def __init__(self, logger: logging.Logger, lines: int = 10, window_s: float = 10.0) -> None:
-        self._logger, self._lines, self._window = logger, lines, window_s
-        self._start, self._count, self._held = 0.0, 0, 0
-        self._lock = threading.Lock()
-
-    def warning(self, message: str, *args: object) -> None:
-        with self._lock:
-            now = time.monotonic()
-            if now - self._start > self._window:
-                if self._held:
-                    self._logger.warning("%d similar lines held back in the last %.0f s", self._held, self._window)
-                self._start, self._count, self._held = now, 0, 0
-            self._count += 1
-            if self._count > self._lines:
-                self._held += 1
-                return
-        self._logger.warning(message, *args)
-
-
-LINES = RateLimitedLog(LOG)
 
 
 class _OneLineHandlerErrors(logging.Filter):
@@ -123,6 +110,28 @@ class _OneLineHandlerErrors(logging.Filter):
 
 _FILTER = _OneLineHandlerErrors()
 logging.getLogger("websockets.server").addFilter(_FILTER)
+
+
+def served_file(target: str) -> str | None:
+    """The file (relative to viser's build folder) that viser 1.1.1 serves for the request target ``target``,
+    by viser's own rule, or None when viser answers 404 for a ``..`` segment.
+
+    viser cuts the query at the first ``?``, percent-decodes, turns ``\\`` into ``/``, drops empty and
+    ``.`` segments and serves ``index.html`` for none: so ``/``, ``//``, ``/./``, ``/%69ndex.html`` and
+    ``/index.html/`` are all its page. Every decision of the guard about a path is made on this name, so
+    the guard and viser never disagree about which page a request gets.
+    """
+    path = unquote(target.partition("?")[0]).replace("\\", "/")
+    segments = [segment for segment in path.split("/") if segment and segment != "."]
+    if ".." in segments:
+        return None
+    return "/".join(segments) or PAGE_FILE
+
+
+def request_query(target: str) -> list[tuple[str, str]]:
+    """The query of request target ``target`` as viser's page reads it (``URLSearchParams`` of
+    ``location.search``: after the first ``?``, split on ``&``, ``+`` and percent escapes decoded)."""
+    return parse_qsl(target.partition("?")[2].partition("#")[0], keep_blank_values=True)
 
 
 def _peer(connection: ServerConnection) -> str:
@@ -175,25 +184,6 @@ def control_id(handle: Any) -> str:
     return str(handle._impl.uuid)
 
 
-@dataclass(frozen=True)
-class HeldConnections:
-    """What the guard and viser hold for open connections at one instant (all 0 once every client is gone).
-
-    Attributes:
-        viewers: viewer connections counted against ``max_viewers``.
-        tasks: the guard's running per-connection tasks.
-        sessions: connections whose handshake carried an operator session.
-        budgets: connections with a message budget being spent.
-        live: websocket connections viser itself holds.
-    """
-
-    viewers: int
-    tasks: int
-    sessions: int
-    budgets: int
-    live: int
-
-
 class WebGuard:
     """The access layer in front of viser's page and websocket (see the module docstring).
 
@@ -206,26 +196,40 @@ class WebGuard:
         viewer_budget: (messages, seconds): action messages a viewer may send before it is disconnected.
         viewer_display_budget: (messages, seconds): the same for messages to the viewer's own display
             controls (see :meth:`allow_viewer_controls`).
+        viewer_camera_budget: (messages, seconds): camera messages (a browser sends one per frame while its
+            view is dragged, at most about 60 a second).
+        viewer_other_budget: (messages, seconds): every other message type.
+        viewer_admissions: (burst, per second) of viewer handshakes admitted, all sources together. Each
+            admitted viewer costs a replay of the whole scene, serialised on viser's event loop, which
+            also carries the operator's E-STOP click: tabs that connect, register and reconnect must not
+            be able to keep that loop busy, so past this rate a viewer handshake is refused (503).
+        refusal_delay_s: a refused viewer handshake (503) is answered after this delay (see
+            :meth:`_after_delay`).
     """
 
     def __init__(self, sessions: SessionRegistry, *, viewers: bool = True, max_viewers: int = 8,
                  bind_host: str = "127.0.0.1", login_rate: tuple[float, float] = (10.0, 1.0),
                  viewer_budget: tuple[int, float] = (20, 10.0),
-                 viewer_display_budget: tuple[int, float] = (150, 10.0)) -> None:
+                 viewer_display_budget: tuple[int, float] = (150, 10.0),
+                 viewer_camera_budget: tuple[int, float] = (1200, 10.0),
+                 viewer_other_budget: tuple[int, float] = (100, 10.0),
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0) -> None:
         self.sessions = sessions
         self.viewers = viewers
         self.max_viewers = max_viewers
         self.cookie_name = f"bro_console_{secrets.token_hex(4)}"  # per instance: two consoles on one host
         self._names = {"localhost", bind_host.lower()}
         self._logins = TokenBucket(*login_rate)
-        self._viewer_budget = viewer_budget
-        self._viewer_display_budget = viewer_display_budget
+        self._viewer_admissions = TokenBucket(*viewer_admissions)
+        self.refusal_delay_s = refusal_delay_s
+        self._budgets = {"action": viewer_budget, "display": viewer_display_budget, "camera": viewer_camera_budget,
+                         "other": viewer_other_budget}
         self._display_controls: dict[int, frozenset[str]] = {}  # client id -> GUI uuids it may use
         self._lock = threading.Lock()
         self._session_of: "weakref.WeakKeyDictionary[ServerConnection, Session]" = weakref.WeakKeyDictionary()
         self._viewer_connections: set[ServerConnection] = set()
-        self._spent: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
-        self._spent_display: "weakref.WeakKeyDictionary[ServerConnection, list[float]]" = weakref.WeakKeyDictionary()
+        self._open: set[ServerConnection] = set()  # admitted, not yet closed (each has a release task)
+        self._spent: dict[str, dict[ServerConnection, deque[float]]] = {kind: {} for kind in self._budgets}
         self._tasks: set[asyncio.Task[None]] = set()
         self._server: viser.ViserServer | None = None
         self._installed = False
@@ -263,6 +267,10 @@ class WebGuard:
         infra.unregister_handler(_messages.ShareUrlDisconnect)
         for message_class in ACTION_MESSAGES:
             infra.register_handler(message_class, self._count_action)
+        for message_class in CAMERA_MESSAGES:
+            infra.register_handler(message_class, functools.partial(self._count, "camera"))
+        for message_class in OTHER_MESSAGES:
+            infra.register_handler(message_class, functools.partial(self._count, "other"))
         threading.Thread(target=self._expire_sessions, name="console-sessions", daemon=True).start()
         return server
 
@@ -274,22 +282,25 @@ class WebGuard:
         """Limit token-bearing requests (all sources together) by ``bucket`` from now on."""
         self._logins = bucket
 
-    def held(self) -> HeldConnections:
-        """Count what is held for open connections (a leak shows as a count that does not return to 0)."""
-        live = 0 if self._server is None else len(self._server._websock_server._live_connections)
-        with self._lock:
-            return HeldConnections(len(self._viewer_connections), len(self._tasks), len(self._session_of),
-                                   len(self._spent), live)
-
     def _wrap(self, original: Callable[[ServerConnection, Request], Response | None] | None
-              ) -> Callable[[ServerConnection, Request], Response | None]:
-        def process_request(connection: ServerConnection, request: Request) -> Response | None:
+              ) -> Callable[[ServerConnection, Request], Response | None | Awaitable[Response]]:
+        def process_request(connection: ServerConnection, request: Request) -> Response | None | Awaitable[Response]:
             try:
-                return self._handle(connection, request, original)
+                response = self._handle(connection, request, original)
             except Exception as error:  # never a traceback per request
                 LINES.warning("request %s failed: %s", ascii(request.path[:80]), type(error).__name__)
                 return _response(http.HTTPStatus.INTERNAL_SERVER_ERROR, "internal error\n")
+            if response is not None and response.status_code == http.HTTPStatus.SERVICE_UNAVAILABLE:
+                return self._after_delay(response)  # a refused viewer waits: its retries cost the loop less
+            return response
         return process_request
+
+    async def _after_delay(self, response: Response) -> Response:
+        """``response`` after :attr:`refusal_delay_s`: a page that retries as soon as it is refused (a viewer
+        over the cap or the admission rate) then retries once per delay, not as fast as the event loop
+        can refuse it (each handshake is parsed on the loop that reads the operator's E-STOP)."""
+        await asyncio.sleep(self.refusal_delay_s)
+        return response
 
     # ------------------------------------------------------------------ sessions and tabs
     def session_of(self, client_id: int) -> Session | None:
@@ -349,23 +360,45 @@ class WebGuard:
             else:
                 self._display_controls.pop(client_id, None)
 
+    def connection_tables(self) -> dict[str, int]:
+        """How many entries each of the guard's per-connection tables holds (for leak tests: all 0 once every
+        connection has closed)."""
+        with self._lock:
+            tables = {"display_controls": len(self._display_controls), "viewer_connections": len(self._viewer_connections),
+                      "open_connections": len(self._open), "sessions_of": len(self._session_of),
+                      "release_tasks": len(self._tasks)}
+            tables.update({f"spent_{kind}": len(ledger) for kind, ledger in self._spent.items()})
+        tables["viser_live_connections"] = 0 if self._server is None else len(self._server._websock_server._live_connections)
+        return tables
+
     def _count_action(self, client_id: int, message: _messages.Message) -> None:
-        """On the event loop, for every action message: a viewer's count against its budget."""
-        connection = self._connection(client_id)
-        if connection is None or self.session_of(client_id) is not None:
-            return
+        """On the event loop, for every action message: a viewer's count against its budget (the display
+        budget for an update of one of its own display controls)."""
         with self._lock:
             display = (isinstance(message, _messages.GuiUpdateMessage)
                        and message.uuid in self._display_controls.get(client_id, frozenset()))
-        limit, window = self._viewer_display_budget if display else self._viewer_budget
-        ledger = self._spent_display if display else self._spent
+        self._count("display" if display else "action", client_id, message)
+
+    def _count(self, kind: str, client_id: int, _message: _messages.Message) -> None:
+        """On the event loop: one message of budget ``kind`` from ``client_id``; a viewer past the budget
+        (messages in a sliding window) is disconnected."""
+        connection = self._connection(client_id)
+        if connection is None or self.session_of(client_id) is not None:
+            return
+        limit, window = self._budgets[kind]
         now = time.monotonic()
         with self._lock:
-            spent = [t for t in ledger.get(connection, []) if now - t < window] + [now]
-            ledger[connection] = spent
-        if len(spent) == limit + 1:
-            self.events.append(("viewer-budget", str(client_id)))
-            LINES.warning("viewer %s sent %d action messages in %.0f s: disconnected", _peer(connection), limit + 1, window)
+            if connection not in self._open:
+                return  # already released (a message that arrived as it closed)
+            spent = self._spent[kind].setdefault(connection, deque())
+            spent.append(now)
+            while now - spent[0] >= window:
+                spent.popleft()
+            count = len(spent)
+        if count == limit + 1:
+            self.events.append((f"viewer-budget-{kind}" if kind != "action" else "viewer-budget", str(client_id)))
+            LINES.warning("viewer %s sent %d %s messages in %.0f s: disconnected", _peer(connection), limit + 1, kind,
+                          window)
             self._close(connection, CLOSE_VIEWER_BUDGET, "viewers have no controls")
 
     # ------------------------------------------------------------------ requests
@@ -377,9 +410,10 @@ class WebGuard:
         host = hosts[0].lower()
         if request.headers.get("Upgrade", "").lower() == "websocket":
             return self._handshake(connection, request, host)
-        url = urlsplit(request.path)
-        query = parse_qsl(url.query, keep_blank_values=True)
-        path = url.path
+        served = served_file(request.path)
+        query = request_query(request.path)
+        path = "" if served is None else f"/{served}"
+        page = served == PAGE_FILE
         if path == login_page.LOGIN_PATH:
             return _response(http.HTTPStatus.OK, login_page.login_page(dict(query).get("m", "")),
                              "text/html; charset=utf-8", policy=LOGIN_POLICY)
@@ -390,7 +424,7 @@ class WebGuard:
             return _response(http.HTTPStatus.OK, login_page.STYLE, "text/css; charset=utf-8", policy=LOGIN_POLICY)
         if path == login_page.SESSION_PATH:
             return self._typed_login(request)
-        if path in PAGE_PATHS:
+        if page:
             if request.headers.get("Sec-Fetch-Dest", "document") not in ("document", "empty"):
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "frame",
                                     ascii(request.headers.get("Sec-Fetch-Dest", "")[:20]), policy=page_policy(host))
@@ -402,11 +436,11 @@ class WebGuard:
                 return _redirect(_without(query, UNFOLLOWED_PARAMS))
             if not self.viewers and self._cookie_session(request) is None:
                 return _redirect(f"{login_page.LOGIN_PATH}?m=required")
-        if original is None:
+        if original is None or served is None:
             return _response(http.HTTPStatus.NOT_FOUND, "not found\n")
         response = original(connection, request)
         if response is not None:
-            _secure(response.headers, page_policy(host) if path in PAGE_PATHS else LOGIN_POLICY)
+            _secure(response.headers, page_policy(host) if page else LOGIN_POLICY)
         return response
 
     def _handshake(self, connection: ServerConnection, request: Request, host: str) -> Response | None:
@@ -422,25 +456,37 @@ class WebGuard:
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "no-viewers", _peer(connection))
             with self._lock:
                 full = len(self._viewer_connections) >= self.max_viewers
-                if not full:
+                admitted = not full and self._viewer_admissions.take()
+                if admitted:
                     self._viewer_connections.add(connection)
             if full:
                 return self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-cap", _peer(connection))
-            task = asyncio.get_running_loop().create_task(self._release_viewer(connection))
-            self._tasks.add(task)
-            task.add_done_callback(self._tasks.discard)
+            if not admitted:
+                response = self._refuse(http.HTTPStatus.SERVICE_UNAVAILABLE, "viewer-rate", _peer(connection))
+                response.headers["Retry-After"] = str(max(1, round(self._viewer_admissions.wait_s())))
+                return response
         else:
             with self._lock:
                 self._session_of[connection] = session
+        with self._lock:
+            self._open.add(connection)
+        task = asyncio.get_running_loop().create_task(self._release(connection))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
         _GUARDED.add(connection)
         return None
 
-    async def _release_viewer(self, connection: ServerConnection) -> None:
+    async def _release(self, connection: ServerConnection) -> None:
+        """Once ``connection`` has closed (or failed its handshake): drop it from every table of the guard."""
         try:
             await connection.wait_closed()
         finally:
             with self._lock:
+                self._open.discard(connection)
                 self._viewer_connections.discard(connection)
+                self._session_of.pop(connection, None)
+                for ledger in self._spent.values():
+                    ledger.pop(connection, None)
 
     def _cookie_session(self, request: Request) -> Session | None:
         for header in request.headers.get_all("Cookie"):

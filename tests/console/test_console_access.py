@@ -19,7 +19,7 @@ from bro_console.console import web_guard
 from bro_console.console.access import SessionRegistry, TokenBucket
 from bro_console.console.access_probe import CAMERA, connect, demo_console, encode, http_get, login_cookie, until_closed
 from bro_console.console.app import Console
-from bro_console.console.web_guard import HeldConnections, control_id
+from bro_console.console.web_guard import control_id
 from waits import taken_until, wait_until
 
 
@@ -34,7 +34,7 @@ class Clock:
 @pytest.fixture()
 def console():
     commands: queue.Queue = queue.Queue()
-    with demo_console(commands.put, max_viewers=3) as app:
+    with demo_console(commands.put, max_viewers=3, viewer_admissions=(1000.0, 1000.0)) as app:
         yield app, commands
 
 
@@ -143,7 +143,7 @@ def test_websocket_handshakes_origin_subprotocol_and_viewer_cap(console) -> None
         finally:
             for c in held:
                 await c.close()
-        wait_until(lambda: app.guard.held().viewers == 0, 60.0, "the closed viewers' places to be freed")
+        wait_until(lambda: app.guard.connection_tables()["viewer_connections"] == 0, 60.0, "the closed viewers' places to be freed")
         again = await connect(port, register=False)  # a closed viewer frees its place
         await again.close()
         return held
@@ -335,11 +335,7 @@ def test_no_growth_per_connection(console) -> None:
 
     asyncio.run(churn())
     guard = app.guard
-    wait_until(lambda: guard.held().viewers == 0 and guard.held().tasks == 0, what="viewer bookkeeping released")
-    import gc
-
-    gc.collect()
-    assert guard.held() == HeldConnections(viewers=0, tasks=0, sessions=0, budgets=0, live=0)
+    wait_until(lambda: not any(guard.connection_tables().values()), what="guard bookkeeping released")
 
 
 def test_a_viewer_may_step_through_but_any_other_message_still_costs_its_connection(console) -> None:
