@@ -354,6 +354,13 @@ class StepRecord:
         em_iterations: EM iterations the SBHM update ran.
         truth: (N,) int {0, 1}, the simulator's attachment map y_t before the incision (None on a robot).
         truth_visible: (N,) bool, the query points the camera saw (ray cast, arm occluding; None on a robot).
+        q_star_exposed: whether this step's retraction exposed its q* (``executed.q_star_index``), judged
+            from the ensemble's occlusion mask on this step's observation
+            (:func:`bro_console.core.exposure.judge_exposure`); None when no retraction was approved, or
+            in sessions recorded before issue 21.
+        exposure_failures: (k, 3) int64, the exposure failures the loop remembers after this step, rows
+            (q*, plane family index, step) (:class:`bro_console.core.exposure.ExposureMemory`); None in
+            older sessions.
         created_s: when the step finished, seconds since the epoch.
     """
 
@@ -381,6 +388,8 @@ class StepRecord:
     em_iterations: int | None = None
     truth: np.ndarray | None = None
     truth_visible: np.ndarray | None = None
+    q_star_exposed: bool | None = None
+    exposure_failures: np.ndarray | None = None
     created_s: float = field(default_factory=time.time)
 
     def __post_init__(self) -> None:
@@ -452,6 +461,13 @@ class StepRecord:
             object.__setattr__(self, name, _optional_mask(getattr(self, name), f"StepRecord.{name}", n_query, kind))
         if self.truth is not None and not np.isin(self.truth, (0, 1)).all():
             raise ValueError("StepRecord.truth must hold only 0 and 1")
+        if self.q_star_exposed is not None:
+            object.__setattr__(self, "q_star_exposed", bool(self.q_star_exposed))
+        if self.exposure_failures is not None:
+            failures = _array(self.exposure_failures, "StepRecord.exposure_failures", ndim=2, kind="iu")
+            if failures.shape[1] != 3 or (len(failures) and (failures[:, 0].min() < 0 or failures[:, 0].max() >= n_query)):
+                raise ValueError(f"StepRecord.exposure_failures must be (k, 3) rows (q* in [0, {n_query}), kind, step)")
+            object.__setattr__(self, "exposure_failures", failures.astype(np.int64, copy=False))
         if not isinstance(self.acquisition, str):
             raise ValueError(f"StepRecord.acquisition must be a string, got {self.acquisition!r}")
         if self.em_iterations is not None:

@@ -8,6 +8,7 @@ import shlex
 import sys
 
 from bro_console.cli import SEED, integer, real, refuse
+from bro_console.core.exposure import EXPOSURE_POLICIES
 from bro_console.core.retraction import PLANE_FAMILIES
 
 HELP = "run the simulated-dissection study (acquisitions vs random, noise study); CSV, figures, report"
@@ -21,9 +22,10 @@ def _names(text: str) -> tuple[str, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=("quick", "paper"), default=None,
-                        help="quick: < 15 min on 2 cores (6 trials, 12 steps); paper: 30 trials, 20 steps. "
-                             "Flags below override the preset")
+    parser.add_argument("--preset", choices=("quick", "paper", "ours"), default=None,
+                        help="quick: < 15 min on 2 cores (6 trials, 12 steps); paper: 30 trials, 20 steps, the "
+                             "paper's loop; ours: the paper's study with this product's loop (exposure feedback) "
+                             "on the step-0 screen. Flags below override the preset")
     parser.add_argument("--scenes", type=_names, default=None, help="comma list of box,cylinder,ellipsoid or .toml paths")
     parser.add_argument("--trials", type=integer(1), default=None, help="trials per scene (paper 30)")
     parser.add_argument("--steps", type=integer(1), default=None, help="step limit per dissection (paper 20)")
@@ -37,6 +39,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plane-family", choices=PLANE_FAMILIES, default=None,
                         help="retraction planes: centre (the paper's, through the tissue centre; default) or "
                              "free (offset optimised too)")
+    parser.add_argument("--exposure-policy", choices=EXPOSURE_POLICIES, default=None,
+                        help="what the loop does when a retraction did not expose its q*: none (the paper's loop), "
+                             "tabu or margin (see bro_console.core.exposure)")
+    parser.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
+                        help="compare on the step-0 screen: the first --trials candidates whose step 0 leaves a "
+                             "disc attached (on in the ours preset)")
+    parser.add_argument("--screen-folder", default=None,
+                        help="where the step-0 screen is kept (default --out); studies with the same step-0 "
+                             "settings can share one")
+    parser.add_argument("--max-candidates", type=integer(1), default=None,
+                        help="screen at most this many candidate trials per scene (default 400)")
     parser.add_argument("--out", default="results", help="results folder; an interrupted run there is resumed")
     parser.add_argument("--ray-address", default=None,
                         help="run trials as Ray tasks on this cluster (auto | HOST:PORT); default: local process pool")
@@ -73,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         "scenes": args.scenes, "trials": args.trials, "steps": args.steps, "methods": args.acq, "seed": args.seed,
         "noise_study": args.noise_study, "mc_samples": args.mc_samples, "em_iterations": args.em_iterations,
         "plane_samples": args.plane_samples, "plane_family": args.plane_family,
+        "exposure_policy": args.exposure_policy, "screen": args.screen,
     }
     if args.ray_address is not None:
         refuse(args, ("workers",), "with --ray-address (the cluster schedules the trials)")
@@ -92,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
             backend="process" if args.ray_address is None else "ray",
             workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress,
             command=shlex.join(["bro-console", *sys.argv[1:]]), time_budget_s=args.time_budget_s,
+            screen_folder=args.screen_folder,
+            **({} if args.max_candidates is None else {"max_candidates": args.max_candidates}),
         )
     except (ValueError, FileNotFoundError) as error:
         print(f"bro-console experiment: {error}", file=sys.stderr)

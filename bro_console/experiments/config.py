@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, PAPER_ACQUISITIONS
+from bro_console.core.exposure import EXPOSURE_POLICIES
 from bro_console.core.retraction import PLANE_FAMILIES
 
 NOISE_METHOD = "noise"
@@ -101,6 +102,11 @@ class ExperimentConfig:
         plane_samples: candidate retraction planes per step (loop default 2000).
         plane_family: retraction planes, "centre" (the paper's half-planes through the tissue centre) or
             "free" (the offset optimised too); see :mod:`bro_console.core.retraction`.
+        exposure_policy: the loop's exposure feedback (:mod:`bro_console.core.exposure`): "none" (the
+            paper's loop), "tabu" or "margin".
+        screen: compare the methods on the step-0 screen (:mod:`bro_console.experiments.screen`): the
+            trials are the first ``trials`` candidates whose step 0 leaves a disc attached, not trials
+            0 .. trials - 1.
     """
 
     scenes: tuple[str, ...] = PAPER_SCENES
@@ -114,6 +120,8 @@ class ExperimentConfig:
     em_iterations: int = 20
     plane_samples: int = 2000
     plane_family: str = "centre"
+    exposure_policy: str = "none"
+    screen: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "scenes", tuple(self.scenes))
@@ -133,6 +141,8 @@ class ExperimentConfig:
             raise ValueError("mc_samples must be >= 2, em_iterations and plane_samples >= 1")
         if self.plane_family not in PLANE_FAMILIES:
             raise ValueError(f"plane_family must be one of {PLANE_FAMILIES}, got {self.plane_family!r}")
+        if self.exposure_policy not in EXPOSURE_POLICIES:
+            raise ValueError(f"exposure_policy must be one of {EXPOSURE_POLICIES}, got {self.exposure_policy!r}")
 
     @property
     def all_methods(self) -> tuple[str, ...]:
@@ -144,13 +154,18 @@ class ExperimentConfig:
         key = zlib.crc32(Path(scene).stem.encode())
         return int(np.random.SeedSequence([self.seed, key, trial]).generate_state(1, np.uint32)[0])
 
-    def units(self) -> list["TrialUnit"]:
+    def units(self, trials: dict[str, list[int]] | None = None) -> list["TrialUnit"]:
         """Every (scene, trial, method) dissection, trial-major (a study cut short by a time budget
-        still covers every scene and method with its first trials)."""
+        still covers every scene and method with its first trials).
+
+        Args:
+            trials: the trial indices of each scene (the screen's eligible ones); default 0 .. trials - 1.
+        """
+        chosen = {scene: list(range(self.trials)) for scene in self.scenes} if trials is None else trials
         return [
-            TrialUnit(scene, trial, method, self.trial_seed(scene, trial), self)
-            for trial in range(self.trials)
-            for scene in self.scenes
+            TrialUnit(scene, chosen[scene][rank], method, self.trial_seed(scene, chosen[scene][rank]), self)
+            for rank in range(max((len(v) for v in chosen.values()), default=0))
+            for scene in self.scenes if rank < len(chosen.get(scene, []))
             for method in self.all_methods
         ]
 
@@ -160,8 +175,9 @@ class ExperimentConfig:
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "ExperimentConfig":
         """Inverse of :meth:`to_json`. Studies stored before ``plane_family`` existed were run with
-        free-offset planes, so a missing ``plane_family`` reads as "free"."""
-        return cls(**{"plane_family": "free", **data})
+        free-offset planes, so a missing ``plane_family`` reads as "free"; those before issue 21 had no
+        exposure feedback and no screen."""
+        return cls(**{"plane_family": "free", "exposure_policy": "none", "screen": False, **data})
 
 
 @dataclass(frozen=True)
@@ -191,6 +207,7 @@ class TrialUnit:
             em_iterations=self.config.em_iterations,
             plane_samples=self.config.plane_samples,
             plane_family=self.config.plane_family,
+            exposure_policy=self.config.exposure_policy,
             max_steps=self.config.steps,
             seed=self.seed,
         )
@@ -201,6 +218,9 @@ PRESETS: dict[str, ExperimentConfig] = {
     # not to resolve small differences.
     "quick": ExperimentConfig(trials=6, steps=12, mc_samples=200, plane_samples=1000),
     "paper": ExperimentConfig(),
+    # The paper's study run with this product's loop: exposure feedback (issue 21), compared on the
+    # step-0 screen (bro_console.experiments.screen).
+    "ours": ExperimentConfig(exposure_policy="margin", screen=True),
 }
 
 

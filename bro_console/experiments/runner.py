@@ -3,6 +3,7 @@
 Layout of ``out``::
 
     experiment.json       the study (refuses to resume a different one)
+    screen_trials.json    with ``config.screen``: the eligible trials of each scene and where the screen is
     runs.json             every invocation on this folder: command, date, wall time, units run, commit
     trials/<key>.json     one file per finished unit, written as soon as it finishes
     steps.csv             all rows, merged at the end
@@ -16,6 +17,7 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable, Generator, Iterable
 from contextlib import closing
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -26,6 +28,7 @@ from bro_console.experiments.analysis import Study
 from bro_console.experiments.backends import default_workers, run_process_pool, run_ray
 from bro_console.experiments.config import ClassifierSource, ExperimentConfig
 from bro_console.experiments.report import Provenance, build_report
+from bro_console.experiments.screen import DEFAULT_MAX_CANDIDATES, ScreenResult, load_screen, run_screen
 from bro_console.experiments.trial import TrialResult
 from bro_console.experiments.results_io import (
     STEPS_CSV,
@@ -40,6 +43,7 @@ from bro_console.provenance import code_git_commit
 
 BACKENDS = ("process", "ray")
 RUNS_JSON = "runs.json"
+SCREEN_TRIALS_JSON = "screen_trials.json"
 
 
 @dataclass(frozen=True)
@@ -86,9 +90,42 @@ def record_invocation(out: Path, provenance: Provenance, units_run: int) -> list
     return history
 
 
+def screened_trials(config: ExperimentConfig, out: Path) -> dict[str, list[int]] | None:
+    """The trials of each scene a screened study runs (``screen_trials.json``); None without the screen.
+
+    Raises:
+        FileNotFoundError: a screened study whose screen has not been run yet.
+    """
+    if not config.screen:
+        return None
+    path = out / SCREEN_TRIALS_JSON
+    if not path.is_file():
+        raise FileNotFoundError(f"{out} is a screened study but holds no {SCREEN_TRIALS_JSON} (run it first)")
+    return {scene: list(trials) for scene, trials in json.loads(path.read_text())["trials"].items()}
+
+
+def study_screen(config: ExperimentConfig, out: Path) -> ScreenResult | None:
+    """The screen a screened study in ``out`` used (None without the screen)."""
+    if not config.screen:
+        return None
+    folder = Path(json.loads((out / SCREEN_TRIALS_JSON).read_text())["screen_folder"])
+    return load_screen(folder, config.scenes, config)
+
+
+def _screen(config: ExperimentConfig, out: Path, source: ClassifierSource, run: Callable[[list], Iterable[TrialResult]],
+            screen_folder: Path | None, max_candidates: int) -> None:
+    """Run (or resume) the step-0 screen and write ``screen_trials.json``."""
+    folder = (screen_folder or out).resolve()
+    screen = run_screen(config, folder, source, run, max_candidates)
+    trials = {scene: screen.eligible(scene, config.trials) for scene in config.scenes}
+    candidates = {scene: screen.candidates_used(scene, config.trials) for scene in config.scenes}
+    write_atomic(out / SCREEN_TRIALS_JSON, json.dumps({"screen_folder": str(folder), "trials": trials,
+                                                       "candidates": candidates}, indent=1) + "\n")
+
+
 def folder_study(config: ExperimentConfig, out: Path, finished: dict[str, TrialResult] | None = None) -> Study:
     """The :class:`Study` of the units of ``config`` finished in ``out`` (``finished``: already loaded)."""
-    units = config.units()
+    units = config.units(screened_trials(config, out))
     finished = load_trials(out, units) if finished is None else finished
     rows = [row for unit in units if unit.key in finished for row in finished[unit.key].rows]
     complete = {(u.scene, u.trial, u.method) for u in units if u.key in finished and finished[u.key].status == "ok"}
@@ -105,6 +142,8 @@ def run_experiment(
     progress: bool = True,
     command: str = "(python API)",
     time_budget_s: float | None = None,
+    screen_folder: str | Path | None = None,
+    max_candidates: int = DEFAULT_MAX_CANDIDATES,
 ) -> ExperimentOutputs:
     """Run every unit of ``config`` not yet finished in ``out``, then merge, plot and report.
 
@@ -120,6 +159,9 @@ def run_experiment(
         time_budget_s: stop collecting results after this many seconds (units in flight finish, the rest
             are cancelled) and report on the finished units; a later call resumes. 0 = only re-merge and
             report what ``out`` holds.
+        screen_folder: with ``config.screen``, where the step-0 screen is kept (default ``out``; a folder
+            shared by studies with the same step-0 settings screens once for all of them).
+        max_candidates: with ``config.screen``, at most this many candidate trials per scene.
 
     Raises:
         ValueError: bad backend or workers, or ``out`` holds a different study.
@@ -135,18 +177,24 @@ def run_experiment(
     source.check()
     out = Path(out)
     pin_study(out, config, source)
-    units = config.units()
+    if backend == "ray":
+        def run(units: list) -> Generator[TrialResult, None, None]:
+            return run_ray(units, source, ray_address)
+        backend_text = f"Ray tasks (address {ray_address or 'local'})"
+    else:
+        pool_size = default_workers() if workers is None else workers
+
+        def run(units: list) -> Generator[TrialResult, None, None]:
+            return run_process_pool(units, source, pool_size)
+        backend_text = f"local process pool ({pool_size} workers)"
+    if config.screen and time_budget_s != 0:
+        _screen(config, out, source, run, None if screen_folder is None else Path(screen_folder), max_candidates)
+    units = config.units(screened_trials(config, out))
     pending = [u for u in units if not trial_path(out, u).is_file()]
     resumed = len(units) - len(pending)
     if time_budget_s == 0:
         pending = []
-    if backend == "ray":
-        results = run_ray(pending, source, ray_address)
-        backend_text = f"Ray tasks (address {ray_address or 'local'})"
-    else:
-        workers = default_workers() if workers is None else workers
-        results = run_process_pool(pending, source, workers)
-        backend_text = f"local process pool ({workers} workers)"
+    results = run(pending)
     by_key = {u.key: u for u in pending}
     from tqdm import tqdm
 
@@ -169,7 +217,7 @@ def _write_outputs(
     config: ExperimentConfig, out: Path, source: ClassifierSource, backend_text: str, command: str,
     start: float, units_run: int, resumed: int,
 ) -> ExperimentOutputs:
-    units = config.units()
+    units = config.units(screened_trials(config, out))
     finished = load_trials(out, units)
     rows = [row for unit in units if unit.key in finished for row in finished[unit.key].rows]
     steps_csv = out / STEPS_CSV

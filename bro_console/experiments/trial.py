@@ -30,7 +30,12 @@ exist but none lies in S (no positive to rank).
   candidates;
 * ``q_star``: index of the query point q* the acquisition chose at t from the updated map (the next
   retraction's), -1 at the last step (nothing proposed);
-* ``discs_left``, ``seconds`` (the step's summed stage timings), ``visible_points`` (|V_c|).
+* ``discs_left``, ``seconds`` (the step's summed stage timings), ``visible_points`` (|V_c|);
+* ``retraction_q_star``: the q* this step's retraction targeted (the previous row's ``q_star``; step 0's is
+  the random initial one), -1 when none was executed;
+* ``q_star_exposed``: the loop's own judgement whether that retraction exposed it (1 / 0; -1 unknown):
+  q* in V_c on this step's observation (:func:`bro_console.core.exposure.judge_exposure`);
+  ``q_star_exposed_truth``: the same by the ray cast, q* in V_r (what scores the judgement).
 
 A dissection that ends early because nothing is attached is padded to ``steps`` rows with every AUPRC 1.0
 (the paper's convention for "nothing attached") and ``carried = 1``, so trials average over equal lengths.
@@ -92,6 +97,9 @@ class StepRow:
     member_fp: int
     member_fn: int
     carried: int
+    retraction_q_star: int = -1
+    q_star_exposed: int = -1
+    q_star_exposed_truth: int = -1
 
 
 COLUMNS = tuple(f.name for f in fields(StepRow))
@@ -101,7 +109,8 @@ _ADDED_IN_ISSUE_16 = ("auprc_visible_truth", "auprc_raw_truth", "auprc_raw_soft_
 
 def upgrade_row(data: dict[str, Any]) -> dict[str, Any]:
     """A row stored before issue 16 in today's columns: its ``auprc_raw`` was the soft score, so it moves
-    to ``auprc_raw_soft``; the columns it never measured are NaN (``q_star`` -1). Newer rows pass unchanged."""
+    to ``auprc_raw_soft``; the columns it never measured are NaN (``q_star`` -1). Rows stored before issue
+    21 have no exposure columns: they read -1 (unknown). Newer rows pass unchanged."""
     if "auprc_raw_soft" in data:
         return data
     return {**data, **{name: math.nan for name in _ADDED_IN_ISSUE_16}, "auprc_raw_soft": data["auprc_raw"],
@@ -186,6 +195,10 @@ def step_row(unit: TrialUnit, record: Any) -> StepRow:
         q_star=-1 if q_star is None else int(q_star),
         seconds=record.total_seconds, visible_points=int(visible.sum()),
         member_tp=tp, member_fp=fp, member_fn=fn, carried=0,
+        retraction_q_star=-1 if record.executed is None else record.executed.q_star_index,
+        q_star_exposed=-1 if record.q_star_exposed is None else int(record.q_star_exposed),
+        q_star_exposed_truth=-1 if record.executed is None or record.q_star_exposed is None
+        else int(truth_visible[record.executed.q_star_index]),
     )
 
 

@@ -42,6 +42,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bro_console.core.acquisition import acquisition_spec
+from bro_console.core.exposure import ExposureMemory
 from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
@@ -112,6 +113,7 @@ class CommittedState:
         last_record: the last committed step's record, or None.
         next_retraction: the proposal of the next step, or None when finished.
         finished: nothing attached, stopped by the operator, or the step limit reached.
+        exposure: the retractions that recently failed to expose their q* (issue 21), for the next proposal.
     """
 
     step_index: int
@@ -120,6 +122,7 @@ class CommittedState:
     last_record: StepRecord | None
     next_retraction: RetractionProposal | None
     finished: bool
+    exposure: ExposureMemory = ExposureMemory()
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,7 +245,8 @@ class DissectionLoop:
         finished = last.proposal.acquisition_index is None
         loop._committed = CommittedState(
             last.index + 1, SBHM.from_dict(last.sbhm_state), np.asarray(last.cut, dtype=bool), last,
-            None if finished else loop._proposal_from_record(last), finished)
+            None if finished else loop._proposal_from_record(last), finished,
+            ExposureMemory.from_array(last.exposure_failures))
         loop._shared.update(step_index=last.index + 1, finished=finished)
         return loop
 
@@ -586,6 +590,10 @@ class DissectionLoop:
             classification = stages.classify(self.classifier, observation.cloud, q,
                                              [settings.seed, t, _PURPOSE["classify"]])
         data = classification.data
+        exposed, exposure = None, committed.exposure.after(None, t + 1, settings.exposure.memory_steps)
+        if gate.decision.kind == "approve":
+            exposed, exposure = stages.judge(classification, retraction, t, self.tissue_centre, committed.exposure,
+                                             settings)
         with threadpool_limits(settings.blas_threads):
             with timer.stage("update", "updating"):
                 update = stages.update_map(committed.sbhm, data, settings)
@@ -626,12 +634,13 @@ class DissectionLoop:
             else:
                 proposed = stages.propose_next(acquisition, posterior, q, settings, self.tissue_centre,
                                                _step_rng(settings.seed, t, "acquire"),
-                                               _step_rng(settings.seed, t + 1, "plan"))
+                                               _step_rng(settings.seed, t + 1, "plan"), exposure)
         record = self._record(t, observation, classification, update, posterior, proposed_incision, proposed,
                               planned_retraction, retraction, performed, decisions, timer.seconds, metrics,
                               None if outcome is None or not outcome.performed else incision.indices, cut,
                               acquisition, truth)
-        return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
+        record = replace(record, q_star_exposed=exposed, exposure_failures=exposure.as_array())
+        return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished, exposure)
 
     def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
                 update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,

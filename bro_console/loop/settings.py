@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.core.exposure import ExposurePolicy
 from bro_console.core.incision import PRESETS, IncisionRule
 from bro_console.core.retraction import PLANE_FAMILIES
 
@@ -33,6 +34,10 @@ class LoopSettings:
         plane_family: "centre" (the paper's planes through the tissue centre, optimising the direction
             only) or "free" (the offset is optimised too; an extension); see
             :mod:`bro_console.core.retraction`.
+        exposure_policy: what the loop does when a retraction did not expose its q* (issue 21;
+            :mod:`bro_console.core.exposure`): "none" (the paper's loop), "tabu" or "margin".
+        exposure_margin_m, exposure_radius_m, exposure_memory_steps: the policy's parameters
+            (:class:`~bro_console.core.exposure.ExposurePolicy`).
         max_steps: step limit (paper: 20).
         confirm_empty_incisions: open the incision gate even when there is no candidate (so an operator
             can add cuts by hand); by default such a gate is skipped and recorded as skipped.
@@ -59,6 +64,10 @@ class LoopSettings:
     mc_samples: int = 500
     plane_samples: int = 2000
     plane_family: str = "centre"
+    exposure_policy: str = "margin"
+    exposure_margin_m: float = 0.02
+    exposure_radius_m: float = 0.01
+    exposure_memory_steps: int = 5
     max_steps: int = 20
     confirm_empty_incisions: bool = False
     blas_threads: int | None = 1
@@ -84,6 +93,16 @@ class LoopSettings:
         for ok, message in checks:
             if not ok:
                 raise ValueError(f"LoopSettings: {message}")
+        try:
+            self.exposure
+        except ValueError as error:
+            raise ValueError(f"LoopSettings: {error}") from None
+
+    @property
+    def exposure(self) -> ExposurePolicy:
+        """The exposure policy of these settings."""
+        return ExposurePolicy(self.exposure_policy, self.plane_family, self.exposure_margin_m,
+                              self.exposure_radius_m, self.exposure_memory_steps)
 
     @property
     def incision_rule(self) -> IncisionRule:
@@ -99,10 +118,11 @@ class LoopSettings:
         """Inverse of :meth:`to_json`; unknown keys are refused with their names.
 
         Settings stored before ``plane_family`` existed were run with free-offset planes, so a missing
-        ``plane_family`` reads as "free" (a resumed old session plans as it did).
+        ``plane_family`` reads as "free" (a resumed old session plans as it did); those stored before
+        ``exposure_policy`` ran without exposure feedback ("none").
         """
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"LoopSettings: unknown settings {unknown}")
-        return cls(**{"plane_family": "free", **data})
+        return cls(**{"plane_family": "free", "exposure_policy": "none", **data})

@@ -19,6 +19,15 @@ import numpy as np
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
 from bro_console.core.acquisition import acquisition_values, select_acquisition_point
+from bro_console.core.exposure import (
+    PAPER_CLEARANCE_M,
+    ExposureFailure,
+    ExposureMemory,
+    allowed_points,
+    judge_exposure,
+    kind_for,
+    plane_kind,
+)
 from bro_console.core.incision import IncisionRule, candidates_with_rule
 from bro_console.core.metrics import auprc
 from bro_console.core.retraction import plan_retraction
@@ -213,17 +222,40 @@ def measure(truth: GroundTruth | None, after: GroundTruth | None, posterior: Pos
 
 
 def plan(query_points: np.ndarray, p_attached: np.ndarray, q_star: int, settings: LoopSettings,
-         tissue_centre: np.ndarray, rng: np.random.Generator) -> RetractionProposal:
-    """The retraction proposal exposing ``q_star``: the planner's plane of the settings' family."""
-    result = plan_retraction(query_points, p_attached, q_star, settings.plane_samples, rng,
-                             family=settings.plane_family, centre=tissue_centre)
+         tissue_centre: np.ndarray, rng: np.random.Generator,
+         memory: ExposureMemory | None = None) -> RetractionProposal:
+    """The retraction proposal exposing ``q_star``. Without ``memory`` (step 0, the paper's initial
+    retraction): the planner's plane of the settings' family with the paper's clearance. With it: the
+    kind and clearance of the settings' exposure policy (:mod:`bro_console.core.exposure`)."""
+    policy = settings.exposure
+    if memory is None:
+        family, clearance = settings.plane_family, PAPER_CLEARANCE_M
+    else:
+        family = kind_for(query_points, q_star, memory, policy, tissue_centre)
+        clearance = policy.clearance_m
+    result = plan_retraction(query_points, p_attached, q_star, settings.plane_samples, rng, clearance_m=clearance,
+                             family=family, centre=tissue_centre)
     return RetractionProposal(q_star, result.plane, result.lifted_mask, result.cost)
+
+
+def judge(classification: Classification, retraction: RetractionProposal, step: int, tissue_centre: np.ndarray,
+          memory: ExposureMemory, settings: LoopSettings) -> tuple[bool, ExposureMemory]:
+    """Whether the executed retraction exposed its q* (the ensemble's occlusion mask on this step's
+    observation, :func:`~bro_console.core.exposure.judge_exposure`) and the memory for step ``step + 1``
+    (this failure added, old ones forgotten)."""
+    exposed = judge_exposure(classification.data.mean_proba[:, 2], retraction.q_star_index)
+    failure = None if exposed else ExposureFailure(retraction.q_star_index,
+                                                   plane_kind(retraction.plane, tissue_centre), step)
+    return exposed, memory.after(failure, step + 1, settings.exposure.memory_steps)
 
 
 def propose_next(acquisition: str, posterior: Posterior, query_points: np.ndarray, settings: LoopSettings,
                  tissue_centre: np.ndarray, acquire_rng: np.random.Generator,
-                 plan_rng: np.random.Generator) -> NextProposal:
-    """q*_{t+1} = argmax of the acquisition function and the plane that exposes it (paper Sec. BRO)."""
-    q_star = select_acquisition_point(acquisition, posterior.mu, posterior.cov, acquire_rng, eps=settings.eps)
+                 plan_rng: np.random.Generator, memory: ExposureMemory = ExposureMemory()) -> NextProposal:
+    """q*_{t+1} = argmax of the acquisition function over the points the exposure policy allows, and the
+    plane that exposes it (paper Sec. BRO; the policy "none" allows every point, as the paper)."""
+    allowed = allowed_points(query_points, memory, settings.exposure, tissue_centre)
+    q_star = select_acquisition_point(acquisition, posterior.mu, posterior.cov, acquire_rng, eps=settings.eps,
+                                      allowed=allowed)
     values = acquisition_values(acquisition, posterior.mu, posterior.cov, settings.eps)
-    return NextProposal(plan(query_points, posterior.mu, q_star, settings, tissue_centre, plan_rng), values)
+    return NextProposal(plan(query_points, posterior.mu, q_star, settings, tissue_centre, plan_rng, memory), values)

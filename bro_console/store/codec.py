@@ -118,6 +118,10 @@ def step_arrays(record: StepRecord) -> dict[str, np.ndarray]:
         arrays["executed.incision"] = record.executed_incision
     if record.em_iterations is not None:
         arrays["em_iterations"] = np.array([record.em_iterations], np.int64)
+    if record.q_star_exposed is not None:
+        arrays["executed.q_star_exposed"] = np.array([record.q_star_exposed])
+    if record.exposure_failures is not None:
+        arrays["exposure.failures"] = record.exposure_failures
     return arrays
 
 
@@ -156,6 +160,7 @@ def step_details(record: StepRecord) -> dict[str, Any]:
     executed = retraction(record.executed)
     if executed is not None and record.executed is not None:
         executed["performed"] = record.executed.performed
+        executed["q_star_exposed"] = record.q_star_exposed
     plane = record.proposal.plane
     return {
         "planned_retraction": retraction(record.planned),
@@ -227,5 +232,7 @@ def record_from_row(row: dict[str, Any]) -> StepRecord:
         em_iterations=None if (em := _detail(arrays, "em_iterations")) is None else int(em[0]),
         truth=_detail(arrays, "truth"),
         truth_visible=_detail(arrays, "truth_visible"),
+        q_star_exposed=None if (seen := arrays.get("executed.q_star_exposed")) is None else bool(seen[0]),
+        exposure_failures=arrays.get("exposure.failures"),
         created_s=row["created_s"],
     )
