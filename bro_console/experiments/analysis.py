@@ -12,6 +12,14 @@ Per-trial summaries (one number per (scene, trial, method)):
   at that step / any original disc) over all candidates, pooled over the trial's steps,
   sum_t a_t k_t / sum_t k_t with k_t candidates and accuracy a_t at step t (NaN when the trial proposed
   no candidate);
+* ``unfinished``: 1 - ``cleared``; ``steps_to_clear``: ``steps_used`` of a cleared trial (NaN if not);
+* ``stalled`` (issue 21): 1 if the trial has a stall, 3 or more consecutive steps whose retractions targeted
+  the same q* and none of which exposed it by the ray cast (:func:`stall_count`); ``repeated``: 1 if some
+  q* was the target of 3 or more consecutive retractions, exposed or not (the issue-21 audit's count,
+  which rows without exposure columns also allow);
+* ``exposure_rate``: the fraction of the retractions of steps 1, 2, ... (chosen by the method; step 0's is
+  the shared random one) that exposed their q* by the ray cast; ``judged_exposure_rate``: the same by the
+  loop's own judgement; ``judgement_agreement``: the fraction where the two agree (NaN without such steps);
 * the noise study's :data:`NOISE_SCORES` (e.g. ``sbhm_visible``, ``raw_visible``): the mean over steps of
   one AUPRC column (``steps.csv``, see :mod:`bro_console.experiments.trial`), over the steps where it is
   defined and the dissection was still running (carried-forward steps would add the same 1.0 to both);
@@ -185,6 +193,39 @@ class Study:
         return precision, recall
 
 
+STALL_LENGTH = 3
+
+
+def stall_count(targets: Sequence[int], exposed: Sequence[int], length: int = STALL_LENGTH) -> int:
+    """Runs of at least ``length`` consecutive steps whose retraction targeted the same q* (>= 0) and did
+    not expose it (``exposed`` 0; 1 exposed, -1 unknown both end a run). Pass ``exposed`` all 0 to count
+    repeated targets regardless of exposure."""
+    runs = current = 0
+    previous = None
+    for target, seen in zip(targets, exposed):
+        if target < 0 or seen != 0:
+            current, previous = 0, None
+            continue
+        current = current + 1 if target == previous else 1
+        previous = target
+        runs += int(current == length)
+    return runs
+
+
+def _exposure(rows: list[StepRow], metric: str) -> float:
+    steps = [r for r in rows if not r.carried and r.step > 0 and r.q_star_exposed_truth >= 0 and r.q_star_exposed >= 0]
+    if not steps:
+        return math.nan
+    if metric == "exposure_rate":
+        return float(np.mean([r.q_star_exposed_truth for r in steps]))
+    if metric == "judged_exposure_rate":
+        return float(np.mean([r.q_star_exposed for r in steps]))
+    return float(np.mean([r.q_star_exposed == r.q_star_exposed_truth for r in steps]))
+
+
+EXPOSURE_METRICS = ("exposure_rate", "judged_exposure_rate", "judgement_agreement")
+
+
 def _summary(rows: list[StepRow], metric: str) -> float:
     if metric == "mean_auprc":
         return float(np.mean([r.auprc for r in rows]))
@@ -196,6 +237,18 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         return float(sum(1 for r in rows if not r.carried))
     if metric == "cleared":
         return float(rows[-1].discs_left == 0)
+    if metric == "unfinished":
+        return float(rows[-1].discs_left > 0)
+    if metric == "steps_to_clear":
+        return float(sum(1 for r in rows if not r.carried)) if rows[-1].discs_left == 0 else math.nan
+    running = [r for r in rows if not r.carried]
+    if metric == "stalled":
+        return float(stall_count([r.retraction_q_star for r in running], [r.q_star_exposed_truth for r in running]) > 0)
+    if metric == "repeated":
+        targets = [running[0].retraction_q_star] + [r.q_star for r in running[:-1]] if running else []
+        return float(stall_count(targets, [0] * len(targets)) > 0)
+    if metric in EXPOSURE_METRICS:
+        return _exposure(rows, metric)
     if metric in NOISE_SCORES:
         values = [getattr(r, NOISE_SCORES[metric]) for r in rows if not r.carried]
         values = [v for v in values if np.isfinite(v)]
@@ -205,5 +258,6 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         if not cut or any(not np.isfinite(a) for a, _ in cut):
             return math.nan
         return float(sum(a * n for a, n in cut) / sum(n for _, n in cut))
-    raise ValueError(f"metric must be mean_auprc, first_auprc, final_auprc, steps_used, cleared, one of {ACCURACY_COLUMNS} or "
+    raise ValueError(f"metric must be mean_auprc, first_auprc, final_auprc, steps_used, cleared, unfinished, "
+                     f"steps_to_clear, stalled, repeated, one of {EXPOSURE_METRICS}, one of {ACCURACY_COLUMNS} or "
                      f"one of {tuple(NOISE_SCORES)}, got {metric!r}")

@@ -32,7 +32,8 @@ from bro_console.experiments.report import format_interval, format_number, verdi
 from bro_console.experiments.results_io import read_study_config
 from bro_console.experiments.runner import folder_study
 
-COMPARED_METRICS = ("first_auprc", "mean_auprc", "final_auprc", "incision_accuracy", "incision_accuracy_any_disc", "steps_used")
+COMPARED_METRICS = ("first_auprc", "mean_auprc", "final_auprc", "incision_accuracy", "incision_accuracy_any_disc", "steps_used",
+                    "unfinished", "stalled", "exposure_rate")
 NOISE_METRICS = ("sbhm_visible", "sbhm_truth", "raw_visible")
 _DIRECTION = {"better": "A higher", "worse": "A lower"}  # a higher steps_used is not "better"
 

@@ -132,6 +132,20 @@ def folder_study(config: ExperimentConfig, out: Path, finished: dict[str, TrialR
     return Study(rows, config.steps, complete)
 
 
+def _issue21_sections(config: ExperimentConfig, out: Path, study: Study, rows: list,
+                      finished: dict[str, TrialResult]) -> list[str]:
+    """The report's screen (screened studies only) and exposure sections."""
+    from bro_console.experiments.screen_report import exposure_section, screen_section, unconditional_study
+
+    lines = exposure_section(study, [m for m in config.methods if m in study.methods], config)
+    screen = study_screen(config, out)
+    if screen is not None:
+        units = config.units(screened_trials(config, out))
+        complete = {(u.scene, u.trial, u.method) for u in units if u.key in finished and finished[u.key].status == "ok"}
+        lines = screen_section(study, unconditional_study(rows, complete, config, screen), config, screen) + lines
+    return lines
+
+
 def run_experiment(
     config: ExperimentConfig,
     out: str | Path,
@@ -239,6 +253,7 @@ def _write_outputs(
     )
     history = record_invocation(out, provenance, units_run)
     text = build_report(study, config, source, provenance, {k: p.name for k, p in paths.items()}, failures, history)
+    text += "\n".join(_issue21_sections(config, out, study, rows, finished)) + "\n"
     report = out / "report.md"
     write_atomic(report, text)
     return ExperimentOutputs(steps_csv, report, tuple(paths.values()), units_run, resumed, failures, wall_s)
