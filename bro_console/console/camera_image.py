@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
-from bro_console.console.palette import CANDIDATE_MAGENTA, GOLD, RGB, TOOL_CYAN
+from bro_console.console.palette import CANDIDATE_MAGENTA, GOLD, MISSED_ORANGE, RGB, TOOL_CYAN
 
 
 def project(frame: RGBDFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +74,7 @@ def crop_box(frame: RGBDFrame, region: np.ndarray, margin: float = 0.25) -> tupl
 
 def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q_star: np.ndarray | None = None,
                         candidates: np.ndarray | None = None, tool_tip_uv: tuple[float, float] | None = None,
-                        min_width: int = 320) -> tuple[np.ndarray, np.ndarray]:
+                        missed_q_star: np.ndarray | None = None, min_width: int = 320) -> tuple[np.ndarray, np.ndarray]:
     """The camera panel's RGB image (q* as a gold ring, the candidates as magenta dots) and its depth image
     colour-mapped, both cropped to ``region``'s projection (the tissue) and upscaled (nearest) to at
     least ``min_width`` pixels wide.
@@ -85,6 +85,8 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q
         q_star: (3,) metres, scene frame, or None.
         candidates: (k, 3) metres, scene frame, or None.
         tool_tip_uv: pixel of the tool tip as the registration predicts it (a cyan cross), or None.
+        missed_q_star: (3,) metres, scene frame: the q* the last retraction did not expose (an orange
+            diagonal cross), or None.
 
     Returns:
         rgb (h, w, 3) uint8, depth (h, w, 3) uint8.
@@ -106,10 +108,24 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, q
             centre = (uv[0] - offset + 0.5) * zoom
             _disc(rgb, centre, 4.0 * zoom + 3.0, GOLD, ring=True)
             _disc(rgb, centre, 0.8 * zoom + 1.0, GOLD)
+    if missed_q_star is not None:
+        uv, inside = project(frame, np.asarray(missed_q_star)[None])
+        if inside[0]:
+            _diagonal_cross(rgb, (uv[0] - offset + 0.5) * zoom, 4.0 * zoom + 3.0, MISSED_ORANGE)
     if tool_tip_uv is not None:
         centre = (np.asarray(tool_tip_uv, dtype=np.float64) - offset + 0.5) * zoom
         _cross(rgb, centre, 5.0 * zoom + 3.0, TOOL_CYAN)
     return np.ascontiguousarray(rgb), np.ascontiguousarray(depth)
+
+
+def _diagonal_cross(image: np.ndarray, centre: np.ndarray, half: float, color: RGB) -> None:
+    """An X of half-width ``half`` pixels, two pixels thick."""
+    h, w = image.shape[:2]
+    steps = np.arange(-int(round(half)), int(round(half)) + 1)
+    for du, dv in ((steps, steps), (steps, -steps), (steps + 1, steps), (steps + 1, -steps)):
+        u, v = np.round(centre[0] + du).astype(int), np.round(centre[1] + dv).astype(int)
+        keep = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        image[v[keep], u[keep]] = color
 
 
 def _cross(image: np.ndarray, centre: np.ndarray, half: float, color: RGB) -> None:

@@ -30,6 +30,7 @@ import numpy as np
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
+from bro_console.console.exposure_note import exposure_note
 from bro_console.console.from_record import view_from_record
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.console.registration_view import StartCheck, registration_markdown, start_check, tool_tip_pixel
@@ -207,12 +208,22 @@ class ConsoleController:
             p = self.loop.next_retraction
             view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
                            lifted_mask=p.lifted_mask)
+        view = self._with_exposure_note(view, last, proposal if isinstance(proposal, RetractionProposal)
+                                        else self.loop.next_retraction)
         if snap.executing is not None:  # from approval to release (incision gate included): the executed plan
             view = replace(view, acquisition_index=snap.executing.q_star_index, executing=proposal is None,
                            retraction_plane=snap.executing.plane.as_tuple(), lifted_mask=snap.executing.lifted_mask)
             if proposal is None:
                 view = replace(view, incision_candidates=np.zeros(0, np.int64))
         return self._with_grasp(view)
+
+    def _with_exposure_note(self, view: ConsoleView, last: StepRecord | None,
+                            proposal: RetractionProposal | None) -> ConsoleView:
+        """Say so, on the status line and with the proposal, when the last retraction did not expose q*."""
+        note = exposure_note(last, self.loop.query_points, None if proposal is None else proposal.q_star_index,
+                             None if proposal is None else proposal.plane.as_tuple(), self.loop.tissue_centre,
+                             self.loop.settings.exposure)
+        return replace(view, exposure_note=note, status=f"{view.status}; {note}" if note else view.status)
 
     def _at_decision_time(self, view: ConsoleView, step: int) -> ConsoleView:
         """``view`` with this step's posterior and cloud, once the loop has updated the map with them."""

@@ -108,4 +108,5 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
         arm_links=arm_links, camera=camera, latest_step=latest_step, auprc=record.metrics.auprc,
         discs_left=record.metrics.discs_left, mode=mode, acquisition_function=acquisition,
-        pending_gate=pending_gate, status=status)
+        pending_gate=pending_gate, status=status,
+        missed_q_star=record.executed.q_star_index if record.q_star_exposed is False and record.executed else None)

@@ -88,22 +88,27 @@ class CameraFeed:
             frame, count = self._frame, self._frames
         if frame is None:
             return None
-        q_star = None
+        q_star = missed = None
         candidates = None
         if view is not None:
+            if view.missed_q_star is not None:
+                missed = view.query_points[view.missed_q_star]
             if view.acquisition_index is not None:
                 q_star = view.query_points[view.acquisition_index]
             if len(view.incision_candidates):
                 candidates = view.query_points[view.incision_candidates]
         uv = None if tool_tip is None else tool_tip(frame.intrinsics)
-        key = (count, None if q_star is None else tuple(q_star),
+        key = (count, None if q_star is None else tuple(q_star), None if missed is None else tuple(missed),
                None if candidates is None else candidates.tobytes(), None if uv is None else (round(uv[0]), round(uv[1])))
         if key == self._drawn_key:
             return None
         self._drawn_key = key
         region = None if view is None else view.query_points
-        rgb, depth = camera_panel_images(frame, region=region, q_star=q_star, candidates=candidates, tool_tip_uv=uv)
+        rgb, depth = camera_panel_images(frame, region=region, q_star=q_star, candidates=candidates, tool_tip_uv=uv,
+                                         missed_q_star=missed)
         k = frame.intrinsics
         caption = (f"Frame {count} ({k.width} x {k.height}, cropped to the tissue): q* gold ring, incision "
-                   "candidates magenta. Depth: blue near, red far, black no return.")
+                   "candidates magenta"
+                   + (", orange cross: the q* the last retraction did not expose" if missed is not None else "")
+                   + ". Depth: blue near, red far, black no return.")
         return rgb, depth, caption

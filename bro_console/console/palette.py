@@ -20,6 +20,8 @@ CANDIDATE_MAGENTA: RGB = (255, 0, 255)
 """Incision candidates: the points Approve at an incision gate cuts."""
 CUT_RED: RGB = (150, 0, 30)
 """Rings of the attachment discs already cut."""
+MISSED_ORANGE: RGB = (255, 90, 0)
+"""The q* the last retraction did not expose, in the camera image (a cross)."""
 TOOL_CYAN: RGB = (0, 220, 255)
 """The tool tip where the camera-arm registration puts it, in the camera image (dVRK only)."""
 CLOUD_GREY: RGB = (110, 110, 110)

@@ -312,12 +312,13 @@ def _proposal_text(view: ConsoleView) -> str:
         return (f"**Incision** ({who}): Approve will {action}; Skip cuts nothing. The map shown is this step's, "
                 "updated with the observation just made.")
     if view.pending_gate == "retraction" and view.retraction_plane is not None:
+        note = f"Note: {view.exposure_note[0].upper()}{view.exposure_note[1:]}. " if view.exposure_note else ""
         a, b, c = view.retraction_plane
         angle = math.degrees(math.atan2(b, a))
         lifted = "" if view.lifted_mask is None else f" ({int(np.count_nonzero(view.lifted_mask))} query points)"
         grasp = "the far edge of the blue region" if view.grasp_point is None else \
             f"the tissue at {_mm(view.grasp_point)} (green ball)"
-        return (f"**Retraction** ({who}): Approve will grasp {grasp}, pull it along the green arrow and fold "
+        return (f"{note}**Retraction** ({who}): Approve will grasp {grasp}, pull it along the green arrow and fold "
                 f"the blue region{lifted} up 90 deg about the hinge line at {angle:.1f} deg, offset "
                 f"{c * 1000:.1f} mm, to expose q* (gold star) at {_point_mm(view, view.acquisition_index)}. "
                 "Skip observes without moving.")

@@ -76,6 +76,8 @@ class ConsoleView:
         pending_gate: the gate waiting for the operator ("retraction": q* and the plane; "incision": the
             candidates), or None (nothing to approve: running, autonomous, or a stored step).
         status: one line of status text for every viewer ("step 3: waiting for approval").
+        missed_q_star: index of the q* the last retraction did not expose (issue 21), or None.
+        exposure_note: what the loop does about it, in words ("" when the last retraction exposed q*).
         proposal_id: (gate id, revision) of the pending proposal: what an operator's decision names, so it
             can never apply to another proposal; None when nothing is pending.
         overridden: the pending proposal is an operator's override, not the planner's.
@@ -110,6 +112,8 @@ class ConsoleView:
     acquisition_function: str | None = None
     pending_gate: str | None = None
     status: str = ""
+    missed_q_star: int | None = None
+    exposure_note: str = ""
     proposal_id: tuple[int, int] | None = None
     overridden: bool = False
     executing: bool = False
@@ -150,6 +154,8 @@ class ConsoleView:
                 raise ValueError(f"cloud_colors must have shape ({m}, 3), got {np.shape(self.cloud_colors)}")
         elif self.cloud_colors is not None:
             raise ValueError("cloud_colors given without cloud_points")
+        if self.missed_q_star is not None and not 0 <= self.missed_q_star < n:
+            raise ValueError(f"missed_q_star must be in [0, {n}), got {self.missed_q_star}")
         if self.acquisition_index is not None and not 0 <= self.acquisition_index < n:
             raise ValueError(f"acquisition_index must be in [0, {n}), got {self.acquisition_index}")
         if self.retraction_plane is not None:
