@@ -79,11 +79,13 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
     print(f"session {stored.id}: scene {info.scene}, seed {info.seed}, backend {info.robot_backend}, "
           f"code {info.code_version}@{info.git_commit or '?'}")
     print(f"settings: {json.dumps(info.settings, sort_keys=True)}")
-    print(f"{'step':>4} {'q* done':>7} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} {'points':>7} "
-          f"{'seconds':>8} {'MB':>6}  decisions")
+    print(f"{'step':>4} {'q* done':>7} {'exposed':>7} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} "
+          f"{'points':>7} {'seconds':>8} {'MB':>6}  decisions")
     for s in summaries:
         executed = s.details.get("executed_retraction")
+        exposed = None if executed is None else executed.get("q_star_exposed")
         print(f"{s.index:>4} {'-' if executed is None else executed['q_star']:>7} "
+              f"{'-' if exposed is None else ('yes' if exposed else 'NO'):>7} "
               f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
               f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
               f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")

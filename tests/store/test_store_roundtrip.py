@@ -271,7 +271,8 @@ def test_step_summaries_say_what_each_step_planned_and_executed(tmp_path):
         assert shown["planned_retraction"]["q_star"] == record.planned.q_star_index
         assert shown["executed_retraction"] == {"q_star": record.executed.q_star_index,
                                                 "plane": record.executed.plane.tolist(),
-                                                "performed": record.executed.performed}
+                                                "performed": record.executed.performed,
+                                                "q_star_exposed": record.q_star_exposed}
         assert shown["executed_incision"] == record.executed_incision.tolist()
         assert shown["next_proposal"]["q_star"] == record.proposal.acquisition_index
         assert {k: shown[k] for k in step_details(record)} == step_details(record)
