@@ -14,7 +14,8 @@ Per-trial summaries (one number per (scene, trial, method)):
   no candidate);
 * ``unfinished``: 1 - ``cleared``; ``steps_to_clear``: ``steps_used`` of a cleared trial (NaN if not);
 * ``stalled`` (issue 21): 1 if the trial has a stall, 3 or more consecutive steps whose retractions targeted
-  the same q* and none of which exposed it by the ray cast (:func:`stall_count`); ``repeated``: 1 if some
+  the same q* and none of which exposed it by the ray cast (:func:`stall_count`; NaN for rows stored
+  without exposure columns); ``repeated``: 1 if some
   q* was the target of 3 or more consecutive retractions, exposed or not (the issue-21 audit's count,
   which rows without exposure columns also allow);
 * ``exposure_rate``: the fraction of the retractions of steps 1, 2, ... (chosen by the method; step 0's is
@@ -243,6 +244,8 @@ def _summary(rows: list[StepRow], metric: str) -> float:
         return float(sum(1 for r in rows if not r.carried)) if rows[-1].discs_left == 0 else math.nan
     running = [r for r in rows if not r.carried]
     if metric == "stalled":
+        if any(r.q_star_exposed_truth < 0 for r in running if r.step > 0):
+            return math.nan  # rows without exposure columns (before issue 21): use "repeated"
         return float(stall_count([r.retraction_q_star for r in running], [r.q_star_exposed_truth for r in running]) > 0)
     if metric == "repeated":
         targets = [running[0].retraction_q_star] + [r.q_star for r in running[:-1]] if running else []

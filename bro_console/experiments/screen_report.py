@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from bro_console.experiments.analysis import Study
 from bro_console.experiments.config import ExperimentConfig, TrialUnit
 from bro_console.experiments.report import BASELINE, _paired_table, format_interval, format_number
@@ -77,7 +79,9 @@ def exposure_section(study: Study, methods: Sequence[str], config: ExperimentCon
             n = len(study.trials(scene, method))
             if not n:
                 continue
-            count = lambda metric: int(round(sum(study.trial_values(scene, method, metric).values())))
+            def count(metric: str) -> str:
+                values = [v for v in study.trial_values(scene, method, metric).values() if np.isfinite(v)]
+                return str(int(round(sum(values)))) if values else "n/a"
             lines.append(
                 f"| {Path(scene).stem} | {method} | {n} | {count('stalled')} | {count('repeated')} | "
                 f"{count('unfinished')} | {format_interval(study.summary(scene, method, 'steps_to_clear'))} | "

@@ -45,7 +45,7 @@ def _record(probabilities=PROBABILITIES, q_star=3, accuracy=0.5, any_disc=0.75, 
         metrics=SimpleNamespace(auprc=0.5, discs_left=2, incision_accuracy=accuracy,
                                 incision_accuracy_any_disc=any_disc),
         proposal=SimpleNamespace(acquisition_index=q_star, incision_indices=np.array(candidates, np.int64)),
-        total_seconds=1.5,
+        total_seconds=1.5, executed=SimpleNamespace(q_star_index=6), q_star_exposed=True,
     )
 
 
@@ -56,6 +56,8 @@ def _ap(mask: np.ndarray, scores: np.ndarray) -> float:
 def test_new_columns_match_independent_computations(tiny_config):
     unit = tiny_config.units()[0]
     row = step_row(unit, _record())
+    # The retraction's q* (point 6): judged exposed by the loop, seen by the ray cast too.
+    assert (row.retraction_q_star, row.q_star_exposed, row.q_star_exposed_truth) == (6, 1, int(TRUTH_VISIBLE[6]))
     mean = PROBABILITIES.mean(axis=0)
     hard = np.array([1, 0, 0, 0, 0, 1, 0, 0], float)  # argmax of ``mean`` per point, written out
     assert np.array_equal((mean.argmax(axis=1) == 1).astype(float), hard)
