@@ -20,12 +20,21 @@ def unconditional_study(rows: Sequence[StepRow], complete: set[tuple[str, int, s
                         screen: ScreenResult) -> Study:
     """The paper's design: trials 0 .. ``config.trials`` - 1 of every scene, unscreened. An eligible one
     is the screened study's own dissection; one that step 0 finished is its screen row carried forward
-    at AUPRC 1.0, the same for every method (their paired difference is 0)."""
+    at AUPRC 1.0, the same for every method (their paired difference is 0).
+
+    A study cut short (a time budget) has run only its first eligible trials; then only the candidates
+    before the first eligible trial not complete for every method enter, so that finished-at-step-0 trials
+    are not over-represented."""
     methods = config.methods
-    kept = [r for r in rows if r.trial < config.trials]
     done = set(complete)
+    horizon = {}
     for scene in config.scenes:
-        for entry in screen.first(scene, config.trials):
+        pending = [e.trial for e in screen.first(scene, config.trials)
+                   if e.eligible and not all((scene, e.trial, m) in done for m in methods)]
+        horizon[scene] = min(pending, default=config.trials)
+    kept = [r for r in rows if r.trial < horizon.get(r.scene, 0)]
+    for scene in config.scenes:
+        for entry in screen.first(scene, horizon[scene]):
             if entry.eligible or entry.row is None:
                 continue
             for method in methods:

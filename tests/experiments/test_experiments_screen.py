@@ -77,3 +77,13 @@ def test_the_unconditional_study_carries_trials_finished_at_step_0_identically_f
     values = unconditional.trial_values("box", "ei", "mean_auprc")
     assert math.isclose(values[0], (0.4 + 1.0 + 1.0) / 3)  # its step-0 row, then carried at 1.0
     assert np.isnan(unconditional.trial_values("box", "ei", "stalled")[1])  # no exposure columns
+
+
+def test_a_study_cut_short_leaves_out_the_candidates_after_its_first_unfinished_eligible_trial():
+    config = ExperimentConfig(scenes=("box",), trials=4, steps=3, methods=("ei", "random"))
+    entries = (ScreenEntry(0, _row("box", 0, "random", 0, 0.4)), ScreenEntry(1, _row("box", 1, "random", 2, 0.3)),
+               ScreenEntry(2, _row("box", 2, "random", 1, 0.2)), ScreenEntry(3, _row("box", 3, "random", 0, 0.5)))
+    rows = [replace(_row("box", 1, m, 0, 0.3), step=s) for m in ("ei", "random") for s in range(3)]
+    complete = {("box", 1, "ei"), ("box", 1, "random")}  # trial 2 (eligible) has not run yet
+    study = unconditional_study(rows, complete, config, ScreenResult({"box": entries}))
+    assert study.trials("box", "ei") == [0, 1]  # not trial 3, finished at step 0 but after trial 2
