@@ -30,13 +30,15 @@ Predictive mean (probit approximation, Bishop PRML eq. 4.154; the paper's square
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import blas, cho_solve, cholesky, solve_triangular
+from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import ndtr, ndtri
 
 _ARRAY_KEYS = ("hinge_points", "mean", "precision")
+SOLVERS = ("auto", "data", "weight")
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,15 @@ class SBHMUpdateResult:
         iterations: EM iterations run (E-step followed by M-step).
         max_xi_change: largest |xi_new - xi_old| in the last M-step (inf if no M-step ran).
         converged: True when ``tol`` was given and ``max_xi_change < tol`` stopped the loop.
+        elbo: the evidence lower bound L(xi) of each iteration's E-step posterior (Bishop PRML eq. 10.159,
+            the prior being this update's N(m_{t-1}, S_{t-1})); EM never decreases it. The last entry is
+            the committed posterior's (see ``bound``):
+
+                L = 1/2 ln(|S| / |S_{t-1}|) + 1/2 m^T S^-1 m - 1/2 m_{t-1}^T S_{t-1}^-1 m_{t-1}
+                    + sum_i [ln sigmoid(xi_i) - xi_i / 2 + lambda(xi_i) xi_i^2].
+        mean_norm: ||m|| of each iteration's E-step posterior mean (the weights' growth).
+        bound: L of the committed posterior (the last ``elbo`` entry, except after a rejected
+            extrapolation of the accelerated EM, which falls back to an earlier iterate).
     """
 
     n_observations: int
@@ -56,6 +67,43 @@ class SBHMUpdateResult:
     iterations: int
     max_xi_change: float
     converged: bool
+    elbo: tuple[float, ...] = ()
+    mean_norm: tuple[float, ...] = ()
+    bound: float = float("nan")
+
+
+@dataclass(frozen=True)
+class EMSettings:
+    """How a map is set up and updated: the initial prior and the EM of every update (issue 21).
+
+    Attributes:
+        prior_variance: sigma of the initial prior S_0 = sigma I.
+        max_iterations: EM iterations per update (the budget when ``tol`` is set).
+        tol: stop once max |xi_new - xi_old| < tol; None runs ``max_iterations`` (the paper's method).
+        accelerate: SQUAREM extrapolation of the EM map (same fixed point, fewer iterations).
+        warm_start: start xi from the previous update's values (see :meth:`SBHM.update`).
+    """
+
+    prior_variance: float = 1e4
+    max_iterations: int = 20
+    tol: float | None = None
+    accelerate: bool = False
+    warm_start: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.prior_variance) and self.prior_variance > 0):
+            raise ValueError(f"EMSettings: prior_variance must be positive, got {self.prior_variance}")
+        if self.max_iterations < 1 or (self.tol is not None and not self.tol > 0):
+            raise ValueError("EMSettings: max_iterations must be >= 1 and tol None or positive")
+
+
+EM_PRESETS: dict[str, EMSettings] = {
+    # The paper's method: 20 iterations from xi = 0 under the wide prior of public BHM code; not converged.
+    "paper": EMSettings(),
+    # Converged EM under the prior variance the evidence chooses (docs/results/em_settings.md).
+    "converged": EMSettings(prior_variance=1.0, max_iterations=500, tol=1e-3, accelerate=True),
+}
+"""Named EM settings: ``paper`` reproduces the paper, ``converged`` is ours (issue 21)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,6 +258,94 @@ def with_marginal_variances(cov: np.ndarray, variance: np.ndarray) -> np.ndarray
     return result
 
 
+@dataclass(frozen=True, eq=False)
+class _EMIterate:
+    """One E+M step: the new xi, and the E-step posterior's parts of the bound (see :func:`_bound_constant`)."""
+
+    xi: np.ndarray
+    log_det_ratio: float  # log |S| - log |S_0|
+    rhs_dot_mean: float  # rhs^T m = m^T S^-1 m
+    mean_norm: float  # ||m||
+
+
+class _EMRun:
+    """Book-keeping of one EM run: the trace, the iteration budget and the convergence test."""
+
+    def __init__(self, max_iterations: int, tol: float | None) -> None:
+        self.max_iterations, self.tol = max_iterations, tol
+        self.elbo: list[float] = []
+        self.norms: list[float] = []
+        self.change, self.converged, self.bound = np.inf, False, -np.inf
+        self.posterior_xi = self.xi = np.zeros(0)
+
+    @property
+    def iterations(self) -> int:
+        return len(self.elbo)
+
+    @property
+    def done(self) -> bool:
+        return self.converged or self.iterations >= self.max_iterations
+
+    def record(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float, norm: float) -> None:
+        self.elbo.append(bound)
+        self.norms.append(norm)
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+        self.converged = self.tol is not None and self.change < self.tol
+
+    def revert(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float) -> None:
+        """Back to an earlier iterate (a rejected extrapolation): its posterior is the one kept."""
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+
+
+EMMap = Callable[[np.ndarray], tuple[np.ndarray, float]]
+
+
+def _plain_em(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """xi_{k+1} = F(xi_k) until the budget or the tolerance (the paper's EM)."""
+    while not run.done:
+        xi, _ = em_map(xi)
+
+
+def _squarem(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """SQUAREM (Varadhan & Roland 2008, scheme S3) on the EM map F of xi, safeguarded by the bound.
+
+    From xi_0: xi_1 = F(xi_0), xi_2 = F(xi_1), r = xi_1 - xi_0, v = xi_2 - 2 xi_1 + xi_0,
+    alpha = min(-||r|| / ||v||, -1), xi' = |xi_0 - 2 alpha r + alpha^2 v| (the bound depends on xi^2 only),
+    then one stabilising step F(xi'). The extrapolation is kept only when L(xi') >= L(xi_1), which plain
+    EM already reached; otherwise the cycle falls back to xi_2. So the bound never ends below plain EM's
+    after as many cycles, and the fixed point (xi = F(xi)) is the same; only its iterations are fewer.
+    Every F counts as one iteration and every F runs the convergence test.
+    """
+    while not run.done:
+        xi_1, _ = em_map(xi)
+        if run.done:
+            return
+        xi_2, bound_1 = em_map(xi_1)
+        if run.done:
+            return
+        r, v = xi_1 - xi, xi_2 - 2.0 * xi_1 + xi
+        v_norm = float(np.linalg.norm(v))
+        if v_norm == 0.0:
+            xi = xi_2
+            continue
+        alpha = min(-float(np.linalg.norm(r)) / v_norm, -1.0)
+        extrapolated = np.abs(xi - 2.0 * alpha * r + alpha**2 * v)
+        stabilised, bound = em_map(extrapolated)
+        if bound >= bound_1:
+            xi = stabilised
+        else:
+            run.revert(xi_1, xi_2, bound_1)
+            xi = xi_2
+
+
+def _bound_constant(xi: np.ndarray) -> np.ndarray:
+    """ln sigmoid(xi) - xi / 2 + lambda(xi) xi^2 per observation (Bishop PRML eq. 10.159's sum)."""
+    xi = np.abs(np.asarray(xi, dtype=np.float64))
+    return -np.logaddexp(0.0, -xi) - xi / 2.0 + jaakkola_lambda(xi) * xi**2
+
+
 def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
     """lambda(xi) = (sigmoid(xi) - 1/2) / (2 xi) with its limit 1/8 at xi = 0.
 
@@ -266,6 +402,7 @@ class SBHM:
         self.precision = np.eye(d) / self.prior_variance
         self.n_updates = 0
         self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+        self._initial_prior = True  # mean 0, precision I / sigma: no update has changed them
         # xi at the distinct points of the last update (for warm starts).
         self.xi_points = np.zeros((0, hinges.shape[1]))
         self.xi_values = np.zeros(0)
@@ -323,6 +460,8 @@ class SBHM:
         n_iter: int = 20,
         tol: float | None = None,
         warm_start: bool = False,
+        accelerate: bool = False,
+        solver: str = "auto",
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -334,6 +473,12 @@ class SBHM:
             warm_start: start xi at each point from its final value in the previous update (0 for points
                 not seen before) instead of 0. With ``tol`` this reaches the same fixed point in fewer
                 iterations; it is not the paper's 20-iteration method (which starts from 0).
+            accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
+                fewer iterations; meant with ``tol`` (not the paper's method).
+            solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
+                weight-space form, 2 u d^2 + d^3 / 3: the reference) or "auto" (data space when the update
+                has fewer distinct points u than weights d, else weight space: the cheaper one). Both are
+                exact; they agree to rounding.
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -357,6 +502,8 @@ class SBHM:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ValueError(f"labels must be 0 or 1, got {y[i]} at index {i}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if pts.shape[0] == 0:
             return SBHMUpdateResult(0, 0, 0, 0.0, False)
 
@@ -365,14 +512,16 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        mean, precision, chol, iterations, change, converged, xi = self._em(
-            self._features(unique), counts, ones, n_iter, tol, xi_init
-        )
+        data_space = solver == "data" or (solver == "auto" and unique.shape[0] < self.dim)
+        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate,
+                                              data_space)
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
-        self.xi_points, self.xi_values = unique, xi
+        self._initial_prior = False
+        self.xi_points, self.xi_values = unique, run.xi
         self.n_updates += 1
-        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged)
+        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
+                                tuple(run.elbo), tuple(run.norms), run.bound)
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
         """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
@@ -387,22 +536,26 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray]:
+        accelerate: bool,
+        data_space: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, "_EMRun"]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
-        xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
-        xi = xi_init
-        change, converged = np.inf, False
-        for iteration in range(1, n_iter + 1):
-            xi_new = xi_step(2.0 * counts * jaakkola_lambda(xi))
-            change = float(np.max(np.abs(xi_new - xi)))
-            xi_previous, xi = xi, xi_new
-            if tol is not None and change < tol:
-                converged = True
-                break
+        xi_step = self._xi_in_data_space(phi, rhs) if data_space else self._xi_in_weight_space(phi, rhs)
+        prior_quadratic = float(self.mean @ prior_precision @ self.mean)
+        run = _EMRun(n_iter, tol)
+
+        def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
+            """One E+M step from xi: (the new xi, L(xi) of the E-step posterior built from xi)."""
+            iterate = xi_step(2.0 * counts * jaakkola_lambda(xi))
+            bound = 0.5 * (iterate.log_det_ratio + iterate.rhs_dot_mean - prior_quadratic) + float(counts @ _bound_constant(xi))
+            run.record(xi, iterate.xi, bound, iterate.mean_norm)
+            return iterate.xi, bound
+
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
         # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
-        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
-        return mean, precision, chol, iteration, change, converged, xi
+        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(run.posterior_xi))
+        return mean, precision, chol, run
 
     def _posterior(
         self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray
@@ -415,42 +568,71 @@ class SBHM:
         precision = np.tril(precision_lower) + np.tril(precision_lower, -1).T
         return mean, precision, chol
 
-    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray):
-        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2."""
+    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
+        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2, and
+        log |S| / |S_0| = 2 sum log diag L_0 - 2 sum log diag L."""
+        prior_log_det = 2.0 * float(np.sum(np.log(np.diag(self.cholesky_factor()))))
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             mean, _, chol = self._posterior(phi, rhs, weights)
             projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
-            return np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            xi = np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            log_det_ratio = prior_log_det - 2.0 * float(np.sum(np.log(np.diag(chol))))
+            return _EMIterate(xi, log_det_ratio, float(rhs @ mean), float(np.linalg.norm(mean)))
 
         return step
 
-    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray):
+    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
         """The same E+M step in the u-dimensional data space (u distinct points < d), by Woodbury.
 
-        With the prior covariance S_0 = (L_0 L_0^T)^-1, B = L_0^-1 Phi^T, K = Phi S_0 Phi^T = B^T B,
-        k = Phi S_0 rhs and W = diag(weights), the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
+        With the prior covariance S_0 = (L_0 L_0^T)^-1, K = Phi S_0 Phi^T, k = Phi S_0 rhs, W = diag(w) and
+        M = I + W^1/2 K W^1/2 = L_M L_M^T, the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
 
-            Phi S Phi^T = K - X^T X,   Phi m = k - X^T y,
-            X = L_M^-1 W^1/2 K,   y = L_M^-1 W^1/2 k,   L_M L_M^T = I + W^1/2 K W^1/2,
+            Phi S Phi^T = K - K W^1/2 M^-1 W^1/2 K,   Phi m = k - K W^1/2 M^-1 W^1/2 k.
 
-        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once.
+        Since K W^1/2 = W^-1/2 (M - I), both collapse to (w > 0 always: lambda > 0)
+
+            (Phi S Phi^T)_ii = (1 - (M^-1)_ii) / w_i,   (Phi m)_i = (M^-1 W^1/2 k)_i / sqrt(w_i),
+
+        so an iteration needs only L_M (u^3 / 3) and L_M^-1 (u^3 / 3, for diag M^-1): (2/3) u^3 instead of
+        2 u d^2 + d^3 / 3 in weight space. K and k are computed once. For the bound:
+        log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - z^T M^-1 z (z = W^1/2 k) and
+        m = S_0 (rhs - Phi^T W^1/2 M^-1 z) (two triangular solves with L_0: O(d^2)).
         """
-        b = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        whiten, unwhiten = self._prior_whitening()
+        b = whiten(phi.T)
         kernel = b.T @ b
-        kernel_diag = np.einsum("ij,ij->j", b, b)
-        k_rhs = b.T @ solve_triangular(self.cholesky_factor(), rhs, lower=True, check_finite=False)
+        whitened_rhs = whiten(rhs)
+        k_rhs = b.T @ whitened_rhs
+        rhs_prior_rhs = float(whitened_rhs @ whitened_rhs)
         identity = np.eye(phi.shape[0])
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             root = np.sqrt(weights)
             chol = cholesky(identity + root[:, None] * kernel * root[None, :], lower=True, check_finite=False)
-            x = solve_triangular(chol, root[:, None] * kernel, lower=True, check_finite=False)
-            y = solve_triangular(chol, root * k_rhs, lower=True, check_finite=False)
-            variance = np.maximum(kernel_diag - np.einsum("ij,ij->j", x, x), 0.0)
-            return np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
+            inverse_chol, info = lapack.dtrtri(chol, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+            diag_inverse = np.einsum("ij,ij->j", inverse_chol, inverse_chol)
+            z = root * k_rhs
+            solved = cho_solve((chol, True), z, check_finite=False)  # M^-1 z
+            variance = np.maximum((1.0 - diag_inverse) / weights, 0.0)
+            xi = np.sqrt(variance + (solved / root) ** 2)
+            mean = unwhiten(whiten(rhs - phi.T @ (root * solved)))
+            return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(z @ solved),
+                              float(np.linalg.norm(mean)))
 
         return step
+
+    def _prior_whitening(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+        """x -> L_0^-1 x and x -> L_0^-T x for the current prior's Cholesky factor L_0 (S_0^-1 = L_0 L_0^T); a
+        scaling by sqrt(sigma) while the map still holds its initial prior S_0 = sigma I (the first update)."""
+        if self._initial_prior:
+            root = np.sqrt(self.prior_variance)
+            return (lambda x: x * root), (lambda x: x * root)
+        chol = self.cholesky_factor()
+        return (lambda x: solve_triangular(chol, x, lower=True, check_finite=False),
+                lambda x: solve_triangular(chol, x, lower=True, trans="T", check_finite=False))
 
     # ------------------------------------------------------------------ prediction
     def covariance(self) -> np.ndarray:
@@ -569,6 +751,7 @@ class SBHM:
             raise ValueError(
                 f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
             )
+        sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
         sbhm.mean, sbhm.precision = mean, precision
         sbhm.n_updates = int(state.get("n_updates", 0))
         if "xi_points" in state:
