@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exposure-policy", choices=EXPOSURE_POLICIES, default=None,
                         help="what the loop does when a retraction did not expose its q*: none (the paper's loop), "
                              "tabu or margin (see bro_console.core.exposure)")
+    parser.add_argument("--em", choices=("paper", "converged"), default=None,
+                        help="the SBHM's EM settings (bro_console.core.sbhm.EM_PRESETS): paper (20 iterations, "
+                             "prior 1e4; the paper preset) or converged (prior 1, to convergence; the ours preset)")
     parser.add_argument("--screen", action=argparse.BooleanOptionalAction, default=None,
                         help="compare on the step-0 screen: the first --trials candidates whose step 0 leaves a "
                              "disc attached (on in the ours preset)")
@@ -100,6 +103,10 @@ def run(args: argparse.Namespace) -> int:
             config = ExperimentConfig(**{**defaults, **{k: v for k, v in overrides.items() if v is not None}})
         else:
             config = preset(args.preset, **overrides)
+        if args.em is not None:
+            from bro_console.core.sbhm import EM_PRESETS
+
+            config = config.with_em(EM_PRESETS[args.em])
         source = ClassifierSource(args.weights, args.untrained_members)
         outputs = run_experiment(
             config, args.out, source,

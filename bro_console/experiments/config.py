@@ -20,6 +20,7 @@ import numpy as np
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, PAPER_ACQUISITIONS
 from bro_console.core.exposure import EXPOSURE_POLICIES
+from bro_console.core.sbhm import EM_PRESETS, EMSettings
 from bro_console.core.retraction import PLANE_FAMILIES
 
 NOISE_METHOD = "noise"
@@ -151,6 +152,11 @@ class ExperimentConfig:
         if self.exposure_policy not in EXPOSURE_POLICIES:
             raise ValueError(f"exposure_policy must be one of {EXPOSURE_POLICIES}, got {self.exposure_policy!r}")
 
+    def with_em(self, em: EMSettings) -> "ExperimentConfig":
+        """These settings with the SBHM's EM settings ``em`` (``core.sbhm.EM_PRESETS``)."""
+        return replace(self, em_iterations=em.max_iterations, prior_variance=em.prior_variance, em_tol=em.tol,
+                       em_accelerate=em.accelerate)
+
     @property
     def all_methods(self) -> tuple[str, ...]:
         """The compared methods, plus :data:`NOISE_METHOD` with the noise study."""
@@ -230,7 +236,7 @@ PRESETS: dict[str, ExperimentConfig] = {
     "paper": ExperimentConfig(),
     # The paper's study run with this product's loop: exposure feedback (issue 21), compared on the
     # step-0 screen (bro_console.experiments.screen).
-    "ours": ExperimentConfig(exposure_policy="margin", screen=True),
+    "ours": ExperimentConfig(exposure_policy="margin", screen=True).with_em(EM_PRESETS["converged"]),
 }
 
 

@@ -33,7 +33,8 @@ SCREEN_METHOD = "random"
 SCREEN_DIR = "screen"
 SCREEN_JSON = "screen.json"
 DEFAULT_MAX_CANDIDATES = 400
-STEP0_SETTINGS = ("seed", "mc_samples", "em_iterations", "plane_samples", "plane_family")
+STEP0_SETTINGS = ("seed", "mc_samples", "em_iterations", "prior_variance", "em_tol", "em_accelerate", "plane_samples",
+                  "plane_family")
 """The study settings step 0 depends on (with the classifier): a screen is shared by studies that agree on
 them (the exposure policy and the acquisition function act from step 1 on)."""
 
@@ -93,11 +94,13 @@ def screen_unit(config: ExperimentConfig, scene: str, trial: int) -> TrialUnit:
 
 def _pin(folder: Path, config: ExperimentConfig, source: ClassifierSource) -> None:
     """Write ``screen.json`` or check that the screen there was made with the same step-0 settings."""
-    settings = config.to_json()
+    settings, defaults = config.to_json(), ExperimentConfig().to_json()
     pinned = {"config": {k: settings[k] for k in STEP0_SETTINGS}, "classifier": source.record()}
     path = folder / SCREEN_JSON
     if path.is_file():
         stored = json.loads(path.read_text())
+        # a screen pinned before a setting existed was made with that setting's default (the paper's)
+        stored["config"] = {k: stored["config"].get(k, defaults[k]) for k in STEP0_SETTINGS}
         if stored != json.loads(json.dumps(pinned)):
             raise ValueError(f"screen: {folder} holds a screen made with other step-0 settings ({path})")
         return
