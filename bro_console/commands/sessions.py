@@ -92,12 +92,14 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
           f"backend {printable(info.robot_backend)}, code {printable(info.code_version)}@"
           f"{printable(info.git_commit or '?')}")
     print(f"settings: {json.dumps(info.settings, sort_keys=True)}")  # json.dumps escapes control characters
-    print(f"{'step':>4} {'q* done':>7} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} {'points':>7} "
-          f"{'seconds':>8} {'MB':>6}  decisions")
+    print(f"{'step':>4} {'q* done':>7} {'exposed':>7} {'discs':>5} {'auprc':>6} {'inc.acc':>7} {'cand':>5} "
+          f"{'points':>7} {'seconds':>8} {'MB':>6}  decisions")
     for s in summaries:
         executed = s.details.get("executed_retraction")
         q_star = "-" if not isinstance(executed, dict) else printable(executed.get("q_star"))
+        exposed = executed.get("q_star_exposed") if isinstance(executed, dict) else None
         print(f"{s.index:>4} {q_star:>7} "
+              f"{'-' if exposed is None else ('yes' if exposed else 'NO'):>7} "
               f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
               f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
               f"{s.stored_bytes / 1e6:>6.2f}  {printable(' '.join(s.decisions)) or '-'}")
