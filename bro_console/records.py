@@ -29,9 +29,10 @@ from bro_console import __version__
 DECISION_KINDS = ("approve", "override", "revert", "skip", "pause", "stop")
 """Operator decisions at a gate (issue 5); an autonomous run records ``approve`` by ``"autonomous"``."""
 
-GATES = ("retraction", "incision")
-"""The two approval gates of a step, in the order a step reaches them: retract to expose q*, then incise
-the candidates the updated map proposes."""
+GATES = ("retraction", "incision", "cut")
+"""The approval gates of a step, in the order a step reaches them: retract to expose q*, then incise the
+candidates the updated map proposes; on an arm that cannot cut (the dVRK) the approved incision is then
+made by hand and the operator confirms it at the "cut" gate ("approve": cut made, "skip": not cut)."""
 
 
 def _json_text(value: Any, name: str) -> str:
@@ -193,7 +194,7 @@ class OperatorDecision:
     """One decision at one gate.
 
     Attributes:
-        gate: ``"incision"`` or ``"retraction"``.
+        gate: one of :data:`GATES`.
         kind: one of :data:`DECISION_KINDS`.
         operator: who decided: a console client id / name, or ``"autonomous"``.
         payload: JSON-serialisable details (an override's q* / plane / incision indices, a reason).

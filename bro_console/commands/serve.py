@@ -235,7 +235,7 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
         loop = simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
                               psm_urdf=args.psm_urdf, weights=weights)
         return loop, store, None, None
-    session: Any  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
+    session: Any  # a RealDvrkSession or EmulatedDvrkSession: the loop and its world
     try:
         if args.robot == "dvrk":
             from bro_console.loop.real_dvrk import dvrk_loop
@@ -267,11 +267,9 @@ def run(args: argparse.Namespace) -> int:
     controller = None
     try:
         console = _console(args, lambda c: holder["controller"].on_command(c))
-        if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
+        if session is not None:  # a dVRK: the world is observed (or the simulator's); the operator cuts
             controller = ConsoleController(loop, console, store=store, world=session.world,
-                                           confirmation=session.confirmation, registration=registration,
-                                           check_registration=args.robot == "dvrk")
-            session.incision_listeners.append(lambda _points: controller.refresh_soon())
+                                           registration=registration, check_registration=args.robot == "dvrk")
         else:
             controller = ConsoleController(loop, console, store=store)
         holder["controller"] = controller

@@ -87,6 +87,23 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
               f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
               f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
               f"{s.stored_bytes / 1e6:>6.2f}  {' '.join(s.decisions) or '-'}")
+        for line in _cut_confirmations(s.decision_log):
+            print(f"{'':>4} {line}")
+
+
+def _cut_confirmations(decision_log: tuple[dict[str, Any], ...]) -> list[str]:
+    """One line per operator cut confirmation (the cut gate): what was answered, by whom, when, on which
+    proposal."""
+    lines = []
+    for d in decision_log:
+        if d["gate"] != "cut":
+            continue
+        payload = d.get("payload", {})
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(d["time_s"]))
+        answer = "cut made" if d["kind"] == "approve" else "not cut"
+        lines.append(f"{answer} at {len(payload.get('incision_indices', []))} points: confirmed by {d['operator']} "
+                     f"at {when}Z on proposal {payload.get('gate_id', '?')} rev {payload.get('revision', '?')}")
+    return lines
 
 
 def _known_poses(info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -114,8 +114,9 @@ class Console:
         with self._lock:
             self.scene.draw(view)
             layer = self.scene.layer or next(iter(view.layers))
-            self._history[view.step] = {name: np.asarray(v).copy() for name, v in view.layers.items()}
-            self._metrics[view.step] = StepMetricsRow.of(view)
+            if view.metrics_step is not None:  # plotted at the step they belong to, as a replay does
+                self._history[view.metrics_step] = {name: np.asarray(v).copy() for name, v in view.layers.items()}
+                self._metrics[view.metrics_step] = StepMetricsRow.of(view)
             self.status.show(view, layer, self._metrics)
             for panel in self._panels.values():
                 panel.show(view)

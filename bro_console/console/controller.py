@@ -39,7 +39,7 @@ from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_ME
 from bro_console.camera.observed_world import ObservedWorld
 from bro_console.loop.engine import DECISION_TIMEOUT_S, DissectionLoop
 from bro_console.loop.events import LoopEvent
-from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
+from bro_console.loop.gates import CutRequest, Decision, IncisionProposal, RetractionProposal
 from bro_console.loop.shared_state import LoopSnapshot, ResetStop
 from bro_console.records import StepRecord
 from bro_console.registration.calibration import Registration
@@ -83,8 +83,6 @@ class ConsoleController:
             the camera saw it (default: the driver's world when it is a simulated backend).
         arm: the arm model drawn at the driver's joint state (default: a :class:`SimDriver`'s own, else
             the generated PSM model).
-        confirmation: the dVRK driver's incision hand-off; while it waits, Approve means "cut made"
-            and Skip "not cut".
         registration: the camera-arm registration in use on a dVRK (its residuals are shown, and the tool
             tip it predicts is drawn on the camera image), or None.
         check_registration: at start, re-detect the tool-tip marker where the arm stands and warn when it
@@ -93,7 +91,7 @@ class ConsoleController:
 
     def __init__(self, loop: DissectionLoop, console: Console, store: Any | None = None,
                  world: SimulatedDissection | ObservedWorld | None = None, arm: ArmMesh | None = None,
-                 confirmation: Any | None = None, registration: Registration | None = None,
+                 registration: Registration | None = None,
                  check_registration: bool = False) -> None:
         self.loop = loop
         self.registration = registration
@@ -107,7 +105,6 @@ class ConsoleController:
         if arm is None:
             arm = loop.driver.arm if isinstance(loop.driver, SimDriver) else ArmMesh()
         self.arm = arm
-        self.confirmation = confirmation
         self._lock = threading.RLock()
         self._records: dict[int, StepRecord] = {}
         self._fault: str | None = None
@@ -201,8 +198,9 @@ class ConsoleController:
         elif isinstance(proposal, IncisionProposal):
             view = replace(self._at_decision_time(view, step), incision_candidates=proposal.indices,
                            pending_gate="incision")
-        elif (requested := self._cut_requested()) is not None:
-            view = replace(view, incision_candidates=requested, pending_gate="incision")
+        elif isinstance(proposal, CutRequest):  # the operator cuts by hand and confirms at the cut gate
+            view = replace(self._at_decision_time(view, step), incision_candidates=proposal.indices,
+                           pending_gate="cut")
         elif last is None and self.loop.next_retraction is not None:
             p = self.loop.next_retraction
             view = replace(view, acquisition_index=p.q_star_index, retraction_plane=p.plane.as_tuple(),
@@ -221,7 +219,9 @@ class ConsoleController:
         if fresh is None or fresh[0] != step:
             return view
         _, layers, cloud = fresh
-        return replace(view, layers={**view.layers, **layers}, cloud_points=cloud, cloud_colors=None, prior=False)
+        # This step's posterior is no record's yet: its metrics come with the record, at the commit.
+        return replace(view, layers={**view.layers, **layers}, cloud_points=cloud, cloud_colors=None, prior=False,
+                       metrics_step=None, auprc=None, discs_left=None)
 
     def _with_grasp(self, view: ConsoleView) -> ConsoleView:
         """Add where the arm will grasp for the retraction shown: the far edge of the lifted side on the
@@ -235,23 +235,15 @@ class ConsoleController:
             return view
         return replace(view, grasp_point=grasp)
 
-    def _cut_requested(self) -> np.ndarray | None:
-        """Query-point indices of an incision the driver handed to the operator, or None."""
-        points = None if self.confirmation is None else self.confirmation.pending
-        if points is None:
-            return None
-        q = self.loop.query_points
-        return np.unique(np.argmin(np.linalg.norm(q[None, :, :2] - points[:, None, :2], axis=2), axis=1))
-
     def _status(self, snap: LoopSnapshot) -> str:
         warning = None if self.start_check is None else self.start_check.warning
         status = self._run_status(snap)
         return status if warning is None else f"**{warning}**  \n{status}"
 
     def _run_status(self, snap: LoopSnapshot) -> str:
-        step, requested = snap.step_index, self._cut_requested()
-        if requested is not None:
-            return (f"step {step}: cut at the {len(requested)} pink points, then Approve "
+        step = snap.step_index
+        if isinstance(snap.proposal, CutRequest) and not snap.emergency_stopped:
+            return (f"step {step}: cut at the {len(snap.proposal.indices)} pink points by hand, then Approve "
                     "(Skip if they were not cut)")
         if snap.emergency_stopped:
             return f"step {step}: EMERGENCY STOP - the arm is halted"
@@ -393,12 +385,7 @@ class ConsoleController:
             loop.emergency_stop()
             self.refresh()
             return
-        if isinstance(command, (oc.Approve, oc.Skip)) and self.confirmation is not None and self._cut_requested() is not None:
-            if isinstance(command, oc.Approve):
-                self.confirmation.confirm(f"cut confirmed in the console by {operator}")
-            else:
-                self.confirmation.reject(f"not cut ({operator})")
-        elif isinstance(command, (oc.Approve, oc.Skip, oc.Revert)):
+        if isinstance(command, (oc.Approve, oc.Skip, oc.Revert)):
             kind = {oc.Approve: "approve", oc.Skip: "skip", oc.Revert: "revert"}[type(command)]
             self._submit(command, _decision(command.gate, kind, operator, command.proposal_id))
         elif isinstance(command, oc.AdjustPlane):

@@ -70,6 +70,6 @@ def demo_view(step: int = 0, *, latest_step: int | None = None, seed: int = 7, s
         cloud_points=cloud, acquisition_index=q_star, retraction_plane=(a, b, c), lifted_mask=lifted,
         incision_candidates=candidates, cut_disc_centres=np.array([[-0.035, -0.02, 0.0]]),
         cut_disc_radii=np.array([0.012]), camera=CameraPose(cam, camera_to_scene),
-        latest_step=latest_step, auprc=min(1.0, 0.45 + 0.12 * step), discs_left=max(0, 2 - step // 2),
+        latest_step=latest_step, metrics_step=step, auprc=min(1.0, 0.45 + 0.12 * step), discs_left=max(0, 2 - step // 2),
         mode="supervised", acquisition_function="ei", pending_gate="retraction", proposal_id=(step + 1, 0),
         status="waiting for approval")

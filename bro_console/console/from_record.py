@@ -90,6 +90,7 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         cloud_colors=record.cloud_colors if len(record.cloud) else None,
         acquisition_index=q_star, retraction_plane=plane, lifted_mask=lifted,
         incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
-        arm_links=arm_links, camera=camera, latest_step=latest_step, auprc=record.metrics.auprc,
+        arm_links=arm_links, camera=camera, latest_step=latest_step, metrics_step=record.index,
+        auprc=record.metrics.auprc,
         discs_left=record.metrics.discs_left, mode=mode, acquisition_function=acquisition,
         pending_gate=pending_gate, status=status)

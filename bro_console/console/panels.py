@@ -306,6 +306,9 @@ def _proposal_text(view: ConsoleView) -> str:
     if view.executing and view.retraction_plane is not None:
         return (f"**Executing** the approved retraction: exposing q* at {_point_mm(view, view.acquisition_index)}. "
                 "The star, the green grasp and arrow and the blue region show the plan being carried out.")
+    if view.pending_gate == "cut":
+        return (f"**Cut by hand** at the **{len(view.incision_candidates)} magenta points**, then Approve "
+                "(the cut is made) or Skip (it was not). The answer is recorded with your session and tab.")
     if view.pending_gate == "incision":
         n = len(view.incision_candidates)
         action = f"cut at the **{n} magenta points**" if n else "cut nothing (no candidate; Skip ends the gate)"

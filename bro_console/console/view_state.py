@@ -84,6 +84,10 @@ class ConsoleView:
         paused, emergency_stopped, finished: the loop's run state (what the controls may do).
         grasp_point: (3,) metres, scene frame: where the arm will grasp for the retraction shown (the far
             edge of the lifted side, as the loop's trajectory stage picks it), or None.
+        metrics_step: the step whose record the metrics (``auprc``, ``discs_left``) and the map come from,
+            where the metrics plot and the inspector's history put them: ``step`` for a stored step, the
+            last committed step while step t runs live (its map is step t - 1's); None when they are no
+            record's (the prior, or this step's posterior at its incision gate, before it is recorded).
         prior: no observation has entered the map yet (the layers are the prior's).
         stored: a step from the session store shown for step-through (nothing here is live).
     """
@@ -117,6 +121,7 @@ class ConsoleView:
     emergency_stopped: bool = False
     finished: bool = False
     grasp_point: np.ndarray | None = None
+    metrics_step: int | None = None
     prior: bool = False
     stored: bool = False
 
@@ -131,6 +136,8 @@ class ConsoleView:
             raise ValueError(f"mode must be 'supervised', 'autonomous' or None, got {self.mode!r}")
         if self.pending_gate is not None and self.pending_gate not in GATES:
             raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
+        if self.metrics_step is not None and not 0 <= self.metrics_step <= self.step:
+            raise ValueError(f"metrics_step must be None or in [0, step = {self.step}], got {self.metrics_step}")
         if self.latest_step is not None and self.latest_step < self.step:
             raise ValueError(f"latest_step must be >= step ({self.step}), got {self.latest_step}")
         _check_mesh("tissue", self.tissue_vertices, self.tissue_faces)

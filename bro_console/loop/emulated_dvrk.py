@@ -2,8 +2,8 @@
 
 The arm is reached only through CRTK topics (the same code as for a real dVRK); the camera and the
 tissue are the simulator's, which plays the world the emulated arm moves in (the emulated arm moves no
-simulated tissue, so the camera sees the tissue at rest). Incisions go to the operator
-(:class:`~bro_console.robot.dvrk.OperatorConfirmation`), as on a real robot. Simulation truth (AUPRC)
+simulated tissue, so the camera sees the tissue at rest). Incisions are the operator's, confirmed at the
+loop's cut gate, as on a real robot. Simulation truth (AUPRC)
 is not reported: a real robot has none.
 """
 
@@ -19,7 +19,6 @@ import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
 from bro_console.loop.engine import DissectionLoop
-from bro_console.loop.real_dvrk import notify_listeners
 from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
 from bro_console.registration.calibration import Registration
@@ -31,10 +30,8 @@ class EmulatedDvrkSession:
 
     loop: DissectionLoop
     world: Any
-    confirmation: Any
     emulator: Any
     owned: list[Any] = field(default_factory=list)
-    incision_listeners: list[Callable[[np.ndarray], None]] = field(default_factory=list)
 
     def close(self) -> None:
         """Stop the emulator (and the ROS master if this session started it)."""
@@ -72,7 +69,7 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
     from bro_console.loop.simulation import load_classifier, weights_record
     from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dh_kinematics import DhKinematics
-    from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
+    from bro_console.robot.dvrk import DvrkDriver
     from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
     from bro_console.robot.ros_processes import EmulatorProcess, ros_environment, start_rosmaster
     from bro_console.sim.config import load_scene_config
@@ -88,14 +85,11 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
     try:
         emulator.start()
         world = SimulatedDissection.sample(load_scene_config(scene), seed)
-        listeners: list[Callable[[np.ndarray], None]] = []
-        confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
         observe: Callable[[], RGBDFrame] = world.observe
         centre, placement = world.tissue_centre(), DEFAULT_SCENE_FROM_RCM
         if registration is not None:
             (observe, centre), placement = calibrated_camera(world, registration), registration.scene_from_arm
-        driver = DvrkDriver.over_ros1("PSM1", observe_frame=observe, confirmation=confirmation,
-                                      scene_from_arm=placement)
+        driver = DvrkDriver.over_ros1("PSM1", observe_frame=observe, scene_from_arm=placement)
         classifier = load_classifier(settings, weights) if classifier is None else classifier
         row = {"world_seed": seed, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
         info = SessionInfo(scene=str(scene), settings=row, seed=settings.seed,
@@ -107,4 +101,4 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         for process in owned:
             process.stop()
         raise
-    return EmulatedDvrkSession(loop, world, confirmation, emulator, owned, listeners)
+    return EmulatedDvrkSession(loop, world, emulator, owned)

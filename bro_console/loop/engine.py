@@ -4,7 +4,7 @@ One step t (each arrow a stage of :mod:`bro_console.loop.stages` or a driver com
 
     retraction gate (q*_t, plane_t)  ->  plan trajectory  ->  retract  ->  observe  ->  classify
     ->  update SBHM  ->  predict (mu_f, Sigma_f)  ->  propose incision  ->  incision gate  ->  incise
-    ->  release  ->  measure  ->  propose q*_{t+1} and plane_{t+1}  ->  record  ->  commit
+    (an arm that cannot cut: the operator cuts by hand and answers at the cut gate)  ->  release  ->  measure  ->  propose q*_{t+1} and plane_{t+1}  ->  record  ->  commit
 
 The run ends when nothing is attached (simulation), the operator stops it, or after ``max_steps``.
 Step 0's q* is drawn uniformly at random (Algorithm 1, "initialize") and planned on the prior map.
@@ -47,6 +47,7 @@ from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
 from bro_console.loop.events import EventBus, LoopEvent
 from bro_console.loop.gates import (
+    CutRequest,
     Decision,
     DecisionResult,
     GateContext,
@@ -82,7 +83,7 @@ from bro_console.records import (
     rng_state,
 )
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, GroundTruth, RobotDriver, SimulatedBackend
+from bro_console.robot.driver import DriverFault, GroundTruth, OperatorCuts, RobotDriver, SimulatedBackend
 
 __all__ = ["STATES", "CommittedState", "DissectionLoop", "LoopError", "StageTimer", "StepOutcome"]
 from bro_console.robot.ik import SerialKinematics
@@ -93,7 +94,7 @@ _PURPOSE = {"init": 0, "predict": 1, "acquire": 2, "plan": 3, "classify": 4, "ov
 
 STATES = (
     "idle", "awaiting-retraction", "planning-path", "retracting", "observing", "classifying", "updating",
-    "predicting", "awaiting-incision", "incising", "releasing", "planning", "recording", "paused", "fault",
+    "predicting", "awaiting-incision", "awaiting-cut", "incising", "releasing", "planning", "recording", "paused", "fault",
     "stopped", "done",
 )
 
@@ -324,8 +325,8 @@ class DissectionLoop:
         """True after :meth:`emergency_stop`."""
         return self._shared.emergency_stopped
 
-    def pending(self) -> tuple[str | None, RetractionProposal | IncisionProposal | None]:
-        """The gate waiting for a decision ("retraction" / "incision" / None) and its proposal."""
+    def pending(self) -> tuple[str | None, RetractionProposal | IncisionProposal | CutRequest | None]:
+        """The gate waiting for a decision ("retraction" / "incision" / "cut" / None) and its proposal."""
         snap = self._shared.snapshot()
         return (snap.gate, snap.proposal) if snap.gate is not None else (None, None)
 
@@ -451,6 +452,12 @@ class DissectionLoop:
                     f"{gate.revision} pending): look at it again")
         if decision.kind not in DECISION_KINDS:
             return f"unknown decision kind {decision.kind!r}"
+        if gate.name == "cut":
+            if decision.kind not in ("approve", "skip"):
+                return ("the cut gate takes only 'cut made' (Approve) or 'not cut' (Skip): say whether the "
+                        "incision was made first")
+            if decision.gate_id is None or decision.revision is None:
+                return "a cut confirmation must name the proposal (gate id and revision) it confirms"
         if decision.kind == "approve" and self._shared.snapshot().paused:
             return "the loop is paused: press Resume before approving (nothing moves while paused)"
         if decision.kind in ("override", "revert"):
@@ -461,6 +468,7 @@ class DissectionLoop:
                     assert gate.context is not None
                     proposal = apply_retraction_override(gate.proposal, decision, gate.context)
                 else:
+                    assert isinstance(gate.proposal, IncisionProposal)  # the cut gate took neither above
                     proposal = apply_incision_override(gate.proposal, decision)
             except (ValueError, TypeError) as error:
                 return str(error)
@@ -477,8 +485,10 @@ class DissectionLoop:
         return ""
 
     # ------------------------------------------------------------------ gates
-    def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal,
+    def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal | CutRequest,
               context: GateContext | None) -> "_OpenGate":
+        """Open gate ``name`` on ``proposal`` and apply commands until it is decided. Autonomous mode approves
+        the retraction and incision gates at once; the cut gate always waits for the operator."""
         gate = _OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
         self._shared.update(gate=name, gate_id=gate.gate_id, revision=0, proposal=proposal, planned=proposal,
                             state=f"awaiting-{name}")
@@ -489,7 +499,7 @@ class DissectionLoop:
             snap = self._shared.snapshot()
             if self._shared.emergency_stopped:
                 gate.decision = Decision(name, "stop", "emergency-stop")
-            elif gate.decision is None and snap.mode == "autonomous" and not snap.paused:
+            elif gate.decision is None and snap.mode == "autonomous" and not snap.paused and name != "cut":
                 gate.decision = Decision(name, "approve", "autonomous", gate_id=gate.gate_id, revision=gate.revision)
             if gate.decision is not None:
                 break
@@ -608,8 +618,12 @@ class DissectionLoop:
             raise LoopError("emergency stop")
         outcome = None
         if gate.decision.kind == "approve" and incision.indices.size:
-            with timer.stage("incise", "incising"):
-                outcome = stages.incise(self.driver, q, incision)
+            if isinstance(self.driver, OperatorCuts):
+                outcome, confirmation = self._cut_by_operator(self.driver, incision)
+                decisions.append(confirmation)
+            else:
+                with timer.stage("incise", "incising"):
+                    outcome = stages.incise(self.driver, q, incision)
         cut = committed.cut | (outcome.cut_now if outcome is not None else False)
         with timer.stage("release", "releasing"):
             self.driver.release()
@@ -632,6 +646,20 @@ class DissectionLoop:
                               None if outcome is None or not outcome.performed else incision.indices, cut,
                               acquisition, truth)
         return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
+
+    def _cut_by_operator(self, driver: OperatorCuts,
+                         incision: IncisionProposal) -> tuple[stages.IncisionOutcome, OperatorDecision]:
+        """The cut gate: the operator cuts the approved incision by hand and says whether it was made; the
+        answer names this gate's id and revision and is stored with who gave it and when."""
+        request = CutRequest(incision.indices.copy(), self.query_points[incision.indices].copy())
+        start = time.monotonic()
+        gate = self._gate("cut", request, None)
+        assert gate.decision is not None
+        if self.emergency_stopped:
+            raise LoopError("emergency stop while the operator was cutting")
+        performed = gate.decision.kind == "approve"
+        outcome = stages.operator_incision(driver, self.query_points, incision, performed, time.monotonic() - start)
+        return outcome, self._operator_decision(gate.decision, cut=request)
 
     def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
                 update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,
@@ -721,10 +749,13 @@ class DissectionLoop:
             state.update(self.driver.state_json())
         return state
 
-    def _operator_decision(self, decision: Decision, proposal: RetractionProposal | None = None) -> OperatorDecision:
+    def _operator_decision(self, decision: Decision, proposal: RetractionProposal | None = None,
+                           cut: CutRequest | None = None) -> OperatorDecision:
         payload = decision.payload()  # includes the proposal id (gate_id, revision) the decision named
         if proposal is not None and decision.kind == "approve":
             payload.update(q_star_index=proposal.q_star_index, plane=list(proposal.plane.as_tuple()))
+        if cut is not None:  # what the operator confirmed (or denied) was cut
+            payload.update(incision_indices=[int(i) for i in cut.indices], performed=decision.kind == "approve")
         return OperatorDecision(decision.gate, decision.kind, decision.operator, payload)
 
     def _set_state(self, state: str) -> None:
@@ -739,7 +770,7 @@ class DissectionLoop:
 class _OpenGate:
     """A gate while it waits (owned by the loop thread): its proposal, overrides and final decision."""
 
-    def __init__(self, name: str, gate_id: int, proposal: RetractionProposal | IncisionProposal,
+    def __init__(self, name: str, gate_id: int, proposal: RetractionProposal | IncisionProposal | CutRequest,
                  context: GateContext | None) -> None:
         self.name = name
         self.gate_id = gate_id

@@ -1,7 +1,8 @@
 """Approval gates: the pending proposals an operator decides on, and how a decision is validated.
 
 A step has two gates (issue 5): the *retraction* gate (expose q* with a plane) and the *incision* gate
-(cut the candidates). In ``autonomous`` mode a gate approves at once; in ``supervised`` mode it waits for
+(cut the candidates); on an arm that cannot cut, a third, the *cut* gate, waits for the operator to say
+whether the approved incision was made by hand (:class:`CutRequest`; it never approves itself). In ``autonomous`` mode a gate approves at once; in ``supervised`` mode it waits for
 an operator :class:`Decision`. Overrides are validated against the pending proposal and re-planned where
 needed; an invalid decision is refused with a reason and the proposal stays pending. Nothing here talks
 to a robot: the loop executes what a gate returns.
@@ -21,10 +22,11 @@ class Decision:
     """An operator's decision at a gate.
 
     Attributes:
-        gate: "retraction" or "incision".
-        kind: "approve" (execute the pending proposal), "override" (change it; it stays pending until
-            approved), "revert" (back to the planner's proposal), "skip" (retraction: observe without
-            retracting; incision: cut nothing), "pause" or "stop" (end the run).
+        gate: "retraction", "incision" or "cut".
+        kind: "approve" (execute the pending proposal; at the cut gate: the cut was made), "override"
+            (change it; it stays pending until approved), "revert" (back to the planner's proposal),
+            "skip" (retraction: observe without retracting; incision: cut nothing; cut: it was not
+            made), "pause" or "stop" (end the run).
         operator: who decided (a console client id, a script name, "autonomous").
         q_star_index: override of the acquisition point (index into the query points).
         plane: override of the plane, (a, b, c) with the lifted side a x + b y >= c; (a, b) is normalised.
@@ -93,6 +95,19 @@ class IncisionProposal:
     indices: np.ndarray
     visible: np.ndarray
     overridden: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class CutRequest:
+    """The approved incision handed to the operator to cut by hand, pending at the cut gate.
+
+    Attributes:
+        indices: (k,) int64 query-point indices of the approved incision.
+        points: (k, 3) float64, metres, scene frame: where to cut.
+    """
+
+    indices: np.ndarray
+    points: np.ndarray
 
 
 @dataclass(frozen=True)

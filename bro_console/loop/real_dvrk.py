@@ -3,13 +3,14 @@
 The query grid Q (SPEC section 1) is laid over the tissue's footprint as the first observation shows
 it: the cloud is segmented (surface plane removed, largest cluster kept), and Q is a regular grid at
 ``spacing_m`` on z = 0 over the footprint's bounding box plus ``margin_m``. Every later cloud is
-segmented the same way (``LoopSettings.segment_tissue``). Incisions go to the operator.
+segmented the same way (``LoopSettings.segment_tissue``). Incisions are the operator's, confirmed at the
+loop's cut gate.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,20 +62,12 @@ def first_view(frame: RGBDFrame, spacing_m: float = 0.005, margin_m: float = 0.0
     return tissue, query_grid_over(tissue, spacing_m, margin_m)
 
 
-def notify_listeners(listeners: list[Callable[[np.ndarray], None]], points: np.ndarray) -> None:
-    """Tell every listener that the driver handed the incision at ``points`` to the operator."""
-    for listener in listeners:
-        listener(points)
-
-
 @dataclass
 class RealDvrkSession:
-    """A loop on a dVRK with its observed world (for the console) and the incision hand-off."""
+    """A loop on a dVRK with its observed world (for the console)."""
 
     loop: DissectionLoop
     world: Any
-    confirmation: Any
-    incision_listeners: list[Callable[[np.ndarray], None]] = field(default_factory=list)
 
 
 def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: Any | None = None,
@@ -94,14 +87,11 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     from bro_console.loop.simulation import load_classifier, weights_record
     from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dh_kinematics import DhKinematics
-    from bro_console.robot.dvrk import DvrkDriver, OperatorConfirmation
+    from bro_console.robot.dvrk import DvrkDriver
 
     frame = read_frame()
     tissue, query_points = first_view(frame, spacing_m, margin_m)
-    listeners: list[Callable[[np.ndarray], None]] = []
-    confirmation = OperatorConfirmation(on_request=lambda points: notify_listeners(listeners, points))
-    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, confirmation=confirmation,
-                                  scene_from_arm=scene_from_arm)
+    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, scene_from_arm=scene_from_arm)
     settings = replace(settings, segment_tissue=True)
     classifier = load_classifier(settings, weights) if classifier is None else classifier
     row: dict[str, Any] = {"arm": arm, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
@@ -110,4 +100,4 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info,
                           tissue_centre=tissue[:, :2].mean(axis=0),
                           kinematics=DhKinematics(scene_from_base=scene_from_arm))
-    return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue), confirmation, listeners)
+    return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue))

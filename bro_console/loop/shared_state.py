@@ -23,9 +23,9 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import Any, Union
 
-from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
+from bro_console.loop.gates import CutRequest, Decision, IncisionProposal, RetractionProposal
 
-Proposal = Union[RetractionProposal, IncisionProposal]
+Proposal = Union[RetractionProposal, IncisionProposal, CutRequest]
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ class LoopSnapshot:
         state: one of :data:`bro_console.loop.engine.STATES`.
         step_index: the step in progress (or next to run).
         paused, mode, acquisition: the operator's settings as the loop thread last applied them.
-        gate: "retraction" / "incision" while a gate waits for a decision, else None.
+        gate: "retraction" / "incision" / "cut" while a gate waits for a decision, else None.
         gate_id: counter of opened gates; the id of the open gate (or of the last one).
         revision: the open gate's proposal revision: 0 as planned, +1 per accepted override or revert.
         proposal: the open gate's proposal (after any accepted override), else None.

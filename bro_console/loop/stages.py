@@ -6,7 +6,7 @@ results in one place, after the step's record is stored. Stages that command the
 release) are the driver's own methods, called by the sequencer between these.
 
     observe -> plan_trajectory -> (retract) -> observe -> classify -> update_map -> predict
-      -> propose_incision -> (incision gate, incise, release) -> measure -> propose_next
+      -> propose_incision -> (incision gate, incise or the operator's cut, release) -> measure -> propose_next
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from bro_console.loop.gates import IncisionProposal, RetractionProposal
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import Observations, observations
 from bro_console.records import StepMetrics
-from bro_console.robot.driver import GroundTruth, IncisionReport, RobotDriver
+from bro_console.robot.driver import GroundTruth, IncisionReport, OperatorCuts, RobotDriver
 from bro_console.robot.ik import SerialKinematics
 from bro_console.robot.trajectory import RetractionTrajectory, default_grasp_point, plan_retraction_trajectory
 
@@ -187,8 +187,18 @@ def propose_incision(query_points: np.ndarray, posterior: Posterior, visible: np
 
 def incise(driver: RobotDriver, query_points: np.ndarray, proposal: IncisionProposal) -> IncisionOutcome:
     """Have the driver cut at the proposal's points; the cut mask and, from a simulator, the accuracy."""
+    return _outcome(driver.execute_incision(query_points[proposal.indices]), query_points, proposal)
+
+
+def operator_incision(driver: OperatorCuts, query_points: np.ndarray, proposal: IncisionProposal,
+                      performed: bool, seconds: float) -> IncisionOutcome:
+    """The incision the operator made by hand (``performed``) or not, as the driver reports it."""
+    return _outcome(driver.operator_incision(query_points[proposal.indices], performed, seconds), query_points,
+                    proposal)
+
+
+def _outcome(report: IncisionReport, query_points: np.ndarray, proposal: IncisionProposal) -> IncisionOutcome:
     cut_now = np.zeros(query_points.shape[0], dtype=bool)
-    report: IncisionReport = driver.execute_incision(query_points[proposal.indices])
     if not report.performed:  # the operator said "not cut", or a recording: nothing is marked cut
         return IncisionOutcome(cut_now, performed=False)
     cut_now[proposal.indices] = True

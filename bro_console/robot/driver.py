@@ -7,8 +7,9 @@ keeps its state, and retries the command once the operator says the arm is back.
 
 A driver backed by a simulator also implements :class:`SimulatedBackend` (checked with ``isinstance``):
 it knows the ground truth (:class:`GroundTruth`), the tissue's centre, can replay its last retraction
-(:class:`RetractionMotion`) and can report and restore its state for a resumed session. Nothing else in
-the package asks a driver what it is.
+(:class:`RetractionMotion`) and can report and restore its state for a resumed session. A driver whose
+arm cannot cut (the dVRK here) implements :class:`OperatorCuts`: the loop then asks the operator at its
+"cut" gate instead of calling ``execute_incision``. Nothing else in the package asks a driver what it is.
 """
 
 from __future__ import annotations
@@ -108,6 +109,21 @@ class RobotDriver(Protocol):
 
     def joint_state(self) -> JointState:
         """The arm's current joint state (for rendering)."""
+        ...
+
+
+@runtime_checkable
+class OperatorCuts(Protocol):
+    """A driver whose arm does not cut: the operator cuts by hand and says whether it was done.
+
+    The loop opens its "cut" gate for that answer (a proposal like every other: named by its id, refused
+    when stale, stored with who answered and when) and never calls ``execute_incision``; the driver turns
+    the answer into its :class:`IncisionReport`.
+    """
+
+    def operator_incision(self, points: np.ndarray, performed: bool, seconds: float) -> IncisionReport:
+        """The report of the operator's cut at ``points`` ((n, 3) metres, scene frame): made or not, and how
+        long the answer took. Raises DriverFault when the arm is emergency-stopped."""
         ...
 
 

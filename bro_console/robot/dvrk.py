@@ -13,8 +13,10 @@ Safety lives here, where commands are sent, so no caller can bypass it:
 - :meth:`DvrkDriver.stop` may be called from any thread: it latches, holds the arm, and makes the blocked
   motion raise at once.
 
-The dVRK cannot cut autonomously in this set-up: :meth:`DvrkDriver.execute_incision` hands the incision
-points to the operator through an :class:`OperatorConfirmation` and waits for the answer.
+The dVRK cannot cut autonomously in this set-up: it is an
+:class:`~bro_console.robot.driver.OperatorCuts` driver. The loop asks the operator at its "cut" gate
+(audited like every decision) and :meth:`DvrkDriver.operator_incision` reports the answer;
+:meth:`DvrkDriver.execute_incision` refuses to cut.
 """
 
 from __future__ import annotations
@@ -67,61 +69,7 @@ class DvrkDriverConfig:
     jaw_tolerance_rad: float = float(np.deg2rad(3.0))
     jaw_timeout_s: float = 5.0
     retreat_m: float = 0.01
-    incision_timeout_s: float | None = None
     poll_s: float = 0.005
-
-
-class OperatorConfirmation:
-    """Hand-off of an incision to the operator: the driver requests, the console confirms or rejects.
-
-    Args:
-        on_request: called (on the driver's thread) with the (n, 3) points when an incision is requested.
-    """
-
-    def __init__(self, on_request: Callable[[np.ndarray], None] | None = None) -> None:
-        self._on_request = on_request
-        self._condition = threading.Condition()
-        self._pending: np.ndarray | None = None
-        self._decision: tuple[bool, str] | None = None
-
-    @property
-    def pending(self) -> np.ndarray | None:
-        """The (n, 3) points awaiting the operator, or ``None``."""
-        with self._condition:
-            return None if self._pending is None else self._pending.copy()
-
-    def request(self, points: np.ndarray) -> None:
-        """Post ``points`` to the operator (replacing any earlier request)."""
-        with self._condition:
-            self._pending, self._decision = points.copy(), None
-        if self._on_request is not None:
-            self._on_request(points.copy())
-
-    def confirm(self, note: str = "") -> None:
-        """The operator made the cut."""
-        self._decide(True, note)
-
-    def reject(self, note: str = "") -> None:
-        """The operator did not make the cut."""
-        self._decide(False, note)
-
-    def _decide(self, performed: bool, note: str) -> None:
-        with self._condition:
-            if self._pending is None:
-                raise ValueError("no incision is pending")
-            self._pending, self._decision = None, (performed, note)
-            self._condition.notify_all()
-
-    def wait(self, timeout_s: float) -> tuple[bool, str] | None:
-        """The decision, or ``None`` if none came within ``timeout_s``."""
-        with self._condition:
-            self._condition.wait_for(lambda: self._decision is not None, timeout_s)
-            return self._decision
-
-    def withdraw(self) -> None:
-        """Drop a pending request (the driver was stopped)."""
-        with self._condition:
-            self._pending = None
 
 
 class DvrkDriver:
@@ -133,21 +81,18 @@ class DvrkDriver:
         scene_from_arm: (4, 4) pose of the arm's CRTK base frame (the frame of measured_cp) in the
             scene frame; the default is the placement of the generated model (its RCM).
         config: limits and timeouts.
-        confirmation: operator hand-off for incisions (``None``: incisions raise DriverFault).
         joint_names: the arm's joint names in DH order (for :meth:`joint_state`).
     """
 
     def __init__(self, transport: CrtkTransport, *, observe_frame: Callable[[], RGBDFrame] | None = None,
                  scene_from_arm: np.ndarray = DEFAULT_SCENE_FROM_RCM,
                  config: DvrkDriverConfig = DvrkDriverConfig(),
-                 confirmation: OperatorConfirmation | None = None,
                  joint_names: tuple[str, ...] = JOINT_NAMES) -> None:
         scene_from_arm = np.asarray(scene_from_arm, dtype=np.float64)
         if scene_from_arm.shape != (4, 4):
             raise ValueError(f"scene_from_arm must have shape (4, 4), got {scene_from_arm.shape}")
         self.transport = transport
         self.config = config
-        self.confirmation = confirmation
         self.joint_names = joint_names
         self._observe_frame = observe_frame
         self._scene_from_arm = scene_from_arm
@@ -191,23 +136,17 @@ class DvrkDriver:
             self._move_to(retreat)
 
     def execute_incision(self, points: np.ndarray) -> IncisionReport:
+        raise DriverFault("the dVRK cannot cut autonomously: the operator cuts and confirms it at the loop's "
+                          "cut gate (operator_incision)")
+
+    def operator_incision(self, points: np.ndarray, performed: bool, seconds: float) -> IncisionReport:
+        """The report of the cut the operator made (or did not make) by hand at ``points`` (OperatorCuts)."""
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0 or not np.all(np.isfinite(points)):
             raise ValueError(f"points must be a finite (n, 3) array with n >= 1, got shape {points.shape}")
-        if self.confirmation is None:
-            raise DriverFault("the dVRK cannot cut autonomously and no operator confirmation is configured")
         self._check_stopped()
-        start = time.monotonic()
-        self.confirmation.request(points)
-        deadline = None if self.config.incision_timeout_s is None else start + self.config.incision_timeout_s
-        while True:
-            decision = self.confirmation.wait(0.05)
-            if decision is not None:
-                return IncisionReport(points, decision[0], "operator", decision[1], time.monotonic() - start)
-            if self._stopped.is_set() or (deadline is not None and time.monotonic() > deadline):
-                self.confirmation.withdraw()
-                self._check_stopped()
-                raise DriverFault(f"no operator confirmation within {self.config.incision_timeout_s} s")
+        return IncisionReport(points, bool(performed), "operator", "cut made" if performed else "not cut",
+                              float(seconds))
 
     def stop(self) -> None:
         self._stopped.set()

@@ -30,14 +30,15 @@ def _wait(predicate, timeout_s=60.0, what="condition"):
 
 
 @contextlib.contextmanager
-def _serving(loop, store):
-    """The console serving ``loop`` (controller started) and a headless Chromium; yields (controller, browser)."""
+def _serving(loop, store, **controller_options):
+    """The console serving ``loop`` (controller started, with ``controller_options``) and a headless
+    Chromium; yields (controller, browser)."""
     from playwright.sync_api import sync_playwright
 
     holder = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console, store=store)
+    controller = holder["c"] = ConsoleController(loop, console, store=store, **controller_options)
     controller.start()
     try:
         with sync_playwright() as p:
@@ -53,9 +54,9 @@ def _serving(loop, store):
 
 
 @contextlib.contextmanager
-def _operated(loop, store):
+def _operated(loop, store, **controller_options):
     """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
-    with _serving(loop, store) as (controller, browser):
+    with _serving(loop, store, **controller_options) as (controller, browser):
         page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
         page.goto(controller.console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)

@@ -69,57 +69,6 @@ def test_emulator_killed_mid_retraction_faults_pauses_and_continues(tmp_path, ma
         emulator.stop()
 
 
-def test_console_drives_the_emulated_dvrk_with_operator_confirmed_incision(tmp_path, master, tiny_scene,
-                                                                           untrained_ensemble):
-    from bro_console.console import operator_commands as oc
-    from bro_console.console.app import Console
-    from bro_console.console.controller import ConsoleController
-    from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
-
-    store = SessionStore(tmp_path / "s.db")
-    settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=1, confirm_empty_incisions=True)
-    session = emulated_dvrk_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble,
-                                 master_uri=master.uri)
-    loop = session.loop
-    console = Console(on_command=lambda c: None, port=0, print_url=False)
-    controller = ConsoleController(loop, console, store=store, world=session.world,
-                                   confirmation=session.confirmation)
-    session.incision_listeners.append(lambda _points: controller.refresh_soon())
-
-    def wait(predicate, what, timeout_s=60.0):
-        deadline = time.monotonic() + timeout_s
-        while not predicate():
-            assert time.monotonic() < deadline, f"timed out waiting for {what}"
-            time.sleep(0.02)
-
-    controller.start()
-    try:
-        wait(lambda: loop.pending()[0] == "retraction", "the retraction gate")
-        controller.on_command(oc.Approve(client_id=1, step=0, gate="retraction"))
-        wait(lambda: loop.pending()[0] == "incision", "the incision gate (after the CRTK retraction)")
-        visible = int(np.flatnonzero(loop.pending()[1].visible)[0])
-        controller.on_command(oc.PickQueryPoint(client_id=1, step=0, index=visible, gate="incision", edit=True))
-        wait(lambda: visible in loop.pending()[1].indices, "the incision override")
-        controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))
-        wait(lambda: session.confirmation.pending is not None, "the driver to hand the cut to the operator")
-        assert "cut at the" in controller.live_view().status
-        # The arm panel follows the emulated arm over CRTK: its operating state and measured joints.
-        controller.refresh_panels()
-        readout = controller.console.arm.readout
-        assert readout is not None and readout.state.startswith("ENABLED") and readout.tool_to_scene is not None
-        np.testing.assert_allclose(readout.joints, loop.driver.joint_state().positions, atol=1e-3)
-        controller.on_command(oc.Approve(client_id=1, step=0, gate="incision"))  # "the cut is made"
-        wait(lambda: store.session(loop.session_id).n_steps == 1, "the step in the store")
-        record = store.step(loop.session_id, 0)
-        assert record.driver_state["driver"] == "DvrkDriver" and len(record.driver_state["joints"]) == 6
-        assert [(d.gate, d.kind) for d in record.decisions][-1] == ("incision", "approve")
-    finally:
-        controller.close()  # e-stops the loop and joins its threads
-        console.stop()
-        loop.events.close()
-        session.close()
-
-
 def _record_with_table(sim, folder, n_frames=2):
     """Write the simulated camera's frames, with the resection surface (a table) in view as a real camera
     has it, as a recording (depth_NNNN.npy in metres + camera.json)."""
@@ -168,8 +117,7 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
         s_lo, s_hi = sim.query_points[:, :2].min(axis=0), sim.query_points[:, :2].max(axis=0)
         assert np.all(lo <= s_lo + 0.011) and np.all(hi >= s_hi - 0.011)
         console = Console(on_command=lambda c: None, port=0, print_url=False)
-        controller = ConsoleController(loop, console, store=store, world=session.world,
-                                       confirmation=session.confirmation)
+        controller = ConsoleController(loop, console, store=store, world=session.world)
         assert controller.live_view().tissue_vertices.shape[0] == len(loop.query_points)
         worker = threading.Thread(target=loop.step)
         worker.start()

@@ -13,7 +13,9 @@ import pytest
 
 from bro_console.camera.frames import depth_to_cloud
 from bro_console.core.retraction import RetractionPlane
+from bro_console.loop.gates import Decision
 from bro_console.loop.settings import LoopSettings
+from bro_console.loop.shared_state import Decide
 from bro_console.registration.calibration import solve_registration
 from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
 from bro_console.robot.trajectory import JAW_OPEN_RAD, default_grasp_point
@@ -56,14 +58,17 @@ def test_a_calibrated_retraction_grasps_within_2_mm_of_the_plan_in_truth(untrain
     try:
         transport = session.loop.driver.transport
         samples: list[tuple[np.ndarray, float]] = []
+        answered = None
         worker = threading.Thread(target=session.loop.step)
         worker.start()
         while worker.is_alive():
             pose, jaw = transport.measured_cp(), transport.jaw_measured_js()
             if pose is not None and jaw is not None:
                 samples.append((pose.pose[:3, 3].copy(), float(jaw.positions[0])))
-            if session.confirmation.pending is not None:
-                session.confirmation.reject("test: the retraction is what is measured")
+            snap = session.loop.snapshot()
+            if snap.gate == "cut" and snap.gate_id != answered:  # the retraction is measured: "not cut"
+                answered = snap.gate_id
+                session.loop.put(Decide(Decision("cut", "skip", "test", gate_id=snap.gate_id, revision=snap.revision)))
             time.sleep(0.005)
         worker.join()
         record = session.loop.last_record

@@ -11,8 +11,8 @@ import pytest
 
 from bro_console.core.retraction import RetractionPlane
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, RobotDriver, WorkspaceError
-from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, OperatorConfirmation, WorkspaceBox
+from bro_console.robot.driver import DriverFault, OperatorCuts, RobotDriver, WorkspaceError
+from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, WorkspaceBox
 from bro_console.robot.ros1 import crtk_message, import_rospy
 from bro_console.robot.trajectory import JAW_CLOSED_RAD, RetractionTrajectory, plan_retraction_trajectory
 
@@ -30,7 +30,7 @@ def transport(ros_master):
 
 @pytest.fixture
 def driver(transport, emulator) -> Iterator[DvrkDriver]:
-    yield DvrkDriver(transport, config=CONFIG, confirmation=OperatorConfirmation())
+    yield DvrkDriver(transport, config=CONFIG)
 
 
 @pytest.fixture(scope="module")
@@ -204,26 +204,18 @@ def test_robot_dvrk_emergency_stop_from_another_thread(driver, trajectory):
     assert_at_end(driver, trajectory)
 
 
-def test_robot_dvrk_incision_waits_for_the_operator(driver):
+def test_robot_dvrk_cannot_cut_and_reports_the_operators_cut(driver):
     points = np.array([[0.01, 0.0, 0.005], [0.012, 0.002, 0.005]])
-    confirmation = driver.confirmation
-
-    def operator() -> None:
-        while confirmation.pending is None:
-            time.sleep(0.01)
-        np.testing.assert_array_equal(confirmation.pending, points)
-        confirmation.confirm("cut with scissors")
-
-    threading.Thread(target=operator, daemon=True).start()
-    report = driver.execute_incision(points)
-    assert report.performed and report.performed_by == "operator" and report.note == "cut with scissors"
-    np.testing.assert_array_equal(report.points, points)
-    with pytest.raises(ValueError, match="no incision is pending"):
-        confirmation.confirm()
-    # a stop while waiting ends the wait with a fault
-    threading.Timer(0.2, driver.stop).start()
-    with pytest.raises(DriverFault, match="emergency stop"):
+    assert isinstance(driver, OperatorCuts)  # the loop asks the operator at its cut gate
+    with pytest.raises(DriverFault, match="cannot cut autonomously"):
         driver.execute_incision(points)
-    assert confirmation.pending is None
+    report = driver.operator_incision(points, True, 1.5)
+    assert report.performed and report.performed_by == "operator" and report.seconds == 1.5
+    np.testing.assert_array_equal(report.points, points)
+    assert not driver.operator_incision(points, False, 0.1).performed
+    driver.stop()  # an e-stopped arm takes no report
+    with pytest.raises(DriverFault, match="emergency stop"):
+        driver.operator_incision(points, True, 0.1)
+    driver.clear_stop()
     with pytest.raises(ValueError, match="points must"):
-        driver.execute_incision(np.zeros((0, 3)))
+        driver.operator_incision(np.zeros((0, 3)), True, 0.1)
