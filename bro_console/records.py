@@ -489,7 +489,8 @@ class StoredSession:
 
 
 class StepStore(Protocol):
-    """What the loop needs of a session store (:class:`bro_console.store.SessionStore` implements it)."""
+    """What the loop (and a front end reading older steps) needs of a session store
+    (:class:`bro_console.store.SessionStore` implements it)."""
 
     def create_session(self, info: SessionInfo) -> int:
         """Insert a session row; its id."""
@@ -505,4 +506,8 @@ class StepStore(Protocol):
 
     def last_step(self, session_id: int) -> StepRecord | None:
         """The last committed step, or None."""
+        ...
+
+    def step(self, session_id: int, index: int) -> StepRecord:
+        """Committed step ``index`` (LookupError if there is none)."""
         ...

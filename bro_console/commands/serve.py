@@ -260,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
         return _serve_replay(args)
     _check_robot_options(args)
     from bro_console.console.controller import ConsoleController
+    from bro_console.loop.runner import LoopRunner
 
     loop, store, session, registration = _session(args)
     holder: dict = {}
@@ -268,10 +269,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         console = _console(args, lambda c: holder["controller"].on_command(c))
         if session is not None:  # a dVRK: the world is observed (or the simulator's); the operator cuts
-            controller = ConsoleController(loop, console, store=store, world=session.world,
-                                           registration=registration, check_registration=args.robot == "dvrk")
+            runner = LoopRunner(loop, store, world=session.world, registration=registration,
+                                check_registration=args.robot == "dvrk")
         else:
-            controller = ConsoleController(loop, console, store=store)
+            runner = LoopRunner(loop, store)
+        controller = ConsoleController(runner, console)
         holder["controller"] = controller
         where = f"the {args.scene} scene (seed {args.seed})" if args.robot != "dvrk" else f"the dVRK arm {args.arm}"
         print(f"serving {where} in {args.mode} mode; Ctrl-C to stop", flush=True)

@@ -60,11 +60,12 @@ def served_loop(loop: Any) -> Iterator[tuple[Any, Any]]:
     from bro_console.console.app import Console
     from bro_console.console.controller import ConsoleController
     from bro_console.console.scene import SceneOptions
+    from bro_console.loop.runner import LoopRunner
 
     holder: dict[str, Any] = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console)
+    controller = holder["c"] = ConsoleController(LoopRunner(loop), console)
     controller.start()
     try:
         yield console, controller

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bro_console.camera.frames import CameraPose
+from bro_console.loop.arm_drawing import ArmLinkMesh
 from bro_console.records import GATES
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
@@ -21,29 +22,6 @@ ACQUISITION = "acquisition"
 CLASSIFIER_VOTES = "classifier_votes"
 OCCLUSION = "occlusion"
 GROUND_TRUTH = "ground_truth"
-
-
-
-@dataclass(frozen=True)
-class ArmLinkMesh:
-    """One rigid link of the robot arm.
-
-    Attributes:
-        name: unique link name (used as the scene-node name).
-        vertices: (V, 3) float, metres, link frame.
-        faces: (F, 3) int triangle indices into ``vertices``.
-        link_to_scene: (4, 4) float64 rigid transform, link frame -> scene frame.
-    """
-
-    name: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    link_to_scene: np.ndarray
-
-    def __post_init__(self) -> None:
-        _check_mesh(f"arm link {self.name!r}", self.vertices, self.faces)
-        if np.shape(self.link_to_scene) != (4, 4):
-            raise ValueError(f"link_to_scene of {self.name!r} must have shape (4, 4), got {np.shape(self.link_to_scene)}")
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,19 @@ from bro_console.core.acquisition import acquisition_spec
 from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
-from bro_console.loop.events import EventBus, LoopEvent
+from bro_console.loop.events import (
+    DecisionRefused,
+    EventBus,
+    Faulted,
+    Finished,
+    GateDecided,
+    LoopEvent,
+    Observed,
+    PosteriorReady,
+    ProposalOpened,
+    StateChanged,
+    StepCommitted,
+)
 from bro_console.loop.gates import (
     CutRequest,
     Decision,
@@ -351,7 +363,7 @@ class DissectionLoop:
         """
         if self._shared.snapshot().gate is None:
             result = DecisionResult(False, "no proposal is waiting for a decision")
-            self._publish("refused", {"decision": decision, "reason": result.reason})
+            self._publish(DecisionRefused(self.step_index, decision, result.reason))
             return result
         future = self._shared.put(Decide(decision))
         try:
@@ -390,7 +402,7 @@ class DissectionLoop:
         try:
             self.driver.stop()
         finally:
-            self._publish("state", {"state": "stopped"})
+            self._publish(StateChanged(self.step_index, "stopped"))
 
     # ------------------------------------------------------------------ commands (the loop thread)
     def _service(self, gate: "_OpenGate | None" = None) -> None:
@@ -403,16 +415,16 @@ class DissectionLoop:
     def _apply(self, command: Command, gate: "_OpenGate | None", sequence: int) -> CommandResult:
         if isinstance(command, Pause):
             self._shared.update(paused=True)
-            self._publish("state", {"state": "paused"})
+            self._publish(StateChanged(self.step_index, "paused"))
         elif isinstance(command, Resume):
             self._shared.update(paused=False)
-            self._publish("state", {"state": self.state})
+            self._publish(StateChanged(self.step_index, self.state))
         elif isinstance(command, SetMode):
             self._shared.update(mode=command.mode)
-            self._publish("state", {"state": self.state, "mode": command.mode})
+            self._publish(StateChanged(self.step_index, self.state))
         elif isinstance(command, SetAcquisition):
             self._shared.update(acquisition=command.name)
-            self._publish("state", {"state": self.state, "acquisition": command.name})
+            self._publish(StateChanged(self.step_index, self.state))
         elif isinstance(command, ResetStop):
             reason = self._reset_stop()
             if reason:
@@ -420,7 +432,7 @@ class DissectionLoop:
         else:
             reason = self._decide(command.decision, gate)
             if reason:
-                self._publish("refused", {"decision": command.decision, "reason": reason})
+                self._publish(DecisionRefused(self.step_index, command.decision, reason))
                 return CommandResult(False, reason, sequence)
         return CommandResult(True, "", sequence)
 
@@ -435,7 +447,7 @@ class DissectionLoop:
             self.driver.stop()
             return f"the arm did not let go of the tissue ({type(error).__name__}: {error}); the stop stays latched"
         self._shared.clear_emergency_stop()
-        self._publish("state", {"state": "paused"})
+        self._publish(StateChanged(self.step_index, "paused"))
         return ""
 
     def _decide(self, decision: Decision, gate: "_OpenGate | None") -> str:
@@ -475,11 +487,11 @@ class DissectionLoop:
             gate.proposal, gate.revision = proposal, gate.revision + 1
             gate.overrides.append(decision)
             self._shared.update(proposal=gate.proposal, revision=gate.revision)
-            self._publish("proposal", {"gate": gate.name, "proposal": gate.proposal,
-                                       "overridden": decision.kind == "override"})
+            self._publish(ProposalOpened(self.step_index, gate.name, gate.gate_id, gate.revision, gate.proposal,
+                                         decision.kind == "override"))
         elif decision.kind == "pause":
             self._shared.update(paused=True)
-            self._publish("state", {"state": "paused"})
+            self._publish(StateChanged(self.step_index, "paused"))
         else:
             gate.decision = decision
         return ""
@@ -492,8 +504,8 @@ class DissectionLoop:
         gate = _OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
         self._shared.update(gate=name, gate_id=gate.gate_id, revision=0, proposal=proposal, planned=proposal,
                             state=f"awaiting-{name}")
-        self._publish("state", {"state": f"awaiting-{name}"})
-        self._publish("proposal", {"gate": name, "proposal": proposal, "overridden": False, "gate_id": gate.gate_id})
+        self._publish(StateChanged(self.step_index, f"awaiting-{name}"))
+        self._publish(ProposalOpened(self.step_index, name, gate.gate_id, 0, proposal))
         while True:
             self._service(gate)
             snap = self._shared.snapshot()
@@ -505,7 +517,7 @@ class DissectionLoop:
                 break
             self._shared.wait(0.25)
         self._shared.update(gate=None, proposal=None, planned=None)
-        self._publish("decision", {"gate": name, "decision": gate.decision})
+        self._publish(GateDecided(self.step_index, name, gate.decision))
         return gate
 
     # ------------------------------------------------------------------ the step
@@ -526,7 +538,7 @@ class DissectionLoop:
         Reset stop, then Resume). True then; False when ``timeout_s`` passes first."""
         if not self.emergency_stopped and not self.paused:
             self._shared.update(paused=True)
-            self._publish("state", {"state": "paused"})
+            self._publish(StateChanged(self.step_index, "paused"))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while self.paused or self.emergency_stopped:
             self._service()
@@ -580,7 +592,7 @@ class DissectionLoop:
             self._shared.update(executing=retraction)
             with timer.stage("trajectory", "planning-path"):
                 before = stages.observe(self.driver, settings.segment_tissue)
-                self._publish("observation", {"frame": before.frame, "cloud": before.cloud})
+                self._publish(Observed(t, before.frame, before.cloud))
                 trajectory = stages.plan_trajectory(before.cloud, retraction, self.kinematics)
             if trajectory is None:
                 LOG.info("step %d: the plane lifts no observed tissue; q* is in view without a retraction", t)
@@ -591,7 +603,7 @@ class DissectionLoop:
 
         with timer.stage("observe", "observing"):
             observation = stages.observe(self.driver, settings.segment_tissue)
-        self._publish("observation", {"frame": observation.frame, "cloud": observation.cloud})
+        self._publish(Observed(t, observation.frame, observation.cloud))
         with timer.stage("classify", "classifying"):
             classification = stages.classify(self.classifier, observation.cloud, q,
                                              [settings.seed, t, _PURPOSE["classify"]])
@@ -601,7 +613,7 @@ class DissectionLoop:
                 update = stages.update_map(committed.sbhm, data, settings)
             with timer.stage("predict", "predicting"):
                 posterior = stages.predict(update.sbhm, q, settings, _step_rng(settings.seed, t, "predict"))
-        self._publish("posterior", {"mu": posterior.mu, "cov_diag": np.diag(posterior.cov).copy(), "visible": data.visible})
+        self._publish(PosteriorReady(t, posterior.mu, np.diag(posterior.cov).copy(), data.visible))
 
         truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)
@@ -712,17 +724,17 @@ class DissectionLoop:
         store_seconds = time.perf_counter() - start
         self._committed = next_state
         self._shared.update(step_index=next_state.step_index, finished=next_state.finished)
-        self._publish("step", {"record": record, "store_seconds": store_seconds})
+        self._publish(StepCommitted(record.index, record, store_seconds))
         self._set_state("done" if next_state.finished else "idle")
         if next_state.finished:
-            self._publish("finished", {"discs_left": record.metrics.discs_left})
+            self._publish(Finished(record.index, record.metrics.discs_left))
         return StepOutcome(record)
 
     def _abort(self, error: Exception) -> StepOutcome:
         reason = f"{type(error).__name__}: {error}"
         LOG.warning("step %d aborted: %s", self.step_index, reason)
         if self.emergency_stopped:
-            self._publish("fault", {"reason": reason})
+            self._publish(Faulted(self.step_index, reason))
             return StepOutcome(None, reason)
         if not isinstance(error, DriverFault):
             # After a driver fault the arm is held where it is (the driver did that); commanding it
@@ -733,7 +745,7 @@ class DissectionLoop:
                 LOG.warning("release after an aborted step failed: %s", release_error)
         self._shared.update(fault=reason, executing=None)
         self._set_state("fault")
-        self._publish("fault", {"reason": reason})
+        self._publish(Faulted(self.step_index, reason))
         return StepOutcome(None, reason)
 
     # ------------------------------------------------------------------ helpers
@@ -761,10 +773,10 @@ class DissectionLoop:
     def _set_state(self, state: str) -> None:
         assert state in STATES, state
         self._shared.update(state=state)
-        self._publish("state", {"state": state})
+        self._publish(StateChanged(self.step_index, state))
 
-    def _publish(self, kind: str, data: dict[str, Any]) -> None:
-        self.events.publish(LoopEvent(kind, self.step_index, data))
+    def _publish(self, event: LoopEvent) -> None:
+        self.events.publish(event)
 
 
 class _OpenGate:

@@ -1,4 +1,5 @@
-"""Loop events and a publisher that never blocks the loop on its subscribers.
+"""Loop events (frozen dataclasses, one per kind of thing that happens) and a publisher that never blocks
+the loop on its subscribers.
 
 Each subscriber gets its own bounded queue drained by its own daemon thread: a slow console or log
 falls behind (oldest events dropped, counted) but cannot stall a retraction.
@@ -10,27 +11,119 @@ import logging
 import queue
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import Union
+
+import numpy as np
+
+from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.arm_drawing import MotionPicture
+from bro_console.loop.gates import Decision, GateProposal
+from bro_console.records import StepRecord
 
 LOG = logging.getLogger(__name__)
 
-EVENT_KINDS = ("state", "proposal", "observation", "posterior", "step", "decision", "refused", "fault", "finished")
+
+@dataclass(frozen=True, eq=False)
+class StateChanged:
+    """The loop entered ``state`` (one of :data:`bro_console.loop.engine.STATES`) at step ``step``."""
+
+    step: int
+    state: str
 
 
-@dataclass(frozen=True)
-class LoopEvent:
-    """One thing that happened in the loop.
+@dataclass(frozen=True, eq=False)
+class ProposalOpened:
+    """A gate opened on ``proposal``, or its proposal changed (an accepted override or revert).
 
     Attributes:
-        kind: one of :data:`EVENT_KINDS`.
-        step: step index it belongs to.
-        data: payload (state name, a proposal, a StepRecord, a refusal reason, ...).
+        gate: "retraction", "incision" or "cut" (the operator cuts by hand and confirms: a cut request).
+        gate_id, revision: the proposal id a decision must name.
+        overridden: the proposal is an operator's override.
     """
 
-    kind: str
     step: int
-    data: dict[str, Any] = field(default_factory=dict)
+    gate: str
+    gate_id: int
+    revision: int
+    proposal: GateProposal
+    overridden: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Observed:
+    """A checked observation: the frame and the (segmented) cloud P_t, (n, 3) metres, scene frame."""
+
+    step: int
+    frame: RGBDFrame
+    cloud: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PosteriorReady:
+    """This step's posterior after the map update: mu_f (N,), diag Sigma_f (N,) and the points seen (N,)."""
+
+    step: int
+    mu: np.ndarray
+    cov_diag: np.ndarray
+    visible: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class GateDecided:
+    """Gate ``gate`` closed with ``decision``."""
+
+    step: int
+    gate: str
+    decision: Decision
+
+
+@dataclass(frozen=True, eq=False)
+class DecisionRefused:
+    """The loop refused ``decision`` (the proposal stays pending)."""
+
+    step: int
+    decision: Decision
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class StepCommitted:
+    """Step ``step`` was stored (in ``store_seconds``) and committed."""
+
+    step: int
+    record: StepRecord
+    store_seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class Faulted:
+    """Step ``step`` was not completed; nothing of it was committed."""
+
+    step: int
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class Finished:
+    """The dissection is over (``discs_left``: attachment discs still attached, where known)."""
+
+    step: int
+    discs_left: int | None
+
+
+@dataclass(frozen=True, eq=False)
+class MotionFramed:
+    """One settled load step of a simulated retraction, as drawn, while the solve goes on (published on
+    the solver's thread)."""
+
+    step: int
+    picture: MotionPicture
+
+
+LoopEvent = Union[StateChanged, ProposalOpened, Observed, PosteriorReady, GateDecided, DecisionRefused,
+                  StepCommitted, Faulted, Finished, MotionFramed]
+"""Everything a subscriber hears from the loop: frozen, typed, each with the step it belongs to."""
 
 
 class _Subscriber:
@@ -46,7 +139,7 @@ class _Subscriber:
             try:
                 self.callback(event)
             except Exception:  # a broken subscriber must not take the loop down
-                LOG.exception("loop event subscriber failed on %s", event.kind)
+                LOG.exception("loop event subscriber failed on %s", type(event).__name__)
 
     def offer(self, event: LoopEvent) -> None:
         while True:

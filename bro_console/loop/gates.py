@@ -11,6 +11,7 @@ to a robot: the loop executes what a gate returns.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Union
 
 import numpy as np
 
@@ -108,6 +109,10 @@ class CutRequest:
 
     indices: np.ndarray
     points: np.ndarray
+
+
+GateProposal = Union[RetractionProposal, IncisionProposal, CutRequest]
+"""What a gate holds while it waits for a decision."""
 
 
 @dataclass(frozen=True)

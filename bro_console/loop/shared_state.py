@@ -23,9 +23,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import Any, Union
 
-from bro_console.loop.gates import CutRequest, Decision, IncisionProposal, RetractionProposal
-
-Proposal = Union[RetractionProposal, IncisionProposal, CutRequest]
+from bro_console.loop.gates import Decision, GateProposal, RetractionProposal
 
 
 @dataclass(frozen=True)
@@ -119,8 +117,8 @@ class LoopSnapshot:
     gate: str | None = None
     gate_id: int = 0
     revision: int = 0
-    proposal: Proposal | None = None
-    planned: Proposal | None = None
+    proposal: GateProposal | None = None
+    planned: GateProposal | None = None
     executing: RetractionProposal | None = None
     finished: bool = False
     emergency_stopped: bool = False

@@ -50,7 +50,7 @@ def _move_q_star(page, controller, index: int) -> None:
     _wait(lambda: controller.console._panels[_tab(controller)].click_mode.value != "inspects a point",
           what="the edit mode")
     controller.console._pick(_tab(controller), index)
-    _wait(lambda: controller.loop.pending()[1].q_star_index == index, what="the q* override")
+    _wait(lambda: controller.port.snapshot().proposal.q_star_index == index, what="the q* override")
     page.get_by_text("operator override").first.wait_for(timeout=TIMEOUT_MS)
 
 

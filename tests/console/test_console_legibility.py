@@ -113,7 +113,7 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
     with _operated(loop, store) as (page, controller):
         settled: list[tuple[int, int]] = []  # (load step, of) as the solver settles them
         drawn: list[tuple[str, int, int]] = []  # (loop state, newest settled step, of) at each frame drawn
-        animate, on_frame = controller.console.animate, controller._on_motion_frame
+        animate, on_frame = controller.console.animate, controller.port.on_motion_frame
 
         def settling(frame):
             settled.append((frame.index, frame.count))

@@ -11,6 +11,7 @@ import pytest
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
 from bro_console.console.scene import SceneOptions
+from bro_console.loop.runner import LoopRunner
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -38,7 +39,7 @@ def _serving(loop, store, **controller_options):
     holder = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console, store=store, **controller_options)
+    controller = holder["c"] = ConsoleController(LoopRunner(loop, store, **controller_options), console)
     controller.start()
     try:
         with sync_playwright() as p:

@@ -30,7 +30,7 @@ def test_console_view_rejects_bad_input_naming_the_argument() -> None:
     with pytest.raises(ValueError, match="cloud_colors"):
         dataclasses.replace(view, cloud_colors=np.zeros((3, 3), dtype=np.uint8))
     with pytest.raises(ValueError, match="pending_gate"):
-        dataclasses.replace(view, pending_gate="cut")
+        dataclasses.replace(view, pending_gate="suture")
     with pytest.raises(ValueError, match="latest_step"):
         dataclasses.replace(view, step=3, latest_step=2)
     assert view.newest_step == view.step == 0

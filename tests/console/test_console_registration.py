@@ -9,7 +9,8 @@ import numpy as np
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.console.camera_image import camera_panel_images
 from bro_console.console.palette import TOOL_CYAN
-from bro_console.console.registration_view import StartCheck, registration_markdown, start_check, tool_tip_pixel
+from bro_console.console.registration_view import registration_markdown
+from bro_console.registration.session_check import StartCheck, start_check, tool_tip_pixel
 from bro_console.registration.calibration import solve_registration
 from bro_console.registration.checks import project_tool_tip, tip_check
 

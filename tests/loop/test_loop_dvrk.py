@@ -97,6 +97,7 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
     from bro_console.console.controller import ConsoleController
     from bro_console.loop.gates import Decision
     from bro_console.loop.real_dvrk import dvrk_loop
+    from bro_console.loop.runner import LoopRunner
     from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
     from bro_console.robot.ros_processes import EmulatorProcess
 
@@ -117,7 +118,7 @@ def test_real_dvrk_path_with_a_recorded_camera(tmp_path, master, tiny_scene, unt
         s_lo, s_hi = sim.query_points[:, :2].min(axis=0), sim.query_points[:, :2].max(axis=0)
         assert np.all(lo <= s_lo + 0.011) and np.all(hi >= s_hi - 0.011)
         console = Console(on_command=lambda c: None, port=0, print_url=False)
-        controller = ConsoleController(loop, console, store=store, world=session.world)
+        controller = ConsoleController(LoopRunner(loop, store, world=session.world), console)
         assert controller.live_view().tissue_vertices.shape[0] == len(loop.query_points)
         worker = threading.Thread(target=loop.step)
         worker.start()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.events import PosteriorReady, ProposalOpened, StateChanged, StepCommitted
 from bro_console.loop.gates import Decision
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import resume_simulated_loop, simulated_loop
@@ -38,8 +39,9 @@ def test_autonomous_run_commits_every_step_and_is_deterministic(tmp_path, tiny_s
         np.testing.assert_array_equal(r1.mu_f, r2.mu_f)
         assert r1.proposal.acquisition_index == r2.proposal.acquisition_index
     loop.events.close()
-    kinds = {e.kind for e in events}
-    assert {"state", "proposal", "posterior", "step"} <= kinds
+    kinds = {type(e) for e in events}
+    assert {StateChanged, ProposalOpened, PosteriorReady, StepCommitted} <= kinds
+    assert [e.record for e in events if isinstance(e, StepCommitted)] == records
 
 
 def _drive(loop, script, timeout_s=60.0):
@@ -152,7 +154,7 @@ def test_emergency_stop_during_retraction(tmp_path, tiny_scene, untrained_ensemb
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
     states = []
-    loop.subscribe(lambda e: states.append(e.data.get("state")) if e.kind == "state" else None)
+    loop.subscribe(lambda e: states.append(e.state) if isinstance(e, StateChanged) else None)
     outcome = {}
     worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
     worker.start()

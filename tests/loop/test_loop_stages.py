@@ -267,11 +267,12 @@ def test_closing_the_console_stops_the_loop_and_ends_its_threads(tiny_scene, unt
     from bro_console.console.app import Console
     from bro_console.console.controller import ConsoleController
     from bro_console.console.scene import SceneOptions
+    from bro_console.loop.runner import LoopRunner
 
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
     console = Console(on_command=lambda c: None, port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = ConsoleController(loop, console)
+    controller = ConsoleController(LoopRunner(loop), console)
     before = set(threading.enumerate())
     controller.start()
     try:

@@ -1,0 +1,163 @@
+"""The one interface a front end (the viser console, or any later one) has to a running dissection loop.
+
+A front end never touches the driver, the simulator or the loop's internals. It reads a typed snapshot
+(:class:`~bro_console.loop.shared_state.LoopSnapshot`) and the committed records, hears typed events
+(:data:`~bro_console.loop.events.LoopEvent`, motion frames of a simulated retraction included), and sends
+typed commands (:data:`~bro_console.loop.shared_state.Command`, a :class:`~bro_console.loop.gates.Decision`
+for a gate) into the loop's queue; the emergency stop alone acts at once. What it draws around the map
+(the tissue surface, the camera, the cut discs, the arm) comes through :class:`SceneSurface` and the arm
+methods of :class:`LoopPort`, already in scene-frame arrays.
+
+:class:`bro_console.loop.runner.LoopRunner` implements the port for a :class:`DissectionLoop`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from bro_console.camera.frames import CameraIntrinsics, CameraPose, RGBDFrame
+from bro_console.loop.arm_drawing import ArmLinkMesh
+from bro_console.loop.events import LoopEvent
+from bro_console.loop.gates import Decision, DecisionResult, RetractionProposal
+from bro_console.loop.shared_state import Command, CommandResult, LoopSnapshot
+from bro_console.records import StepRecord
+from bro_console.registration.calibration import Registration
+from bro_console.registration.session_check import StartCheck
+from bro_console.robot.status import ArmReadout
+
+
+@dataclass(frozen=True, eq=False)
+class PortSession:
+    """What stays fixed while the loop runs.
+
+    Attributes:
+        query_points: (N, 3) float64, metres, scene frame, z = 0: the grid Q.
+        session_id: the session in the store, or None (no store).
+        max_steps: the run's step limit.
+        prior_mean, prior_std: (N,) the prior map's exact moments (what step 0 is decided on).
+        first_retraction: the proposal of the loop's first step when it starts at step 0, else None.
+        simulated: the world is a simulator's (its discs and their truth are known).
+    """
+
+    query_points: np.ndarray
+    session_id: int | None
+    max_steps: int
+    prior_mean: np.ndarray
+    prior_std: np.ndarray
+    first_retraction: RetractionProposal | None
+    simulated: bool
+
+
+class SceneSurface(Protocol):
+    """The world around the map, as a front end draws it (scene frame, metres)."""
+
+    @property
+    def camera_pose(self) -> CameraPose:
+        """The depth camera's intrinsics and pose."""
+        ...
+
+    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tissue now: (V, 3) vertices and (F, 3) faces."""
+        ...
+
+    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tissue at rest (a stored step is drawn on it): vertices and faces."""
+        ...
+
+    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Centres (D, 3) and radii (D,) of the attachment discs cut so far, or None when unknown."""
+        ...
+
+
+class LoopPort(Protocol):
+    """A running loop as a front end sees it (module docstring)."""
+
+    @property
+    def session(self) -> PortSession:
+        """What stays fixed while the loop runs."""
+        ...
+
+    @property
+    def scene(self) -> SceneSurface:
+        """The world around the map."""
+        ...
+
+    def snapshot(self) -> LoopSnapshot:
+        """The loop now (immutable)."""
+        ...
+
+    def last_record(self) -> StepRecord | None:
+        """The last committed step, or None."""
+        ...
+
+    def stored_step(self, index: int) -> StepRecord | None:
+        """Committed step ``index`` (from the store, or the last record), or None."""
+        ...
+
+    def subscribe(self, callback: Callable[[LoopEvent], None]) -> Callable[[], None]:
+        """Hear every later event on a thread of its own; returns an unsubscribe function."""
+        ...
+
+    def put(self, command: Command) -> Future[CommandResult]:
+        """Queue ``command`` for the loop thread."""
+        ...
+
+    def submit(self, decision: Decision) -> DecisionResult:
+        """Offer ``decision`` to the gate it names and wait for the loop thread's answer."""
+        ...
+
+    def emergency_stop(self) -> None:
+        """Halt the arm now (never queued)."""
+        ...
+
+    def arm_links(self) -> tuple[ArmLinkMesh, ...]:
+        """The arm's link meshes at its measured joints (empty when the arm does not answer)."""
+        ...
+
+    def arm_readout(self, fault: str | None) -> ArmReadout:
+        """The arm panel's reading (joints against limits, tool pose, operating state)."""
+        ...
+
+    def tool_tip_pixel(self, intrinsics: CameraIntrinsics) -> tuple[float, float] | None:
+        """Where the registration puts the tool tip in the camera image, or None."""
+        ...
+
+    def first_frame(self) -> RGBDFrame | None:
+        """A camera frame to show before the first step (a simulator renders one freely), or None."""
+        ...
+
+    def grasp_preview(self, tissue_vertices: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray | None:
+        """Where the arm will grasp for ``plane`` on the surface ``tissue_vertices`` (V, 3), or None."""
+        ...
+
+    def follows_arm(self) -> bool:
+        """Whether the arm moves between events while the loop retracts (a real or emulated one: redraw it
+        from :meth:`arm_links`); a simulated retraction comes as motion-frame events instead."""
+        ...
+
+    @property
+    def start_check(self) -> StartCheck | None:
+        """The session-start check of the registration, once :meth:`start` ran it (None: not run)."""
+        ...
+
+    @property
+    def registration(self) -> Registration | None:
+        """The camera-arm registration in use, or None."""
+        ...
+
+    def start(self) -> None:
+        """Start the loop thread."""
+        ...
+
+    def join(self, timeout_s: float | None = None) -> None:
+        """Wait for the loop thread to end."""
+        ...
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Emergency-stop an unfinished loop and end its thread."""
+        ...

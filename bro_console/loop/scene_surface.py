@@ -1,0 +1,73 @@
+"""The world around the map as a front end draws it (:class:`~bro_console.loop.port.SceneSurface`): the
+simulator's tissue and discs, or the surface a real camera saw (a height field over the query grid)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from bro_console.camera.frames import CameraPose
+from bro_console.camera.observed_world import ObservedWorld
+from bro_console.records import StepRecord
+from bro_console.sim.dissection import SimulatedDissection
+
+
+class SimulatedSurface:
+    """A simulated dissection's tissue (moving with the retraction), camera and cut discs."""
+
+    def __init__(self, sim: SimulatedDissection) -> None:
+        self._sim = sim
+        camera = sim.camera
+        self._camera = CameraPose(camera.intrinsics, camera.camera_to_scene)
+
+    @property
+    def camera_pose(self) -> CameraPose:
+        return self._camera
+
+    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+        vertices, faces = self._sim.surface()
+        return np.asarray(vertices), np.asarray(faces)
+
+    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        _, faces = self._sim.surface()
+        return np.asarray(self._sim.mechanics.rest), np.asarray(faces)
+
+    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        cut = self._sim.cut_discs()
+        return self._sim.disc_geometry(cut) if cut else (np.zeros((0, 3)), np.zeros(0))
+
+
+class ObservedSurface:
+    """The surface as the camera saw it at the last committed step (no discs are known on a real robot).
+
+    Args:
+        world: the observed world laid over the first frame.
+        last_record: the loop's last committed record (its cloud reshapes the height field).
+    """
+
+    def __init__(self, world: ObservedWorld, last_record: Callable[[], StepRecord | None]) -> None:
+        self._world = world
+        self._last_record = last_record
+        self._lock = threading.Lock()
+        self._shown: int | None = None
+
+    @property
+    def camera_pose(self) -> CameraPose:
+        return self._world.camera
+
+    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+        record = self._last_record()
+        with self._lock:
+            if record is not None and record.index != self._shown:
+                self._world.update(record.cloud)
+                self._shown = record.index
+            vertices, faces = self._world.surface()
+        return np.asarray(vertices), np.asarray(faces)
+
+    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.surface()
+
+    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        return None
