@@ -4,7 +4,13 @@ One step t (each arrow a stage of :mod:`bro_console.loop.stages` or a driver com
 
     retraction gate (q*_t, plane_t)  ->  plan trajectory  ->  retract  ->  observe  ->  classify
     ->  update SBHM  ->  predict (mu_f, Sigma_f)  ->  propose incision  ->  incision gate  ->  incise
-    (an arm that cannot cut: the operator cuts by hand and answers at the cut gate)  ->  release  ->  measure  ->  propose q*_{t+1} and plane_{t+1}  ->  record  ->  commit
+    (an arm that cannot cut: the operator cuts by hand and answers at the cut gate)  ->  release
+    ->  measure  ->  propose q*_{t+1} and plane_{t+1}  ->  record  ->  commit
+
+This module is the sequencer and the commit; the session row and resuming are
+:mod:`~bro_console.loop.session_setup`, the commands applied on the loop thread
+:mod:`~bro_console.loop.command_interpreter`, the record :mod:`~bro_console.loop.step_records`, and the
+thread that runs the loop behind a front end :mod:`~bro_console.loop.runner`.
 
 The run ends when nothing is attached (simulation), the operator stops it, or after ``max_steps``.
 Step 0's q* is drawn uniformly at random (Algorithm 1, "initialize") and planned on the prior map.
@@ -36,15 +42,14 @@ from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bro_console.core.acquisition import acquisition_spec
-from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
+from bro_console.loop.command_interpreter import CommandInterpreter, OpenGate
 from bro_console.loop.events import (
     DecisionRefused,
     EventBus,
@@ -65,37 +70,25 @@ from bro_console.loop.gates import (
     GateContext,
     IncisionProposal,
     RetractionProposal,
-    apply_incision_override,
-    apply_retraction_override,
 )
+from bro_console.loop.session_setup import create_session, proposal_from_record, stored_run
 from bro_console.loop.settings import LoopSettings
+from bro_console.loop.step_records import StepResults, build_record, driver_state, operator_decision
 from bro_console.loop.shared_state import (
     Command,
     CommandResult,
     Decide,
     LoopSnapshot,
     Pause,
-    ResetStop,
     Resume,
     SetAcquisition,
     SetMode,
     SharedLoopState,
 )
 from bro_console.loop.stages import Classifier, LoopError
-from bro_console.records import (
-    DECISION_KINDS,
-    ExecutedRetraction,
-    RetractionChoice,
-    LabelCounts,
-    OperatorDecision,
-    Proposal,
-    SessionInfo,
-    StepRecord,
-    StepStore,
-    rng_state,
-)
+from bro_console.records import OperatorDecision, SessionInfo, StepRecord, StepStore, rng_state
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, GroundTruth, OperatorCuts, RobotDriver, SimulatedBackend
+from bro_console.robot.driver import DriverFault, OperatorCuts, RobotDriver, SimulatedBackend
 
 __all__ = ["STATES", "CommittedState", "DissectionLoop", "LoopError", "StageTimer", "StepOutcome"]
 from bro_console.robot.ik import SerialKinematics
@@ -214,13 +207,10 @@ class DissectionLoop:
         self.store = store
         self.events = EventBus()
         self._shared = SharedLoopState(LoopSnapshot(mode=settings.mode, acquisition=settings.acquisition))
+        self._commands = CommandInterpreter(self._shared, driver, self._publish, lambda: self.step_index)
         self.session_id = session_id
         if store is not None and session_id is None:
-            info = session_info or SessionInfo(scene="unknown", settings={}, seed=settings.seed, robot_backend="unknown")
-            info = replace(info, settings={**info.settings, "loop": settings.to_json(),
-                                           "tissue_centre": [float(v) for v in self.tissue_centre]},
-                           seed=settings.seed, query_points=q)
-            self.session_id = store.create_session(info)
+            self.session_id = create_session(store, session_info, settings, q, self.tissue_centre)
         sbhm = SBHM(q, gamma=settings.gamma, prior_variance=settings.prior_variance)
         self._committed = CommittedState(0, sbhm, np.zeros(q.shape[0], dtype=bool), None,
                                          self._initial_proposal(sbhm), False)
@@ -233,37 +223,21 @@ class DissectionLoop:
 
         The acquisition function is the one the last step used (an operator may have changed it mid-run).
         """
-        stored = store.session(session_id)
-        settings = LoopSettings.from_json(stored.info.settings["loop"])
-        if stored.info.query_points is None:
-            raise ValueError(f"session {session_id} has no query points; it cannot be resumed")
-        centre = stored.info.settings.get("tissue_centre")
-        query_points = np.asarray(stored.info.query_points, dtype=np.float64)
-        if query_points.shape[1] == 2:
-            query_points = np.column_stack([query_points, np.zeros(len(query_points))])
-        last = store.last_step(session_id)
-        if last is not None and last.acquisition:
-            settings = replace(settings, acquisition=last.acquisition)
-        loop = cls(driver, classifier, query_points, settings, store=store, session_id=session_id,
-                   tissue_centre=None if centre is None else np.asarray(centre, np.float64))
+        run = stored_run(store, session_id)
+        loop = cls(driver, classifier, run.query_points, run.settings, store=store, session_id=session_id,
+                   tissue_centre=run.tissue_centre)
+        last = run.last
         if last is None:
             return loop
-        if last.cut is None:
-            raise ValueError(f"session {session_id} step {last.index} has no cut mask; it cannot be resumed")
+        assert last.cut is not None  # stored_run checked it
         if isinstance(driver, SimulatedBackend):
             driver.restore(last.driver_state)
         finished = last.proposal.acquisition_index is None
         loop._committed = CommittedState(
             last.index + 1, SBHM.from_dict(last.sbhm_state), np.asarray(last.cut, dtype=bool), last,
-            None if finished else loop._proposal_from_record(last), finished)
+            None if finished else proposal_from_record(last, loop.query_points), finished)
         loop._shared.update(step_index=last.index + 1, finished=finished)
         return loop
-
-    def _proposal_from_record(self, record: StepRecord) -> RetractionProposal:
-        assert record.proposal.plane is not None and record.proposal.acquisition_index is not None
-        plane = RetractionPlane.from_coefficients(*record.proposal.plane)
-        lifted = plane.lifted(self.query_points)
-        return RetractionProposal(record.proposal.acquisition_index, plane, lifted, float(record.mu_f[lifted].sum()))
 
     def _initial_proposal(self, sbhm: SBHM) -> RetractionProposal:
         rng = _step_rng(self.settings.seed, 0, "init")
@@ -405,103 +379,16 @@ class DissectionLoop:
             self._publish(StateChanged(self.step_index, "stopped"))
 
     # ------------------------------------------------------------------ commands (the loop thread)
-    def _service(self, gate: "_OpenGate | None" = None) -> None:
+    def _service(self, gate: OpenGate | None = None) -> None:
         """Apply every queued command, oldest first (on the loop thread only)."""
-        for sequence, command, future in self._shared.take():
-            result = self._apply(command, gate, sequence)
-            self._shared.record(sequence, command, result)
-            future.set_result(result)
-
-    def _apply(self, command: Command, gate: "_OpenGate | None", sequence: int) -> CommandResult:
-        if isinstance(command, Pause):
-            self._shared.update(paused=True)
-            self._publish(StateChanged(self.step_index, "paused"))
-        elif isinstance(command, Resume):
-            self._shared.update(paused=False)
-            self._publish(StateChanged(self.step_index, self.state))
-        elif isinstance(command, SetMode):
-            self._shared.update(mode=command.mode)
-            self._publish(StateChanged(self.step_index, self.state))
-        elif isinstance(command, SetAcquisition):
-            self._shared.update(acquisition=command.name)
-            self._publish(StateChanged(self.step_index, self.state))
-        elif isinstance(command, ResetStop):
-            reason = self._reset_stop()
-            if reason:
-                return CommandResult(False, reason, sequence)
-        else:
-            reason = self._decide(command.decision, gate)
-            if reason:
-                self._publish(DecisionRefused(self.step_index, command.decision, reason))
-                return CommandResult(False, reason, sequence)
-        return CommandResult(True, "", sequence)
-
-    def _reset_stop(self) -> str:
-        """Re-arm after an e-stop (:class:`ResetStop`); the refusal's reason, or "" when done."""
-        if not self.emergency_stopped:
-            return "there is no emergency stop to reset"
-        try:
-            self.driver.clear_stop()
-            self.driver.release()  # let go of whatever the stopped arm holds; the step re-runs from rest
-        except Exception as error:
-            self.driver.stop()
-            return f"the arm did not let go of the tissue ({type(error).__name__}: {error}); the stop stays latched"
-        self._shared.clear_emergency_stop()
-        self._publish(StateChanged(self.step_index, "paused"))
-        return ""
-
-    def _decide(self, decision: Decision, gate: "_OpenGate | None") -> str:
-        """Apply ``decision`` to the open gate; the refusal's reason, or "" when accepted."""
-        if gate is None:
-            return "no proposal is waiting for a decision"
-        if decision.gate_id is not None and decision.gate_id != gate.gate_id:
-            return (f"that decision was for proposal {decision.gate_id}; proposal {gate.gate_id} "
-                    f"({gate.name}) is pending now")
-        if decision.gate != gate.name:
-            return f"the pending proposal is a {gate.name}, not a {decision.gate}"
-        if decision.revision is not None and decision.revision != gate.revision:
-            return (f"the {gate.name} proposal changed since it was shown (revision {decision.revision} shown, "
-                    f"{gate.revision} pending): look at it again")
-        if decision.kind not in DECISION_KINDS:
-            return f"unknown decision kind {decision.kind!r}"
-        if gate.name == "cut":
-            if decision.kind not in ("approve", "skip"):
-                return ("the cut gate takes only 'cut made' (Approve) or 'not cut' (Skip): say whether the "
-                        "incision was made first")
-            if decision.gate_id is None or decision.revision is None:
-                return "a cut confirmation must name the proposal (gate id and revision) it confirms"
-        if decision.kind == "approve" and self._shared.snapshot().paused:
-            return "the loop is paused: press Resume before approving (nothing moves while paused)"
-        if decision.kind in ("override", "revert"):
-            try:
-                if decision.kind == "revert":
-                    proposal = gate.original
-                elif isinstance(gate.proposal, RetractionProposal):
-                    assert gate.context is not None
-                    proposal = apply_retraction_override(gate.proposal, decision, gate.context)
-                else:
-                    assert isinstance(gate.proposal, IncisionProposal)  # the cut gate took neither above
-                    proposal = apply_incision_override(gate.proposal, decision)
-            except (ValueError, TypeError) as error:
-                return str(error)
-            gate.proposal, gate.revision = proposal, gate.revision + 1
-            gate.overrides.append(decision)
-            self._shared.update(proposal=gate.proposal, revision=gate.revision)
-            self._publish(ProposalOpened(self.step_index, gate.name, gate.gate_id, gate.revision, gate.proposal,
-                                         decision.kind == "override"))
-        elif decision.kind == "pause":
-            self._shared.update(paused=True)
-            self._publish(StateChanged(self.step_index, "paused"))
-        else:
-            gate.decision = decision
-        return ""
+        self._commands.service(gate)
 
     # ------------------------------------------------------------------ gates
     def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal | CutRequest,
-              context: GateContext | None) -> "_OpenGate":
+              context: GateContext | None) -> OpenGate:
         """Open gate ``name`` on ``proposal`` and apply commands until it is decided. Autonomous mode approves
         the retraction and incision gates at once; the cut gate always waits for the operator."""
-        gate = _OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
+        gate = OpenGate(name, self._shared.snapshot().gate_id + 1, proposal, context)
         self._shared.update(gate=name, gate_id=gate.gate_id, revision=0, proposal=proposal, planned=proposal,
                             state=f"awaiting-{name}")
         self._publish(StateChanged(self.step_index, f"awaiting-{name}"))
@@ -580,8 +467,8 @@ class DissectionLoop:
         gate = self._gate("retraction", committed.next_retraction, context)
         retraction = gate.proposal
         assert isinstance(retraction, RetractionProposal) and gate.decision is not None
-        decisions += [self._operator_decision(d) for d in gate.overrides]
-        decisions.append(self._operator_decision(gate.decision, retraction))
+        decisions += [operator_decision(d) for d in gate.overrides]
+        decisions.append(operator_decision(gate.decision, retraction))
         if gate.decision.kind == "stop":
             raise _StepStopped("stopped by " + gate.decision.operator)
 
@@ -618,14 +505,14 @@ class DissectionLoop:
         truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)
         if proposed_incision.indices.size == 0 and not settings.confirm_empty_incisions:
-            gate = _OpenGate("incision", self._shared.snapshot().gate_id, proposed_incision, None)
+            gate = OpenGate("incision", self._shared.snapshot().gate_id, proposed_incision, None)
             gate.decision = Decision("incision", "skip", "auto: no incision candidates")
         else:
             gate = self._gate("incision", proposed_incision, None)
         incision = gate.proposal
         assert isinstance(incision, IncisionProposal) and gate.decision is not None
-        decisions += [self._operator_decision(d) for d in gate.overrides]
-        decisions.append(self._operator_decision(gate.decision))
+        decisions += [operator_decision(d) for d in gate.overrides]
+        decisions.append(operator_decision(gate.decision))
         if self.emergency_stopped:
             raise LoopError("emergency stop")
         outcome = None
@@ -653,10 +540,11 @@ class DissectionLoop:
                 proposed = stages.propose_next(acquisition, posterior, q, settings, self.tissue_centre,
                                                _step_rng(settings.seed, t, "acquire"),
                                                _step_rng(settings.seed, t + 1, "plan"))
-        record = self._record(t, observation, classification, update, posterior, proposed_incision, proposed,
-                              planned_retraction, retraction, performed, decisions, timer.seconds, metrics,
-                              None if outcome is None or not outcome.performed else incision.indices, cut,
-                              acquisition, truth)
+        record = build_record(StepResults(
+            t, observation, classification, update, posterior, proposed_incision, proposed, planned_retraction,
+            retraction, performed, tuple(decisions), timer.seconds, metrics,
+            None if outcome is None or not outcome.performed else incision.indices, cut, acquisition, truth,
+            rng_state(_step_rng(settings.seed, t, "acquire")), driver_state(self.driver)), q)
         return record, CommittedState(t + 1, update.sbhm, cut, record, proposed.retraction, finished)
 
     def _cut_by_operator(self, driver: OperatorCuts,
@@ -671,45 +559,7 @@ class DissectionLoop:
             raise LoopError("emergency stop while the operator was cutting")
         performed = gate.decision.kind == "approve"
         outcome = stages.operator_incision(driver, self.query_points, incision, performed, time.monotonic() - start)
-        return outcome, self._operator_decision(gate.decision, cut=request)
-
-    def _record(self, t: int, observation: stages.Observation, classification: stages.Classification,
-                update: stages.MapUpdate, posterior: stages.Posterior, incision: IncisionProposal,
-                proposed: stages.NextProposal, planned: RetractionProposal, retraction: RetractionProposal,
-                performed: bool,
-                decisions: list[OperatorDecision], timings: dict[str, float], metrics: Any,
-                executed_incision: np.ndarray | None, cut: np.ndarray, acquisition: str,
-                truth: GroundTruth | None) -> StepRecord:
-        q, data = self.query_points, classification.data
-        seen = data.votes > 0
-        next_plane = None if proposed.retraction is None else np.array(proposed.retraction.plane.as_tuple())
-        return StepRecord(
-            index=t,
-            cloud=observation.cloud,
-            cloud_colors=observation.colors,
-            probabilities=classification.probabilities,
-            observations=LabelCounts(q[seen], data.attached_votes[seen], data.votes[seen]),
-            sbhm_state=update.sbhm.to_dict(),
-            mu_f=posterior.mu,
-            sigma_f=posterior.cov,
-            proposal=Proposal(None if proposed.retraction is None else proposed.retraction.q_star_index,
-                              next_plane, incision.indices),
-            rng_state=rng_state(_step_rng(self.settings.seed, t, "acquire")),
-            decisions=tuple(decisions),
-            timings_s=dict(timings),
-            driver_state=self._driver_state(),
-            metrics=metrics,
-            planned=RetractionChoice(planned.q_star_index, np.array(planned.plane.as_tuple())),
-            executed=ExecutedRetraction(retraction.q_star_index, np.array(retraction.plane.as_tuple()), performed),
-            executed_incision=executed_incision,
-            visible=data.visible,
-            cut=cut,
-            acquisition=acquisition,
-            acquisition_values=proposed.acquisition_values,
-            em_iterations=update.iterations,
-            truth=None if truth is None else truth.attached,
-            truth_visible=None if truth is None else truth.visible,
-        )
+        return outcome, operator_decision(gate.decision, cut=request)
 
     def _commit(self, record: StepRecord, next_state: CommittedState) -> StepOutcome:
         """Store the record, then move the loop to step t + 1: the only place the loop's state changes."""
@@ -749,27 +599,6 @@ class DissectionLoop:
         return StepOutcome(None, reason)
 
     # ------------------------------------------------------------------ helpers
-    def _driver_state(self) -> dict[str, Any]:
-        """The driver's joint state (protocol) plus a simulated backend's own state."""
-        state: dict[str, Any] = {"driver": type(self.driver).__name__}
-        try:
-            joints = self.driver.joint_state()
-            state.update(joints=[float(v) for v in joints.positions], jaw_rad=float(joints.jaw_rad))
-        except Exception as error:  # the state is informative; a missing reading must not lose the step
-            state["joint_state_error"] = str(error)
-        if isinstance(self.driver, SimulatedBackend):
-            state.update(self.driver.state_json())
-        return state
-
-    def _operator_decision(self, decision: Decision, proposal: RetractionProposal | None = None,
-                           cut: CutRequest | None = None) -> OperatorDecision:
-        payload = decision.payload()  # includes the proposal id (gate_id, revision) the decision named
-        if proposal is not None and decision.kind == "approve":
-            payload.update(q_star_index=proposal.q_star_index, plane=list(proposal.plane.as_tuple()))
-        if cut is not None:  # what the operator confirmed (or denied) was cut
-            payload.update(incision_indices=[int(i) for i in cut.indices], performed=decision.kind == "approve")
-        return OperatorDecision(decision.gate, decision.kind, decision.operator, payload)
-
     def _set_state(self, state: str) -> None:
         assert state in STATES, state
         self._shared.update(state=state)
@@ -777,19 +606,3 @@ class DissectionLoop:
 
     def _publish(self, event: LoopEvent) -> None:
         self.events.publish(event)
-
-
-class _OpenGate:
-    """A gate while it waits (owned by the loop thread): its proposal, overrides and final decision."""
-
-    def __init__(self, name: str, gate_id: int, proposal: RetractionProposal | IncisionProposal | CutRequest,
-                 context: GateContext | None) -> None:
-        self.name = name
-        self.gate_id = gate_id
-        self.revision = 0
-        self.original = proposal
-        self.proposal = proposal
-        self.context = context
-        self.overrides: list[Decision] = []
-        self.decision: Decision | None = None
-
