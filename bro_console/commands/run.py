@@ -85,7 +85,7 @@ def classifier_of(args: argparse.Namespace, settings: LoopSettings | None = None
     """The classifier of ``--weights`` (the shipped ensemble without it) for ``settings`` (default LoopSettings),
     and the file it came from; UsageError naming ``--weights`` if that is missing or not a compatible ensemble."""
     from bro_console.loop.settings import LoopSettings
-    from bro_console.loop.simulation import WeightsError, load_classifier
+    from bro_console.loop.composition import WeightsError, load_classifier
     from bro_console.perception.ensemble import SHIPPED_PATH
 
     try:

@@ -114,8 +114,8 @@ class ConsoleView:
             raise ValueError(f"mode must be 'supervised', 'autonomous' or None, got {self.mode!r}")
         if self.pending_gate is not None and self.pending_gate not in GATES:
             raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
-        if self.metrics_step is not None and not 0 <= self.metrics_step <= self.step:
-            raise ValueError(f"metrics_step must be None or in [0, step = {self.step}], got {self.metrics_step}")
+        if self.metrics_step is not None and self.metrics_step < 0:
+            raise ValueError(f"metrics_step must be None or >= 0, got {self.metrics_step}")
         if self.latest_step is not None and self.latest_step < self.step:
             raise ValueError(f"latest_step must be >= step ({self.step}), got {self.latest_step}")
         _check_mesh("tissue", self.tissue_vertices, self.tissue_faces)

@@ -18,10 +18,13 @@ from typing import Any
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
-from bro_console.records import SessionInfo
 from bro_console.loop.settings import LoopSettings
+from bro_console.loop.stages import Classifier
+from bro_console.records import SessionInfo, StepStore
 from bro_console.registration.calibration import Registration
+from bro_console.robot.transport import TransportFactory, ros1_transport
 
 
 @dataclass
@@ -52,10 +55,10 @@ def calibrated_camera(world: Any, registration: Registration) -> tuple[Callable[
     return observe, centre[:2]
 
 
-def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any | None = None,
-                       classifier: Any | None = None, master_uri: str | None = None,
-                       weights: str | Path | None = None,
-                       registration: Registration | None = None) -> EmulatedDvrkSession:
+def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: StepStore | None = None,
+                       classifier: Classifier | None = None, master_uri: str | None = None,
+                       weights: str | Path | None = None, registration: Registration | None = None,
+                       transport: TransportFactory = ros1_transport) -> EmulatedDvrkSession:
     """Start the emulated PSM (and a ROS master unless ``master_uri`` is given) and a loop on DvrkDriver.
 
     Args:
@@ -65,9 +68,8 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         registration: a calibration measured on the emulator (``bro-console calibrate --robot
             dvrk-emulator``): the driver and the planner use its ``scene_from_arm``, the frames its
             ``camera_to_scene``. None: the simulator's true camera pose and the generated model's placement.
+        transport: makes the arm's CRTK transport (ROS 1 by default; the emulator speaks ROS 1).
     """
-    from bro_console.loop.simulation import load_classifier, weights_record
-    from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dh_kinematics import DhKinematics
     from bro_console.robot.dvrk import DvrkDriver
     from bro_console.robot.ik import DEFAULT_SCENE_FROM_RCM
@@ -89,13 +91,11 @@ def emulated_dvrk_loop(scene: str, seed: int, settings: LoopSettings, store: Any
         centre, placement = world.tissue_centre(), DEFAULT_SCENE_FROM_RCM
         if registration is not None:
             (observe, centre), placement = calibrated_camera(world, registration), registration.scene_from_arm
-        driver = DvrkDriver.over_ros1("PSM1", observe_frame=observe, scene_from_arm=placement)
-        classifier = load_classifier(settings, weights) if classifier is None else classifier
-        row = {"world_seed": seed, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
-        info = SessionInfo(scene=str(scene), settings=row, seed=settings.seed,
+        driver = DvrkDriver(transport("PSM1"), observe_frame=observe, scene_from_arm=placement)
+        info = SessionInfo(scene=str(scene), settings={"world_seed": seed}, seed=settings.seed,
                            robot_backend="dvrk-emulator")
-        loop = DissectionLoop(driver, classifier, world.query_points, settings, store=store, session_info=info,
-                              tissue_centre=centre, kinematics=DhKinematics(scene_from_base=placement))
+        parts = LoopParts(driver, world.query_points, info, centre, DhKinematics(scene_from_base=placement))
+        loop = build_loop(parts, settings, store=store, classifier=classifier, weights=weights)
     except BaseException:
         emulator.stop()
         for process in owned:

@@ -12,15 +12,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
+from bro_console.camera.observed_world import ObservedWorld
+from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.settings import LoopSettings
-from bro_console.records import SessionInfo
+from bro_console.loop.stages import Classifier
+from bro_console.records import SessionInfo, StepStore
+from bro_console.robot.transport import TransportFactory, ros1_transport
 
 
 def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: float = 0.01) -> np.ndarray:
@@ -67,14 +70,15 @@ class RealDvrkSession:
     """A loop on a dVRK with its observed world (for the console)."""
 
     loop: DissectionLoop
-    world: Any
+    world: ObservedWorld
 
 
-def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: Any | None = None,
-              classifier: Any | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
+def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: StepStore | None = None,
+              classifier: Classifier | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
               margin_m: float = 0.01, weights: str | Path | None = None, *,
-              scene_from_arm: np.ndarray) -> RealDvrkSession:
-    """A loop on the dVRK arm ``arm`` (ROS_MASTER_URI from the environment) and the camera ``read_frame``.
+              scene_from_arm: np.ndarray, transport: TransportFactory = ros1_transport) -> RealDvrkSession:
+    """A loop on the dVRK arm ``arm`` and the camera ``read_frame``; ``transport`` makes the arm's CRTK
+    transport (default: ROS 1, ROS_MASTER_URI from the environment).
 
     ``scene_from_arm`` ((4, 4), the measured placement of the arm's base in the scene frame, from a
     calibration file) is required: a real arm is never commanded in an assumed frame. The driver and the
@@ -83,21 +87,16 @@ def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store
     Raises:
         ValueError: the first frame shows no tissue.
     """
-    from bro_console.camera.observed_world import ObservedWorld
-    from bro_console.loop.simulation import load_classifier, weights_record
-    from bro_console.perception.ensemble import SHIPPED_PATH
     from bro_console.robot.dh_kinematics import DhKinematics
     from bro_console.robot.dvrk import DvrkDriver
 
     frame = read_frame()
     tissue, query_points = first_view(frame, spacing_m, margin_m)
-    driver = DvrkDriver.over_ros1(arm, observe_frame=read_frame, scene_from_arm=scene_from_arm)
+    driver = DvrkDriver(transport(arm), observe_frame=read_frame, scene_from_arm=scene_from_arm)
     settings = replace(settings, segment_tissue=True)
-    classifier = load_classifier(settings, weights) if classifier is None else classifier
-    row: dict[str, Any] = {"arm": arm, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
-    info = SessionInfo(scene="dvrk", settings=row, seed=settings.seed, robot_backend="dvrk")
+    info = SessionInfo(scene="dvrk", settings={"arm": arm}, seed=settings.seed, robot_backend="dvrk")
     # The paper's planes pass through the tissue's centre: on a real camera, the observed tissue's centroid.
-    loop = DissectionLoop(driver, classifier, query_points, settings, store=store, session_info=info,
-                          tissue_centre=tissue[:, :2].mean(axis=0),
-                          kinematics=DhKinematics(scene_from_base=scene_from_arm))
+    parts = LoopParts(driver, query_points, info, tissue[:, :2].mean(axis=0),
+                      DhKinematics(scene_from_base=scene_from_arm))
+    loop = build_loop(parts, settings, store=store, classifier=classifier, weights=weights)
     return RealDvrkSession(loop, ObservedWorld(frame, query_points, tissue))

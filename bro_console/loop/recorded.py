@@ -17,10 +17,12 @@ from typing import Any
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.real_dvrk import first_view
 from bro_console.loop.settings import LoopSettings
-from bro_console.records import SessionInfo
+from bro_console.loop.stages import Classifier
+from bro_console.records import SessionInfo, StepStore
 from bro_console.robot.bag_psm import PsmReading
 from bro_console.robot.recorded_driver import RecordedDriver
 
@@ -56,8 +58,9 @@ def recorded_view(frames: Sequence[RGBDFrame], max_steps: int, *, spacing_m: flo
     return RecordedView(used, tissue, query_points)
 
 
-def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: dict[str, Any], store: Any | None = None,
-                  classifier: Any | None = None, weights: str | Path | None = None) -> DissectionLoop:
+def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: dict[str, Any],
+                  store: StepStore | None = None, classifier: Classifier | None = None,
+                  weights: str | Path | None = None) -> DissectionLoop:
     """A loop on the frames of ``view``; its step limit is the number of frames.
 
     Args:
@@ -65,18 +68,14 @@ def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: dict[st
         settings: loop settings (``segment_tissue`` is turned on, ``max_steps`` set to the frames).
         source: what the session row records of the recording (path, kind, topics).
         store: optional session store to record into.
-        classifier: the classifier (default: :func:`~bro_console.loop.simulation.load_classifier` of ``weights``).
+        classifier: the classifier (default: :func:`~bro_console.loop.composition.load_classifier` of ``weights``).
         weights: the ensemble file (None: the shipped one); its path and sha256 go into the session row.
     """
-    from bro_console.loop.simulation import load_classifier, weights_record
-    from bro_console.perception.ensemble import SHIPPED_PATH
-
     settings = replace(settings, segment_tissue=True, max_steps=len(view.frames))
-    classifier = load_classifier(settings, weights) if classifier is None else classifier
     recording = {**source, "frames": len(view.frames), "stamps_s": [frame.timestamp_s for frame in view.frames],
                  "camera_to_scene": view.frames[0].camera_to_scene.tolist(),
                  "psm": None if view.psm is None else [reading.to_json() for reading in view.psm]}
-    row = {"recording": recording, "weights": weights_record(SHIPPED_PATH if weights is None else weights)}
-    info = SessionInfo(scene="recording", settings=row, seed=settings.seed, robot_backend="recording")
-    return DissectionLoop(RecordedDriver(view.frames, view.psm), classifier, view.query_points, settings,
-                          store=store, session_info=info, tissue_centre=view.tissue[:, :2].mean(axis=0))
+    info = SessionInfo(scene="recording", settings={"recording": recording}, seed=settings.seed,
+                       robot_backend="recording")
+    parts = LoopParts(RecordedDriver(view.frames, view.psm), view.query_points, info, view.tissue[:, :2].mean(axis=0))
+    return build_loop(parts, settings, store=store, classifier=classifier, weights=weights)

@@ -9,6 +9,7 @@ ROS 2 / ``crtk.ral`` transport only has to implement :class:`CrtkTransport`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -115,3 +116,14 @@ def xyz_quat_to_pose(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.nd
     pose[:3, :3] = Rotation.from_quat(quaternion_xyzw).as_matrix()
     pose[:3, 3] = position
     return pose
+
+
+TransportFactory = Callable[[str], CrtkTransport]
+"""Makes the CRTK transport of an arm from its name (``"PSM1"``): what the dVRK loops take as a parameter."""
+
+
+def ros1_transport(arm: str) -> CrtkTransport:
+    """The ROS 1 transport of ``/<arm>/`` (ROS_MASTER_URI from the environment): the default factory."""
+    from bro_console.robot.ros1 import Ros1Transport
+
+    return Ros1Transport(arm)
