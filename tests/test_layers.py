@@ -30,22 +30,25 @@ def _part(module: str) -> str:
     return parts[1] if len(parts) > 1 else "__init__"
 
 
+def imported_names(source: str) -> list[str]:
+    """Every bro_console module (and ``module.name``) that ``source`` imports, inside functions too."""
+    names: list[str] = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names += [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
+    return [n for n in names if n.split(".")[0] == "bro_console" and n != "bro_console"]
+
+
 def upward_imports(source: str, module: str) -> list[str]:
     """Every import in ``source`` (the text of bro_console module ``module``) of a higher layer."""
     own = LAYERS[_part(module)]
     found = []
-    for node in ast.walk(ast.parse(source)):
-        names: list[str] = []
-        if isinstance(node, ast.Import):
-            names = [alias.name for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names = [node.module] + [f"{node.module}.{alias.name}" for alias in node.names]
-        for name in names:
-            if name.split(".")[0] != "bro_console" or name == "bro_console":
-                continue
-            part = _part(name)
-            if part in LAYERS and LAYERS[part] > own:
-                found.append(f"{module} (layer {own}) imports {name} (layer {LAYERS[part]})")
+    for name in imported_names(source):
+        part = _part(name)
+        if part in LAYERS and LAYERS[part] > own:
+            found.append(f"{module} (layer {own}) imports {name} (layer {LAYERS[part]})")
     return sorted(set(found))
 
 
@@ -68,6 +71,29 @@ def test_every_top_level_part_has_a_layer():
 def test_no_module_imports_a_higher_layer():
     violations = [v for module, path in _modules() for v in upward_imports(path.read_text(), module)]
     assert violations == []
+
+
+def test_the_console_reaches_the_robot_and_the_simulator_only_through_the_loop_port():
+    """bro_console/console imports nothing from robot/ or sim/ (the loop port, loop/port.py, is its one way to
+    the arm and the world), and the controller nothing of the loop's engine but its decision timeout."""
+    found = [f"{module} imports {name}" for module, path in _modules() if module.startswith("bro_console.console")
+             for name in imported_names(path.read_text()) if _part(name) in ("robot", "sim")]
+    assert found == []
+    controller = imported_names((PACKAGE / "console" / "controller.py").read_text())
+    assert {n for n in controller if n.startswith("bro_console.loop.engine")} <= {
+        "bro_console.loop.engine", "bro_console.loop.engine.DECISION_TIMEOUT_S"}
+
+
+def test_mypy_forbids_explicit_any_across_the_port():
+    """The port's modules are checked with ``disallow_any_explicit`` (pyproject.toml): no dict[str, Any] or
+    bare ndarray crosses between the loop and the console."""
+    import tomllib
+
+    config = tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["mypy"]
+    strict = {m for o in config.get("overrides", []) if o.get("disallow_any_explicit") for m in o["module"]}
+    assert {"bro_console.loop.port", "bro_console.loop.events", "bro_console.loop.shared_state",
+            "bro_console.console.compose", "bro_console.console.controller",
+            "bro_console.console.interpreter"} <= strict
 
 
 @pytest.mark.parametrize("source, module", [

@@ -92,8 +92,7 @@ def _console(args: argparse.Namespace, on_command: Any) -> Any:
 def _serve_replay(args: argparse.Namespace) -> int:
     from bro_console.console.replay import ReplayController
     from bro_console.loop.settings import LoopSettings
-    from bro_console.sim.config import load_scene_config
-    from bro_console.sim.dissection import SimulatedDissection
+    from bro_console.loop.scene_surface import stored_session_surface
     from bro_console.store import Replay
 
     refuse(args, (*LOOP_OPTIONS, "robot", "arm", "calibration", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
@@ -114,11 +113,11 @@ def _serve_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--replay {args.replay}: session {session_id} has no steps")
     _check_port(args.host, args.port)
     _interrupt_on_sigterm()
-    sim = SimulatedDissection.sample(load_scene_config(stored.info.scene), int(stored.info.settings["scene_seed"]))
+    scene = stored_session_surface(stored.info.scene, int(stored.info.settings["scene_seed"]))
     settings = LoopSettings.from_json(stored.info.settings["loop"])
     holder: dict = {}
     console = _console(args, lambda c: holder["controller"].on_command(c))
-    controller = ReplayController(replay, console, np.asarray(stored.info.query_points), sim, settings.acquisition)
+    controller = ReplayController(replay, console, np.asarray(stored.info.query_points), scene, settings.acquisition)
     holder["controller"] = controller
     console.show(controller.view(0))
     print(f"replaying session {session_id} ({len(replay)} steps) of {args.replay}; Ctrl-C to stop", flush=True)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats, Indices
 from bro_console.camera.frames import CameraPose
 from bro_console.console.from_record import view_from_record
 from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh,
@@ -35,8 +36,8 @@ class DecisionMap:
     """
 
     step: int
-    layers: dict[str, np.ndarray]
-    cloud: np.ndarray
+    layers: dict[str, Floats]
+    cloud: Floats
 
     @classmethod
     def of(cls, posterior: PosteriorReady, observed: Observed) -> "DecisionMap":
@@ -59,9 +60,9 @@ class Surroundings:
         warning: a sentence shown above the status (the registration no longer holds), or None.
     """
 
-    tissue_vertices: np.ndarray
-    tissue_faces: np.ndarray
-    cut_discs: tuple[np.ndarray, np.ndarray] | None
+    tissue_vertices: Floats
+    tissue_faces: Indices
+    cut_discs: tuple[Floats, Floats] | None
     arm_links: tuple[ArmLinkMesh, ...]
     camera: CameraPose
     warning: str | None = None

@@ -76,8 +76,7 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
         ValueError: the file holds no such session, it has no steps, or it is not a simulated session.
     """
     from bro_console.loop.settings import LoopSettings
-    from bro_console.sim.config import load_scene_config
-    from bro_console.sim.dissection import SimulatedDissection
+    from bro_console.loop.scene_surface import stored_session_surface
     from bro_console.store import Replay, SessionStore
 
     if not VIEWER.is_file():
@@ -92,7 +91,7 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
     replay = Replay(store, stored.id)
     if len(replay) == 0:
         raise ValueError(f"session {stored.id} has no steps")
-    sim = SimulatedDissection.sample(load_scene_config(stored.info.scene), int(stored.info.settings["scene_seed"]))
+    scene_surface = stored_session_surface(stored.info.scene, int(stored.info.settings["scene_seed"]))
     acquisition = LoopSettings.from_json(stored.info.settings["loop"]).acquisition
     query_points = stored.info.query_points
     if query_points is None:
@@ -106,7 +105,7 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
         for index in range(len(replay)):
             record = replay.seek(index)
             caption = step_caption(record, len(replay))
-            scene.draw(stored_step_view(record, query_points, sim, acquisition, len(replay)), caption)
+            scene.draw(stored_step_view(record, query_points, scene_surface, acquisition, len(replay)), caption)
             serializer.insert_sleep(SECONDS_PER_STEP)
             metrics.append({"step": record.index, "auprc": record.metrics.auprc,
                             "discs_left": record.metrics.discs_left,

@@ -6,37 +6,35 @@ map, cloud, proposals and decisions come from the store.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
-from bro_console.camera.frames import CameraPose
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop.scene_surface import SimulatedSurface
 from bro_console.records import StepRecord
 from bro_console.store import Replay
 
 
-def stored_step_view(record: StepRecord, query_points: np.ndarray, sim: Any, acquisition: str,
+def stored_step_view(record: StepRecord, query_points: np.ndarray, scene: SimulatedSurface, acquisition: str,
                      n_steps: int) -> ConsoleView:
     """The console view of a stored simulated step: its map, cloud, proposals, decisions and cut discs.
 
     Args:
         record: the stored step.  query_points: (N, 3) the session's grid.
-        sim: the session's simulated scene (tissue at rest, camera, disc geometry).
+        scene: the session's simulated scene (tissue at rest, camera, disc geometry).
         acquisition: the session's acquisition function.  n_steps: steps in the session.
     """
-    vertices, faces = sim.surface()
+    vertices, faces = scene.rest_surface()
     removed = record.driver_state.get("removed_discs", [])
-    centres, radii = sim.disc_geometry(removed) if removed else (None, None)
+    centres, radii = scene.disc_geometry(removed)
     decisions = ", ".join(f"{d.gate} {d.kind} by {d.operator}" for d in record.decisions)
     return view_from_record(
         record, query_points=query_points, tissue_vertices=vertices, tissue_faces=faces,
         acquisition=acquisition, ground_truth=record.truth, latest_step=n_steps - 1,
         cut_disc_centres=centres, cut_disc_radii=radii,
-        camera=CameraPose(sim.camera.intrinsics, sim.camera.camera_to_scene),
+        camera=scene.camera_pose,
         status=f"replay: step {record.index} of {n_steps - 1} ({decisions or 'no decisions'})")
 
 
@@ -47,17 +45,18 @@ class ReplayController:
         replay: the stored session, positioned at its first step.
         console: the console to draw into.
         query_points: (N, 3) the session's grid.
-        sim: the session's simulated scene (for the tissue mesh, the camera and the disc geometry).
+        scene: the session's simulated scene (for the tissue mesh, the camera and the disc geometry).
         acquisition: the session's acquisition function name.
     """
 
-    def __init__(self, replay: Replay, console: Console, query_points: np.ndarray, sim: Any, acquisition: str) -> None:
-        self.replay, self.console, self.query_points, self.sim = replay, console, query_points, sim
+    def __init__(self, replay: Replay, console: Console, query_points: np.ndarray, scene: SimulatedSurface,
+                 acquisition: str) -> None:
+        self.replay, self.console, self.query_points, self.scene = replay, console, query_points, scene
         self.acquisition = acquisition
 
     def view(self, index: int) -> ConsoleView:
         """The console view of stored step ``index``."""
-        return stored_step_view(self.replay.seek(index), self.query_points, self.sim, self.acquisition,
+        return stored_step_view(self.replay.seek(index), self.query_points, self.scene, self.acquisition,
                                 len(self.replay))
 
     def on_command(self, command: oc.OperatorCommand) -> None:

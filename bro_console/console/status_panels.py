@@ -17,7 +17,7 @@ from viser import uplot
 from bro_console.console.layers import colorbar_image, layer_style
 from bro_console.console.palette import legend_html
 from bro_console.console.view_state import ConsoleView
-from bro_console.robot.status import ArmReadout
+from bro_console.loop.port import ArmReadout
 
 
 @dataclass(frozen=True)

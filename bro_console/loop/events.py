@@ -16,6 +16,7 @@ from typing import Union
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats, Mask
 from bro_console.camera.frames import RGBDFrame
 from bro_console.loop.arm_drawing import MotionPicture
 from bro_console.loop.gates import Decision, GateProposal
@@ -56,7 +57,7 @@ class Observed:
 
     step: int
     frame: RGBDFrame
-    cloud: np.ndarray
+    cloud: Floats
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,9 +65,9 @@ class PosteriorReady:
     """This step's posterior after the map update: mu_f (N,), diag Sigma_f (N,) and the points seen (N,)."""
 
     step: int
-    mu: np.ndarray
-    cov_diag: np.ndarray
-    visible: np.ndarray
+    mu: Floats
+    cov_diag: Floats
+    visible: Mask
 
 
 @dataclass(frozen=True, eq=False)

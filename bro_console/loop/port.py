@@ -20,6 +20,7 @@ from typing import Protocol
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats, Indices
 from bro_console.camera.frames import CameraIntrinsics, CameraPose, RGBDFrame
 from bro_console.loop.arm_drawing import ArmLinkMesh
 from bro_console.loop.events import LoopEvent
@@ -29,6 +30,10 @@ from bro_console.records import StepRecord
 from bro_console.registration.calibration import Registration
 from bro_console.registration.session_check import StartCheck
 from bro_console.robot.status import ArmReadout
+
+__all__ = ["ArmLinkMesh", "ArmReadout", "LoopPort", "PortSession", "SceneSurface"]
+"""The port's vocabulary (ArmLinkMesh and ArmReadout come from the loop side's arm code: a front end
+imports them from here, never from robot/)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,11 +49,11 @@ class PortSession:
         simulated: the world is a simulator's (its discs and their truth are known).
     """
 
-    query_points: np.ndarray
+    query_points: Floats
     session_id: int | None
     max_steps: int
-    prior_mean: np.ndarray
-    prior_std: np.ndarray
+    prior_mean: Floats
+    prior_std: Floats
     first_retraction: RetractionProposal | None
     simulated: bool
 
@@ -61,15 +66,15 @@ class SceneSurface(Protocol):
         """The depth camera's intrinsics and pose."""
         ...
 
-    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def surface(self) -> tuple[Floats, Indices]:
         """The tissue now: (V, 3) vertices and (F, 3) faces."""
         ...
 
-    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def rest_surface(self) -> tuple[Floats, Indices]:
         """The tissue at rest (a stored step is drawn on it): vertices and faces."""
         ...
 
-    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+    def cut_discs(self) -> tuple[Floats, Floats] | None:
         """Centres (D, 3) and radii (D,) of the attachment discs cut so far, or None when unknown."""
         ...
 
@@ -131,7 +136,7 @@ class LoopPort(Protocol):
         """A camera frame to show before the first step (a simulator renders one freely), or None."""
         ...
 
-    def grasp_preview(self, tissue_vertices: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray | None:
+    def grasp_preview(self, tissue_vertices: Floats, plane: tuple[float, float, float]) -> Floats | None:
         """Where the arm will grasp for ``plane`` on the surface ``tissue_vertices`` (V, 3), or None."""
         ...
 

@@ -18,6 +18,7 @@ from concurrent.futures import Future
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.camera.observed_world import ObservedWorld
 from bro_console.core.retraction import RetractionPlane
@@ -144,7 +145,7 @@ class LoopRunner:
         # A simulated camera renders without side effects; a real or recorded one is read by the loop alone.
         return self._loop.driver.observe() if isinstance(self._loop.driver, SimulatedBackend) else None
 
-    def grasp_preview(self, tissue_vertices: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray | None:
+    def grasp_preview(self, tissue_vertices: Floats, plane: tuple[float, float, float]) -> Floats | None:
         """Where the arm will grasp for ``plane``: the far edge of the lifted side on the tissue surface (the
         trajectory stage applies the same rule to the cloud it sees at approval), or None (nothing lifted)."""
         a, b, c = plane

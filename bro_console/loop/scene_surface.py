@@ -4,7 +4,7 @@ simulator's tissue and discs, or the surface a real camera saw (a height field o
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -35,8 +35,19 @@ class SimulatedSurface:
         return np.asarray(self._sim.mechanics.rest), np.asarray(faces)
 
     def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
-        cut = self._sim.cut_discs()
-        return self._sim.disc_geometry(cut) if cut else (np.zeros((0, 3)), np.zeros(0))
+        return self.disc_geometry(self._sim.cut_discs())
+
+    def disc_geometry(self, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (D, 3) and radii (D,) of the scene's attachment discs ``indices`` (a stored step names its
+        cut discs in its driver state, ``removed_discs``)."""
+        return self._sim.disc_geometry(indices) if len(indices) else (np.zeros((0, 3)), np.zeros(0))
+
+
+def stored_session_surface(scene: str, seed: int) -> SimulatedSurface:
+    """The simulated scene of a stored session (its scene name and seed), at rest: what a replay draws on."""
+    from bro_console.sim.config import load_scene_config
+
+    return SimulatedSurface(SimulatedDissection.sample(load_scene_config(scene), seed))
 
 
 class ObservedSurface:

@@ -21,7 +21,7 @@ import threading
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
-from typing import Any, Union
+from typing import TypedDict, Union, Unpack
 
 from bro_console.loop.gates import Decision, GateProposal, RetractionProposal
 
@@ -125,6 +125,25 @@ class LoopSnapshot:
     fault: str | None = None
 
 
+class SnapshotChanges(TypedDict, total=False):
+    """The fields of a :class:`LoopSnapshot` the loop thread changes, by name (:meth:`SharedLoopState.update`)."""
+
+    state: str
+    step_index: int
+    paused: bool
+    mode: str
+    acquisition: str
+    gate: str | None
+    gate_id: int
+    revision: int
+    proposal: GateProposal | None
+    planned: GateProposal | None
+    executing: RetractionProposal | None
+    finished: bool
+    emergency_stopped: bool
+    fault: str | None
+
+
 class SharedLoopState:
     """The lock, snapshot and command queue of one loop (module docstring).
 
@@ -184,11 +203,11 @@ class SharedLoopState:
             return self._snapshot
 
     # ------------------------------------------------------------------ the loop thread
-    def update(self, **changes: Any) -> LoopSnapshot:
+    def update(self, **changes: Unpack[SnapshotChanges]) -> LoopSnapshot:
         """Replace the snapshot with ``changes`` applied (after an e-stop the state stays "stopped")."""
         with self._cond:
             if self._estop.is_set():
-                changes = {**changes, "emergency_stopped": True, "state": "stopped"}
+                changes["emergency_stopped"], changes["state"] = True, "stopped"
             self._snapshot = replace(self._snapshot, **changes)
             self._cond.notify_all()
             return self._snapshot

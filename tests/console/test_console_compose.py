@@ -16,6 +16,7 @@ from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
 from bro_console.loop.events import Observed, PosteriorReady
 from bro_console.loop.gates import CutRequest, IncisionProposal
 from bro_console.loop.runner import LoopRunner
+from bro_console.loop.scene_surface import SimulatedSurface
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -45,9 +46,9 @@ def test_live_metrics_put_step_t_at_t_as_replay_does(tmp_path, tiny_scene, untra
             live.show(view)
         records = [store.step(loop.session_id, t) for t in range(2)]
         assert _plotted(live) == {t: records[t].metrics.auprc for t in range(2)}
-        sim = loop.driver.world
+        scene = SimulatedSurface(loop.driver.world)
         for record in records:
-            replayed.show(stored_step_view(record, loop.query_points, sim, settings.acquisition, 2))
+            replayed.show(stored_step_view(record, loop.query_points, scene, settings.acquisition, 2))
         assert _plotted(replayed) == _plotted(live)
         np.testing.assert_array_equal(live.status.metrics.data[2], replayed.status.metrics.data[2])  # entropy too
     finally:
@@ -80,7 +81,7 @@ def test_compose_numbers_the_live_step_as_replay_does_and_shows_each_gate(tmp_pa
         assert (live.step, live.metrics_step, live.auprc) == (2, 1, last.metrics.auprc)
         assert live.status == "step 2: idle"
         stored = stored_view(runner.stored_step(0), runner.session, around, live_step=2, acquisition="ei")
-        replayed = stored_step_view(store.step(loop.session_id, 0), loop.query_points, loop.driver.world, "ei", 2)
+        replayed = stored_step_view(store.step(loop.session_id, 0), loop.query_points, runner.scene, "ei", 2)
         assert (stored.step, stored.metrics_step) == (replayed.step, replayed.metrics_step) == (0, 0)
         assert stored.auprc == replayed.auprc == store.step(loop.session_id, 0).metrics.auprc
         assert "showing stored step 0" in stored.status and stored.arm_links == ()
