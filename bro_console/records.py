@@ -20,16 +20,22 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from bro_console import __version__
 
-DECISION_KINDS = ("approve", "override", "revert", "skip", "pause", "stop")
+DecisionKind = Literal["approve", "override", "revert", "skip", "pause", "stop"]
+"""What an operator (or the autonomous mode) decided at a gate."""
+
+DECISION_KINDS: tuple[DecisionKind, ...] = ("approve", "override", "revert", "skip", "pause", "stop")
 """Operator decisions at a gate (issue 5); an autonomous run records ``approve`` by ``"autonomous"``."""
 
-GATES = ("retraction", "incision", "cut")
+Gate = Literal["retraction", "incision", "cut"]
+"""A gate's name."""
+
+GATES: tuple[Gate, ...] = ("retraction", "incision", "cut")
 """The approval gates of a step, in the order a step reaches them: retract to expose q*, then incise the
 candidates the updated map proposes; on an arm that cannot cut (the dVRK) the approved incision is then
 made by hand and the operator confirms it at the "cut" gate ("approve": cut made, "skip": not cut)."""

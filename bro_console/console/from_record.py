@@ -13,7 +13,7 @@ from bro_console.camera.frames import CameraPose
 from bro_console.console import view_state as vs
 from bro_console.core.acquisition import acquisition_values
 from bro_console.core.retraction import RetractionPlane
-from bro_console.records import StepRecord
+from bro_console.records import Gate, StepRecord
 
 
 def record_layers(record: StepRecord, *, acquisition: str = "ei",
@@ -49,7 +49,7 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
 
 def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,
                      tissue_faces: np.ndarray, acquisition: str = "ei", ground_truth: np.ndarray | None = None,
-                     pending_gate: str | None = None, mode: str | None = None,
+                     pending_gate: Gate | None = None, mode: str | None = None,
                      latest_step: int | None = None,
                      cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
                      arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: CameraPose | None = None,

@@ -18,6 +18,7 @@ from bro_console.core.acquisition import acquisition_spec
 from bro_console.loop.gates import Decision, IncisionProposal
 from bro_console.loop.shared_state import (Command, Decide, LoopSnapshot, Pause, ResetStop, Resume, SetAcquisition,
                                            SetMode)
+from bro_console.records import DecisionKind, Gate
 
 
 @dataclass(frozen=True)
@@ -27,7 +28,7 @@ class Refusal:
     reason: str
 
 
-def _decision(gate: str, kind: str, command: oc.OperatorCommand, proposal_id: tuple[int, int] | None, *,
+def _decision(gate: Gate, kind: DecisionKind, command: oc.OperatorCommand, proposal_id: tuple[int, int] | None, *,
               q_star_index: int | None = None, plane: tuple[float, float, float] | None = None,
               incision_indices: tuple[int, ...] | None = None) -> Decide:
     """A decision naming the proposal (gate id, revision) the operator's command was made on."""
@@ -60,7 +61,9 @@ def to_loop(command: oc.OperatorCommand, snapshot: LoopSnapshot) -> Command | Re
     if snapshot.gate is not None and command.step != snapshot.step_index:
         return Refusal(f"that was step {command.step}; step {snapshot.step_index} is pending now")
     if isinstance(command, (oc.Approve, oc.Skip, oc.Revert)):
-        kind = {oc.Approve: "approve", oc.Skip: "skip", oc.Revert: "revert"}[type(command)]
+        kinds: dict[type[oc.OperatorCommand], DecisionKind] = {oc.Approve: "approve", oc.Skip: "skip",
+                                                               oc.Revert: "revert"}
+        kind = kinds[type(command)]
         return _decision(command.gate, kind, command, command.proposal_id)
     if isinstance(command, oc.AdjustPlane):
         plane = (float(np.cos(command.angle_rad)), float(np.sin(command.angle_rad)), float(command.offset_m))

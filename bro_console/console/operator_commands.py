@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Literal
 
+from bro_console.records import Gate
+
 Mode = Literal["supervised", "autonomous"]
 MODES: tuple[Mode, ...] = ("supervised", "autonomous")
 
@@ -38,7 +40,7 @@ class Approve(OperatorCommand):
     """Execute the proposal ``proposal_id`` = (gate id, revision) pending at ``gate``; the loop refuses it
     if that is no longer exactly what is pending."""
 
-    gate: str
+    gate: Gate
     proposal_id: tuple[int, int] | None = None
 
 
@@ -47,7 +49,7 @@ class Skip(OperatorCommand):
     """Do not execute the proposal ``proposal_id`` pending at ``gate`` (retraction: observe without
     retracting; incision: cut nothing)."""
 
-    gate: str
+    gate: Gate
     proposal_id: tuple[int, int] | None = None
 
 
@@ -55,7 +57,7 @@ class Skip(OperatorCommand):
 class Revert(OperatorCommand):
     """Throw away the operator's overrides of proposal ``proposal_id``: back to the planner's proposal."""
 
-    gate: str
+    gate: Gate
     proposal_id: tuple[int, int] | None = None
 
 
@@ -122,7 +124,7 @@ class PickQueryPoint(OperatorCommand):
     """
 
     index: int
-    gate: str | None
+    gate: Gate | None
     edit: bool = False
     proposal_id: tuple[int, int] | None = None
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from bro_console.camera.frames import CameraPose
 from bro_console.loop.arm_drawing import ArmLinkMesh
-from bro_console.records import GATES
+from bro_console.records import GATES, Gate
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
 POSTERIOR_MEAN = "posterior_mean"
@@ -90,7 +90,7 @@ class ConsoleView:
     discs_left: int | None = None
     mode: str | None = None
     acquisition_function: str | None = None
-    pending_gate: str | None = None
+    pending_gate: Gate | None = None
     status: str = ""
     proposal_id: tuple[int, int] | None = None
     overridden: bool = False

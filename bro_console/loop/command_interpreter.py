@@ -16,14 +16,14 @@ from bro_console.loop.gates import (Decision, GateContext, GateProposal, Incisio
                                     apply_incision_override, apply_retraction_override)
 from bro_console.loop.shared_state import (Command, CommandResult, Pause, ResetStop, Resume, SetAcquisition, SetMode,
                                            SharedLoopState)
-from bro_console.records import DECISION_KINDS
+from bro_console.records import DECISION_KINDS, Gate
 from bro_console.robot.driver import RobotDriver
 
 
 class OpenGate:
     """A gate while it waits (owned by the loop thread): its proposal, overrides and final decision."""
 
-    def __init__(self, name: str, gate_id: int, proposal: GateProposal,
+    def __init__(self, name: Gate, gate_id: int, proposal: GateProposal,
                  context: GateContext | None) -> None:
         self.name = name
         self.gate_id = gate_id

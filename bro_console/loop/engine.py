@@ -86,7 +86,7 @@ from bro_console.loop.shared_state import (
     SharedLoopState,
 )
 from bro_console.loop.stages import Classifier, LoopError
-from bro_console.records import OperatorDecision, SessionInfo, StepRecord, StepStore, rng_state
+from bro_console.records import Gate, OperatorDecision, SessionInfo, StepRecord, StepStore, rng_state
 from bro_console.robot.dh_kinematics import DhKinematics
 from bro_console.robot.driver import DriverFault, OperatorCuts, RobotDriver, SimulatedBackend
 
@@ -384,7 +384,7 @@ class DissectionLoop:
         self._commands.service(gate)
 
     # ------------------------------------------------------------------ gates
-    def _gate(self, name: str, proposal: RetractionProposal | IncisionProposal | CutRequest,
+    def _gate(self, name: Gate, proposal: RetractionProposal | IncisionProposal | CutRequest,
               context: GateContext | None) -> OpenGate:
         """Open gate ``name`` on ``proposal`` and apply commands until it is decided. Autonomous mode approves
         the retraction and incision gates at once; the cut gate always waits for the operator."""

@@ -20,7 +20,7 @@ from bro_console.loop.array_types import Floats, Mask
 from bro_console.camera.frames import RGBDFrame
 from bro_console.loop.arm_drawing import MotionPicture
 from bro_console.loop.gates import Decision, GateProposal
-from bro_console.records import StepRecord
+from bro_console.records import Gate, StepRecord
 
 LOG = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ class ProposalOpened:
     """
 
     step: int
-    gate: str
+    gate: Gate
     gate_id: int
     revision: int
     proposal: GateProposal
@@ -75,7 +75,7 @@ class GateDecided:
     """Gate ``gate`` closed with ``decision``."""
 
     step: int
-    gate: str
+    gate: Gate
     decision: Decision
 
 

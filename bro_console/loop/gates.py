@@ -16,6 +16,7 @@ from typing import Union
 import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, plan_retraction
+from bro_console.records import DecisionKind, Gate
 
 
 @dataclass(frozen=True)
@@ -38,8 +39,8 @@ class Decision:
             override or revert); a decision for another revision is refused. None: any.
     """
 
-    gate: str
-    kind: str
+    gate: Gate
+    kind: DecisionKind
     operator: str = "operator"
     q_star_index: int | None = None
     plane: tuple[float, float, float] | None = None

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 from typing import TypedDict, Union, Unpack
 
 from bro_console.loop.gates import Decision, GateProposal, RetractionProposal
+from bro_console.records import Gate
 
 
 @dataclass(frozen=True)
@@ -114,7 +115,7 @@ class LoopSnapshot:
     paused: bool = False
     mode: str = "autonomous"
     acquisition: str = "ei"
-    gate: str | None = None
+    gate: Gate | None = None
     gate_id: int = 0
     revision: int = 0
     proposal: GateProposal | None = None
@@ -133,7 +134,7 @@ class SnapshotChanges(TypedDict, total=False):
     paused: bool
     mode: str
     acquisition: str
-    gate: str | None
+    gate: Gate | None
     gate_id: int
     revision: int
     proposal: GateProposal | None
