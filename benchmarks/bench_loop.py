@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from bro_console.loop.settings import LoopSettings
-from bro_console.loop.simulation import load_classifier, simulated_loop
+from bro_console.loop.composition import load_classifier
+from bro_console.loop.events import StepCommitted
+from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
 
 PHYSICS = ("retract", "release")
@@ -35,7 +37,7 @@ def run(config: dict, steps: int, seed: int, classifier, store_dir: Path) -> tup
     loop = simulated_loop("box", seed, settings, store=store, classifier=classifier)
     stage_seconds: dict[str, list[float]] = {}
     store_seconds: list[float] = []
-    loop.subscribe(lambda e: store_seconds.append(e.data["store_seconds"]) if e.kind == "step" else None)
+    loop.subscribe(lambda e: store_seconds.append(e.store_seconds) if isinstance(e, StepCommitted) else None)
     records = loop.run()
     loop.events.close()
     for record in records:

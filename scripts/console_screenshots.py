@@ -18,6 +18,7 @@ from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
 from bro_console.console.scene import SceneOptions
+from bro_console.loop.runner import LoopRunner
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 
@@ -38,7 +39,7 @@ def shoot(scene: str, seed: int, out: Path, browser) -> list[Path]:
     holder: dict = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console)
+    controller = holder["c"] = ConsoleController(LoopRunner(loop), console)
     controller.start()
     saved = []
     try:
