@@ -29,12 +29,16 @@ Predictive mean (probit approximation, Bishop PRML eq. 4.154; the paper's square
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import blas, cho_solve, cholesky, solve_triangular
+from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
+from scipy.special import ndtr, ndtri
 
 _ARRAY_KEYS = ("hinge_points", "mean", "precision")
+SOLVERS = ("auto", "data", "weight")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,15 @@ class SBHMUpdateResult:
         iterations: EM iterations run (E-step followed by M-step).
         max_xi_change: largest |xi_new - xi_old| in the last M-step (inf if no M-step ran).
         converged: True when ``tol`` was given and ``max_xi_change < tol`` stopped the loop.
+        elbo: the evidence lower bound L(xi) of each iteration's E-step posterior (Bishop PRML eq. 10.159,
+            the prior being this update's N(m_{t-1}, S_{t-1})); EM never decreases it. The last entry is
+            the committed posterior's (see ``bound``):
+
+                L = 1/2 ln(|S| / |S_{t-1}|) + 1/2 m^T S^-1 m - 1/2 m_{t-1}^T S_{t-1}^-1 m_{t-1}
+                    + sum_i [ln sigmoid(xi_i) - xi_i / 2 + lambda(xi_i) xi_i^2].
+        mean_norm: ||m|| of each iteration's E-step posterior mean (the weights' growth).
+        bound: L of the committed posterior (the last ``elbo`` entry, except after a rejected
+            extrapolation of the accelerated EM, which falls back to an earlier iterate).
     """
 
     n_observations: int
@@ -54,6 +67,283 @@ class SBHMUpdateResult:
     iterations: int
     max_xi_change: float
     converged: bool
+    elbo: tuple[float, ...] = ()
+    mean_norm: tuple[float, ...] = ()
+    bound: float = float("nan")
+
+
+@dataclass(frozen=True)
+class EMSettings:
+    """How a map is set up and updated: the initial prior and the EM of every update (issue 21).
+
+    Attributes:
+        prior_variance: sigma of the initial prior S_0 = sigma I.
+        max_iterations: EM iterations per update (the budget when ``tol`` is set).
+        tol: stop once max |xi_new - xi_old| < tol; None runs ``max_iterations`` (the paper's method).
+        accelerate: SQUAREM extrapolation of the EM map (same fixed point, fewer iterations).
+        warm_start: start xi from the previous update's values (see :meth:`SBHM.update`).
+    """
+
+    prior_variance: float = 1e4
+    max_iterations: int = 20
+    tol: float | None = None
+    accelerate: bool = False
+    warm_start: bool = False
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.prior_variance) and self.prior_variance > 0):
+            raise ValueError(f"EMSettings: prior_variance must be positive, got {self.prior_variance}")
+        if self.max_iterations < 1 or (self.tol is not None and not self.tol > 0):
+            raise ValueError("EMSettings: max_iterations must be >= 1 and tol None or positive")
+
+
+EM_PRESETS: dict[str, EMSettings] = {
+    # The paper's method: 20 iterations from xi = 0 under the wide prior of public BHM code; not converged.
+    "paper": EMSettings(),
+    # Converged EM under the prior variance the evidence chooses (docs/results/em_settings.md).
+    "converged": EMSettings(prior_variance=1.0, max_iterations=500, tol=1e-3, accelerate=True),
+}
+"""Named EM settings: ``paper`` reproduces the paper, ``converged`` is ours (issue 21)."""
+
+
+@dataclass(frozen=True, eq=False)
+class PredictiveMoments:
+    """Deterministic predictive moments of f(q) = sigmoid(a(q)), a(q) = w^T phi(q), at N query points.
+
+    Everything EI, UCB, BALD and nEI need, deterministic (:meth:`SBHM.predictive_moments`):
+
+    Attributes:
+        mu: (N,) probit-approximated predictive mean (paper; what the incision rule thresholds).
+        variance: (N,) exact marginal Var f(q) (Gauss-Hermite quadrature over a(q)).
+        best_index: q+ = argmax mu over all N points.
+        difference_variance: (N,) Var[f(q) - f(q+)], nEI's sigma_hat^2 (fixed quasi-Monte-Carlo over the
+            exact bivariate latent: common random numbers, no generator; 0 at q+).
+        latent_mean, latent_variance: (N,) m^T phi and phi^T S phi, or None when the moments were built
+            from a covariance matrix (:meth:`from_covariance`), i.e. without the map.
+    """
+
+    mu: np.ndarray
+    variance: np.ndarray
+    best_index: int
+    difference_variance: np.ndarray
+    latent_mean: np.ndarray | None = None
+    latent_variance: np.ndarray | None = None
+
+    @property
+    def std(self) -> np.ndarray:
+        """sqrt(variance), (N,)."""
+        return np.sqrt(np.maximum(self.variance, 0.0))
+
+    @classmethod
+    def from_covariance(cls, mu: np.ndarray, cov: np.ndarray) -> "PredictiveMoments":
+        """Moments read off a predictive mean and an (N, N) covariance of f (e.g. a Monte-Carlo one)."""
+        mu = np.asarray(mu, dtype=np.float64)
+        cov = np.asarray(cov, dtype=np.float64)
+        best = int(np.argmax(mu))
+        diag = np.diag(cov).copy()
+        return cls(mu, diag, best, diag + diag[best] - 2.0 * cov[:, best])
+
+
+_NODES_PER_PIECE = 64
+_REMAINDER_SUPPORT = 40.0  # |sigmoid(a) - step(a)| < e^-40 beyond
+_TAIL_SDS = 10.0  # the normal's mass beyond 10 sd is below 1e-23
+_QMC_POINTS = 2048
+_QMC_SEED = 20210
+_JOINT_CHUNK = 256
+
+
+def sigmoid_gaussian_expectations(mean: np.ndarray, variance: np.ndarray,
+                                  n_nodes: int = _NODES_PER_PIECE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """E[sigmoid(a)], E[sigmoid(a)^2] and E[H(sigmoid(a))] for a ~ N(mean, variance), elementwise.
+
+    Each g in {sigmoid, sigmoid^2, H o sigmoid} is split into its step limit and a remainder that is
+    smooth on each side of 0 and below e^-40 beyond |a| = 40:
+
+        E g(a) = g(+inf) Phi(m / s) + g(-inf) Phi(-m / s) + int r(a) N(a; m, s^2) da,
+
+    the last integral by Gauss-Legendre with ``n_nodes`` nodes on each of [lo, 0] and [0, hi],
+    lo = max(m - 10 s, -40), hi = min(m + 10 s, 40). Unlike Gauss-Hermite this stays accurate when s is
+    far larger than sigmoid's unit width (a map that has seen nothing has s of order 100). s < 1e-6
+    returns g(m).
+
+    Returns:
+        (N,) each.
+    """
+    mean = np.asarray(mean, dtype=np.float64)
+    sd = np.sqrt(np.maximum(np.asarray(variance, dtype=np.float64), 0.0))
+    t, w = np.polynomial.legendre.leggauss(n_nodes)
+    lo = np.maximum(mean - _TAIL_SDS * sd, -_REMAINDER_SUPPORT)
+    hi = np.minimum(mean + _TAIL_SDS * sd, _REMAINDER_SUPPORT)
+    upper = ndtr(mean / np.where(sd > 0, sd, 1.0))
+    first = upper.copy()
+    second = upper.copy()
+    entropy = np.zeros_like(mean)
+    for start, stop in ((lo, np.minimum(hi, 0.0)), (np.maximum(lo, 0.0), hi)):
+        half = np.maximum(stop - start, 0.0) / 2.0
+        a = (start + half)[:, None] + half[:, None] * t[None, :]
+        density = np.exp(-0.5 * ((a - mean[:, None]) / np.where(sd > 0, sd, 1.0)[:, None]) ** 2)
+        weight = half[:, None] * w[None, :] * density / (np.sqrt(2.0 * np.pi) * np.where(sd > 0, sd, 1.0))[:, None]
+        right = a > 0
+        tail = sigmoid(-np.abs(a))  # sigmoid(a) on the left, 1 - sigmoid(a) on the right: no cancellation
+        first += np.sum(weight * np.where(right, -tail, tail), axis=1)
+        second += np.sum(weight * np.where(right, -tail * (2.0 - tail), tail * tail), axis=1)
+        entropy += np.sum(weight * _logistic_entropy(a), axis=1)
+    point = sd < 1e-6
+    if point.any():
+        p = sigmoid(mean[point])
+        first[point], second[point], entropy[point] = p, p * p, _logistic_entropy(mean[point])
+    return first, second, entropy
+
+
+def _logistic_entropy(a: np.ndarray) -> np.ndarray:
+    """H(sigmoid(a)) = sigmoid(a) softplus(-a) + sigmoid(-a) softplus(a), in nats, free of log(0)."""
+    return sigmoid(a) * np.logaddexp(0.0, -a) + sigmoid(-a) * np.logaddexp(0.0, a)
+
+
+def sigmoid_gaussian_moments(mean: np.ndarray, variance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """E[sigmoid(a)] and Var[sigmoid(a)] in [0, 0.25] for a ~ N(mean, variance), elementwise
+    (:func:`sigmoid_gaussian_expectations`)."""
+    first, second, _ = sigmoid_gaussian_expectations(mean, variance)
+    return first, np.clip(second - first * first, 0.0, 0.25)
+
+
+def sigmoid_gaussian_difference_variance(mean: np.ndarray, variance: np.ndarray, cross: np.ndarray,
+                                          best: int) -> np.ndarray:
+    """Var[sigmoid(a_j) - sigmoid(a_b)] for jointly Gaussian latents, each j against one point b = ``best``.
+
+    With a_b = m_b + s_b z_1 and a_j = m_j + (c_j / s_b) z_1 + sqrt(s_j^2 - c_j^2 / s_b^2) z_2
+    (z_1, z_2 independent standard normal, c_j = Cov(a_j, a_b)), the variance of the difference is the
+    sample variance over a fixed set of 2048 scrambled-Sobol points (z_1, z_2): randomised quasi-Monte-Carlo
+    with one fixed scramble, i.e. common random numbers for every point, every step and every run. The same
+    latent moments therefore give bit-identical values (no generator is involved), exactly 0 at j = b.
+
+    Args:
+        mean, variance: (N,) latent moments; cross: (N,) Cov(a_j, a_b); best: index b.
+    """
+    z = _joint_normal_points()
+    s_b = float(np.sqrt(max(variance[best], 0.0)))
+    f_b = sigmoid(mean[best] + s_b * z[:, 0])
+    loading = cross / s_b if s_b > 0 else np.zeros_like(cross)
+    residual = np.sqrt(np.maximum(variance - loading**2, 0.0))
+    result = np.empty(mean.shape[0])
+    for start in range(0, mean.shape[0], _JOINT_CHUNK):  # (chunk, points) at a time: bounded memory
+        rows = slice(start, start + _JOINT_CHUNK)
+        a = mean[rows, None] + loading[rows, None] * z[None, :, 0] + residual[rows, None] * z[None, :, 1]
+        result[rows] = np.var(sigmoid(a) - f_b[None, :], axis=1)
+    result[best] = 0.0
+    return result
+
+
+@functools.lru_cache(maxsize=1)
+def _joint_normal_points() -> np.ndarray:
+    """(2048, 2) standard-normal quasi-random points: one fixed scrambled Sobol sequence."""
+    from scipy.stats import qmc
+
+    uniform = qmc.Sobol(d=2, scramble=True, seed=_QMC_SEED).random(_QMC_POINTS)
+    return ndtri(np.clip(uniform, 1e-12, 1.0 - 1e-12))
+
+
+def with_marginal_variances(cov: np.ndarray, variance: np.ndarray) -> np.ndarray:
+    """D R D: the correlations R of ``cov`` (e.g. Monte-Carlo) with ``variance`` on the diagonal.
+
+    Positive semi-definite when ``cov`` is; a row whose own variance is 0 keeps only its diagonal.
+
+    Args:
+        cov: (N, N) covariance.  variance: (N,) exact marginal variances (``PredictiveMoments.variance``).
+    """
+    diag = np.diag(cov)
+    scale = np.where(diag > 0.0, np.sqrt(np.maximum(variance, 0.0) / np.where(diag > 0.0, diag, 1.0)), 0.0)
+    result = cov * scale[:, None] * scale[None, :]
+    np.fill_diagonal(result, np.maximum(variance, 0.0))
+    return result
+
+
+@dataclass(frozen=True, eq=False)
+class _EMIterate:
+    """One E+M step: the new xi, and the E-step posterior's parts of the bound (see :func:`_bound_constant`)."""
+
+    xi: np.ndarray
+    log_det_ratio: float  # log |S| - log |S_0|
+    rhs_dot_mean: float  # rhs^T m = m^T S^-1 m
+    mean_norm: float  # ||m||
+
+
+class _EMRun:
+    """Book-keeping of one EM run: the trace, the iteration budget and the convergence test."""
+
+    def __init__(self, max_iterations: int, tol: float | None) -> None:
+        self.max_iterations, self.tol = max_iterations, tol
+        self.elbo: list[float] = []
+        self.norms: list[float] = []
+        self.change, self.converged, self.bound = np.inf, False, -np.inf
+        self.posterior_xi = self.xi = np.zeros(0)
+
+    @property
+    def iterations(self) -> int:
+        return len(self.elbo)
+
+    @property
+    def done(self) -> bool:
+        return self.converged or self.iterations >= self.max_iterations
+
+    def record(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float, norm: float) -> None:
+        self.elbo.append(bound)
+        self.norms.append(norm)
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+        self.converged = self.tol is not None and self.change < self.tol
+
+    def revert(self, xi_in: np.ndarray, xi_out: np.ndarray, bound: float) -> None:
+        """Back to an earlier iterate (a rejected extrapolation): its posterior is the one kept."""
+        self.change = float(np.max(np.abs(xi_out - xi_in)))
+        self.posterior_xi, self.xi, self.bound = xi_in, xi_out, bound
+
+
+EMMap = Callable[[np.ndarray], tuple[np.ndarray, float]]
+
+
+def _plain_em(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """xi_{k+1} = F(xi_k) until the budget or the tolerance (the paper's EM)."""
+    while not run.done:
+        xi, _ = em_map(xi)
+
+
+def _squarem(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
+    """SQUAREM (Varadhan & Roland 2008, scheme S3) on the EM map F of xi, safeguarded by the bound.
+
+    From xi_0: xi_1 = F(xi_0), xi_2 = F(xi_1), r = xi_1 - xi_0, v = xi_2 - 2 xi_1 + xi_0,
+    alpha = min(-||r|| / ||v||, -1), xi' = |xi_0 - 2 alpha r + alpha^2 v| (the bound depends on xi^2 only),
+    then one stabilising step F(xi'). The extrapolation is kept only when L(xi') >= L(xi_1), which plain
+    EM already reached; otherwise the cycle falls back to xi_2. So the bound never ends below plain EM's
+    after as many cycles, and the fixed point (xi = F(xi)) is the same; only its iterations are fewer.
+    Every F counts as one iteration and every F runs the convergence test.
+    """
+    while not run.done:
+        xi_1, _ = em_map(xi)
+        if run.done:
+            return
+        xi_2, bound_1 = em_map(xi_1)
+        if run.done:
+            return
+        r, v = xi_1 - xi, xi_2 - 2.0 * xi_1 + xi
+        v_norm = float(np.linalg.norm(v))
+        if v_norm == 0.0:
+            xi = xi_2
+            continue
+        alpha = min(-float(np.linalg.norm(r)) / v_norm, -1.0)
+        extrapolated = np.abs(xi - 2.0 * alpha * r + alpha**2 * v)
+        stabilised, bound = em_map(extrapolated)
+        if bound >= bound_1:
+            xi = stabilised
+        else:
+            run.revert(xi_1, xi_2, bound_1)
+            xi = xi_2
+
+
+def _bound_constant(xi: np.ndarray) -> np.ndarray:
+    """ln sigmoid(xi) - xi / 2 + lambda(xi) xi^2 per observation (Bishop PRML eq. 10.159's sum)."""
+    xi = np.abs(np.asarray(xi, dtype=np.float64))
+    return -np.logaddexp(0.0, -xi) - xi / 2.0 + jaakkola_lambda(xi) * xi**2
 
 
 def jaakkola_lambda(xi: np.ndarray) -> np.ndarray:
@@ -112,6 +402,7 @@ class SBHM:
         self.precision = np.eye(d) / self.prior_variance
         self.n_updates = 0
         self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+        self._initial_prior = True  # mean 0, precision I / sigma: no update has changed them
         # xi at the distinct points of the last update (for warm starts).
         self.xi_points = np.zeros((0, hinges.shape[1]))
         self.xi_values = np.zeros(0)
@@ -169,6 +460,8 @@ class SBHM:
         n_iter: int = 20,
         tol: float | None = None,
         warm_start: bool = False,
+        accelerate: bool = False,
+        solver: str = "auto",
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -180,6 +473,12 @@ class SBHM:
             warm_start: start xi at each point from its final value in the previous update (0 for points
                 not seen before) instead of 0. With ``tol`` this reaches the same fixed point in fewer
                 iterations; it is not the paper's 20-iteration method (which starts from 0).
+            accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
+                fewer iterations; meant with ``tol`` (not the paper's method).
+            solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
+                weight-space form, 2 u d^2 + d^3 / 3: the reference) or "auto" (data space when the update
+                has fewer distinct points u than weights d, else weight space: the cheaper one). Both are
+                exact; they agree to rounding.
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -203,6 +502,8 @@ class SBHM:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ValueError(f"labels must be 0 or 1, got {y[i]} at index {i}")
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
         if pts.shape[0] == 0:
             return SBHMUpdateResult(0, 0, 0, 0.0, False)
 
@@ -211,14 +512,16 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        mean, precision, chol, iterations, change, converged, xi = self._em(
-            self._features(unique), counts, ones, n_iter, tol, xi_init
-        )
+        data_space = solver == "data" or (solver == "auto" and unique.shape[0] < self.dim)
+        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate,
+                                              data_space)
         # Commit the new state only after every step succeeded (bad input never half-applies).
         self.mean, self.precision, self._cholesky = mean, precision, chol
-        self.xi_points, self.xi_values = unique, xi
+        self._initial_prior = False
+        self.xi_points, self.xi_values = unique, run.xi
         self.n_updates += 1
-        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), iterations, change, converged)
+        return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
+                                tuple(run.elbo), tuple(run.norms), run.bound)
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
         """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
@@ -233,22 +536,26 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool, np.ndarray]:
+        accelerate: bool,
+        data_space: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, "_EMRun"]:
         prior_precision = self.precision
         rhs = prior_precision @ self.mean + phi.T @ (ones - 0.5 * counts)
-        xi_step = self._xi_in_data_space(phi, rhs) if phi.shape[0] < self.dim else self._xi_in_weight_space(phi, rhs)
-        xi = xi_init
-        change, converged = np.inf, False
-        for iteration in range(1, n_iter + 1):
-            xi_new = xi_step(2.0 * counts * jaakkola_lambda(xi))
-            change = float(np.max(np.abs(xi_new - xi)))
-            xi_previous, xi = xi, xi_new
-            if tol is not None and change < tol:
-                converged = True
-                break
+        xi_step = self._xi_in_data_space(phi, rhs) if data_space else self._xi_in_weight_space(phi, rhs)
+        prior_quadratic = float(self.mean @ prior_precision @ self.mean)
+        run = _EMRun(n_iter, tol)
+
+        def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
+            """One E+M step from xi: (the new xi, L(xi) of the E-step posterior built from xi)."""
+            iterate = xi_step(2.0 * counts * jaakkola_lambda(xi))
+            bound = 0.5 * (iterate.log_det_ratio + iterate.rhs_dot_mean - prior_quadratic) + float(counts @ _bound_constant(xi))
+            run.record(xi, iterate.xi, bound, iterate.mean_norm)
+            return iterate.xi, bound
+
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
         # The posterior is the last E-step's, i.e. the one built from the xi the last M-step started from.
-        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(xi_previous))
-        return mean, precision, chol, iteration, change, converged, xi
+        mean, precision, chol = self._posterior(phi, rhs, 2.0 * counts * jaakkola_lambda(run.posterior_xi))
+        return mean, precision, chol, run
 
     def _posterior(
         self, phi: np.ndarray, rhs: np.ndarray, weights: np.ndarray
@@ -261,42 +568,71 @@ class SBHM:
         precision = np.tril(precision_lower) + np.tril(precision_lower, -1).T
         return mean, precision, chol
 
-    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray):
-        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2."""
+    def _xi_in_weight_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
+        """One E+M step in the d-dimensional weight space: xi^2 = ||L^-1 phi||^2 + (phi^T m)^2, and
+        log |S| / |S_0| = 2 sum log diag L_0 - 2 sum log diag L."""
+        prior_log_det = 2.0 * float(np.sum(np.log(np.diag(self.cholesky_factor()))))
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             mean, _, chol = self._posterior(phi, rhs, weights)
             projected = solve_triangular(chol, phi.T, lower=True, check_finite=False)
-            return np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            xi = np.sqrt(np.einsum("ij,ij->j", projected, projected) + (phi @ mean) ** 2)
+            log_det_ratio = prior_log_det - 2.0 * float(np.sum(np.log(np.diag(chol))))
+            return _EMIterate(xi, log_det_ratio, float(rhs @ mean), float(np.linalg.norm(mean)))
 
         return step
 
-    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray):
+    def _xi_in_data_space(self, phi: np.ndarray, rhs: np.ndarray) -> Callable[[np.ndarray], _EMIterate]:
         """The same E+M step in the u-dimensional data space (u distinct points < d), by Woodbury.
 
-        With the prior covariance S_0 = (L_0 L_0^T)^-1, B = L_0^-1 Phi^T, K = Phi S_0 Phi^T = B^T B,
-        k = Phi S_0 rhs and W = diag(weights), the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
+        With the prior covariance S_0 = (L_0 L_0^T)^-1, K = Phi S_0 Phi^T, k = Phi S_0 rhs, W = diag(w) and
+        M = I + W^1/2 K W^1/2 = L_M L_M^T, the E-step posterior S = (S_0^-1 + Phi^T W Phi)^-1 gives
 
-            Phi S Phi^T = K - X^T X,   Phi m = k - X^T y,
-            X = L_M^-1 W^1/2 K,   y = L_M^-1 W^1/2 k,   L_M L_M^T = I + W^1/2 K W^1/2,
+            Phi S Phi^T = K - K W^1/2 M^-1 W^1/2 K,   Phi m = k - K W^1/2 M^-1 W^1/2 k.
 
-        so each iteration costs (4/3) u^3 instead of 2 u d^2 + d^3 / 3; K and k are computed once.
+        Since K W^1/2 = W^-1/2 (M - I), both collapse to (w > 0 always: lambda > 0)
+
+            (Phi S Phi^T)_ii = (1 - (M^-1)_ii) / w_i,   (Phi m)_i = (M^-1 W^1/2 k)_i / sqrt(w_i),
+
+        so an iteration needs only L_M (u^3 / 3) and L_M^-1 (u^3 / 3, for diag M^-1): (2/3) u^3 instead of
+        2 u d^2 + d^3 / 3 in weight space. K and k are computed once. For the bound:
+        log |S| / |S_0| = -2 sum log diag L_M, rhs^T m = rhs^T S_0 rhs - z^T M^-1 z (z = W^1/2 k) and
+        m = S_0 (rhs - Phi^T W^1/2 M^-1 z) (two triangular solves with L_0: O(d^2)).
         """
-        b = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        whiten, unwhiten = self._prior_whitening()
+        b = whiten(phi.T)
         kernel = b.T @ b
-        kernel_diag = np.einsum("ij,ij->j", b, b)
-        k_rhs = b.T @ solve_triangular(self.cholesky_factor(), rhs, lower=True, check_finite=False)
+        whitened_rhs = whiten(rhs)
+        k_rhs = b.T @ whitened_rhs
+        rhs_prior_rhs = float(whitened_rhs @ whitened_rhs)
         identity = np.eye(phi.shape[0])
 
-        def step(weights: np.ndarray) -> np.ndarray:
+        def step(weights: np.ndarray) -> _EMIterate:
             root = np.sqrt(weights)
             chol = cholesky(identity + root[:, None] * kernel * root[None, :], lower=True, check_finite=False)
-            x = solve_triangular(chol, root[:, None] * kernel, lower=True, check_finite=False)
-            y = solve_triangular(chol, root * k_rhs, lower=True, check_finite=False)
-            variance = np.maximum(kernel_diag - np.einsum("ij,ij->j", x, x), 0.0)
-            return np.sqrt(variance + (k_rhs - x.T @ y) ** 2)
+            inverse_chol, info = lapack.dtrtri(chol, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+            diag_inverse = np.einsum("ij,ij->j", inverse_chol, inverse_chol)
+            z = root * k_rhs
+            solved = cho_solve((chol, True), z, check_finite=False)  # M^-1 z
+            variance = np.maximum((1.0 - diag_inverse) / weights, 0.0)
+            xi = np.sqrt(variance + (solved / root) ** 2)
+            mean = unwhiten(whiten(rhs - phi.T @ (root * solved)))
+            return _EMIterate(xi, -2.0 * float(np.sum(np.log(np.diag(chol)))), rhs_prior_rhs - float(z @ solved),
+                              float(np.linalg.norm(mean)))
 
         return step
+
+    def _prior_whitening(self) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+        """x -> L_0^-1 x and x -> L_0^-T x for the current prior's Cholesky factor L_0 (S_0^-1 = L_0 L_0^T); a
+        scaling by sqrt(sigma) while the map still holds its initial prior S_0 = sigma I (the first update)."""
+        if self._initial_prior:
+            root = np.sqrt(self.prior_variance)
+            return (lambda x: x * root), (lambda x: x * root)
+        chol = self.cholesky_factor()
+        return (lambda x: solve_triangular(chol, x, lower=True, check_finite=False),
+                lambda x: solve_triangular(chol, x, lower=True, trans="T", check_finite=False))
 
     # ------------------------------------------------------------------ prediction
     def covariance(self) -> np.ndarray:
@@ -321,27 +657,45 @@ class SBHM:
         mu_a, s2 = self.latent_moments(points)
         return sigmoid(mu_a / np.sqrt(1.0 + np.pi * s2 / 8.0))
 
-    def predict_std(self, points: np.ndarray, n_nodes: int = 96) -> np.ndarray:
+    def predict_std(self, points: np.ndarray) -> np.ndarray:
         """Exact marginal std of f = sigmoid(a) at each point, a = w^T phi ~ N(m^T phi, phi^T S phi).
 
-        Var f = E[sigmoid(a)^2] - E[sigmoid(a)]^2, each expectation by Gauss-Hermite quadrature:
-        E[g(a)] = pi^-1/2 sum_i w_i g(mu_a + sqrt(2 s2) x_i). No sampling, so a map that has seen nothing
-        shows its prior spread (about 0.5 everywhere under the wide prior) and no Monte-Carlo texture.
-        The diagonal of :meth:`predict`'s Sigma_f estimates the same quantity from samples.
+        Var f = E[sigmoid(a)^2] - E[sigmoid(a)]^2, each expectation by quadrature
+        (:func:`sigmoid_gaussian_expectations`, accurate for any latent variance). No sampling, so a map
+        that has seen nothing shows its prior spread (about 0.5 everywhere under the wide prior) and no
+        Monte-Carlo texture. The diagonal of :meth:`predict`'s Sigma_f estimates the same quantity from
+        samples.
 
         Args:
             points: (n, D) float64, metres.
-            n_nodes: quadrature nodes.
 
         Returns:
             (n,) float64 in [0, 0.5].
         """
         mu_a, s2 = self.latent_moments(points)
-        x, w = np.polynomial.hermite.hermgauss(n_nodes)
-        f = sigmoid(mu_a[:, None] + np.sqrt(2.0 * np.maximum(s2, 0.0))[:, None] * x[None, :])
-        first = f @ w / np.sqrt(np.pi)
-        second = (f * f) @ w / np.sqrt(np.pi)
-        return np.sqrt(np.clip(second - first * first, 0.0, 0.25))
+        return np.sqrt(sigmoid_gaussian_moments(mu_a, s2)[1])
+
+    def predictive_moments(self, points: np.ndarray) -> PredictiveMoments:
+        """The deterministic moments behind every acquisition function (issue 21; no sampling).
+
+        mu is the probit mean of :meth:`predict_mean`, variance the exact marginal of :meth:`predict_std`,
+        and difference_variance Var[f(q) - f(q+)] for nEI, from the exact latent cross-covariance
+        Phi S phi(q+) and a fixed quasi-Monte-Carlo rule (:func:`sigmoid_gaussian_difference_variance`). The same map gives
+        bit-identical moments, so the same data gives the same q* whatever generator the loop holds.
+
+        Args:
+            points: (n, D) float64, metres.
+        """
+        phi = self.features(points)
+        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+        latent_mean = phi @ self.mean
+        latent_variance = np.einsum("ij,ij->j", projected, projected)
+        mu = sigmoid(latent_mean / np.sqrt(1.0 + np.pi * latent_variance / 8.0))
+        variance = sigmoid_gaussian_moments(latent_mean, latent_variance)[1]
+        best = int(np.argmax(mu))
+        cross = projected.T @ projected[:, best]
+        difference = sigmoid_gaussian_difference_variance(latent_mean, latent_variance, cross, best)
+        return PredictiveMoments(mu, variance, best, difference, latent_mean, latent_variance)
 
     def predict(
         self, points: np.ndarray, n_samples: int = 500, rng: np.random.Generator | None = None
@@ -397,6 +751,7 @@ class SBHM:
             raise ValueError(
                 f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
             )
+        sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
         sbhm.mean, sbhm.precision = mean, precision
         sbhm.n_updates = int(state.get("n_updates", 0))
         if "xi_points" in state:

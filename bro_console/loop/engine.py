@@ -500,7 +500,7 @@ class DissectionLoop:
                 update = stages.update_map(committed.sbhm, data, settings)
             with timer.stage("predict", "predicting"):
                 posterior = stages.predict(update.sbhm, q, settings, _step_rng(settings.seed, t, "predict"))
-        self._publish(PosteriorReady(t, posterior.mu, np.diag(posterior.cov).copy(), data.visible))
+        self._publish(PosteriorReady(t, posterior.mu, posterior.moments.variance.copy(), data.visible))
 
         truth = self.driver.ground_truth() if isinstance(self.driver, SimulatedBackend) else None
         proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)

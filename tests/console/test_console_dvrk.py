@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 import pytest
-from test_console_loop import TIMEOUT_MS, _operated, _wait
+from test_console_loop import _operated
+from waits import visible_text, wait_until
 
 from bro_console.cli import main as cli_main
 from bro_console.console import operator_commands as oc
@@ -35,7 +36,7 @@ def master():
 
 
 def test_cut_confirmation_is_an_audited_gate_and_a_stale_one_is_refused(tmp_path, master, tiny_scene,
-                                                                        untrained_ensemble, capsys):
+                                                                        untrained_ensemble, capsys, browser):
     from bro_console.loop.emulated_dvrk import emulated_dvrk_loop
 
     store = SessionStore(tmp_path / "s.db")
@@ -46,21 +47,21 @@ def test_cut_confirmation_is_an_audited_gate_and_a_stale_one_is_refused(tmp_path
     loop = session.loop
     with contextlib.ExitStack() as cleanup:
         cleanup.callback(session.close)  # after the console and the loop (the emulator and the ROS master)
-        page, controller = cleanup.enter_context(_operated(loop, store, world=session.world))
+        page, controller = cleanup.enter_context(_operated(loop, store, browser, world=session.world))
         console = controller.console
         (tab,) = console.gate.operator_ids
         approve = page.get_by_role("button", name="Approve")
-        _wait(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+        wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         approve.click()
-        _wait(lambda: loop.pending()[0] == "incision", what="the incision gate (after the CRTK retraction)")
+        wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate (after the CRTK retraction)")
         visible = int(np.flatnonzero(loop.pending()[1].visible)[0])
         controller.on_command(oc.PickQueryPoint(client_id=tab, step=0, index=visible, gate="incision", edit=True))
-        _wait(lambda: visible in loop.pending()[1].indices, what="the incision override")
+        wait_until(lambda: visible in loop.pending()[1].indices, what="the incision override")
         incision = loop.snapshot()
-        page.get_by_text("operator override").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "operator override")
         approve.click()
-        _wait(lambda: loop.pending()[0] == "cut", what="the cut gate (the dVRK cannot cut)")
-        page.get_by_text("cut at the").first.wait_for(timeout=TIMEOUT_MS)
+        wait_until(lambda: loop.pending()[0] == "cut", what="the cut gate (the dVRK cannot cut)")
+        visible_text(page, "cut at the")
         cut = loop.snapshot()
         np.testing.assert_array_equal(cut.proposal.indices, incision.proposal.indices)
         assert store.session(loop.session_id).n_steps == 0  # nothing is recorded before the operator answers
@@ -71,7 +72,7 @@ def test_cut_confirmation_is_an_audited_gate_and_a_stale_one_is_refused(tmp_path
                       oc.Approve(client_id=tab, step=0, gate="cut", proposal_id=(incision.gate_id, incision.revision)),
                       oc.Approve(client_id=tab, step=0, gate="cut")):  # and none that names no proposal
             controller.on_command(stale)
-        page.get_by_text("Refused").first.wait_for(timeout=TIMEOUT_MS)
+        visible_text(page, "Refused")
         refused = [e for e in loop.command_log()[before:] if isinstance(e.command, Decide)]
         assert len(refused) == 3 and not any(e.result.accepted for e in refused)
         assert loop.pending()[0] == "cut" and store.session(loop.session_id).n_steps == 0
@@ -84,7 +85,7 @@ def test_cut_confirmation_is_an_audited_gate_and_a_stale_one_is_refused(tmp_path
 
         clicked = time.time()
         approve.click()  # "the cut is made"
-        _wait(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
+        wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
         record = store.step(loop.session_id, 0)
         assert record.driver_state["driver"] == "DvrkDriver" and len(record.driver_state["joints"]) == 6
         assert [(d.gate, d.kind) for d in record.decisions][-2:] == [("incision", "approve"), ("cut", "approve")]

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import functools
 import http.server
-import io
 import json
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,7 @@ import msgspec
 import numpy as np
 import pytest
 import zstandard
+from waits import close_contexts, distinct_colours, screenshot, wait_drawn, wait_until
 
 from bro_console.cli import main
 from bro_console.console.demo_scene import CAPTION_NODE, LEGEND_ROOT, LEGEND_TEXT, cloud_stride
@@ -28,8 +27,6 @@ from bro_console.loop.simulation import simulated_loop
 from bro_console.store import Replay, SessionStore
 
 TINY_SCENE = Path(__file__).parents[1] / "loop" / "tiny_box.toml"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 @pytest.fixture(scope="module")
@@ -137,11 +134,7 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
         _Handler.requested.append(self.path)
 
 
-def test_export_writes_a_demo_that_plays_statically(exported):
-    pytest.importorskip("playwright")
-    from PIL import Image
-    from playwright.sync_api import sync_playwright
-
+def test_export_writes_a_demo_that_plays_statically(exported, browser):
     out = exported / "demo"
     meta = json.loads((out / "demo.json").read_text())
     assert [s["step"] for s in meta["steps"]] == [0, 1, 2]
@@ -151,22 +144,15 @@ def test_export_writes_a_demo_that_plays_statically(exported):
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
-            page = browser.new_page(viewport={"width": 900, "height": 600})
-            page.goto(f"http://127.0.0.1:{server.server_address[1]}/demo.html")
-            deadline = time.monotonic() + 60
-            image = np.zeros((1, 1, 3))
-            while time.monotonic() < deadline:
-                time.sleep(1.0)
-                image = np.asarray(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(float)
-                if "/recording.viser" in _Handler.requested and len(np.unique(image.reshape(-1, 3), axis=0)) > 200:
-                    break
-            browser.close()
+        page = browser.new_page(viewport={"width": 900, "height": 600})
+        page.goto(f"http://127.0.0.1:{server.server_address[1]}/demo.html")
+        wait_until(lambda: "/recording.viser" in _Handler.requested, 60, "the page to load the recording")
+        image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(image) > 200,
+                           "the demo page to draw the recording")
     finally:
+        close_contexts(browser)
         server.shutdown()
-    assert "/recording.viser" in _Handler.requested
-    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 200, "the demo page stayed blank"
+    assert distinct_colours(image) > 200, "the demo page stayed blank"
 
 
 def test_export_refuses_a_missing_session(tmp_path, capsys):

@@ -224,3 +224,92 @@ def test_exact_std_matches_adaptive_integration(observed):
         assert std[j] == pytest.approx(np.sqrt(m2 - m1 * m1), abs=2e-3)
     if not observed:
         assert np.all(std > 0.49)  # the wide prior: f is nearly a fair coin everywhere, no structure
+
+
+def naive_elbo_trace(m_old, s_old, phi_rows, labels, n_iter):
+    """Bishop PRML eq. 10.159 per row, explicit inverses and log-determinants: L(xi) of each E-step."""
+    s_old_inv = np.linalg.inv(s_old)
+    xi = np.zeros(len(labels))
+    trace = []
+    for _ in range(n_iter):
+        lam = np.where(xi == 0, 0.125, (1.0 / (1.0 + np.exp(-xi)) - 0.5) / (2.0 * np.where(xi == 0, 1, xi)))
+        precision = s_old_inv + 2.0 * (phi_rows * lam[:, None]).T @ phi_rows
+        s_new = np.linalg.inv(precision)
+        m_new = s_new @ (s_old_inv @ m_old + phi_rows.T @ (labels - 0.5))
+        bound = (0.5 * (np.linalg.slogdet(s_new)[1] - np.linalg.slogdet(s_old)[1])
+                 + 0.5 * m_new @ precision @ m_new - 0.5 * m_old @ s_old_inv @ m_old
+                 + np.sum(np.log(1.0 / (1.0 + np.exp(-xi))) - xi / 2.0 + lam * xi**2))
+        trace.append(bound)
+        xi = np.array([np.sqrt(phi @ (s_new + np.outer(m_new, m_new)) @ phi) for phi in phi_rows])
+    return np.array(trace)
+
+
+@pytest.mark.parametrize("hinge_stride", [1, 3])  # 1: data-space form (u < d); 3: weight-space form
+def test_elbo_trace_matches_naive_bound_and_never_decreases(hinge_stride):
+    queries = grid(6)
+    hinges = queries[::hinge_stride]
+    rng = np.random.default_rng(8)
+    pts, labels = ensemble_data(rng, queries, members=3)
+    first = SBHM(hinges, prior_variance=30.0)
+    first.update(pts[: len(pts) // 2], labels[: len(pts) // 2])
+    second = SBHM.from_dict(first.to_dict())
+    result = second.update(pts[len(pts) // 2:], labels[len(pts) // 2:], n_iter=12)
+    phi = naive_features(pts[len(pts) // 2:], hinges, 1e4)
+    want = naive_elbo_trace(first.mean, first.covariance(), phi, labels[len(pts) // 2:], 12)
+    np.testing.assert_allclose(result.elbo, want, rtol=1e-7, atol=1e-6)
+    assert np.all(np.diff(result.elbo) >= -1e-7)
+    assert result.mean_norm[-1] == pytest.approx(np.linalg.norm(second.mean), rel=1e-9)
+
+
+def test_accelerated_em_reaches_plain_ems_fixed_point_in_fewer_iterations():
+    """SQUAREM changes the path, not the fixed point: both stopped at a tight tolerance give the same map."""
+    queries = grid(7)  # nearly separable labels (3 % flipped): plain EM needs hundreds of iterations
+    truth = (np.linalg.norm(queries - queries.mean(0), axis=1) < 0.008).astype(int)
+    rng = np.random.default_rng(3)
+    seen = rng.random(len(queries)) < 0.8
+    pts, labels = np.repeat(queries[seen], 5, axis=0), np.repeat(truth[seen], 5)
+    labels = np.where(rng.random(len(labels)) < 0.03, 1 - labels, labels)
+    plain, fast = SBHM(queries, prior_variance=10.0), SBHM(queries, prior_variance=10.0)
+    slow_result = plain.update(pts, labels, n_iter=20000, tol=1e-9)
+    fast_result = fast.update(pts, labels, n_iter=20000, tol=1e-9, accelerate=True)
+    assert slow_result.converged and fast_result.converged
+    assert fast_result.iterations < slow_result.iterations / 3
+    np.testing.assert_allclose(fast.mean, plain.mean, atol=1e-6)
+    np.testing.assert_allclose(fast.predict_mean(queries), plain.predict_mean(queries), atol=1e-7)
+    assert fast_result.bound == pytest.approx(slow_result.bound, abs=1e-6)
+
+
+def test_accelerated_em_never_ends_below_plain_em_on_the_bound():
+    queries = grid(7)
+    pts, labels = ensemble_data(np.random.default_rng(12), queries, members=8)
+    for budget in (3, 7, 30):
+        plain, fast = SBHM(queries), SBHM(queries)
+        bound_plain = plain.update(pts, labels, n_iter=budget).bound
+        bound_fast = fast.update(pts, labels, n_iter=budget, accelerate=True).bound
+        assert bound_fast >= bound_plain - 1e-6
+
+
+def test_em_presets_keep_the_papers_setting():
+    from bro_console.core.sbhm import EM_PRESETS, EMSettings
+
+    assert EM_PRESETS["paper"] == EMSettings(prior_variance=1e4, max_iterations=20, tol=None, accelerate=False)
+    with pytest.raises(ValueError, match="prior_variance"):
+        EMSettings(prior_variance=0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_data_and_weight_space_solvers_agree_on_random_problems(seed):
+    """The two exact forms of the E+M step on random grids, priors, label noise and a sequential second update."""
+    rng = np.random.default_rng(seed)
+    queries = grid(int(rng.integers(5, 9)), spacing=float(rng.uniform(0.003, 0.006)))
+    prior = float(10.0 ** rng.uniform(-1, 4))
+    maps = {name: SBHM(queries, prior_variance=prior) for name in ("data", "weight")}
+    for _ in range(2):
+        pts, labels = ensemble_data(rng, queries, members=int(rng.integers(1, 6)), visible=float(rng.uniform(0.3, 0.9)))
+        results = {name: sbhm.update(pts, labels, n_iter=15, solver=name) for name, sbhm in maps.items()}
+    np.testing.assert_allclose(maps["data"].mean, maps["weight"].mean, rtol=1e-6, atol=1e-6 * np.abs(maps["weight"].mean).max())
+    np.testing.assert_allclose(maps["data"].predict_mean(queries), maps["weight"].predict_mean(queries), atol=1e-9)
+    np.testing.assert_allclose(maps["data"].predict_std(queries), maps["weight"].predict_std(queries), atol=1e-9)
+    np.testing.assert_allclose(results["data"].elbo, results["weight"].elbo, rtol=1e-8)
+    with pytest.raises(ValueError, match="solver"):
+        maps["data"].update(pts, labels, solver="sparse")

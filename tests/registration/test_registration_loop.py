@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import shutil
 import threading
-import time
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.camera.frames import depth_to_cloud
 from bro_console.core.retraction import RetractionPlane
@@ -58,18 +58,21 @@ def test_a_calibrated_retraction_grasps_within_2_mm_of_the_plan_in_truth(untrain
     try:
         transport = session.loop.driver.transport
         samples: list[tuple[np.ndarray, float]] = []
-        answered = None
+        answered: set[int] = set()
         worker = threading.Thread(target=session.loop.step)
         worker.start()
-        while worker.is_alive():
+
+        def sampled_until_done() -> bool:  # the arm's tool tip and jaw, every 5 ms while the step runs
             pose, jaw = transport.measured_cp(), transport.jaw_measured_js()
             if pose is not None and jaw is not None:
                 samples.append((pose.pose[:3, 3].copy(), float(jaw.positions[0])))
             snap = session.loop.snapshot()
-            if snap.gate == "cut" and snap.gate_id != answered:  # the retraction is measured: "not cut"
-                answered = snap.gate_id
+            if snap.gate == "cut" and snap.gate_id not in answered:  # the retraction is measured: "not cut"
+                answered.add(snap.gate_id)
                 session.loop.put(Decide(Decision("cut", "skip", "test", gate_id=snap.gate_id, revision=snap.revision)))
-            time.sleep(0.005)
+            return not worker.is_alive()
+
+        wait_until(sampled_until_done, 300.0, "the step with the registered arm", poll_s=0.005)
         worker.join()
         record = session.loop.last_record
         assert record is not None and record.executed.performed
