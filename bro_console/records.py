@@ -20,18 +20,25 @@ import json
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
 from bro_console import __version__
 
-DECISION_KINDS = ("approve", "override", "revert", "skip", "pause", "stop")
+DecisionKind = Literal["approve", "override", "revert", "skip", "pause", "stop"]
+"""What an operator (or the autonomous mode) decided at a gate."""
+
+DECISION_KINDS: tuple[DecisionKind, ...] = ("approve", "override", "revert", "skip", "pause", "stop")
 """Operator decisions at a gate (issue 5); an autonomous run records ``approve`` by ``"autonomous"``."""
 
-GATES = ("retraction", "incision")
-"""The two approval gates of a step, in the order a step reaches them: retract to expose q*, then incise
-the candidates the updated map proposes."""
+Gate = Literal["retraction", "incision", "cut"]
+"""A gate's name."""
+
+GATES: tuple[Gate, ...] = ("retraction", "incision", "cut")
+"""The approval gates of a step, in the order a step reaches them: retract to expose q*, then incise the
+candidates the updated map proposes; on an arm that cannot cut (the dVRK) the approved incision is then
+made by hand and the operator confirms it at the "cut" gate ("approve": cut made, "skip": not cut)."""
 
 
 def _json_text(value: Any, name: str) -> str:
@@ -193,7 +200,7 @@ class OperatorDecision:
     """One decision at one gate.
 
     Attributes:
-        gate: ``"incision"`` or ``"retraction"``.
+        gate: one of :data:`GATES`.
         kind: one of :data:`DECISION_KINDS`.
         operator: who decided: a console client id / name, or ``"autonomous"``.
         payload: JSON-serialisable details (an override's q* / plane / incision indices, a reason).
@@ -504,7 +511,8 @@ class StoredSession:
 
 
 class StepStore(Protocol):
-    """What the loop needs of a session store (:class:`bro_console.store.SessionStore` implements it)."""
+    """What the loop (and a front end reading older steps) needs of a session store
+    (:class:`bro_console.store.SessionStore` implements it)."""
 
     def create_session(self, info: SessionInfo) -> int:
         """Insert a session row; its id."""
@@ -520,4 +528,8 @@ class StepStore(Protocol):
 
     def last_step(self, session_id: int) -> StepRecord | None:
         """The last committed step, or None."""
+        ...
+
+    def step(self, session_id: int, index: int) -> StepRecord:
+        """Committed step ``index`` (LookupError if there is none)."""
         ...

@@ -92,8 +92,7 @@ def _console(args: argparse.Namespace, on_command: Any) -> Any:
 def _serve_replay(args: argparse.Namespace) -> int:
     from bro_console.console.replay import ReplayController
     from bro_console.loop.settings import LoopSettings
-    from bro_console.sim.config import load_scene_config
-    from bro_console.sim.dissection import SimulatedDissection
+    from bro_console.loop.scene_surface import stored_session_surface
     from bro_console.store import Replay
 
     refuse(args, (*LOOP_OPTIONS, "robot", "arm", "calibration", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
@@ -114,11 +113,11 @@ def _serve_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--replay {args.replay}: session {session_id} has no steps")
     _check_port(args.host, args.port)
     _interrupt_on_sigterm()
-    sim = SimulatedDissection.sample(load_scene_config(stored.info.scene), int(stored.info.settings["scene_seed"]))
+    scene = stored_session_surface(stored.info.scene, int(stored.info.settings["scene_seed"]))
     settings = LoopSettings.from_json(stored.info.settings["loop"])
     holder: dict = {}
     console = _console(args, lambda c: holder["controller"].on_command(c))
-    controller = ReplayController(replay, console, np.asarray(stored.info.query_points), sim, settings.acquisition)
+    controller = ReplayController(replay, console, np.asarray(stored.info.query_points), scene, settings.acquisition)
     holder["controller"] = controller
     console.show(controller.view(0))
     print(f"replaying session {session_id} ({len(replay)} steps) of {args.replay}; Ctrl-C to stop", flush=True)
@@ -235,7 +234,7 @@ def _session(args: argparse.Namespace) -> tuple[Any, Any, Any, Any]:
         loop = simulated_loop(args.scene, args.seed, settings, store=store, classifier=classifier,
                               psm_urdf=args.psm_urdf, weights=weights)
         return loop, store, None, None
-    session: Any  # a RealDvrkSession or EmulatedDvrkSession: world, confirmation, listeners
+    session: Any  # a RealDvrkSession or EmulatedDvrkSession: the loop and its world
     try:
         if args.robot == "dvrk":
             from bro_console.loop.real_dvrk import dvrk_loop
@@ -260,6 +259,7 @@ def run(args: argparse.Namespace) -> int:
         return _serve_replay(args)
     check_robot_options(args)
     from bro_console.console.controller import ConsoleController
+    from bro_console.loop.runner import LoopRunner
 
     loop, store, session, registration = _session(args)
     holder: dict = {}
@@ -267,13 +267,12 @@ def run(args: argparse.Namespace) -> int:
     controller = None
     try:
         console = _console(args, lambda c: holder["controller"].on_command(c))
-        if session is not None:  # a dVRK: the world is observed (or the simulator's), incisions are confirmed
-            controller = ConsoleController(loop, console, store=store, world=session.world,
-                                           confirmation=session.confirmation, registration=registration,
-                                           check_registration=args.robot == "dvrk")
-            session.incision_listeners.append(lambda _points: controller.refresh_soon())
+        if session is not None:  # a dVRK: the world is observed (or the simulator's); the operator cuts
+            runner = LoopRunner(loop, store, world=session.world, registration=registration,
+                                check_registration=args.robot == "dvrk")
         else:
-            controller = ConsoleController(loop, console, store=store)
+            runner = LoopRunner(loop, store)
+        controller = ConsoleController(runner, console)
         holder["controller"] = controller
         where = f"the {args.scene} scene (seed {args.seed})" if args.robot != "dvrk" else f"the dVRK arm {args.arm}"
         print(f"serving {where} in {args.mode} mode; Ctrl-C to stop", flush=True)

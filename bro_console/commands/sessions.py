@@ -103,6 +103,29 @@ def _show(store: Any, session_id: int, as_json: bool) -> None:
               f"{'-' if s.discs_left is None else s.discs_left:>5} {_fmt(s.auprc):>6} "
               f"{_fmt(s.incision_accuracy):>7} {s.n_candidates:>5} {s.n_points:>7} {s.seconds:>8.2f} "
               f"{s.stored_bytes / 1e6:>6.2f}  {printable(' '.join(s.decisions)) or '-'}")
+        for line in _cut_confirmations(s.decision_log):
+            print(f"{'':>4} {line}")
+
+
+def _cut_confirmations(decision_log: tuple[dict[str, Any], ...]) -> list[str]:
+    """One line per operator cut confirmation (the cut gate): what was answered, by whom, when, on which
+    proposal. The log comes from a file, so every field is checked and printed escaped."""
+    lines = []
+    for d in decision_log:
+        if not isinstance(d, dict) or d.get("gate") != "cut":
+            continue
+        payload = d.get("payload")
+        payload = payload if isinstance(payload, dict) else {}
+        time_s = d.get("time_s")
+        when = (time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(time_s)) + "Z"
+                if isinstance(time_s, (int, float)) and 0 <= time_s < 1e11 else "?")
+        answer = "cut made" if d.get("kind") == "approve" else "not cut"
+        points = payload.get("incision_indices")
+        n_points = len(points) if isinstance(points, list) else "?"
+        lines.append(f"{answer} at {n_points} points: confirmed by {printable(d.get('operator', '?'))} "
+                     f"at {when} on proposal {printable(payload.get('gate_id', '?'))} "
+                     f"rev {printable(payload.get('revision', '?'))}")
+    return lines
 
 
 def _known_poses(info: Any) -> tuple[np.ndarray | None, np.ndarray | None]:

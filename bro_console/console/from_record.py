@@ -14,7 +14,7 @@ from bro_console.console import view_state as vs
 from bro_console.core.acquisition import acquisition_values_from_moments
 from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM, PredictiveMoments
-from bro_console.records import StepRecord
+from bro_console.records import Gate, StepRecord
 
 
 def record_layers(record: StepRecord, *, acquisition: str = "ei",
@@ -65,7 +65,7 @@ def record_moments(record: StepRecord) -> PredictiveMoments:
 
 def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,
                      tissue_faces: np.ndarray, acquisition: str = "ei", ground_truth: np.ndarray | None = None,
-                     pending_gate: str | None = None, mode: str | None = None,
+                     pending_gate: Gate | None = None, mode: str | None = None,
                      latest_step: int | None = None,
                      cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
                      arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: CameraPose | None = None,
@@ -106,7 +106,8 @@ def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_ver
         cloud_colors=record.cloud_colors if len(record.cloud) else None,
         acquisition_index=q_star, retraction_plane=plane, lifted_mask=lifted,
         incision_candidates=record.proposal.incision_indices, cut_disc_centres=centres, cut_disc_radii=radii,
-        arm_links=arm_links, camera=camera, latest_step=latest_step, auprc=record.metrics.auprc,
+        arm_links=arm_links, camera=camera, latest_step=latest_step, metrics_step=record.index,
+        auprc=record.metrics.auprc,
         discs_left=record.metrics.discs_left, mode=mode, acquisition_function=acquisition,
         pending_gate=pending_gate, status=status,
         missed_q_star=record.executed.q_star_index if record.q_star_exposed is False and record.executed else None)

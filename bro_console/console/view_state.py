@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bro_console.camera.frames import CameraPose
-from bro_console.records import GATES
+from bro_console.loop.arm_drawing import ArmLinkMesh
+from bro_console.records import GATES, Gate
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
 POSTERIOR_MEAN = "posterior_mean"
@@ -21,29 +22,6 @@ ACQUISITION = "acquisition"
 CLASSIFIER_VOTES = "classifier_votes"
 OCCLUSION = "occlusion"
 GROUND_TRUTH = "ground_truth"
-
-
-
-@dataclass(frozen=True)
-class ArmLinkMesh:
-    """One rigid link of the robot arm.
-
-    Attributes:
-        name: unique link name (used as the scene-node name).
-        vertices: (V, 3) float, metres, link frame.
-        faces: (F, 3) int triangle indices into ``vertices``.
-        link_to_scene: (4, 4) float64 rigid transform, link frame -> scene frame.
-    """
-
-    name: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    link_to_scene: np.ndarray
-
-    def __post_init__(self) -> None:
-        _check_mesh(f"arm link {self.name!r}", self.vertices, self.faces)
-        if np.shape(self.link_to_scene) != (4, 4):
-            raise ValueError(f"link_to_scene of {self.name!r} must have shape (4, 4), got {np.shape(self.link_to_scene)}")
 
 
 @dataclass(frozen=True)
@@ -86,6 +64,10 @@ class ConsoleView:
         paused, emergency_stopped, finished: the loop's run state (what the controls may do).
         grasp_point: (3,) metres, scene frame: where the arm will grasp for the retraction shown (the far
             edge of the lifted side, as the loop's trajectory stage picks it), or None.
+        metrics_step: the step whose record the metrics (``auprc``, ``discs_left``) and the map come from,
+            where the metrics plot and the inspector's history put them: ``step`` for a stored step, the
+            last committed step while step t runs live (its map is step t - 1's); None when they are no
+            record's (the prior, or this step's posterior at its incision gate, before it is recorded).
         prior: no observation has entered the map yet (the layers are the prior's).
         stored: a step from the session store shown for step-through (nothing here is live).
     """
@@ -110,7 +92,7 @@ class ConsoleView:
     discs_left: int | None = None
     mode: str | None = None
     acquisition_function: str | None = None
-    pending_gate: str | None = None
+    pending_gate: Gate | None = None
     status: str = ""
     missed_q_star: int | None = None
     exposure_note: str = ""
@@ -121,6 +103,7 @@ class ConsoleView:
     emergency_stopped: bool = False
     finished: bool = False
     grasp_point: np.ndarray | None = None
+    metrics_step: int | None = None
     prior: bool = False
     stored: bool = False
 
@@ -135,6 +118,8 @@ class ConsoleView:
             raise ValueError(f"mode must be 'supervised', 'autonomous' or None, got {self.mode!r}")
         if self.pending_gate is not None and self.pending_gate not in GATES:
             raise ValueError(f"pending_gate must be one of {GATES} or None, got {self.pending_gate!r}")
+        if self.metrics_step is not None and self.metrics_step < 0:
+            raise ValueError(f"metrics_step must be None or >= 0, got {self.metrics_step}")
         if self.latest_step is not None and self.latest_step < self.step:
             raise ValueError(f"latest_step must be >= step ({self.step}), got {self.latest_step}")
         _check_mesh("tissue", self.tissue_vertices, self.tissue_faces)

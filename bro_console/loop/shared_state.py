@@ -21,11 +21,10 @@ import threading
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
-from typing import Any, Union
+from typing import TypedDict, Union, Unpack
 
-from bro_console.loop.gates import Decision, IncisionProposal, RetractionProposal
-
-Proposal = Union[RetractionProposal, IncisionProposal]
+from bro_console.loop.gates import Decision, GateProposal, RetractionProposal
+from bro_console.records import Gate
 
 
 @dataclass(frozen=True)
@@ -101,7 +100,7 @@ class LoopSnapshot:
         state: one of :data:`bro_console.loop.engine.STATES`.
         step_index: the step in progress (or next to run).
         paused, mode, acquisition: the operator's settings as the loop thread last applied them.
-        gate: "retraction" / "incision" while a gate waits for a decision, else None.
+        gate: "retraction" / "incision" / "cut" while a gate waits for a decision, else None.
         gate_id: counter of opened gates; the id of the open gate (or of the last one).
         revision: the open gate's proposal revision: 0 as planned, +1 per accepted override or revert.
         proposal: the open gate's proposal (after any accepted override), else None.
@@ -116,15 +115,34 @@ class LoopSnapshot:
     paused: bool = False
     mode: str = "autonomous"
     acquisition: str = "ei"
-    gate: str | None = None
+    gate: Gate | None = None
     gate_id: int = 0
     revision: int = 0
-    proposal: Proposal | None = None
-    planned: Proposal | None = None
+    proposal: GateProposal | None = None
+    planned: GateProposal | None = None
     executing: RetractionProposal | None = None
     finished: bool = False
     emergency_stopped: bool = False
     fault: str | None = None
+
+
+class SnapshotChanges(TypedDict, total=False):
+    """The fields of a :class:`LoopSnapshot` the loop thread changes, by name (:meth:`SharedLoopState.update`)."""
+
+    state: str
+    step_index: int
+    paused: bool
+    mode: str
+    acquisition: str
+    gate: Gate | None
+    gate_id: int
+    revision: int
+    proposal: GateProposal | None
+    planned: GateProposal | None
+    executing: RetractionProposal | None
+    finished: bool
+    emergency_stopped: bool
+    fault: str | None
 
 
 class SharedLoopState:
@@ -186,11 +204,11 @@ class SharedLoopState:
             return self._snapshot
 
     # ------------------------------------------------------------------ the loop thread
-    def update(self, **changes: Any) -> LoopSnapshot:
+    def update(self, **changes: Unpack[SnapshotChanges]) -> LoopSnapshot:
         """Replace the snapshot with ``changes`` applied (after an e-stop the state stays "stopped")."""
         with self._cond:
             if self._estop.is_set():
-                changes = {**changes, "emergency_stopped": True, "state": "stopped"}
+                changes["emergency_stopped"], changes["state"] = True, "stopped"
             self._snapshot = replace(self._snapshot, **changes)
             self._cond.notify_all()
             return self._snapshot

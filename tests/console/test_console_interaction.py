@@ -50,7 +50,7 @@ def _move_q_star(page, controller, index: int) -> None:
     wait_until(lambda: controller.console.operator_panel(_tab(controller)).click_mode.value != "inspects a point",
                what="the edit mode")
     controller.console.pick(_tab(controller), index)
-    wait_until(lambda: controller.loop.pending()[1].q_star_index == index, what="the q* override")
+    wait_until(lambda: controller.port.snapshot().proposal.q_star_index == index, what="the q* override")
     visible_text(page, "operator override")
 
 

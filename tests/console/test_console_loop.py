@@ -13,6 +13,7 @@ from waits import close_contexts, visible_text, wait_until
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
 from bro_console.console.scene import SceneOptions
+from bro_console.loop.runner import LoopRunner
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -47,14 +48,14 @@ def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callab
 
 
 @contextlib.contextmanager
-def _serving(loop, store, browser=None, observe: Callable[[object], None] | None = None):
+def _serving(loop, store, browser=None, observe: Callable[[object], None] | None = None, world=None):
     """The console serving ``loop`` (controller started) for the module's headless Chromium (or none); yields
     (controller, browser) and closes every tab opened in it. ``observe`` sees every command the console
-    hands to the controller, first."""
+    hands to the controller, first; ``world``: the scene drawn (default: the simulated driver's)."""
     holder: dict = {}
     console = Console(on_command=_handed_on(holder, observe), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(loop, console, store=store)
+    controller = holder["c"] = ConsoleController(LoopRunner(loop, store, world=world), console)
     controller.start()
     try:
         try:
@@ -69,9 +70,9 @@ def _serving(loop, store, browser=None, observe: Callable[[object], None] | None
 
 
 @contextlib.contextmanager
-def _operated(loop, store, browser, observe: Callable[[object], None] | None = None):
+def _operated(loop, store, browser, observe: Callable[[object], None] | None = None, world=None):
     """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
-    with _serving(loop, store, browser, observe) as (controller, browser):
+    with _serving(loop, store, browser, observe, world) as (controller, browser):
         page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
         page.goto(controller.console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)

@@ -1,6 +1,7 @@
 """The study runner on a tiny study: CSV columns, figures, report, pairing, resume, refusals."""
 
 import csv
+import io
 import json
 import math
 from dataclasses import replace
@@ -48,8 +49,9 @@ def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config,
     (tmp_path / "trials" / "tiny_box-001-ei.json").unlink()
     again = run_experiment(tiny_config, tmp_path, untrained, workers=1, progress=False)
     assert again.units_run == 1 and again.units_resumed == 7
-    strip = lambda text: [line.rsplit(",", 6)[0] for line in text.splitlines()]  # drop seconds and later
-    assert strip(again.steps_csv.read_text()) == strip(before)
+    def timeless(text: str) -> list[dict[str, str]]:  # every column but the step's wall time
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(io.StringIO(text))]
+    assert timeless(again.steps_csv.read_text()) == timeless(before)
 
     with pytest.raises(ValueError, match="different study"):
         run_experiment(replace(tiny_config, steps=4), tmp_path, untrained, progress=False)

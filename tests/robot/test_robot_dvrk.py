@@ -13,8 +13,8 @@ from waits import wait_until
 
 from bro_console.core.retraction import RetractionPlane
 from bro_console.robot.dh_kinematics import DhKinematics
-from bro_console.robot.driver import DriverFault, WorkspaceError
-from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, OperatorConfirmation, WorkspaceBox
+from bro_console.robot.driver import DriverFault, OperatorCuts, WorkspaceError
+from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, WorkspaceBox
 from bro_console.robot.emulator import EmulatorConfig
 from bro_console.robot.memory_transport import InMemoryTransport
 from bro_console.robot.transport import CrtkTransport, LatestStates, OperatingState, TimedPose
@@ -33,7 +33,7 @@ def transport():
 
 @pytest.fixture
 def driver(transport) -> DvrkDriver:
-    return DvrkDriver(transport, config=CONFIG, confirmation=OperatorConfirmation())
+    return DvrkDriver(transport, config=CONFIG)
 
 
 @pytest.fixture(scope="module")
@@ -191,29 +191,18 @@ def test_robot_dvrk_emergency_stop_from_another_thread(driver, transport, trajec
     assert_at_end(driver, trajectory)
 
 
-def test_robot_dvrk_incision_waits_for_the_operator(driver):
+def test_robot_dvrk_cannot_cut_and_reports_the_operators_cut(driver):
     points = np.array([[0.01, 0.0, 0.005], [0.012, 0.002, 0.005]])
-    confirmation = driver.confirmation
-
-    def operator() -> None:
-        wait_until(lambda: confirmation.pending is not None, 30.0, "the incision to be handed to the operator")
-        np.testing.assert_array_equal(confirmation.pending, points)
-        confirmation.confirm("cut with scissors")
-
-    threading.Thread(target=operator, daemon=True).start()
-    report = driver.execute_incision(points)
-    assert report.performed and report.performed_by == "operator" and report.note == "cut with scissors"
-    np.testing.assert_array_equal(report.points, points)
-    with pytest.raises(ValueError, match="no incision is pending"):
-        confirmation.confirm()
-
-    def stop_while_waiting() -> None:  # a stop while the operator is asked ends the wait with a fault
-        wait_until(lambda: confirmation.pending is not None, 30.0, "the second incision to be handed over")
-        driver.stop()
-
-    threading.Thread(target=stop_while_waiting, daemon=True).start()
-    with pytest.raises(DriverFault, match="emergency stop"):
+    assert isinstance(driver, OperatorCuts)  # the loop asks the operator at its cut gate
+    with pytest.raises(DriverFault, match="cannot cut autonomously"):
         driver.execute_incision(points)
-    assert confirmation.pending is None
+    report = driver.operator_incision(points, True, 1.5)
+    assert report.performed and report.performed_by == "operator" and report.seconds == 1.5
+    np.testing.assert_array_equal(report.points, points)
+    assert not driver.operator_incision(points, False, 0.1).performed
+    driver.stop()  # an e-stopped arm takes no report
+    with pytest.raises(DriverFault, match="emergency stop"):
+        driver.operator_incision(points, True, 0.1)
+    driver.clear_stop()
     with pytest.raises(ValueError, match="points must"):
-        driver.execute_incision(np.zeros((0, 3)))
+        driver.operator_incision(np.zeros((0, 3)), True, 0.1)

@@ -15,7 +15,7 @@ from test_robot_dvrk import CONFIG, assert_at_end, check_arm_lost_mid_retraction
 from waits import wait_until
 
 from bro_console.robot.driver import DriverFault, RobotDriver
-from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig, OperatorConfirmation
+from bro_console.robot.dvrk import DvrkDriver, DvrkDriverConfig
 from bro_console.robot.ros1 import crtk_message, import_rospy
 
 
@@ -30,7 +30,7 @@ def transport(ros_master):
 
 @pytest.fixture
 def driver(transport, emulator) -> Iterator[DvrkDriver]:
-    yield DvrkDriver(transport, config=CONFIG, confirmation=OperatorConfirmation())
+    yield DvrkDriver(transport, config=CONFIG)
 
 
 def test_robot_dvrk_driver_is_a_robot_driver(ros_master):
