@@ -98,14 +98,18 @@ def test_a_wrong_version_or_schema_or_value_is_one_line_naming_it(db, statement,
     assert snapshot(db.parent) == before
 
 
-def test_huge_settings_are_refused_before_they_are_fetched(db, tmp_path):
-    edit(db, "UPDATE sessions SET settings = ?", params=('{"a": "' + "x" * (5 * 2**20) + '"}',))
+def _refused_with_peak(*args: str) -> tuple[str, int]:
+    """``refused(*args)`` and the peak of Python's traced memory while it ran (bytes)."""
     tracemalloc.start()
     try:
-        message = refused("export", str(db), "1", str(tmp_path / "out"))
-        peak = tracemalloc.get_traced_memory()[1]
+        return refused(*args), tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
+
+
+def test_huge_settings_are_refused_before_they_are_fetched(db, tmp_path):
+    edit(db, "UPDATE sessions SET settings = ?", params=('{"a": "' + "x" * (5 * 2**20) + '"}',))
+    message, peak = _refused_with_peak("export", str(db), "1", str(tmp_path / "out"))
     assert "settings is 5242889 bytes; the limit is 4194304" in message
     assert peak < 2e6  # the 5 MB value never reached Python
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
@@ -136,12 +140,7 @@ def test_a_decompression_bomb_is_refused_before_it_is_inflated(db, tmp_path):
     with zipfile.ZipFile(io.BytesIO(bomb)) as archive:
         assert archive.infolist()[0].file_size > 600 * 2**20  # a real bomb: it would inflate to 600 MB
     edit(db, "UPDATE steps SET arrays = ? WHERE step_index = 1", params=(bomb,))
-    tracemalloc.start()
-    try:
-        message = refused("export", str(db), "1", str(tmp_path / "out"))
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    message, peak = _refused_with_peak("export", str(db), "1", str(tmp_path / "out"))
     assert "declares 629145728 bytes; the limit is 536870912" in message
     assert peak < 50e6
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]  # step 0 was written, then all removed
