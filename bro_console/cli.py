@@ -120,7 +120,7 @@ def _shown(value: Any) -> str:
 
 def _given(args: argparse.Namespace, dests: Sequence[str]) -> list[str]:
     """How each of ``dests`` whose value differs from its default was given, e.g. ``["--scene cylinder"]``."""
-    options: dict[str, argparse.Action] = args._options
+    options = options_of(args)
     found = []
     for dest in dests:
         action, value = options[dest], getattr(args, dest)
@@ -157,7 +157,8 @@ def option_error(flag: str, value: Any, error: BaseException | str) -> UsageErro
 
 # ---- the parser and the entry point ----------------------------------------------------------------
 
-def _command_modules() -> list[str]:
+def command_modules() -> list[str]:
+    """The names of the command modules in :mod:`bro_console.commands` (one sub-command each)."""
     return sorted(m.name for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_"))
 
 
@@ -165,10 +166,37 @@ def _add_debug(parser: argparse.ArgumentParser) -> None:
     """``--debug`` on ``parser`` and on every sub-parser below it (so it may follow any command)."""
     parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help=f"print the traceback of a failure (or set {DEBUG_ENV}=1)")
-    for action in parser._actions:
+    for child in subcommands(parser).values():
+        _add_debug(child)
+
+
+def parser_actions(parser: argparse.ArgumentParser) -> list[argparse.Action]:
+    """Every option and positional argument of ``parser``, in the order they were added.
+
+    argparse offers no public accessor; this is the one place that reads its ``_actions`` list.
+    """
+    return list(parser._actions)
+
+
+def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The sub-parsers of ``parser`` by command name ({} for a parser without sub-commands)."""
+    found: dict[str, argparse.ArgumentParser] = {}
+    for action in parser_actions(parser):
         if isinstance(action, argparse._SubParsersAction):
-            for child in action.choices.values():
-                _add_debug(child)
+            found.update(action.choices)
+    return found
+
+
+def command_of(args: argparse.Namespace) -> Callable[[argparse.Namespace], int | None]:
+    """The ``run`` function of the command that parsed ``args`` (set by :func:`build_parser`)."""
+    run: Callable[[argparse.Namespace], int | None] = args._run
+    return run
+
+
+def options_of(args: argparse.Namespace) -> dict[str, argparse.Action]:
+    """The options of the command that parsed ``args``, by destination (set by :func:`build_parser`)."""
+    options: dict[str, argparse.Action] = args._options
+    return options
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,13 +208,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"bro-console {__version__}")
     parser.add_argument("--debug", action="store_true", help=f"print the traceback of a failure (or set {DEBUG_ENV}=1)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module_name in _command_modules():
+    for module_name in command_modules():
         module = importlib.import_module(f"bro_console.commands.{module_name}")
         command = sub.add_parser(
             module_name.replace("_", "-"), help=module.HELP, description=module.HELP
         )
         module.add_arguments(command)
-        command.set_defaults(_run=module.run, _options={a.dest: a for a in command._actions})
+        command.set_defaults(_run=module.run, _options={a.dest: a for a in parser_actions(command)})
         _add_debug(command)
     return parser
 
@@ -223,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     prog = f"bro-console {args.command}"
     debug = debug or args.debug
     try:
-        code = int(args._run(args) or 0)
+        code = int(command_of(args)(args) or 0)
         sys.stdout.flush()
         return code
     except BrokenPipeError:

@@ -29,4 +29,5 @@ python -m pip install -q -e ".[dev,ray,realsense]"
 
 export MPLBACKEND=Agg
 python -m mypy  # the package type-checks clean ([tool.mypy] in pyproject.toml)
-python -m pytest -q -m "not slow" "$@"
+# One worker per core (at most 8), a test file per worker at a time (its browser and fixtures stay its own).
+python -m pytest -q -m "not slow" -n auto --maxprocesses 8 --dist loadfile "$@"

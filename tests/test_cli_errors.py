@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bro_console.cli import _command_modules, build_parser, main
+from bro_console.cli import build_parser, command_modules, command_of, main, options_of, parser_actions, subcommands
 from bro_console.store import SessionStore
 
 TINY = str(Path(__file__).parent / "loop" / "tiny_box.toml")
 GLOBAL_DESTS = {"help", "debug", "version", "command"}
-COMMANDS = {name.replace("_", "-") for name in _command_modules()}
+COMMANDS = {name.replace("_", "-") for name in command_modules()}
 
 
 def _tiny_ensemble(seeds: list[int]):
@@ -53,8 +53,8 @@ def _run_recorded(argv: list[str]) -> tuple[int, set[str], set[str]]:
     """Run a command's ``run`` on a recording namespace: (exit code, dests it read, dests it has)."""
     args = build_parser().parse_args(argv, namespace=RecordingNamespace())
     args.read.clear()
-    code = args._run(args)
-    dests = {d for d in args._options if d not in GLOBAL_DESTS}
+    code = command_of(args)(args)
+    dests = {d for d in options_of(args) if d not in GLOBAL_DESTS}
     return code, {d for d in args.read if d in dests}, dests
 
 
@@ -220,9 +220,8 @@ def test_a_wrong_input_is_one_line_exit_2_and_writes_nothing(case, workspace, tm
 def test_the_table_has_a_bad_value_for_every_numeric_option():
     """A numeric option added without a checked type, or without a row in BAD_NUMBERS, fails here."""
     parser = build_parser()
-    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-    for command, command_parser in sub.choices.items():
-        for action in command_parser._actions:
+    for command, command_parser in subcommands(parser).items():
+        for action in parser_actions(command_parser):
             kind = getattr(action.type, "__name__", None)
             assert action.type not in (int, float), f"{command} {action.option_strings}: use cli.integer / cli.real"
             if kind in ("integer", "number") and action.option_strings:
@@ -258,14 +257,11 @@ def _args_reads(module_name: str) -> set[str]:
 
 
 def _dests(parser: argparse.ArgumentParser) -> set[str]:
-    found = {a.dest for a in parser._actions if a.dest not in GLOBAL_DESTS and not a.dest.startswith("_")}
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            found |= {d for child in action.choices.values() for d in _dests(child)}
-    return found
+    found = {a.dest for a in parser_actions(parser) if a.dest not in GLOBAL_DESTS and not a.dest.startswith("_")}
+    return found | {d for child in subcommands(parser).values() for d in _dests(child)}
 
 
-@pytest.mark.parametrize("module", _command_modules())
+@pytest.mark.parametrize("module", command_modules())
 def test_every_option_is_read_by_its_command(module):
     """An option that its command's code never reads is silently ignored (as --weights was)."""
     parser = argparse.ArgumentParser()

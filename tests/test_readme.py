@@ -13,19 +13,19 @@ def test_readme_example_runs(capsys):
 
 
 def test_cli_help_lists_every_command():
-    from bro_console.cli import _command_modules, build_parser
+    from bro_console.cli import command_modules, build_parser
 
     text = build_parser().format_help()
-    for name in _command_modules():
+    for name in command_modules():
         assert name.replace("_", "-") in text
 
 
 def test_every_command_has_help(capsys):
     import pytest
 
-    from bro_console.cli import _command_modules, main
+    from bro_console.cli import command_modules, main
 
-    for name in _command_modules():
+    for name in command_modules():
         with pytest.raises(SystemExit) as exit_info:
             main([name.replace("_", "-"), "--help"])
         assert exit_info.value.code == 0

@@ -100,8 +100,8 @@ class _OneLineHandlerErrors(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         connection = getattr(record, "websocket", None)
-        if connection is None or connection not in _GUARDED:
-            return True
+        if connection is None or connection not in _GUARDED or record.levelno < logging.ERROR:
+            return True  # not a guarded connection's failure ("connection open" and the like pass as they are)
         error = record.exc_info[1] if record.exc_info else None
         reason = f"{type(error).__name__}: {str(error)[:100]}" if error is not None else record.getMessage()[:100]
         LINES.warning("closed the connection of %s: %s", _peer(connection), ascii(reason))

@@ -211,6 +211,7 @@ class DissectionLoop:
         self.events = EventBus()
         self._shared = SharedLoopState(LoopSnapshot(mode=settings.mode, acquisition=settings.acquisition))
         self._commands = CommandInterpreter(self._shared, driver, self._publish, lambda: self.step_index)
+        self._queue_services = 0
         self.session_id = session_id
         if store is not None and session_id is None:
             self.session_id = create_session(store, session_info, settings, q, self.tissue_centre)
@@ -254,6 +255,12 @@ class DissectionLoop:
     def committed(self) -> CommittedState:
         """The state after the last committed step."""
         return self._committed
+
+    @property
+    def queue_services(self) -> int:
+        """How many times the loop thread has applied its command queue so far (a loop held at a gate or
+        after a stop does so a few times a second, never in a busy loop)."""
+        return self._queue_services
 
     @property
     def step_index(self) -> int:
@@ -385,6 +392,7 @@ class DissectionLoop:
     # ------------------------------------------------------------------ commands (the loop thread)
     def _service(self, gate: OpenGate | None = None) -> None:
         """Apply every queued command, oldest first (on the loop thread only)."""
+        self._queue_services += 1
         self._commands.service(gate)
 
     # ------------------------------------------------------------------ gates

@@ -4,10 +4,10 @@ to hand every approved incision to the operator, as the dVRK does."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
+from waits import wait_until
 
 from bro_console.loop import stages
 from bro_console.loop.composition import LoopParts, build_loop
@@ -31,11 +31,8 @@ class HandCutSimDriver(SimDriver):
         return IncisionReport(np.asarray(points), performed, "operator", "", seconds)
 
 
-def _wait_for(loop, gate: str, timeout_s: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while loop.pending()[0] != gate:
-        assert time.monotonic() < deadline, f"the {gate} gate never opened"
-        time.sleep(0.02)
+def _wait_for(loop, gate: str) -> None:
+    wait_until(lambda: loop.pending()[0] == gate, timeout_s=60.0, what=f"the {gate} gate to open")
 
 
 @pytest.fixture
@@ -70,7 +67,8 @@ def hand_cut_loop(tmp_path, tiny_scene, untrained_ensemble, monkeypatch):
 def test_the_cut_gate_waits_even_in_autonomous_mode_and_takes_only_a_named_answer(hand_cut_loop):
     loop, store, worker = hand_cut_loop
     _wait_for(loop, "cut")  # retraction and incision approved themselves (autonomous); the cut did not
-    time.sleep(0.5)
+    passes = loop.queue_services  # the loop looks at its queue (and at the mode) a few times a second
+    wait_until(lambda: loop.queue_services >= passes + 3, what="three passes of the loop at the cut gate")
     snap = loop.snapshot()
     assert snap.gate == "cut" and isinstance(snap.proposal, CutRequest) and store.session(loop.session_id).n_steps == 0
     named = dict(gate_id=snap.gate_id, revision=snap.revision)

@@ -247,16 +247,15 @@ def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny
         assert not holder.is_alive()  # the loop may run again
 
 
-def test_a_stopped_loop_sleeps_while_it_waits_for_reset(tiny_scene, untrained_ensemble, monkeypatch):
+def test_a_stopped_loop_sleeps_while_it_waits_for_reset(tiny_scene, untrained_ensemble):
     """Held after an e-stop, the loop thread sleeps between commands: it services the queue a few times a
     second, not in a busy loop (a spinning stopped loop once took a core per console)."""
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
     loop.emergency_stop()
-    calls = []
-    service = loop._service
-    monkeypatch.setattr(loop, "_service", lambda *a, **k: (calls.append(1), service(*a, **k)))
+    before = loop.queue_services
     assert loop.hold(timeout_s=1.0) is False  # still stopped: the hold times out
-    assert len(calls) <= 10, f"{len(calls)} wake-ups in 1 s"
+    wakeups = loop.queue_services - before
+    assert 1 <= wakeups <= 10, f"{wakeups} wake-ups in 1 s"
     loop.events.close()
 
 

@@ -42,8 +42,13 @@ def test_robot_dvrk_driver_is_a_robot_driver(ros_master):
 
 
 def test_robot_crtk_messages_match_the_crtk_msgs_package():
-    assert crtk_message("crtk_msgs/OperatingState")._md5sum == "b1bd4021639d9d9c5fbfff78d6ff3158"
-    assert crtk_message("crtk_msgs/StringStamped")._md5sum == "5e3e46086181199270f1ac3a28a5977f"
+    """The MD5 rospy puts in a topic's connection header for our generated classes equals the crtk_msgs
+    package's (a real dVRK node refuses a connection whose MD5 differs)."""
+    rospy = import_rospy()
+    for name, md5 in (("crtk_msgs/OperatingState", "b1bd4021639d9d9c5fbfff78d6ff3158"),
+                      ("crtk_msgs/StringStamped", "5e3e46086181199270f1ac3a28a5977f")):
+        topic = rospy.topics.Topic("/bro_console_md5_check", crtk_message(name), rospy.topics.Registration.PUB)
+        assert (topic.type, topic.md5sum) == (name, md5)
 
 
 class Recorder:
