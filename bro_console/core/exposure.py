@@ -27,6 +27,14 @@ points may be proposed, given the recent failures near them:
 
 No policy proposes a point again with a kind of retraction that just failed to expose it (within the
 radius and the memory).
+
+Repeats. The judgement is optimistic: the ensemble can deem q* visible where the ray cast finds it still
+under the fold (the loop's judgement agreed with the ray cast on 69 % of BOX retractions in the issue-21
+study), and then nothing above reacts while the acquisition keeps ranking the same point first. So under
+``"tabu"`` and ``"margin"`` a retraction whose q* lies within ``radius_m`` of the previous retraction's
+q* also counts as a failure of every kind (:func:`repeat_failures`): two retractions in a row at one
+point have not moved the map off it, whatever the judgement says, and a third in a row is never proposed
+(the point is set aside for ``memory_steps`` steps). The paper's ``"none"`` keeps proposing it.
 """
 
 from __future__ import annotations
@@ -103,9 +111,12 @@ class ExposureMemory:
 
     failures: tuple[ExposureFailure, ...] = ()
 
-    def after(self, failure: ExposureFailure | None, step: int, memory_steps: int) -> "ExposureMemory":
-        """The memory at step ``step``: ``failure`` added, failures older than ``memory_steps`` forgotten."""
-        kept = tuple(f for f in (*self.failures, *(() if failure is None else (failure,)))
+    def after(self, failure: ExposureFailure | None, step: int, memory_steps: int,
+              more: tuple[ExposureFailure, ...] = ()) -> "ExposureMemory":
+        """The memory at step ``step``: ``failure`` and ``more`` added (a failure already remembered is
+        not added twice), failures older than ``memory_steps`` forgotten."""
+        added = tuple(dict.fromkeys((*(() if failure is None else (failure,)), *more)))
+        kept = tuple(f for f in (*self.failures, *(f for f in added if f not in self.failures))
                      if step - f.step <= memory_steps)
         return ExposureMemory(kept)
 
@@ -129,6 +140,22 @@ def judge_exposure(p_occluded: np.ndarray, q_star_index: int) -> bool:
     if p.ndim != 1 or not 0 <= q_star_index < p.shape[0]:
         raise ValueError(f"judge_exposure: q* {q_star_index} is not an index of a ({p.shape}) mask")
     return bool(p[q_star_index] <= 0.5)
+
+
+def repeat_failures(points: np.ndarray, q_star_index: int, previous_q_star_index: int | None, step: int,
+                    policy: ExposurePolicy) -> tuple[ExposureFailure, ...]:
+    """The failures a repeated target adds (module docstring, "Repeats"): one per kind of the policy when
+    q* at ``step`` lies within ``radius_m`` of ``previous_q_star_index`` (the q* of the previous step's
+    executed retraction; None: there was none), else none; always none under ``"none"``.
+
+        repeated = |q*_t - q*_{t-1}| <= radius_m
+    """
+    if policy.name == "none" or previous_q_star_index is None:
+        return ()
+    q = np.asarray(points, dtype=np.float64)[:, :2]
+    if float(np.hypot(*(q[q_star_index] - q[previous_q_star_index]))) > policy.radius_m:
+        return ()
+    return tuple(ExposureFailure(q_star_index, kind, step) for kind in policy.kinds)
 
 
 def plane_kind(plane: RetractionPlane, centre: np.ndarray, tolerance_m: float = 1e-6) -> str:

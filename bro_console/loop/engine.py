@@ -509,8 +509,11 @@ class DissectionLoop:
         data = classification.data
         exposed, exposure = None, committed.exposure.after(None, t + 1, settings.exposure.memory_steps)
         if gate.decision.kind == "approve":
+            last = committed.last_record
+            previous = (last.executed.q_star_index if last is not None and last.executed is not None
+                        and last.executed.performed else None)
             exposed, exposure = stages.judge(classification, retraction, t, self.tissue_centre, committed.exposure,
-                                             settings)
+                                             settings, q, previous)
         with threadpool_limits(settings.blas_threads):
             with timer.stage("update", "updating"):
                 update = stages.update_map(committed.sbhm, data, settings)

@@ -27,6 +27,7 @@ from bro_console.core.exposure import (
     judge_exposure,
     kind_for,
     plane_kind,
+    repeat_failures,
 )
 from bro_console.core.incision import IncisionRule, candidates_with_rule
 from bro_console.core.metrics import auprc
@@ -261,14 +262,17 @@ def plan(query_points: np.ndarray, p_attached: np.ndarray, q_star: int, settings
 
 
 def judge(classification: Classification, retraction: RetractionProposal, step: int, tissue_centre: np.ndarray,
-          memory: ExposureMemory, settings: LoopSettings) -> tuple[bool, ExposureMemory]:
+          memory: ExposureMemory, settings: LoopSettings, query_points: np.ndarray,
+          previous_q_star: int | None) -> tuple[bool, ExposureMemory]:
     """Whether the executed retraction exposed its q* (the ensemble's occlusion mask on this step's
     observation, :func:`~bro_console.core.exposure.judge_exposure`) and the memory for step ``step + 1``
-    (this failure added, old ones forgotten)."""
+    (this failure added, and a repeat of ``previous_q_star``, the previous executed retraction's q*, as
+    :func:`~bro_console.core.exposure.repeat_failures` counts it; old ones forgotten)."""
     exposed = judge_exposure(classification.data.mean_proba[:, 2], retraction.q_star_index)
     failure = None if exposed else ExposureFailure(retraction.q_star_index,
                                                    plane_kind(retraction.plane, tissue_centre), step)
-    return exposed, memory.after(failure, step + 1, settings.exposure.memory_steps)
+    repeats = repeat_failures(query_points, retraction.q_star_index, previous_q_star, step, settings.exposure)
+    return exposed, memory.after(failure, step + 1, settings.exposure.memory_steps, repeats)
 
 
 def propose_next(acquisition: str, posterior: Posterior, query_points: np.ndarray, settings: LoopSettings,

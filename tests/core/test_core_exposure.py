@@ -13,6 +13,7 @@ from bro_console.core.exposure import (
     judge_exposure,
     kind_for,
     plane_kind,
+    repeat_failures,
 )
 from bro_console.core.retraction import RetractionPlane, plan_retraction
 
@@ -88,6 +89,31 @@ def test_tabu_policy_sets_failed_points_aside_and_none_ignores_the_memory():
     assert not allowed_points(points, memory, ExposurePolicy("tabu"), CENTRE)[q]
     assert allowed_points(points, memory, ExposurePolicy("none"), CENTRE).all()
     assert ExposurePolicy("none").clearance_m == ExposurePolicy("tabu").clearance_m == 0.005
+
+
+@pytest.mark.parametrize("name", ["tabu", "margin"])
+def test_a_repeated_target_is_set_aside_whatever_the_judgement(name):
+    """Two retractions in a row at one point (within the radius) count as a failure of every kind, so no
+    policy with feedback proposes it a third time in a row; a target 1.5 radii away is no repeat."""
+    points, policy = grid(), ExposurePolicy(name)
+    a, beside, away = (nearest(points, xy) for xy in ((0.03, 0.01), (0.035, 0.01), (0.03, 0.025)))
+    assert repeat_failures(points, a, None, 3, policy) == () and repeat_failures(points, away, a, 3, policy) == ()
+    repeats = repeat_failures(points, beside, a, 3, policy)
+    assert {(f.q_star_index, f.step) for f in repeats} == {(beside, 3)} and {f.kind for f in repeats} == set(policy.kinds)
+    assert allowed_points(points, ExposureMemory(), policy, CENTRE)[beside]
+    memory = ExposureMemory().after(None, 4, policy.memory_steps, repeats)
+    assert not allowed_points(points, memory, policy, CENTRE)[beside]  # the third time in a row: set aside
+    assert not allowed_points(points, memory, policy, CENTRE)[a]  # and its neighbours within the radius
+    assert allowed_points(points, memory.after(None, 4 + policy.memory_steps, policy.memory_steps), policy,
+                          CENTRE)[beside]  # forgotten after memory_steps
+    judged = ExposureFailure(beside, policy.kinds[0], 3)  # judged not exposed as well: remembered once
+    assert ExposureMemory().after(judged, 4, 5, repeats).failures.count(judged) == 1
+
+
+def test_the_paper_loop_counts_no_repeats():
+    points = grid()
+    a = nearest(points, (0.03, 0.01))
+    assert repeat_failures(points, a, a, 3, ExposurePolicy("none")) == ()
 
 
 def test_when_every_point_is_set_aside_the_memory_yields():

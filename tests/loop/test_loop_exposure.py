@@ -75,3 +75,45 @@ def test_every_executed_retraction_has_an_exposure_judgement(tiny_scene, tmp_pat
     for r in records:
         expected = bool(r.probabilities.mean(axis=0)[r.executed.q_star_index, 2] <= 0.5)
         assert r.q_star_exposed is expected
+
+
+class SeesAnAttachedSpotClassifier:
+    """Every query point visible (every retraction is judged to expose its q*), "attached" within 10 mm of
+    a spot 20 mm from the grid's centre and "not attached" elsewhere, whatever the retraction did: the map
+    keeps ranking the spot first, as when the ensemble deems q* visible under the fold."""
+
+    def predict_proba(self, cloud: np.ndarray, query_points: np.ndarray) -> np.ndarray:
+        spot = query_points[:, :2].mean(axis=0) + [0.02, 0.0]
+        near = np.hypot(*(query_points[:, :2] - spot).T) < 0.01
+        probs = np.where(near[:, None], [0.05, 0.9, 0.05], [0.9, 0.05, 0.05])
+        return probs[None, :, :]
+
+
+def longest_run_at_one_point(loop, records) -> int:
+    """The most consecutive executed retractions whose q* lie within the policy's radius of each other."""
+    q, radius = loop.query_points[:, :2], loop.settings.exposure.radius_m
+    targets = [r.executed.q_star_index for r in records]
+    longest = run_length = 1
+    for previous, current in zip(targets, targets[1:]):
+        run_length = run_length + 1 if np.hypot(*(q[current] - q[previous])) <= radius else 1
+        longest = max(longest, run_length)
+    return longest
+
+
+@pytest.mark.parametrize("policy, most", [("margin", 2), ("tabu", 2)])
+def test_a_point_judged_exposed_is_not_targeted_a_third_time_in_a_row(tiny_scene, policy, most):
+    settings = LoopSettings(max_steps=7, mc_samples=50, plane_samples=100, seed=3, exposure_policy=policy,
+                            confirm_empty_incisions=False)
+    loop = simulated_loop(tiny_scene, 2, settings, classifier=SeesAnAttachedSpotClassifier())
+    records = loop.run()
+    assert len(records) >= 5 and all(r.q_star_exposed for r in records[1:])
+    assert longest_run_at_one_point(loop, records[1:]) <= most, [r.executed.q_star_index for r in records]
+
+
+def test_the_paper_loop_targets_the_spot_again_and_again(tiny_scene):
+    """The contrast: without feedback the same map keeps the same q* (what the rule above prevents)."""
+    settings = LoopSettings(max_steps=7, mc_samples=50, plane_samples=100, seed=3, exposure_policy="none",
+                            confirm_empty_incisions=False)
+    loop = simulated_loop(tiny_scene, 2, settings, classifier=SeesAnAttachedSpotClassifier())
+    records = loop.run()
+    assert longest_run_at_one_point(loop, records[1:]) >= 3, [r.executed.q_star_index for r in records]
