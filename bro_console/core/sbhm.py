@@ -37,8 +37,17 @@ import numpy as np
 from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import ndtr, ndtri
 
-_ARRAY_KEYS = ("hinge_points", "mean", "precision")
-SOLVERS = ("auto", "data", "weight")
+from bro_console.core.sbhm_local import LocalPosterior, LocalSettings, PriorKernel, lattice_axes
+
+_DENSE_KEYS = ("mean", "precision")
+_DATA_KEYS = ("data_points", "data_weights", "data_targets")
+SOLVERS = ("auto", "data", "weight", "local")
+LOCAL_MIN_DIM = 1600
+"""``solver="auto"`` takes the local E-step (:mod:`bro_console.core.sbhm_local`) from this many weights on
+(benchmarks/bench_sbhm.py: below it the exact data-space form is as fast) ..."""
+LOCAL_MAX_PRIOR_VARIANCE = 1.0
+"""... when the hinges form a lattice and the prior variance is at most this (its windowed variances err by
+less than 1e-3 there; under the paper's 1e4 by 1e-2 to 1e-1, so "auto" stays exact)."""
 
 
 @dataclass(frozen=True)
@@ -381,7 +390,16 @@ class SBHM:
         prior_variance: sigma of the initial prior S_0 = sigma I (m_0 = 0). 1e4 as in public BHM code.
 
     Learned state: ``mean`` (M+1,) and ``precision`` (M+1, M+1), bias weight first; ``xi_points`` and
-    ``xi_values``, the variational parameters of the last update (used only by ``warm_start``).
+    ``xi_values``, the variational parameters of the last update (used only by ``warm_start``); and the
+    pseudo-observations every update added (``data_points`` (u, D), ``data_weights`` w and ``data_targets``
+    t, summed per distinct point), which determine the posterior exactly (:mod:`bro_console.core.sbhm_local`):
+
+        S^-1 = I / sigma + Phi_X^T diag(w) Phi_X,   S^-1 m = Phi_X^T t.
+
+    After a ``solver="local"`` update the map holds only the pseudo-observations (``local`` is set): its
+    moments come from the windowed E-step, and ``mean`` and ``precision`` are built from the
+    pseudo-observations when asked (exact, O(d^3)). A map restored from a state without them (saved before
+    issue 25) cannot take the local solver.
     """
 
     def __init__(self, hinge_points: np.ndarray, gamma: float = 1e4, prior_variance: float = 1e4) -> None:
@@ -398,19 +416,51 @@ class SBHM:
         self.gamma = float(gamma)
         self.prior_variance = float(prior_variance)
         d = hinges.shape[0] + 1
-        self.mean = np.zeros(d)
-        self.precision = np.eye(d) / self.prior_variance
+        self._mean: np.ndarray | None = np.zeros(d)
+        self._precision: np.ndarray | None = np.eye(d) / self.prior_variance
         self.n_updates = 0
         self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
         self._initial_prior = True  # mean 0, precision I / sigma: no update has changed them
         # xi at the distinct points of the last update (for warm starts).
         self.xi_points = np.zeros((0, hinges.shape[1]))
         self.xi_values = np.zeros(0)
+        self.data_points: np.ndarray | None = np.zeros((0, hinges.shape[1]))
+        self.data_weights = np.zeros(0)
+        self.data_targets = np.zeros(0)
+        self.local: LocalSettings | None = None  # set while the map holds the windowed posterior
+        self._local_posterior: LocalPosterior | None = None
 
     @property
     def dim(self) -> int:
         """Number of weights d = M + 1."""
-        return self.mean.shape[0]
+        return self.hinge_points.shape[0] + 1
+
+    @property
+    def mean(self) -> np.ndarray:
+        """Posterior mean m (d,) of the weights (after a local update: solved from the pseudo-observations)."""
+        if self._mean is None:
+            self._dense_from_data()
+        assert self._mean is not None
+        return self._mean
+
+    @property
+    def precision(self) -> np.ndarray:
+        """Posterior precision S^-1 (d, d) (after a local update: built from the pseudo-observations)."""
+        if self._precision is None:
+            self._dense_from_data()
+        assert self._precision is not None
+        return self._precision
+
+    def _dense_from_data(self) -> None:
+        """m and S^-1 from the pseudo-observations: S^-1 = I / sigma + Phi_X^T W Phi_X, S^-1 m = Phi_X^T t."""
+        assert self.data_points is not None
+        phi = self._features(self.data_points)
+        scaled = phi * np.sqrt(self.data_weights)[:, None]
+        precision = scaled.T @ scaled
+        precision[np.diag_indices(self.dim)] += 1.0 / self.prior_variance
+        self._cholesky = _lower_cholesky(precision)
+        self._mean = cho_solve((self._cholesky, True), phi.T @ self.data_targets, check_finite=False)
+        self._precision = precision
 
     # ------------------------------------------------------------------ features and validation
     def _check_points(self, points: np.ndarray, name: str = "points") -> np.ndarray:
@@ -462,6 +512,7 @@ class SBHM:
         warm_start: bool = False,
         accelerate: bool = False,
         solver: str = "auto",
+        local_settings: LocalSettings | None = None,
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -476,9 +527,14 @@ class SBHM:
             accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
                 fewer iterations; meant with ``tol`` (not the paper's method).
             solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
-                weight-space form, 2 u d^2 + d^3 / 3: the reference) or "auto" (data space when the update
-                has fewer distinct points u than weights d, else weight space: the cheaper one). Both are
-                exact; they agree to rounding.
+                weight-space form, 2 u d^2 + d^3 / 3: the reference), "local" (the windowed E-step of
+                :mod:`bro_console.core.sbhm_local` with ``local_settings``: exact means, windowed variances,
+                linear in the number of points) or "auto": "local" from ``LOCAL_MIN_DIM`` weights on when the
+                hinges form a lattice, the prior variance is at most ``LOCAL_MAX_PRIOR_VARIANCE`` and the map
+                has its pseudo-observations, else data space when the update has
+                fewer distinct points u than weights d, else weight space. "data" and "weight" are exact; they
+                agree to rounding.
+            local_settings: tiles and halo of the local solver (default ``LocalSettings()``).
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -512,16 +568,115 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
-        data_space = solver == "data" or (solver == "auto" and unique.shape[0] < self.dim)
-        mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init, accelerate,
-                                              data_space)
+        if solver == "auto":
+            solver = self.auto_solver(unique.shape[0])
+        if solver == "local" and self.data_points is None:
+            raise ValueError("solver='local' needs the map's pseudo-observations (a state saved before issue 25 has none)")
+        merged = self._merged_data(unique, counts, ones)
+        if solver == "local":
+            posterior, run = self._local_em(merged, counts, n_iter, tol, xi_init, accelerate,
+                                            local_settings or LocalSettings())
+        else:
+            mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init,
+                                                  accelerate, solver == "data")
         # Commit the new state only after every step succeeded (bad input never half-applies).
-        self.mean, self.precision, self._cholesky = mean, precision, chol
+        if solver == "local":
+            self._mean = self._precision = self._cholesky = None
+            self.local, self._local_posterior = posterior.settings, posterior
+        else:
+            self._mean, self._precision, self._cholesky = mean, precision, chol
+            self.local = self._local_posterior = None
+        if merged is not None:
+            points, weights, targets, current = merged
+            weights = weights.copy()
+            weights[current] += 2.0 * counts * jaakkola_lambda(run.posterior_xi)
+            self.data_points, self.data_weights, self.data_targets = points, weights, targets
         self._initial_prior = False
         self.xi_points, self.xi_values = unique, run.xi
         self.n_updates += 1
         return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
                                 tuple(run.elbo), tuple(run.norms), run.bound)
+
+    def auto_solver(self, n_points: int) -> str:
+        """The solver ``solver="auto"`` takes for an update with ``n_points`` distinct points (see :meth:`update`)."""
+        if (self.dim >= LOCAL_MIN_DIM and self.prior_variance <= LOCAL_MAX_PRIOR_VARIANCE
+                and self.data_points is not None and lattice_axes(self.hinge_points) is not None):
+            return "local"
+        return "data" if n_points < self.dim else "weight"
+
+    def _merged_data(self, unique: np.ndarray, counts: np.ndarray,
+                     ones: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """The pseudo-observations with this update's points added: (points, weights so far, targets with
+        this update's s - n / 2, index of each of this update's points); None without pseudo-observations."""
+        if self.data_points is None:
+            return None
+        n_before = self.data_points.shape[0]
+        points, inverse = np.unique(np.concatenate([self.data_points, unique]), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        weights = np.bincount(inverse[:n_before], weights=self.data_weights, minlength=len(points)).astype(np.float64)
+        targets = np.bincount(inverse, weights=np.concatenate([self.data_targets, ones - 0.5 * counts]),
+                              minlength=len(points)).astype(np.float64)
+        return points, weights, targets, inverse[n_before:]
+
+    def _local_em(
+        self,
+        merged: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None,
+        counts: np.ndarray,
+        n_iter: int,
+        tol: float | None,
+        xi_init: np.ndarray,
+        accelerate: bool,
+        settings: LocalSettings,
+    ) -> tuple[LocalPosterior, "_EMRun"]:
+        """The EM of :meth:`_em` with the windowed E-step (:class:`LocalPosterior`) over all pseudo-observations.
+
+        xi^2 = Var a_j + (E a_j)^2 at this update's points, the moments from each point's window. The bound
+        is the module docstring's L less the terms of the previous posterior (constant during the update,
+        so every comparison SQUAREM makes is unchanged), with log det M summed over the tiles' blocks given
+        their halos.
+        """
+        assert merged is not None
+        points, base, targets, current = merged
+        posterior = LocalPosterior(self.prior_kernel(), points, targets, settings, self._bounds())
+        run = _EMRun(n_iter, tol)
+
+        def weights_at(xi: np.ndarray) -> np.ndarray:
+            weights = base.copy()
+            weights[current] += 2.0 * counts * jaakkola_lambda(xi)
+            return weights
+
+        def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
+            iterate = posterior.e_step(weights_at(xi))
+            mean, variance = iterate.latent_mean[current], iterate.latent_variance[current]
+            xi_new = np.sqrt(variance + mean**2)
+            bound = 0.5 * (float(targets @ iterate.latent_mean) - iterate.log_det) + float(counts @ _bound_constant(xi))
+            norm = float(np.linalg.norm(posterior.kernel.weight_mean(points, posterior.alpha())))
+            run.record(xi, xi_new, bound, norm)
+            return xi_new, bound
+
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
+        final = weights_at(run.posterior_xi)
+        if not np.array_equal(final, posterior.weights):  # a rejected extrapolation: back to its posterior
+            posterior.e_step(final)
+        return posterior, run
+
+    def prior_kernel(self) -> PriorKernel:
+        """The latent prior kernel k(q, q') = sigma (1 + phi_rbf(q)^T phi_rbf(q')) of S_0 = sigma I."""
+        return PriorKernel(self.hinge_points, self.gamma, self.prior_variance)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.hinge_points.min(axis=0), self.hinge_points.max(axis=0)
+
+    def _windowed(self) -> LocalPosterior | None:
+        """The windowed posterior while the map holds one (rebuilt from the pseudo-observations after a load)."""
+        if self.local is None:
+            return None
+        if self._local_posterior is None:
+            assert self.data_points is not None
+            self._local_posterior = LocalPosterior(self.prior_kernel(), self.data_points, self.data_targets,
+                                                   self.local, self._bounds())
+            self._local_posterior.e_step(self.data_weights)
+        return self._local_posterior
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
         """xi of the previous update at each of ``points`` (exact coordinate match), 0 elsewhere."""
@@ -640,7 +795,11 @@ class SBHM:
         return cho_solve((self.cholesky_factor(), True), np.eye(self.dim), check_finite=False)
 
     def latent_moments(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean m^T phi and variance s2 = phi^T S phi of the latent a = w^T phi at each point."""
+        """Mean m^T phi and variance s2 = phi^T S phi of the latent a = w^T phi at each point (after a local
+        update: the windowed moments, :meth:`LocalPosterior.moments`)."""
+        windowed = self._windowed()
+        if windowed is not None:
+            return windowed.moments(self._check_points(points))
         phi = self.features(points)
         projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
         return phi @ self.mean, np.einsum("ij,ij->j", projected, projected)
@@ -681,19 +840,30 @@ class SBHM:
         mu is the probit mean of :meth:`predict_mean`, variance the exact marginal of :meth:`predict_std`,
         and difference_variance Var[f(q) - f(q+)] for nEI, from the exact latent cross-covariance
         Phi S phi(q+) and a fixed quasi-Monte-Carlo rule (:func:`sigmoid_gaussian_difference_variance`). The same map gives
-        bit-identical moments, so the same data gives the same q* whatever generator the loop holds.
+        bit-identical moments, so the same data gives the same q* whatever generator the loop holds. After a
+        local update every moment is the windowed one and the cross-covariance with q+ comes from q+'s window
+        (:meth:`LocalPosterior.covariance_with`): no d x d matrix is formed.
 
         Args:
             points: (n, D) float64, metres.
         """
-        phi = self.features(points)
-        projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
-        latent_mean = phi @ self.mean
-        latent_variance = np.einsum("ij,ij->j", projected, projected)
+        windowed = self._windowed()
+        pts = self._check_points(points)
+        if windowed is not None:
+            latent_mean, latent_variance = windowed.moments(pts)
+        else:
+            phi = self._features(pts)
+            projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
+            latent_mean = phi @ self.mean
+            latent_variance = np.einsum("ij,ij->j", projected, projected)
         mu = sigmoid(latent_mean / np.sqrt(1.0 + np.pi * latent_variance / 8.0))
         variance = sigmoid_gaussian_moments(latent_mean, latent_variance)[1]
         best = int(np.argmax(mu))
-        cross = projected.T @ projected[:, best]
+        if windowed is not None:
+            cross = windowed.covariance_with(pts, pts[best])
+            cross[best] = latent_variance[best]
+        else:
+            cross = projected.T @ projected[:, best]
         difference = sigmoid_gaussian_difference_variance(latent_mean, latent_variance, cross, best)
         return PredictiveMoments(mu, variance, best, difference, latent_mean, latent_variance)
 
@@ -703,7 +873,9 @@ class SBHM:
         """Mean and covariance of f(w) = [p(y=1 | q_1, w), ..., p(y=1 | q_n, w)] (SPEC section 2).
 
         mu_f is the probit approximation of :meth:`predict_mean`; Sigma_f is the sample covariance of f
-        over ``n_samples`` draws w = m + L^-T z, z ~ N(0, I), L the Cholesky factor of the precision.
+        over ``n_samples`` draws w = m + L^-T z, z ~ N(0, I), L the Cholesky factor of the precision. This is
+        the joint quantity: after a local update it factors the exact d x d precision built from the
+        pseudo-observations (O(d^3)); the loop then records the marginal variances instead.
 
         Args:
             points: (n, D) float64, metres.
@@ -725,37 +897,69 @@ class SBHM:
         return self.predict_mean(points), np.cov(f)
 
     # ------------------------------------------------------------------ persistence
+    def _initial_prior_state(self, state: dict[str, np.ndarray | float | int]) -> bool:
+        """Whether ``state`` holds this map's initial prior (mean 0, precision I / sigma) as (mean, precision)."""
+        return all(k in state for k in _DENSE_KEYS) and bool(
+            np.array_equal(np.asarray(state["mean"]), np.zeros(self.dim))
+            and np.array_equal(np.asarray(state["precision"]), np.eye(self.dim) / self.prior_variance))
+
     def to_dict(self) -> dict[str, np.ndarray | float | int]:
-        """State as plain arrays and numbers (for ``np.savez`` or the session store); exact round trip."""
-        return {
+        """State as plain arrays and numbers (for ``np.savez`` or the session store); exact round trip.
+
+        ``mean`` and ``precision`` unless the map holds a windowed posterior (then ``local_tile_m`` and
+        ``local_halo_m``); the pseudo-observations whenever the map has them.
+        """
+        state: dict[str, np.ndarray | float | int] = {
             "hinge_points": self.hinge_points.copy(),
             "gamma": self.gamma,
             "prior_variance": self.prior_variance,
-            "mean": self.mean.copy(),
-            "precision": self.precision.copy(),
             "n_updates": self.n_updates,
             "xi_points": self.xi_points.copy(),
             "xi_values": self.xi_values.copy(),
         }
+        if self.local is None:
+            state.update(mean=self.mean.copy(), precision=self.precision.copy())
+        else:
+            state.update(local_tile_m=self.local.tile_m, local_halo_m=self.local.halo_m)
+        if self.data_points is not None:
+            state.update(data_points=self.data_points.copy(), data_weights=self.data_weights.copy(),
+                         data_targets=self.data_targets.copy())
+        return state
 
     @classmethod
     def from_dict(cls, state: dict[str, np.ndarray | float | int]) -> "SBHM":
         """Rebuild a map saved with :meth:`to_dict` (bit-for-bit the same state)."""
-        missing = [k for k in (*_ARRAY_KEYS, "gamma", "prior_variance") if k not in state]
+        local = "local_tile_m" in state
+        needed = ("hinge_points", "gamma", "prior_variance", *(_DATA_KEYS if local else _DENSE_KEYS))
+        missing = [k for k in needed if k not in state]
         if missing:
             raise ValueError(f"SBHM state is missing keys: {missing}")
         sbhm = cls(np.asarray(state["hinge_points"]), float(state["gamma"]), float(state["prior_variance"]))
-        mean = np.array(state["mean"], dtype=np.float64)
-        precision = np.array(state["precision"], dtype=np.float64)
-        if mean.shape != (sbhm.dim,) or precision.shape != (sbhm.dim, sbhm.dim):
-            raise ValueError(
-                f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
-            )
-        sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
-        sbhm.mean, sbhm.precision = mean, precision
+        if all(k in state for k in _DATA_KEYS):
+            points = np.array(state["data_points"], dtype=np.float64).reshape(-1, sbhm.hinge_points.shape[1])
+            weights = np.array(state["data_weights"], dtype=np.float64).reshape(-1)
+            targets = np.array(state["data_targets"], dtype=np.float64).reshape(-1)
+            if not (len(points) == len(weights) == len(targets)) or np.any(weights < 0):
+                raise ValueError("SBHM state has pseudo-observations of different lengths or negative weights")
+            sbhm.data_points, sbhm.data_weights, sbhm.data_targets = points, weights, targets
+        elif local or not sbhm._initial_prior_state(state):
+            sbhm.data_points = None  # saved before issue 25: the posterior is known only as (mean, precision)
+        if local:
+            sbhm.local = LocalSettings(float(state["local_tile_m"]), float(state["local_halo_m"]))
+            sbhm._mean = sbhm._precision = sbhm._cholesky = None
+            sbhm._initial_prior = False
+        else:
+            mean = np.array(state["mean"], dtype=np.float64)
+            precision = np.array(state["precision"], dtype=np.float64)
+            if mean.shape != (sbhm.dim,) or precision.shape != (sbhm.dim, sbhm.dim):
+                raise ValueError(
+                    f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
+                )
+            sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
+            sbhm._mean, sbhm._precision = mean, precision
+            sbhm._cholesky = None
         sbhm.n_updates = int(state.get("n_updates", 0))
         if "xi_points" in state:
             sbhm.xi_points = np.array(state["xi_points"], dtype=np.float64).reshape(-1, sbhm.hinge_points.shape[1])
             sbhm.xi_values = np.array(state["xi_values"], dtype=np.float64).reshape(-1)
-        sbhm._cholesky = None
         return sbhm
