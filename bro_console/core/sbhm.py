@@ -429,6 +429,7 @@ class SBHM:
         self.data_targets = np.zeros(0)
         self.local: LocalSettings | None = None  # set while the map holds the windowed posterior
         self._local_posterior: LocalPosterior | None = None
+        self._local_solution: tuple[np.ndarray, np.ndarray] | None = None  # a loaded state's (x, h)
 
     @property
     def dim(self) -> int:
@@ -582,7 +583,7 @@ class SBHM:
         # Commit the new state only after every step succeeded (bad input never half-applies).
         if solver == "local":
             self._mean = self._precision = self._cholesky = None
-            self.local, self._local_posterior = posterior.settings, posterior
+            self.local, self._local_posterior, self._local_solution = posterior.settings, posterior, None
         else:
             self._mean, self._precision, self._cholesky = mean, precision, chol
             self.local = self._local_posterior = None
@@ -675,7 +676,7 @@ class SBHM:
             assert self.data_points is not None
             self._local_posterior = LocalPosterior(self.prior_kernel(), self.data_points, self.data_targets,
                                                    self.local, self._bounds())
-            self._local_posterior.e_step(self.data_weights)
+            self._local_posterior.e_step(self.data_weights, self._local_solution)
         return self._local_posterior
 
     def _remembered_xi(self, points: np.ndarray) -> np.ndarray:
@@ -920,7 +921,10 @@ class SBHM:
         if self.local is None:
             state.update(mean=self.mean.copy(), precision=self.precision.copy())
         else:
-            state.update(local_tile_m=self.local.tile_m, local_halo_m=self.local.halo_m)
+            windowed = self._windowed()
+            assert windowed is not None
+            state.update(local_tile_m=self.local.tile_m, local_halo_m=self.local.halo_m,
+                         local_alpha=windowed.alpha_rbf.copy(), local_alpha_one=windowed.alpha_one.copy())
         if self.data_points is not None:
             state.update(data_points=self.data_points.copy(), data_weights=self.data_weights.copy(),
                          data_targets=self.data_targets.copy())
@@ -946,6 +950,9 @@ class SBHM:
             sbhm.data_points = None  # saved before issue 25: the posterior is known only as (mean, precision)
         if local:
             sbhm.local = LocalSettings(float(state["local_tile_m"]), float(state["local_halo_m"]))
+            if "local_alpha" in state and "local_alpha_one" in state:
+                sbhm._local_solution = (np.array(state["local_alpha"], dtype=np.float64).reshape(-1),
+                                        np.array(state["local_alpha_one"], dtype=np.float64).reshape(-1))
             sbhm._mean = sbhm._precision = sbhm._cholesky = None
             sbhm._initial_prior = False
         else:

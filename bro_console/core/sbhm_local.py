@@ -220,7 +220,7 @@ class LocalPosterior:
         key = np.floor((points - self.lo) / self.settings.tile_m).astype(int)
         return np.clip(key, 0, self.shape - 1)
 
-    def e_step(self, weights: np.ndarray) -> LocalIterate:
+    def e_step(self, weights: np.ndarray, solved: tuple[np.ndarray, np.ndarray] | None = None) -> LocalIterate:
         """Latent moments at the data points under pseudo-observation precisions ``weights`` (all > 0).
 
         With M_g = I + W^1/2 K_g W^1/2 (RBF part only) and H = W^1/2 M_g^-1 W^1/2 = (K_g + W^-1)^-1, two
@@ -231,6 +231,7 @@ class LocalPosterior:
             E a(q) = k_g(q, X) x + rho(q) b,   Var a(q) = Var_g a(q) + rho(q)^2 v_b,
 
         and only Var_g a(q) = k_g(q, q) - ||L_w^-1 W^1/2 k_g(X_w, q)||^2 is windowed (the tile's window w).
+        ``solved`` = (x, h) restores a saved E-step without the solves (bit-identical moments after a load).
         """
         self.weights = weights
         root = np.sqrt(weights)
@@ -252,11 +253,13 @@ class LocalPosterior:
             # The owned block is last, so its entries of diag M_w^-1 need only the corner of L_w^-1.
             variance[owned] = np.maximum((1.0 - np.einsum("ij,ij->j", inverse, inverse)) / weights[owned], 0.0)
             log_det += 2.0 * float(np.sum(np.log(np.diag(corner))))
-        # Warm start from the previous E-step's solution (the EM changes W a little each iteration).
-        start = np.stack([self.alpha_rbf, self.alpha_one], axis=1) / root[:, None]
-        solved, iterations = self._solve(np.stack([self.targets / root, root], axis=1), root, start)
-        z_rbf, z_one = solved[:, 0], solved[:, 1]
-        self.alpha_rbf, self.alpha_one = root * z_rbf, root * z_one
+        iterations = 0
+        if solved is None:
+            # Warm start from the previous E-step's solution (the EM changes W a little each iteration).
+            start = np.stack([self.alpha_rbf, self.alpha_one], axis=1) / root[:, None]
+            z, iterations = self._solve(np.stack([self.targets / root, root], axis=1), root, start)
+            solved = root * z[:, 0], root * z[:, 1]
+        self.alpha_rbf, self.alpha_one = solved
         total = float(np.sum(self.alpha_one))
         self.bias_variance = 1.0 / (1.0 / self.kernel.sigma + total)
         self.bias_mean = self.bias_variance * float(np.sum(self.alpha_rbf))

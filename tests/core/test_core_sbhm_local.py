@@ -1,0 +1,166 @@
+"""The local SBHM solver (issue 25) against the exact dense ones: the naive per-row implementation, and
+SBHM's data-space solver, on random problems."""
+
+import numpy as np
+import pytest
+from test_core_sbhm import ensemble_data, grid, naive_features, naive_update
+
+from bro_console.core.sbhm import SBHM, sigmoid, sigmoid_gaussian_difference_variance, sigmoid_gaussian_moments
+from bro_console.core.sbhm_local import LocalSettings, PriorKernel, lattice_axes
+
+WHOLE = LocalSettings(tile_m=1.0, halo_m=1.0)  # one window holding every point: the local solver is then exact
+
+
+def naive_moments(m, s, phi):
+    """Probit mean, exact std and the latent covariance of a = Phi w for w ~ N(m, s)."""
+    latent_mean, latent_cov = phi @ m, phi @ s @ phi.T
+    variance = np.diag(latent_cov)
+    mu = sigmoid(latent_mean / np.sqrt(1.0 + np.pi * variance / 8.0))
+    return mu, np.sqrt(sigmoid_gaussian_moments(latent_mean, variance)[1]), latent_cov
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_window_is_the_exact_posterior_over_sequential_updates(seed):
+    """With a window holding every point only conjugate-gradient rounding separates local from exact."""
+    rng = np.random.default_rng(seed)
+    queries = grid(int(rng.integers(5, 8)), spacing=float(rng.uniform(0.003, 0.006)))
+    gamma, prior = 1e4, float(10.0 ** rng.uniform(-1, 4))
+    sbhm = SBHM(queries, gamma=gamma, prior_variance=prior)
+    m, s = np.zeros(len(queries) + 1), prior * np.eye(len(queries) + 1)
+    for _ in range(2):
+        pts, labels = ensemble_data(rng, queries, members=int(rng.integers(1, 6)), visible=float(rng.uniform(0.3, 0.9)))
+        sbhm.update(pts, labels, n_iter=10, solver="local", local_settings=WHOLE)
+        m, s = naive_update(m, s, naive_features(pts, queries, gamma), labels, 10)
+    phi = naive_features(queries, queries, gamma)
+    mu, std, latent_cov = naive_moments(m, s, phi)
+    np.testing.assert_allclose(sbhm.predict_mean(queries), mu, atol=1e-7)
+    np.testing.assert_allclose(sbhm.predict_std(queries), std, atol=1e-7)
+    moments = sbhm.predictive_moments(queries)
+    best = int(np.argmax(mu))
+    np.testing.assert_allclose(moments.latent_variance, np.diag(latent_cov), rtol=1e-6, atol=1e-9)
+    # The weight posterior rebuilt from the pseudo-observations is the naive one.
+    np.testing.assert_allclose(sbhm.precision, np.linalg.inv(s), rtol=1e-6, atol=1e-6 * np.abs(sbhm.precision).max())
+    np.testing.assert_allclose(sbhm.mean, m, rtol=1e-5, atol=1e-5 * np.abs(m).max())
+    assert moments.best_index == best
+    naive_difference = sigmoid_gaussian_difference_variance(phi @ m, np.diag(latent_cov), latent_cov[:, best], best)
+    np.testing.assert_allclose(moments.difference_variance, naive_difference, atol=1e-7)
+
+
+def test_nei_cross_covariance_is_exact():
+    rng = np.random.default_rng(3)
+    queries = grid(7)
+    sbhm, dense = SBHM(queries, prior_variance=1.0), SBHM(queries, prior_variance=1.0)
+    pts, labels = ensemble_data(rng, queries)
+    sbhm.update(pts, labels, solver="local", local_settings=LocalSettings(tile_m=0.01, halo_m=0.01))
+    dense.update(pts, labels, solver="data")
+    best = 17
+    window = sbhm._windowed()
+    assert window is not None
+    exact = dense.features(queries) @ dense.covariance() @ dense.features(queries[best:best + 1])[0]
+    # The local map's own xi differ slightly from the dense map's (windowed variances), so compare against the
+    # exact covariance of the local map's own posterior.
+    own = sbhm.features(queries) @ sbhm.covariance() @ sbhm.features(queries[best:best + 1])[0]
+    np.testing.assert_allclose(window.covariance_with(queries, queries[best]), own, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(own, exact, atol=1e-2 * np.abs(exact).max())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_windowed_variances_meet_the_issue_bound_under_the_converged_prior(seed):
+    """Default tiles and halo, prior variance 1: p and std within 1e-3 of the exact dense solver."""
+    rng = np.random.default_rng(seed)
+    queries = grid(24)
+    pts, labels = ensemble_data(rng, queries, members=10, visible=0.7)
+    local, dense = SBHM(queries, prior_variance=1.0), SBHM(queries, prior_variance=1.0)
+    local.update(pts, labels, solver="local")
+    dense.update(pts, labels, solver="data")
+    assert len(local._windowed().windows) > 4  # type: ignore[union-attr]
+    assert np.abs(local.predict_mean(queries) - dense.predict_mean(queries)).max() < 1e-3
+    assert np.abs(local.predict_std(queries) - dense.predict_std(queries)).max() < 1e-3
+
+
+def test_first_update_bound_is_the_exact_one():
+    rng = np.random.default_rng(4)
+    queries = grid(6)
+    pts, labels = ensemble_data(rng, queries)
+    local, dense = SBHM(queries), SBHM(queries)
+    local_result = local.update(pts, labels, n_iter=8, solver="local", local_settings=WHOLE)
+    dense_result = dense.update(pts, labels, n_iter=8, solver="data")
+    np.testing.assert_allclose(local_result.elbo, dense_result.elbo, rtol=1e-7)
+    np.testing.assert_allclose(local_result.mean_norm, dense_result.mean_norm, rtol=1e-6)
+
+
+def test_local_state_round_trip_and_continuation():
+    rng = np.random.default_rng(5)
+    queries = grid(8)
+    sbhm = SBHM(queries, prior_variance=1.0)
+    sbhm.update(*ensemble_data(rng, queries), solver="local", local_settings=LocalSettings(0.015, 0.01))
+    state = sbhm.to_dict()
+    assert "precision" not in state and state["data_weights"].shape == (len(sbhm.data_points),)
+    restored = SBHM.from_dict(state)
+    np.testing.assert_array_equal(restored.predict_mean(queries), sbhm.predict_mean(queries))
+    pts, labels = ensemble_data(rng, queries)
+    for m in (sbhm, restored):
+        m.update(pts, labels, solver="local", local_settings=LocalSettings(0.015, 0.01))
+    np.testing.assert_allclose(restored.predict_std(queries), sbhm.predict_std(queries), atol=1e-12)
+    # A dense update continues from the local map's exact posterior.
+    exact = SBHM.from_dict(state)
+    exact.update(pts, labels, solver="data")
+    assert exact.local is None and "precision" in exact.to_dict()
+
+
+def test_auto_takes_local_only_where_it_meets_the_bound():
+    big = grid(40)  # d = 1601
+    assert SBHM(big, prior_variance=1.0).auto_solver(1000) == "local"
+    assert SBHM(big, prior_variance=1e4).auto_solver(1000) == "data"  # the paper's prior: windows err
+    assert SBHM(grid(10), prior_variance=1.0).auto_solver(50) == "data"
+    assert SBHM(grid(10), prior_variance=1.0).auto_solver(500) == "weight"
+    scattered = np.random.default_rng(0).random((1700, 2)) * 0.1
+    assert SBHM(scattered, prior_variance=1.0).auto_solver(1000) == "data"  # not a lattice
+
+
+def test_states_without_pseudo_observations_refuse_the_local_solver():
+    rng = np.random.default_rng(6)
+    queries = grid(5)
+    sbhm = SBHM(queries)
+    sbhm.update(*ensemble_data(rng, queries))
+    old = {k: v for k, v in sbhm.to_dict().items() if not k.startswith("data_")}
+    restored = SBHM.from_dict(old)
+    assert restored.data_points is None and restored.auto_solver(10) == "data"
+    with pytest.raises(ValueError, match="pseudo-observations"):
+        restored.update(*ensemble_data(rng, queries), solver="local")
+    # A saved initial prior still has (empty) pseudo-observations.
+    assert SBHM.from_dict({k: v for k, v in SBHM(queries).to_dict().items() if not k.startswith("data_")}).data_points is not None
+
+
+def test_prior_kernel_matches_the_feature_sums():
+    rng = np.random.default_rng(7)
+    hinges = grid(6)
+    kernel = PriorKernel(hinges, 1e4, 3.0)
+    assert lattice_axes(hinges) is not None and lattice_axes(hinges[:-1]) is None
+    a, b = rng.random((5, 2)) * 0.03, rng.random((4, 2)) * 0.03
+    phi_a, phi_b = naive_features(a, hinges, 1e4)[:, 1:], naive_features(b, hinges, 1e4)[:, 1:]
+    np.testing.assert_allclose(kernel(a, b), 3.0 * phi_a @ phi_b.T, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(kernel.diagonal(a), 3.0 * np.sum(phi_a**2, axis=1), rtol=1e-12)
+    index = kernel.lattice_index(hinges[[3, 8, 20]])
+    assert index is not None and kernel.lattice_index(a) is None
+    values = np.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(kernel.lattice_matvec(index, values)[kernel.lattice_index(hinges)],
+                               kernel(hinges, hinges[[3, 8, 20]]) @ values, rtol=1e-10, atol=1e-12)
+    # Off the lattice the kernel sums over every hinge.
+    scattered = PriorKernel(hinges[:-1], 1e4, 3.0)
+    phi_short = naive_features(a, hinges[:-1], 1e4)[:, 1:]
+    np.testing.assert_allclose(scattered(a, a), 3.0 * phi_short @ phi_short.T, rtol=1e-12, atol=1e-14)
+
+
+def test_scattered_hinges_and_points_off_the_lattice():
+    """Hinges that form no lattice: the local solver falls back to dense kernel blocks and stays exact."""
+    rng = np.random.default_rng(8)
+    hinges = rng.random((30, 2)) * 0.03
+    pts = np.repeat(rng.random((12, 2)) * 0.03, 3, axis=0)
+    labels = (rng.random(len(pts)) < 0.4).astype(float)
+    local, dense = SBHM(hinges, prior_variance=2.0), SBHM(hinges, prior_variance=2.0)
+    local.update(pts, labels, solver="local", local_settings=WHOLE)
+    dense.update(pts, labels, solver="weight")
+    probe = rng.random((9, 2)) * 0.03
+    np.testing.assert_allclose(local.predict_mean(probe), dense.predict_mean(probe), atol=1e-8)
+    np.testing.assert_allclose(local.predict_std(probe), dense.predict_std(probe), atol=1e-8)
