@@ -334,10 +334,12 @@ class StepRecord:
         probabilities: (N_e, N, 3) float in [0, 1], each member's p(not attached, attached, occluded)
             at each query point; rows sum to 1.
         observations: the data set D_t given to the SBHM update.
-        sbhm_state: ``SBHM.to_dict()`` after the update: arrays and numbers, at least ``mean`` (d,) and
-            ``precision`` (d, d) (d = M + 1), all finite.
+        sbhm_state: ``SBHM.to_dict()`` after the update: arrays and numbers, all finite, with ``mean`` (d,)
+            and ``precision`` (d, d) (d = M + 1), or, for a map updated by the local solver (issue 25), its
+            pseudo-observations ``data_points`` (u, D), ``data_weights`` (u,) and ``data_targets`` (u,).
         mu_f: (N,) float in [0, 1], predictive p(y = 1 | q) at the query points.
-        sigma_f: (N, N) float, Monte-Carlo covariance of f at the query points.
+        sigma_f: (N, N) float, Monte-Carlo covariance of f at the query points, or (N,) float, the marginal
+            variances alone (a map updated by the local solver; :attr:`marginal_variances` reads either).
         proposal: what this step proposed: its incision candidates, and q*_{t+1} and the plane of the
             NEXT step's retraction (None at the last step); what this step executed is ``executed``.
         rng_state: state of the step's acquisition generator, seeded by (seed, t, "acquire") before any
@@ -425,9 +427,10 @@ class StepRecord:
         mu_f = _array(self.mu_f, "StepRecord.mu_f", ndim=1, kind="f")
         if mu_f.shape != (n_query,) or mu_f.min() < 0.0 or mu_f.max() > 1.0:
             raise ValueError(f"StepRecord.mu_f must have shape ({n_query},) with values in [0, 1], got {mu_f.shape}")
-        sigma_f = _array(self.sigma_f, "StepRecord.sigma_f", ndim=2, kind="f")
-        if sigma_f.shape != (n_query, n_query):
-            raise ValueError(f"StepRecord.sigma_f must have shape ({n_query}, {n_query}), got {sigma_f.shape}")
+        sigma_f = _array(self.sigma_f, "StepRecord.sigma_f", ndim=np.ndim(self.sigma_f), kind="f")
+        if sigma_f.shape not in ((n_query, n_query), (n_query,)):
+            raise ValueError(f"StepRecord.sigma_f must have shape ({n_query}, {n_query}) or ({n_query},), got "
+                             f"{sigma_f.shape}")
         if not isinstance(self.proposal, Proposal):
             raise ValueError("StepRecord.proposal must be a Proposal")
         self.proposal.check_indices(n_query)
@@ -484,15 +487,29 @@ class StepRecord:
 
     def _check_sbhm_state(self) -> None:
         state = self.sbhm_state
-        if not isinstance(state, dict) or "mean" not in state or "precision" not in state:
-            raise ValueError("StepRecord.sbhm_state must be SBHM.to_dict() with at least 'mean' and 'precision'")
+        dense = isinstance(state, dict) and "mean" in state and "precision" in state
+        pseudo = isinstance(state, dict) and all(k in state for k in ("data_points", "data_weights", "data_targets"))
+        if not (dense or pseudo):
+            raise ValueError("StepRecord.sbhm_state must be SBHM.to_dict() with 'mean' and 'precision' or with "
+                             "'data_points', 'data_weights' and 'data_targets'")
         for key, value in state.items():
             if not isinstance(key, str) or not key.isidentifier():
                 raise ValueError(f"StepRecord.sbhm_state keys must be identifiers, got {key!r}")
             _array(value, f"StepRecord.sbhm_state[{key!r}]", ndim=np.ndim(value), kind="biuf")
-        mean, precision = np.shape(state["mean"]), np.shape(state["precision"])
-        if len(mean) != 1 or precision != (mean[0], mean[0]):
-            raise ValueError(f"StepRecord.sbhm_state has mean {mean} and precision {precision}; expected (d,), (d, d)")
+        if dense:
+            mean, precision = np.shape(state["mean"]), np.shape(state["precision"])
+            if len(mean) != 1 or precision != (mean[0], mean[0]):
+                raise ValueError(f"StepRecord.sbhm_state has mean {mean} and precision {precision}; expected (d,), (d, d)")
+        if pseudo:
+            points, weights, targets = (np.shape(state[k]) for k in ("data_points", "data_weights", "data_targets"))
+            if len(points) != 2 or weights != (points[0],) or targets != (points[0],):
+                raise ValueError(f"StepRecord.sbhm_state has data_points {points}, data_weights {weights} and "
+                                 f"data_targets {targets}; expected (u, D), (u,), (u,)")
+
+    @property
+    def marginal_variances(self) -> np.ndarray:
+        """(N,) diag Sigma_f, whether the record holds the N x N covariance or the marginal variances alone."""
+        return np.diag(self.sigma_f).copy() if self.sigma_f.ndim == 2 else self.sigma_f.copy()
 
     @property
     def total_seconds(self) -> float:

@@ -14,6 +14,7 @@ from bro_console.commands._recording import (BAG_TOPIC_OPTIONS, add_topic_argume
                                              open_recording, recording_source)
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
 from bro_console.core.retraction import PLANE_FAMILIES
+from bro_console.core.sbhm import SOLVERS
 
 if TYPE_CHECKING:
     from bro_console.loop.settings import LoopSettings
@@ -35,6 +36,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--em-tol", type=real(above=0.0), default=None, help="EM stopping tolerance on xi (default none)")
     parser.add_argument("--em-accelerate", action="store_true",
                         help="SQUAREM-accelerated EM (same fixed point in fewer iterations; use with --em-tol)")
+    parser.add_argument("--sbhm-solver", default="auto", choices=SOLVERS,
+                        help="SBHM update solver: auto (by size; default), the exact data or weight form, or local "
+                             "(exact means, windowed variances; issue 25)")
     parser.add_argument("--incision-preset", default="simulation", choices=["simulation", "real-world"])
     parser.add_argument("--classifier", default="ensemble", choices=["ensemble", "single-noisy"],
                         help="the shipped ensemble, or member 0 with logit noise (noise study)")
@@ -50,7 +54,7 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 LOOP_OPTIONS = ("scene", "seed", "acq", "eps", "gamma", "prior_variance", "em_iterations", "em_tol", "em_accelerate",
-                "incision_preset", "classifier", "noise_std", "weights", "steps", "plane_family", "psm_urdf")
+                "sbhm_solver", "incision_preset", "classifier", "noise_std", "weights", "steps", "plane_family", "psm_urdf")
 """The options of :func:`add_loop_arguments` (what a new dissection is made of)."""
 
 
@@ -66,7 +70,7 @@ def settings_from_args(args: argparse.Namespace, mode: str) -> LoopSettings:
         return LoopSettings(
             acquisition=args.acq, eps=args.eps, gamma=args.gamma, prior_variance=args.prior_variance,
             em_iterations=args.em_iterations, em_tol=args.em_tol, em_accelerate=args.em_accelerate,
-            incision_preset=args.incision_preset,
+            sbhm_solver=args.sbhm_solver, incision_preset=args.incision_preset,
             classifier=args.classifier, logit_noise_std=args.noise_std, max_steps=args.steps, mode=mode,
             plane_family=args.plane_family, seed=args.seed,
         )

@@ -145,12 +145,14 @@ class PredictiveMoments:
 
     @classmethod
     def from_covariance(cls, mu: np.ndarray, cov: np.ndarray) -> "PredictiveMoments":
-        """Moments read off a predictive mean and an (N, N) covariance of f (e.g. a Monte-Carlo one)."""
+        """Moments read off a predictive mean and an (N, N) covariance of f (e.g. a Monte-Carlo one), or (N,)
+        marginal variances alone (nEI's difference variance then takes f(q) and f(q+) as uncorrelated)."""
         mu = np.asarray(mu, dtype=np.float64)
         cov = np.asarray(cov, dtype=np.float64)
         best = int(np.argmax(mu))
-        diag = np.diag(cov).copy()
-        return cls(mu, diag, best, diag + diag[best] - 2.0 * cov[:, best])
+        diag = np.diag(cov).copy() if cov.ndim == 2 else cov.copy()
+        cross = cov[:, best] if cov.ndim == 2 else np.where(np.arange(len(diag)) == best, diag, 0.0)
+        return cls(mu, diag, best, diag + diag[best] - 2.0 * cross)
 
 
 _NODES_PER_PIECE = 64

@@ -9,7 +9,7 @@ from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.core.exposure import ExposurePolicy
 from bro_console.core.incision import PRESETS, IncisionRule
 from bro_console.core.retraction import PLANE_FAMILIES
-from bro_console.core.sbhm import EMSettings
+from bro_console.core.sbhm import SOLVERS, EMSettings
 
 GATE_MODES = ("autonomous", "supervised")
 CLASSIFIERS = ("ensemble", "single-noisy")
@@ -30,6 +30,9 @@ class LoopSettings:
         em_accelerate: SQUAREM-accelerated EM (see ``SBHM.update``; meant with ``em_tol``).
             ``core.sbhm.EM_PRESETS`` names the paper's and our settings of these five fields
             (:meth:`with_em`).
+        sbhm_solver: the SBHM update's solver (``SBHM.update``): "auto" (by size: the exact data- or
+            weight-space form, or from ``core.sbhm.LOCAL_MIN_DIM`` weights under a prior variance of at most
+            ``LOCAL_MAX_PRIOR_VARIANCE`` the local solver, issue 25), "data", "weight" or "local".
         incision_preset: "simulation" (0.9, 50 %) or "real-world" (0.83, 41 %).
         classifier: "ensemble" (all members) or "single-noisy" (member 0 with Gaussian logit noise).
         logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).
@@ -63,6 +66,7 @@ class LoopSettings:
     em_tol: float | None = None
     em_warm_start: bool = False
     em_accelerate: bool = False
+    sbhm_solver: str = "auto"
     incision_preset: str = "simulation"
     classifier: str = "ensemble"
     logit_noise_std: float = 2.0
@@ -91,6 +95,7 @@ class LoopSettings:
             (self.em_iterations >= 1 and self.max_steps >= 1, "em_iterations and max_steps must be >= 1"),
             (self.mc_samples >= 2 and self.plane_samples >= 1, "mc_samples >= 2 and plane_samples >= 1"),
             (self.em_tol is None or self.em_tol > 0, "em_tol must be None or positive"),
+            (self.sbhm_solver in SOLVERS, f"sbhm_solver must be one of {SOLVERS}"),
             (self.logit_noise_std >= 0, "logit_noise_std must be >= 0"),
             (self.blas_threads is None or self.blas_threads >= 1, "blas_threads must be None or >= 1"),
             (0 <= self.seed < 2**63, "seed must be in [0, 2**63)"),

@@ -97,7 +97,8 @@ class Posterior:
 
     ``moments`` are the map's exact marginal moments (no sampling): every decision (incision candidates,
     q*, the acquisition values) uses them, so the same data gives the same decision. ``cov`` is Sigma_f for
-    the record: the Monte-Carlo correlations with the exact marginal variances on the diagonal.
+    the record: the Monte-Carlo correlations with the exact marginal variances on the diagonal, (N, N), or
+    the marginal variances alone, (N,), for a map updated by the local solver.
     """
 
     moments: PredictiveMoments
@@ -187,14 +188,18 @@ def update_map(sbhm: SBHM, data: Observations, settings: LoopSettings) -> MapUpd
     """The SBHM after the variational EM update on D (SPEC section 2), computed on a copy of ``sbhm``."""
     updated = SBHM.from_dict(sbhm.to_dict())
     result = updated.update(data.points, data.labels, n_iter=settings.em_iterations, tol=settings.em_tol,
-                            warm_start=settings.em_warm_start, accelerate=settings.em_accelerate)
+                            warm_start=settings.em_warm_start, accelerate=settings.em_accelerate,
+                            solver=settings.sbhm_solver)
     return MapUpdate(updated, int(result.iterations))
 
 
 def predict(sbhm: SBHM, query_points: np.ndarray, settings: LoopSettings, rng: np.random.Generator) -> Posterior:
     """The exact predictive moments over the grid and Sigma_f for the record (``rng`` draws only Sigma_f's
-    correlations)."""
+    correlations). A map updated by the local solver records the marginal variances alone: its joint
+    Monte-Carlo covariance would need the d x d factorisation the solver avoids (issue 25)."""
     moments = sbhm.predictive_moments(query_points)
+    if sbhm.local is not None:
+        return Posterior(moments, moments.variance.copy())
     _, cov = sbhm.predict(query_points, n_samples=settings.mc_samples, rng=rng)
     return Posterior(moments, with_marginal_variances(cov, moments.variance))
 

@@ -417,7 +417,7 @@ def _write_step(channels: _Channels, messages: _Messages, record: StepRecord, fr
         channels.protobuf("/tf", messages.frame_transforms(t, frames), t)
     channels.protobuf("/camera/points", messages.point_cloud(record), t)
     if messages.layout is not None:
-        std = np.sqrt(np.clip(np.diag(record.sigma_f), 0.0, None))
+        std = np.sqrt(np.clip(record.marginal_variances, 0.0, None))
         channels.protobuf("/sbhm/mean", messages.grid(record.mu_f, "mu_f", t), t)
         channels.protobuf("/sbhm/std", messages.grid(std, "std_f", t), t)
         if record.acquisition_values is not None:
