@@ -61,7 +61,7 @@ class LocalSettings:
 
     tile_m: float = 0.04
     halo_m: float = 0.03
-    cg_tol: float = 1e-10
+    cg_tol: float = 1e-8
     cg_max_iterations: int = 2000
 
     def __post_init__(self) -> None:

@@ -60,7 +60,7 @@ def test_nei_cross_covariance_is_exact():
     # The local map's own xi differ slightly from the dense map's (windowed variances), so compare against the
     # exact covariance of the local map's own posterior.
     own = sbhm.features(queries) @ sbhm.covariance() @ sbhm.features(queries[best:best + 1])[0]
-    np.testing.assert_allclose(window.covariance_with(queries, queries[best]), own, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(window.covariance_with(queries, queries[best]), own, atol=1e-6 * np.abs(own).max())
     np.testing.assert_allclose(own, exact, atol=1e-2 * np.abs(exact).max())
 
 

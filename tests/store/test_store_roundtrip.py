@@ -116,6 +116,30 @@ def test_real_sbhm_state_restores_the_same_map(tmp_path):
     assert bits_equal(restore_rng(store.last_step(session_id).rng_state).normal(size=8), rng.normal(size=8))
 
 
+def test_local_sbhm_state_and_marginal_sigma_f_restore_the_same_moments(tmp_path):
+    """A map updated by the local solver (issue 25) is stored without mean/precision, with (N,) Sigma_f."""
+    from bro_console.console.from_record import record_moments
+    from bro_console.core.sbhm_local import LocalSettings
+
+    info = make_info(n_side=6)
+    sbhm = SBHM(info.query_points, gamma=1e4, prior_variance=1.0)
+    labels = (info.query_points[:, 0] > 0.012).astype(np.int64)
+    sbhm.update(info.query_points, labels, n_iter=5, solver="local", local_settings=LocalSettings(0.01, 0.01))
+    moments = sbhm.predictive_moments(info.query_points)
+    base = make_record(0, n_side=6)
+    record = StepRecord(**{**base.__dict__, "sbhm_state": sbhm.to_dict(), "sigma_f": moments.variance.copy(),
+                           "mu_f": moments.mu, "observations": LabelCounts.from_labels(info.query_points, labels)})
+    assert "precision" not in record.sbhm_state
+    store = SessionStore(tmp_path / "local.db")
+    session_id = store.create_session(info)
+    store.append_step(session_id, record)
+    got = store.last_step(session_id)
+    assert bits_equal(got.sigma_f, record.sigma_f) and bits_equal(got.marginal_variances, moments.variance)
+    assert bits_equal(record_moments(got).variance, moments.variance)
+    with pytest.raises(ValueError, match="data_weights"):
+        StepRecord(**{**record.__dict__, "sbhm_state": dict(record.sbhm_state, data_weights=np.ones(3))})
+
+
 def row_count(path) -> int:
     with sqlite3.connect(path) as conn:
         return conn.execute("SELECT count(*) FROM steps").fetchone()[0]
