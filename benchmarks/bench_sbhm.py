@@ -12,8 +12,9 @@ points (u distinct points; labels 1 with probability 0.3). Printed per grid, all
 - ``predictive_moments`` (every acquisition's moments) of each map, and the dense map's Monte-Carlo
   N x N covariance (500 draws) that the loop records for small grids.
 - peak memory of each (tracemalloc: numpy's buffers, not BLAS workspace).
-Above ``--dense-max-grid`` the dense update runs ``--short-iterations`` iterations and its 20-iteration time is
-extrapolated (said so); the differences are then taken between both solvers at that iteration count.
+Above ``--dense-max-grid`` the dense update runs 1 and ``--short-iterations`` iterations and its 20-iteration time
+is extrapolated from the two (set-up plus 20 times the time per iteration; said so); the differences are then
+taken between both solvers at ``--short-iterations``.
 """
 
 from __future__ import annotations
@@ -57,7 +58,6 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
     d, u = len(queries) + 1, int(visible.sum())
     short = grid_size > dense_max_grid
     dense_iters = short_iterations if short else 20
-    scale = 20 / dense_iters
 
     def fitted(solver: str, n_iter: int) -> SBHM:
         sbhm = SBHM(queries, prior_variance=prior_variance)
@@ -66,6 +66,9 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
 
     windowed, local_s, local_mb = measured(lambda: fitted("local", 20))
     dense, dense_s, dense_mb = measured(lambda: fitted("data", dense_iters))
+    if short:  # set-up + 20 iterations, from the times of 1 and dense_iters iterations
+        one_s = measured(lambda: fitted("data", 1))[1]
+        dense_s = one_s + (20 - 1) * (dense_s - one_s) / (dense_iters - 1)
     compared = windowed if not short else fitted("local", dense_iters)
     dense.predictive_moments(queries[:2])  # one-off: scipy.stats import and the fixed Sobol points
     dense_moments, dense_moments_s, dense_moments_mb = measured(lambda: dense.predictive_moments(queries))
@@ -79,12 +82,12 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
     std_diff = np.abs(local_moments_cmp.std - dense_moments_cmp.std).max()
     nei_diff = np.abs(np.sqrt(local_moments_cmp.difference_variance)
                       - np.sqrt(dense_moments_cmp.difference_variance)).max()
-    note = f" ({dense_iters} iterations run, x{scale:g})" if short else ""
+    note = f" (from 1 and {dense_iters} iterations)" if short else ""
     print(
         f"grid {grid_size}x{grid_size} (d={d}, {len(points)} labels at u={u} points), prior variance "
         f"{prior_variance:g}, tile {local.tile_m * 100:g} cm, halo {local.halo_m * 100:g} cm:\n"
-        f"  update, 20 EM iterations: dense (data space) {dense_s * scale:7.2f} s{note} ({dense_mb:5.0f} MB) | local "
-        f"{local_s:6.2f} s ({local_mb:5.0f} MB) -> {dense_s * scale / local_s:.1f}x\n"
+        f"  update, 20 EM iterations: dense (data space) {dense_s:7.2f} s{note} ({dense_mb:5.0f} MB) | local "
+        f"{local_s:6.2f} s ({local_mb:5.0f} MB) -> {dense_s / local_s:.1f}x\n"
         f"  local vs dense{' at ' + str(dense_iters) + ' iterations' if short else ''}: max |p diff| {p_diff:.1e}, "
         f"max |std diff| {std_diff:.1e}, max |sigma_hat diff| (nEI) {nei_diff:.1e}; best point "
         f"{'same' if local_moments_cmp.best_index == dense_moments_cmp.best_index else 'differs'}\n"
@@ -105,7 +108,7 @@ def main() -> None:
                         help="prior variances sigma to run (1e4: the paper's preset, 1: the converged preset's)")
     parser.add_argument("--dense-max-grid", type=int, default=50,
                         help="larger grids run the dense update for --short-iterations only")
-    parser.add_argument("--short-iterations", type=int, default=2)
+    parser.add_argument("--short-iterations", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None,
                         help="BLAS threads (default: the library's); 1 is far steadier on a loaded machine")
     args = parser.parse_args()

@@ -417,11 +417,11 @@ class SBHM:
         self.hinge_points = hinges
         self.gamma = float(gamma)
         self.prior_variance = float(prior_variance)
-        d = hinges.shape[0] + 1
-        self._mean: np.ndarray | None = np.zeros(d)
-        self._precision: np.ndarray | None = np.eye(d) / self.prior_variance
+        # m, S^-1 and its Cholesky factor are built on first use (a local update never needs them).
+        self._mean: np.ndarray | None = None
+        self._precision: np.ndarray | None = None
         self.n_updates = 0
-        self._cholesky: np.ndarray | None = np.eye(d) / np.sqrt(self.prior_variance)
+        self._cholesky: np.ndarray | None = None
         self._initial_prior = True  # mean 0, precision I / sigma: no update has changed them
         # xi at the distinct points of the last update (for warm starts).
         self.xi_points = np.zeros((0, hinges.shape[1]))
@@ -457,6 +457,10 @@ class SBHM:
     def _dense_from_data(self) -> None:
         """m and S^-1 from the pseudo-observations: S^-1 = I / sigma + Phi_X^T W Phi_X, S^-1 m = Phi_X^T t."""
         assert self.data_points is not None
+        if len(self.data_points) == 0:  # the initial prior
+            self._mean, self._precision = np.zeros(self.dim), np.eye(self.dim) / self.prior_variance
+            self._cholesky = np.eye(self.dim) / np.sqrt(self.prior_variance)
+            return
         phi = self._features(self.data_points)
         scaled = phi * np.sqrt(self.data_weights)[:, None]
         precision = scaled.T @ scaled
@@ -501,6 +505,8 @@ class SBHM:
 
     def cholesky_factor(self) -> np.ndarray:
         """Lower Cholesky factor L of the precision, S^-1 = L L^T (cached)."""
+        if self._cholesky is None and self._precision is None:
+            self._dense_from_data()
         if self._cholesky is None:
             self._cholesky = _lower_cholesky(self.precision)
         return self._cholesky
@@ -670,7 +676,7 @@ class SBHM:
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.hinge_points.min(axis=0), self.hinge_points.max(axis=0)
 
-    def _windowed(self) -> LocalPosterior | None:
+    def local_posterior(self) -> LocalPosterior | None:
         """The windowed posterior while the map holds one (rebuilt from the pseudo-observations after a load)."""
         if self.local is None:
             return None
@@ -800,7 +806,7 @@ class SBHM:
     def latent_moments(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean m^T phi and variance s2 = phi^T S phi of the latent a = w^T phi at each point (after a local
         update: the windowed moments, :meth:`LocalPosterior.moments`)."""
-        windowed = self._windowed()
+        windowed = self.local_posterior()
         if windowed is not None:
             return windowed.moments(self._check_points(points))
         phi = self.features(points)
@@ -850,7 +856,7 @@ class SBHM:
         Args:
             points: (n, D) float64, metres.
         """
-        windowed = self._windowed()
+        windowed = self.local_posterior()
         pts = self._check_points(points)
         if windowed is not None:
             latent_mean, latent_variance = windowed.moments(pts)
@@ -909,8 +915,9 @@ class SBHM:
     def to_dict(self) -> dict[str, np.ndarray | float | int]:
         """State as plain arrays and numbers (for ``np.savez`` or the session store); exact round trip.
 
-        ``mean`` and ``precision`` unless the map holds a windowed posterior (then ``local_tile_m`` and
-        ``local_halo_m``); the pseudo-observations whenever the map has them.
+        The pseudo-observations whenever the map has them; ``mean`` and ``precision`` when the map holds
+        them (not after a local update, whose ``local_*`` entries say so, nor before the dense posterior
+        was first needed); at least one of the two.
         """
         state: dict[str, np.ndarray | float | int] = {
             "hinge_points": self.hinge_points.copy(),
@@ -920,13 +927,13 @@ class SBHM:
             "xi_points": self.xi_points.copy(),
             "xi_values": self.xi_values.copy(),
         }
-        if self.local is None:
-            state.update(mean=self.mean.copy(), precision=self.precision.copy())
-        else:
-            windowed = self._windowed()
+        if self.local is not None:
+            windowed = self.local_posterior()
             assert windowed is not None
             state.update(local_tile_m=self.local.tile_m, local_halo_m=self.local.halo_m,
                          local_alpha=windowed.alpha_rbf.copy(), local_alpha_one=windowed.alpha_one.copy())
+        elif self._precision is not None or self.data_points is None:
+            state.update(mean=self.mean.copy(), precision=self.precision.copy())
         if self.data_points is not None:
             state.update(data_points=self.data_points.copy(), data_weights=self.data_weights.copy(),
                          data_targets=self.data_targets.copy())
@@ -935,38 +942,35 @@ class SBHM:
     @classmethod
     def from_dict(cls, state: dict[str, np.ndarray | float | int]) -> "SBHM":
         """Rebuild a map saved with :meth:`to_dict` (bit-for-bit the same state)."""
-        local = "local_tile_m" in state
-        needed = ("hinge_points", "gamma", "prior_variance", *(_DATA_KEYS if local else _DENSE_KEYS))
-        missing = [k for k in needed if k not in state]
-        if missing:
-            raise ValueError(f"SBHM state is missing keys: {missing}")
+        has_data, has_dense = all(k in state for k in _DATA_KEYS), all(k in state for k in _DENSE_KEYS)
+        missing = [k for k in ("hinge_points", "gamma", "prior_variance") if k not in state]
+        if missing or not (has_data or has_dense):
+            raise ValueError(f"SBHM state is missing keys: {missing or list(_DENSE_KEYS)}")
         sbhm = cls(np.asarray(state["hinge_points"]), float(state["gamma"]), float(state["prior_variance"]))
-        if all(k in state for k in _DATA_KEYS):
+        if has_data:
             points = np.array(state["data_points"], dtype=np.float64).reshape(-1, sbhm.hinge_points.shape[1])
             weights = np.array(state["data_weights"], dtype=np.float64).reshape(-1)
             targets = np.array(state["data_targets"], dtype=np.float64).reshape(-1)
             if not (len(points) == len(weights) == len(targets)) or np.any(weights < 0):
                 raise ValueError("SBHM state has pseudo-observations of different lengths or negative weights")
             sbhm.data_points, sbhm.data_weights, sbhm.data_targets = points, weights, targets
-        elif local or not sbhm._initial_prior_state(state):
+            sbhm._initial_prior = len(points) == 0
+        elif not sbhm._initial_prior_state(state):
             sbhm.data_points = None  # saved before issue 25: the posterior is known only as (mean, precision)
-        if local:
+        if "local_tile_m" in state and has_data:
             sbhm.local = LocalSettings(float(state["local_tile_m"]), float(state["local_halo_m"]))
             if "local_alpha" in state and "local_alpha_one" in state:
                 sbhm._local_solution = (np.array(state["local_alpha"], dtype=np.float64).reshape(-1),
                                         np.array(state["local_alpha_one"], dtype=np.float64).reshape(-1))
-            sbhm._mean = sbhm._precision = sbhm._cholesky = None
-            sbhm._initial_prior = False
-        else:
+        elif has_dense:
             mean = np.array(state["mean"], dtype=np.float64)
             precision = np.array(state["precision"], dtype=np.float64)
             if mean.shape != (sbhm.dim,) or precision.shape != (sbhm.dim, sbhm.dim):
                 raise ValueError(
                     f"SBHM state has mean {mean.shape} / precision {precision.shape}, expected ({sbhm.dim},)"
                 )
-            sbhm._initial_prior = bool(np.array_equal(mean, sbhm.mean) and np.array_equal(precision, sbhm.precision))
+            sbhm._initial_prior = sbhm._initial_prior_state(state)
             sbhm._mean, sbhm._precision = mean, precision
-            sbhm._cholesky = None
         sbhm.n_updates = int(state.get("n_updates", 0))
         if "xi_points" in state:
             sbhm.xi_points = np.array(state["xi_points"], dtype=np.float64).reshape(-1, sbhm.hinge_points.shape[1])

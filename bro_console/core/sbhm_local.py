@@ -135,9 +135,12 @@ class PriorKernel:
     def weight_mean(self, points: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """sigma [1, Phi_rbf]^T alpha over the hinges: the weight-space mean behind dual coefficients alpha."""
         if self.axes is not None:
-            letters = "abcdefgh"[: len(self.axes)]
             factors = [self._axis_features(points[:, k], axis) for k, axis in enumerate(self.axes)]
-            grid = np.einsum(",".join(f"z{c}" for c in letters) + ",z->" + letters, *factors, alpha, optimize=True)
+            if len(factors) == 2:  # one product, no (u, G, G) intermediate
+                grid = factors[0].T @ (alpha[:, None] * factors[1])
+            else:
+                letters = "abcdefgh"[: len(factors)]
+                grid = np.einsum(",".join(f"z{c}" for c in letters) + ",z->" + letters, *factors, alpha)
             rbf = self.sigma * _lattice_to_hinges(grid, self.axes, self.hinges)
         else:
             rbf = self.sigma * (self._features(points, self.hinges).T @ alpha)

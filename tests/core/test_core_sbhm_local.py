@@ -54,7 +54,7 @@ def test_nei_cross_covariance_is_exact():
     sbhm.update(pts, labels, solver="local", local_settings=LocalSettings(tile_m=0.01, halo_m=0.01))
     dense.update(pts, labels, solver="data")
     best = 17
-    window = sbhm._windowed()
+    window = sbhm.local_posterior()
     assert window is not None
     exact = dense.features(queries) @ dense.covariance() @ dense.features(queries[best:best + 1])[0]
     # The local map's own xi differ slightly from the dense map's (windowed variances), so compare against the
@@ -73,7 +73,8 @@ def test_windowed_variances_meet_the_issue_bound_under_the_converged_prior(seed)
     local, dense = SBHM(queries, prior_variance=1.0), SBHM(queries, prior_variance=1.0)
     local.update(pts, labels, solver="local")
     dense.update(pts, labels, solver="data")
-    assert len(local._windowed().windows) > 4  # type: ignore[union-attr]
+    windowed = local.local_posterior()
+    assert windowed is not None and len(windowed.windows) > 4
     assert np.abs(local.predict_mean(queries) - dense.predict_mean(queries)).max() < 1e-3
     assert np.abs(local.predict_std(queries) - dense.predict_std(queries)).max() < 1e-3
 
@@ -128,8 +129,12 @@ def test_states_without_pseudo_observations_refuse_the_local_solver():
     assert restored.data_points is None and restored.auto_solver(10) == "data"
     with pytest.raises(ValueError, match="pseudo-observations"):
         restored.update(*ensemble_data(rng, queries), solver="local")
-    # A saved initial prior still has (empty) pseudo-observations.
-    assert SBHM.from_dict({k: v for k, v in SBHM(queries).to_dict().items() if not k.startswith("data_")}).data_points is not None
+    # An initial prior saved the old way (mean 0, precision I / sigma) still has (empty) pseudo-observations.
+    old_prior = {"hinge_points": queries, "gamma": 1e4, "prior_variance": 1e4, "mean": np.zeros(26),
+                 "precision": np.eye(26) / 1e4}
+    assert SBHM.from_dict(old_prior).data_points is not None
+    # A fresh map saves only its (empty) pseudo-observations, not a d x d identity.
+    assert "precision" not in SBHM(queries).to_dict()
 
 
 def test_prior_kernel_matches_the_feature_sums():
