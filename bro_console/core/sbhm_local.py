@@ -243,8 +243,10 @@ class LocalPosterior:
         log_det = 0.0
         for window in self.windows:
             r = root[window.members]
-            chol, info = lapack.dpotrf(np.asfortranarray(np.eye(len(r)) + r[:, None] * window.kernel * r[None, :]),
-                                       lower=1, clean=1)
+            matrix = r[:, None] * window.kernel * r[None, :]
+            matrix[np.diag_indices(len(r))] += 1.0
+            # M_w is symmetric, so its transpose is the same matrix already in Fortran order (no copy).
+            chol, info = lapack.dpotrf(matrix.T, lower=1, clean=1, overwrite_a=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"dpotrf failed (info {info})")
             self._factors.append(chol)
