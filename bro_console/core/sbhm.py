@@ -311,6 +311,8 @@ class _EMRun:
 
 
 EMMap = Callable[[np.ndarray], tuple[np.ndarray, float]]
+"""xi -> (F(xi), merit): SQUAREM keeps an extrapolation only if its merit is at least plain EM's (the bound
+L for the exact solvers; minus the largest xi change for the local one)."""
 
 
 def _plain_em(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
@@ -347,7 +349,7 @@ def _squarem(em_map: EMMap, xi: np.ndarray, run: _EMRun) -> None:
         if bound >= bound_1:
             xi = stabilised
         else:
-            run.revert(xi_1, xi_2, bound_1)
+            run.revert(xi_1, xi_2, run.elbo[-2])  # the bound recorded for xi_1's posterior
             xi = xi_2
 
 
@@ -534,7 +536,8 @@ class SBHM:
                 not seen before) instead of 0. With ``tol`` this reaches the same fixed point in fewer
                 iterations; it is not the paper's 20-iteration method (which starts from 0).
             accelerate: SQUAREM extrapolation of the EM map (:func:`_squarem`): the same fixed point in
-                fewer iterations; meant with ``tol`` (not the paper's method). The local solver runs plain EM.
+                fewer iterations; meant with ``tol`` (not the paper's method). The local solver safeguards it
+                by the residual (:meth:`_local_em`).
             solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
                 weight-space form, 2 u d^2 + d^3 / 3: the reference), "local" (the windowed E-step of
                 :mod:`bro_console.core.sbhm_local` with ``local_settings``: exact means, windowed variances,
@@ -583,7 +586,8 @@ class SBHM:
             raise ValueError("solver='local' needs the map's pseudo-observations (a state saved before issue 25 has none)")
         merged = self._merged_data(unique, counts, ones)
         if solver == "local":
-            posterior, run = self._local_em(merged, counts, n_iter, tol, xi_init, local_settings or LocalSettings())
+            posterior, run = self._local_em(merged, counts, n_iter, tol, xi_init, accelerate,
+                                            local_settings or LocalSettings())
         else:
             mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init,
                                                   accelerate, solver == "data")
@@ -633,6 +637,7 @@ class SBHM:
         n_iter: int,
         tol: float | None,
         xi_init: np.ndarray,
+        accelerate: bool,
         settings: LocalSettings,
     ) -> tuple[LocalPosterior, "_EMRun"]:
         """The EM of :meth:`_em` with the windowed E-step (:class:`LocalPosterior`) over all pseudo-observations.
@@ -640,8 +645,9 @@ class SBHM:
         xi^2 = Var a_j + (E a_j)^2 at this update's points, the moments from each point's window. The bound
         is the module docstring's L less the terms of the previous posterior (constant during the update),
         with log det M summed over the tiles' blocks given their halos. That approximate bound need not rise
-        at every windowed EM step, so SQUAREM's safeguard cannot trust it: the local solver runs plain EM, ``accelerate`` or not
-        (with a BOX of the 2.5 mm grid the safeguarded SQUAREM ran its 500 iterations without converging).
+        at every windowed EM step, so SQUAREM (``accelerate``) keeps an extrapolation by the residual instead:
+        when max |F(xi') - xi'| is at most plain EM's max |F(xi_1) - xi_1| (a bound-safeguarded SQUAREM ran
+        500 iterations without converging on the 2.5 mm BOX).
         """
         assert merged is not None
         points, base, targets, current = merged
@@ -660,9 +666,9 @@ class SBHM:
             bound = 0.5 * (float(targets @ iterate.latent_mean) - iterate.log_det) + float(counts @ _bound_constant(xi))
             norm = float(np.linalg.norm(posterior.kernel.weight_mean(points, posterior.alpha())))
             run.record(xi, xi_new, bound, norm)
-            return xi_new, bound
+            return xi_new, -run.change
 
-        _plain_em(em_map, xi_init, run)
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
         final = weights_at(run.posterior_xi)
         if not np.array_equal(final, posterior.weights):  # a rejected extrapolation: back to its posterior
             posterior.e_step(final)
