@@ -169,3 +169,16 @@ def test_scattered_hinges_and_points_off_the_lattice():
     probe = rng.random((9, 2)) * 0.03
     np.testing.assert_allclose(local.predict_mean(probe), dense.predict_mean(probe), atol=1e-8)
     np.testing.assert_allclose(local.predict_std(probe), dense.predict_std(probe), atol=1e-8)
+
+
+def test_accelerated_local_em_reaches_plain_local_ems_fixed_point():
+    """SQUAREM on the local solver, safeguarded by the residual: the same fixed point in no more iterations."""
+    rng = np.random.default_rng(9)
+    queries = grid(10)
+    pts, labels = ensemble_data(rng, queries, members=8)
+    maps = {flag: SBHM(queries, prior_variance=1.0) for flag in (False, True)}
+    results = {flag: m.update(pts, labels, n_iter=500, tol=1e-6, accelerate=flag, solver="local",
+                              local_settings=LocalSettings(0.02, 0.015)) for flag, m in maps.items()}
+    assert results[True].converged and results[False].converged
+    assert results[True].iterations <= results[False].iterations
+    np.testing.assert_allclose(maps[True].predict_mean(queries), maps[False].predict_mean(queries), atol=1e-5)
