@@ -439,12 +439,15 @@ class DissectionLoop:
             self._shared.update(paused=True)
             self._publish(StateChanged(self.step_index, "paused"))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while self.paused or self.emergency_stopped:
+        while True:
             self._service()
+            # Judged after the service: a Resume applied in the last pass before the deadline counts (a
+            # False here makes the caller hold again, and that hold would pause the loop anew).
+            if not (self.paused or self.emergency_stopped):
+                return True
             if deadline is not None and time.monotonic() >= deadline:
                 return False
             self._shared.wait(0.25, wake_on_estop=False)
-        return True
 
     def step(self) -> StepOutcome:
         """Run one step of Algorithm 1. Returns the committed record, or a reason nothing was committed."""

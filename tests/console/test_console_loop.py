@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +13,15 @@ from waits import close_contexts, visible_text, wait_until
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
 from bro_console.console.scene import SceneOptions
+from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.runner import LoopRunner
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
+from bro_console.records import SessionInfo
+from bro_console.robot.driver import MotionFrame, MotionListener
+from bro_console.robot.sim_driver import SimDriver
+from bro_console.sim.config import load_scene_config
+from bro_console.sim.dissection import SimulatedDissection
 from bro_console.store import SessionStore
 
 pytest.importorskip("playwright")
@@ -104,17 +110,47 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
         visible_text(page, "EMERGENCY STOP - the arm is halted")
 
 
+class _ArmThatWaitsMidRetraction(SimDriver):
+    """The simulated arm, slowed as a real one is: from the second retraction on, it holds still after the
+    first settled load step until an emergency stop arrives (at most a minute). The simulator's own abort
+    check before the next load step then ends the motion, so "an e-stop during the motion" is certain to
+    land during the motion, however slow the machine's clicks are."""
+
+    def __init__(self, sim: SimulatedDissection) -> None:
+        super().__init__(sim)
+        self.retractions_started = 0
+        self.waiting_mid_motion = threading.Event()
+
+    def execute_retraction(self, trajectory) -> None:
+        self.retractions_started += 1
+        super().execute_retraction(trajectory)
+
+    def stream_motion(self, listener: MotionListener | None) -> None:
+        def held(frame: MotionFrame) -> None:
+            if listener is not None:
+                listener(frame)
+            if frame.index == 1 and self.retractions_started >= 2:
+                self.waiting_mid_motion.set()
+                wait_until(lambda: self.stopped, what="the emergency stop mid-retraction")
+
+        super().stream_motion(held)
+
+
+def _loop_with_a_slow_arm(scene: str, seed: int, settings: LoopSettings, store: SessionStore, classifier):
+    """:func:`simulated_loop` with :class:`_ArmThatWaitsMidRetraction` as its driver."""
+    sim = SimulatedDissection.sample(load_scene_config(scene), seed)
+    info = SessionInfo(scene=scene, settings={"scene_seed": seed}, seed=settings.seed, robot_backend="sim")
+    parts = LoopParts(_ArmThatWaitsMidRetraction(sim), sim.query_points, info)
+    return build_loop(parts, settings, store=store, classifier=classifier)
+
+
 def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_path, untrained_ensemble, browser):
     """On the box scene: a plane that does not lift q* is refused with its reason shown; a valid plane
     moves the proposal; after a committed step the step-through shows it; an e-stop during the
     retraction motion aborts the step with nothing committed."""
     store = SessionStore(tmp_path / "s.db")
     settings = LoopSettings(mode="supervised", max_steps=5, mc_samples=50, plane_samples=200, seed=4, confirm_empty_incisions=True)
-    # The box preset with a finer mesh and many load steps: a retraction slow enough to stop mid-way.
-    scene = tmp_path / "slow_box.toml"
-    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text()
-                     .replace("load_steps = 10", "load_steps = 60"))
-    loop = simulated_loop(str(scene), 4, settings, store=store, classifier=untrained_ensemble)
+    loop = _loop_with_a_slow_arm("box", 4, settings, store, untrained_ensemble)
     with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         proposal = loop.pending()[1]
@@ -149,6 +185,7 @@ def test_operator_overrides_refusals_step_through_and_estop_mid_retraction(tmp_p
         page.get_by_role("button", name="Approve").click()
         wait_until(lambda: loop.state == "retracting" or controller.fault is not None, what="the retraction to start")
         assert controller.fault is None, controller.fault
+        wait_until(loop.driver.waiting_mid_motion.is_set, what="the arm mid-retraction")
         page.get_by_role("button", name="EMERGENCY STOP").click()
         wait_until(lambda: loop.emergency_stopped, what="the emergency stop")
         wait_until(lambda: controller.fault is not None, what="the interrupted step's fault")

@@ -247,6 +247,21 @@ def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny
         assert not holder.is_alive()  # the loop may run again
 
 
+def test_a_resume_applied_as_the_hold_times_out_is_not_lost(tiny_scene, untrained_ensemble):
+    """The runner holds in short slices (``hold(timeout_s=0.5)`` again and again). A Resume the loop thread
+    applies in a slice's last pass must end the hold: once, the slice still answered "timed out", the next
+    slice paused the loop anew and the operator's Resume was lost (the console showed Resume again)."""
+    loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), classifier=untrained_ensemble)
+    paused, resumed = loop.pause(), loop.resume()  # queued: the hold's first (and last) pass applies both
+    answers: list[bool] = []
+    holder = threading.Thread(target=lambda: answers.append(loop.hold(timeout_s=0.0)), name="dissection-loop")
+    holder.start()
+    holder.join(timeout=30)
+    assert paused.result(timeout=1).accepted and resumed.result(timeout=1).accepted
+    assert answers == [True] and not loop.paused  # resumed: the runner goes on to the step
+    loop.events.close()
+
+
 def test_a_stopped_loop_sleeps_while_it_waits_for_reset(tiny_scene, untrained_ensemble):
     """Held after an e-stop, the loop thread sleeps between commands: it services the queue a few times a
     second, not in a busy loop (a spinning stopped loop once took a core per console)."""
