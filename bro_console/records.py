@@ -204,7 +204,9 @@ class OperatorDecision:
         kind: one of :data:`DECISION_KINDS`.
         operator: who decided: a console client id / name, or ``"autonomous"``.
         payload: JSON-serialisable details (an override's q* / plane / incision indices, a reason).
-        time_s: when, seconds since the epoch.
+        time_s: when it was applied (the loop took it), seconds since the epoch.
+        sent_s: when it was sent (the click reached the console), seconds since the epoch; None in files
+            written before it was stored.
     """
 
     gate: str
@@ -212,6 +214,7 @@ class OperatorDecision:
     operator: str
     payload: dict[str, Any] = field(default_factory=dict)
     time_s: float = field(default_factory=time.time)
+    sent_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.gate not in GATES:
@@ -225,11 +228,15 @@ class OperatorDecision:
         _json_text(self.payload, "OperatorDecision.payload")
         if not math.isfinite(self.time_s):
             raise ValueError("OperatorDecision.time_s must be finite")
+        if self.sent_s is not None and not math.isfinite(self.sent_s):
+            raise ValueError("OperatorDecision.sent_s must be None or finite")
 
     def to_json(self) -> dict[str, Any]:
-        """Plain-JSON form (the inverse of ``OperatorDecision(**d)``)."""
-        return {"gate": self.gate, "kind": self.kind, "operator": self.operator, "payload": self.payload,
+        """Plain-JSON form (the inverse of ``OperatorDecision(**d)``; ``sent_s`` only when known, so a file
+        without it reads as it was written)."""
+        data = {"gate": self.gate, "kind": self.kind, "operator": self.operator, "payload": self.payload,
                 "time_s": self.time_s}
+        return data if self.sent_s is None else {**data, "sent_s": self.sent_s}
 
 
 @dataclass(frozen=True)

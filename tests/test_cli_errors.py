@@ -80,7 +80,7 @@ BAD_NUMBERS = {
             "--em-tol": "0", "--noise-std": "-0.5", "--steps": "0", "--resume": "0"},
     "serve": {"--seed": "18446744073709551616", "--eps": "nan", "--gamma": "-3", "--prior-variance": "inf",
               "--em-iterations": "1.5", "--em-tol": "-1", "--noise-std": "nan", "--steps": "-2",
-              "--replay-session": "0", "--port": "99999"},
+              "--replay-session": "0", "--port": "99999", "--min-dwell": "-0.5", "--stall-steps": "0"},
     "sim": {"--seed": "-3", "--angle-deg": "181"},
     "datagen": {"--n": "0", "--seed": "x", "--retractions": "0", "--workers": "0", "--points": "0"},
     "demo-core": {"--grid": "2", "--steps": "0", "--members": "0", "--seed": "-1"},

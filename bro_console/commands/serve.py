@@ -10,8 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from bro_console.cli import PORT, CommandError, UsageError, integer, option_error, refuse
+from bro_console.cli import PORT, CommandError, UsageError, integer, option_error, real, refuse
 from bro_console.commands._recording import BAG_TOPIC_OPTIONS, add_topic_arguments, is_bag_recording, open_recording
+from bro_console.console.rules import MIN_DWELL_S, STALL_STEPS
 from bro_console.commands.run import (LOOP_OPTIONS, add_loop_arguments, classifier_of, open_store, scene_config,
                                       settings_from_args, simulation_inputs)
 
@@ -48,6 +49,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exit-when-done", action="store_true", help="exit when the dissection ends (demos, tests)")
     parser.add_argument("--no-viewers", action="store_true",
                         help="admit operators only: a browser without an operator session gets the login page")
+    parser.add_argument("--min-dwell", type=real(0.0), default=None, metavar="SECONDS",
+                        help="how long a tab must have shown a proposal before it may approve or skip it "
+                             f"(default {MIN_DWELL_S:g} s; Approve counts down meanwhile)")
+    parser.add_argument("--stall-steps", type=integer(1), default=None, metavar="N",
+                        help="after N steps in a row that cut nothing the console says the dissection is not "
+                             f"progressing (default {STALL_STEPS})")
 
 
 CAMERA_OPTIONS = ("camera_calibration", "camera_serial", "recorded", *BAG_TOPIC_OPTIONS)
@@ -81,7 +88,8 @@ def _console(args: argparse.Namespace, on_command: Any) -> Any:
     from bro_console.console.app import Console
 
     console = Console(on_command=on_command, host=args.host, port=args.port, print_url=False,
-                      viewers=not args.no_viewers)
+                      viewers=not args.no_viewers,
+                      min_dwell_s=MIN_DWELL_S if args.min_dwell is None else args.min_dwell)
     if args.port != 0 and console.port != args.port:  # taken between the check and the start
         console.stop()
         raise CommandError(f"--port {args.port}: taken by another program while the console started")
@@ -95,7 +103,8 @@ def _serve_replay(args: argparse.Namespace) -> int:
     from bro_console.loop.scene_surface import stored_session_surface
     from bro_console.store import Replay
 
-    refuse(args, (*LOOP_OPTIONS, "robot", "arm", "calibration", *CAMERA_OPTIONS, "mode", "session", "exit_when_done"),
+    refuse(args, (*LOOP_OPTIONS, "robot", "arm", "calibration", *CAMERA_OPTIONS, "mode", "session", "exit_when_done",
+                  "min_dwell", "stall_steps"),
            "with --replay (a stored session is shown as it was recorded)")
     store = open_store("--replay", args.replay, create=False)
     sessions = store.sessions()
@@ -272,7 +281,8 @@ def run(args: argparse.Namespace) -> int:
                                 check_registration=args.robot == "dvrk")
         else:
             runner = LoopRunner(loop, store)
-        controller = ConsoleController(runner, console)
+        controller = ConsoleController(runner, console,
+                                       stall_steps=STALL_STEPS if args.stall_steps is None else args.stall_steps)
         holder["controller"] = controller
         where = f"the {args.scene} scene (seed {args.seed})" if args.robot != "dvrk" else f"the dVRK arm {args.arm}"
         print(f"serving {where} in {args.mode} mode; Ctrl-C to stop", flush=True)

@@ -37,11 +37,13 @@ from bro_console.console import operator_commands as oc
 from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
 from bro_console.console.estop import EmergencyStopLine
 from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard, control_id
-from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel
+from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel, stored_notice
 from bro_console.console.panels import OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.status_panels import ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, dock_left_column
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
+from bro_console.console.rules import MIN_DWELL_S
+from bro_console.loop.gates import OnScreen
 
 
 STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
@@ -68,18 +70,22 @@ class Console:
         viewer_admissions: (burst, per second) of viewers admitted, and
         refusal_delay_s: how long a refused viewer waits for its 503 (both: see
             :class:`~bro_console.console.web_guard.WebGuard`).
+        min_dwell_s: how long a tab must have shown a proposal before it may approve or skip it.
     """
 
     def __init__(self, *, on_command: oc.CommandCallback, host: str = "127.0.0.1", port: int = 8080,
                  token: str | None = None, scene_options: SceneOptions | None = None,
                  print_url: bool = True, viewers: bool = True, max_viewers: int = 8,
                  session_ttl_s: float = DEFAULT_SESSION_TTL_S,
-                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0) -> None:
+                 viewer_admissions: tuple[float, float] = (8.0, 0.5), refusal_delay_s: float = 1.0,
+                 min_dwell_s: float = MIN_DWELL_S) -> None:
         self._on_command = on_command
+        self.min_dwell_s = min_dwell_s
         self._lock = threading.RLock()
         self._panels: dict[int, OperatorPanel] = {}
         self._displays: dict[int, DisplayPanel] = {}
         self._stored: dict[int, ConsoleScene] = {}  # tabs looking at a stored step: their shadowing scene
+        self._overlays: dict[int, viser.NotificationHandle] = {}  # ... and the notice over their 3D view
         self._history: dict[int, dict[str, np.ndarray]] = {}
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
@@ -128,6 +134,18 @@ class Console:
         with self._lock:
             return self._displays.get(client_id)
 
+    def on_screen(self, client_id: int) -> OnScreen:
+        """What tab ``client_id`` shows now, as a decision it sends is stamped with: the live proposal its
+        panel drew and since when, or the stored step it shows (a tab without an operator panel shows no
+        proposal it could decide)."""
+        with self._lock:
+            panel = self._panels.get(client_id)
+            stored = self._stored.get(client_id)
+        if panel is None:
+            step = None if stored is None or stored.view is None else stored.view.step
+            return OnScreen(None, step, 0.0, self.min_dwell_s)
+        return panel.on_screen()
+
     def display_ids(self) -> frozenset[int]:
         """The tabs that have a display panel now (every connected tab once it is set up)."""
         with self._lock:
@@ -175,6 +193,16 @@ class Console:
             scene.draw(dataclasses.replace(view, stored=True), layer=self._layer_for(view))
             scene.hide_arm_links(hidden_arm)
             display.show(dataclasses.replace(view, stored=True), self._layer_for(view), live=False)
+            title, body = stored_notice(view.step, view.newest_step)
+            overlay = self._overlays.get(client_id)
+            if overlay is None:
+                self._overlays[client_id] = client.add_notification(title, body, with_close_button=False,
+                                                                    color="yellow")
+            else:
+                overlay.title, overlay.body = title, body
+            panel = self._panels.get(client_id)
+            if panel is not None:
+                panel.show_stored(view.step)  # its controls act on nothing it does not show
 
     def show_live(self, client_id: int) -> None:
         """Tab ``client_id`` returns to the live view (its stored step's nodes are removed)."""
@@ -182,9 +210,15 @@ class Console:
             scene = self._stored.pop(client_id, None)
             if scene is not None:
                 scene.remove()
+            overlay = self._overlays.pop(client_id, None)
+            if overlay is not None:
+                overlay.remove()
             display = self._displays.get(client_id)
             if display is not None:
                 display.back_to_live()
+            panel = self._panels.get(client_id)
+            if panel is not None:
+                panel.show_live()
 
     def showing_stored(self, client_id: int) -> int | None:
         """The stored step tab ``client_id`` looks at, or None when it shows the live view."""
@@ -286,7 +320,7 @@ class Console:
         self._add_display(client, operator=True)
         with self._lock:
             panel = OperatorPanel(client, emit=lambda command: self._emit(client_id, command),
-                                  view=self.scene.view, history=self._history)
+                                  view=self.scene.view, history=self._history, min_dwell_s=self.min_dwell_s)
             self._panels[client_id] = panel
 
         # The E-STOP skips viser's worker pool: an async callback runs on the event loop and only hands
@@ -320,15 +354,19 @@ class Console:
     def _remove_client(self, client: viser.ClientHandle) -> None:
         """A tab left (called by the gate once per tab it built): forget everything kept for it."""
         with self._lock:
-            self._panels.pop(client.client_id, None)
+            panel = self._panels.pop(client.client_id, None)
+            if panel is not None:
+                panel.close()
             self._displays.pop(client.client_id, None)
             self._stored.pop(client.client_id, None)  # its nodes went with the connection
+            self._overlays.pop(client.client_id, None)
         self.guard.allow_viewer_controls(client.client_id, ())
 
     def connection_tables(self) -> dict[str, int]:
         """Entries of every per-tab table (the console's, the gate's and the guard's), for leak tests."""
         with self._lock:
-            tables = {"panels": len(self._panels), "displays": len(self._displays), "stored": len(self._stored)}
+            tables = {"panels": len(self._panels), "displays": len(self._displays), "stored": len(self._stored),
+                      "overlays": len(self._overlays)}
         return {**tables, **self.gate.connection_tables(), **self.guard.connection_tables()}
 
     def pick(self, client_id: int, index: int) -> None:

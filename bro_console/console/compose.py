@@ -2,7 +2,11 @@
 
 :func:`compose` turns the loop's snapshot, its last committed record, this step's posterior at the
 incision gate (when it came) and what is drawn around the map into the live :class:`ConsoleView`, status
-text included; :func:`stored_view` does the same for a stored step (step-through). Step numbering: a view
+text included; :func:`stored_view` does the same for a stored step (step-through). Every glyph of the live
+view belongs to the state now: the pending proposal at a gate, the retraction being carried out, else the
+proposal the step starts from (after an E-STOP, a pause or a fault; none once the run is over); the
+incision candidates only at the incision and cut gates. What happened without the operator (an incision
+skipped for want of candidates, steps that cut nothing: :class:`Progress`) is said on the status line. Step numbering: a view
 of step t while step t runs shows step t - 1's map and metrics (the map the step was decided on) and says
 so in ``metrics_step``, which is where the metrics plot puts them; a replay puts record t at t too.
 """
@@ -17,10 +21,12 @@ from bro_console.loop.array_types import Floats, Indices
 from bro_console.camera.frames import CameraPose
 from bro_console.console.exposure_note import exposure_note
 from bro_console.console.from_record import view_from_record
+from bro_console.console.rules import STALL_STEPS
 from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh,
                                             ConsoleView)
 from bro_console.loop.events import Observed, PosteriorReady
-from bro_console.loop.gates import CutRequest, IncisionProposal, RetractionProposal
+from bro_console.core.retraction import RetractionPlane
+from bro_console.loop.gates import NO_CANDIDATES, CutRequest, IncisionProposal, RetractionProposal
 from bro_console.loop.port import PortSession
 from bro_console.loop.shared_state import LoopSnapshot
 from bro_console.records import StepRecord
@@ -47,6 +53,29 @@ class DecisionMap:
         return cls(posterior.step, {POSTERIOR_MEAN: np.asarray(posterior.mu),
                                     POSTERIOR_STD: np.sqrt(np.maximum(np.asarray(posterior.cov_diag), 0.0)),
                                     OCCLUSION: (~visible).astype(np.float64)}, np.asarray(observed.cloud))
+
+
+@dataclass(frozen=True)
+class Progress:
+    """How the dissection is going, as the console counts it from the committed steps.
+
+    Attributes:
+        idle_steps: consecutive committed steps, up to the last, that cut nothing.
+        limit: after this many the console says the dissection is not progressing.
+    """
+
+    idle_steps: int = 0
+    limit: int = STALL_STEPS
+
+    def after(self, record: StepRecord) -> "Progress":
+        """The count once ``record`` is committed: reset by a step that cut something, else one more."""
+        cut = record.executed_incision is not None and len(record.executed_incision) > 0
+        return replace(self, idle_steps=0 if cut else self.idle_steps + 1)
+
+    @property
+    def stalled(self) -> bool:
+        """The dissection is not progressing (``limit`` steps or more cut nothing)."""
+        return self.idle_steps >= self.limit
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,14 +133,16 @@ def _at_decision_time(view: ConsoleView, decision_map: DecisionMap | None, step:
 
 
 def compose(snapshot: LoopSnapshot, session: PortSession, last: StepRecord | None,
-            decision_map: DecisionMap | None, around: Surroundings, fault: str | None = None) -> ConsoleView:
+            decision_map: DecisionMap | None, around: Surroundings, fault: str | None = None,
+            progress: Progress | None = None) -> ConsoleView:
     """The live view: the last committed step's map with the pending proposal (or the retraction being
-    carried out), the loop's run state and the status text.
+    carried out, or the proposal the step starts from), the loop's run state and the status text.
 
     Args:
         snapshot: the loop now.  session: what stays fixed.  last: the last committed record, or None.
         decision_map: this step's posterior at its incision gate (shown there), or None.
         around: what is drawn around the map.  fault: why the last step was not completed, or None.
+        progress: how many steps in a row cut nothing (None: not counted).
     """
     step, proposal = snapshot.step_index, snapshot.proposal
     status = status_text(snapshot, session, last, around, fault)
@@ -124,7 +155,10 @@ def compose(snapshot: LoopSnapshot, session: PortSession, last: StepRecord | Non
     view = replace(view, step=step, latest_step=step, mode=snapshot.mode, acquisition_function=snapshot.acquisition,
                    paused=snapshot.paused, emergency_stopped=snapshot.emergency_stopped, finished=snapshot.finished,
                    pending_gate=None, proposal_id=None if snapshot.gate is None else (snapshot.gate_id, snapshot.revision),
-                   overridden=snapshot.gate is not None and proposal is not snapshot.planned)
+                   overridden=snapshot.gate is not None and proposal is not snapshot.planned,
+                   incision_candidates=np.zeros(0, np.int64))
+    if proposal is None and snapshot.executing is None and last is not None:
+        view = _starting_proposal(view, last, snapshot.finished)
     if isinstance(proposal, RetractionProposal):
         view = replace(view, acquisition_index=proposal.q_star_index, retraction_plane=proposal.plane.as_tuple(),
                        lifted_mask=proposal.lifted_mask, pending_gate="retraction")
@@ -136,9 +170,37 @@ def compose(snapshot: LoopSnapshot, session: PortSession, last: StepRecord | Non
         executing = snapshot.executing
         view = replace(view, acquisition_index=executing.q_star_index, executing=proposal is None,
                        retraction_plane=executing.plane.as_tuple(), lifted_mask=executing.lifted_mask)
-        if proposal is None:
-            view = replace(view, incision_candidates=np.zeros(0, np.int64))
-    return view
+    happened = what_happened(snapshot, last, progress)
+    return replace(view, status=f"{view.status}  \n{happened}") if happened else view
+
+
+def _starting_proposal(view: ConsoleView, last: StepRecord, finished: bool) -> ConsoleView:
+    """``view`` with no gate open and nothing executing: q* and the plane of the proposal the step in progress
+    starts from (the last record's next proposal: what an E-STOP, a pause or a fault returns to), or none
+    once the run is over, instead of the last step's executed retraction."""
+    q_star, plane = last.proposal.acquisition_index, last.proposal.plane
+    if finished or q_star is None or plane is None:
+        return replace(view, acquisition_index=None, retraction_plane=None, lifted_mask=None, grasp_point=None)
+    retraction = RetractionPlane.from_coefficients(*(float(v) for v in plane))
+    return replace(view, acquisition_index=int(q_star), retraction_plane=retraction.as_tuple(),
+                   lifted_mask=retraction.lifted(view.query_points))
+
+
+def what_happened(snapshot: LoopSnapshot, last: StepRecord | None, progress: Progress | None) -> str:
+    """What the loop did without the operator that the screen must say: the last step's incision skipped for
+    want of candidates (until this step's own incision gate), and (``progress``) steps in a row that cut
+    nothing, with what the surgeon can do; "" when there is nothing to say (or the run is over or stopped)."""
+    if last is None or snapshot.finished or snapshot.emergency_stopped:
+        return ""
+    lines = []
+    if snapshot.gate not in ("incision", "cut") and any(d.gate == "incision" and d.operator == NO_CANDIDATES
+                                                       for d in last.decisions):  # until this step's own incision
+        lines.append(f"Step {last.index} found no incision candidates: its incision was skipped automatically "
+                     "(nothing was cut).")
+    if progress is not None and progress.stalled:
+        lines.append(f"**The dissection is not progressing:** {progress.idle_steps} steps in a row cut nothing. "
+                     "You can move q* (Clicking the tissue: moves q*), type another plane, or Stop session.")
+    return "  \n".join(lines)
 
 
 def _with_exposure_note(view: ConsoleView, snapshot: LoopSnapshot, session: PortSession,
@@ -175,13 +237,15 @@ def status_text(snapshot: LoopSnapshot, session: PortSession, last: StepRecord |
 def _run_status(snapshot: LoopSnapshot, session: PortSession, last: StepRecord | None, around: Surroundings,
                 fault: str | None) -> str:
     step = snapshot.step_index
-    if isinstance(snapshot.proposal, CutRequest) and not snapshot.emergency_stopped:
-        return (f"step {step}: cut at the {len(snapshot.proposal.indices)} pink points by hand, then Approve "
-                "(Skip if they were not cut)")
     if snapshot.emergency_stopped:
         return f"step {step}: EMERGENCY STOP - the arm is halted"
     if snapshot.finished:
         return summary_text(step, session, last, around)
+    if snapshot.paused and snapshot.gate is not None:
+        return f"step {step}: paused at the {snapshot.gate} proposal; nothing moves until Resume"
+    if isinstance(snapshot.proposal, CutRequest):
+        return (f"step {step}: cut at the {len(snapshot.proposal.indices)} pink points by hand, then Approve "
+                "(Skip if they were not cut)")
     if snapshot.gate is not None:
         return f"step {step}: {snapshot.gate} proposed, waiting for the operator's approval"
     if fault is not None:

@@ -18,6 +18,14 @@ text, this step's decision-time map) are touched under its lock only.
 
 Step-through: ``ShowStep`` shows a stored step (read from the store on demand) to the tab that asked,
 without re-running anything; other tabs stay live.
+
+What a tab showed: every decision is stamped with :meth:`Console.on_screen` of the tab that sent it (the
+live proposal its panel drew and for how long, or the stored step it shows), so the loop refuses, and
+records, a decision from a stepped-back tab or one sent before the proposal was on screen long enough.
+
+The camera panel shows the camera frame of the state now: a frame taken while the tissue was lifted is
+replaced by a fresh one (a simulated camera renders freely) once the tissue is released or the arm has
+stopped, when the loop waits (at a gate, paused, stopped or done) and the simulator is still.
 """
 
 from __future__ import annotations
@@ -30,10 +38,11 @@ from dataclasses import replace
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
-from bro_console.console.compose import DecisionMap, Surroundings, compose, stored_view
+from bro_console.console.compose import DecisionMap, Progress, Surroundings, compose, stored_view
 from bro_console.console.interpreter import Refusal, to_loop
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.console.registration_view import registration_markdown
+from bro_console.console.rules import STALL_STEPS
 from bro_console.console.view_state import ConsoleView
 from bro_console.loop.arm_drawing import MotionPicture
 from bro_console.loop.engine import DECISION_TIMEOUT_S
@@ -51,12 +60,18 @@ class ConsoleController:
     Args:
         port: the running loop (e.g. a :class:`~bro_console.loop.runner.LoopRunner`).
         console: the operator console.
+        stall_steps: after this many steps in a row that cut nothing, the status says the dissection is not
+            progressing and what the surgeon can do.
     """
 
-    def __init__(self, port: LoopPort, console: Console) -> None:
+    def __init__(self, port: LoopPort, console: Console, *, stall_steps: int = STALL_STEPS) -> None:
+        if stall_steps < 1:
+            raise ValueError(f"stall_steps must be >= 1, got {stall_steps}")
         self.port = port
         self.console = console
         self._lock = threading.RLock()
+        self._progress = Progress(limit=stall_steps)
+        self._stale_frame = False  # the camera frame shown was taken before the tissue was released
         self._fault: str | None = None
         self._observed: Observed | None = None
         self._decision_map: DecisionMap | None = None
@@ -85,9 +100,9 @@ class ConsoleController:
     def live_view(self) -> ConsoleView:
         """What the loop is doing now: the last step's map with the pending proposal, if any."""
         with self._lock:
-            decision_map, fault = self._decision_map, self._fault
+            decision_map, fault, progress = self._decision_map, self._fault, self._progress
         view = compose(self.port.snapshot(), self.port.session, self.port.last_record(), decision_map,
-                       self._surroundings(), fault)
+                       self._surroundings(), fault, progress)
         if view.pending_gate == "retraction" and view.retraction_plane is not None:  # once approved, the arm
             view = replace(view, grasp_point=self.port.grasp_preview(view.tissue_vertices, view.retraction_plane))
         return view
@@ -108,10 +123,28 @@ class ConsoleController:
             self.console.status.show_progress(None, 0.0)
         else:
             self.console.status.show_progress(stage.label, stage.elapsed_s(), stage.fraction)
+        self._renew_frame()
         picture = self.camera_feed.image_if_changed(self.console.view, self.port.tool_tip_pixel)
         if picture is not None:
             self.console.camera.show(*picture)
         self.console.arm.show(self.port.arm_readout(self.fault))
+
+    def _renew_frame(self) -> None:
+        """Replace a camera frame taken before the tissue was released (or the arm stopped) by one of now,
+        once the loop waits and the simulator is still (a real camera's frames are the loop's alone)."""
+        with self._lock:
+            if not self._stale_frame:
+                return
+        snapshot = self.port.snapshot()
+        waiting = (snapshot.emergency_stopped or snapshot.finished or snapshot.paused
+                   or (snapshot.gate is not None and snapshot.mode == "supervised"))
+        if not waiting:
+            return
+        frame = self.port.first_frame()
+        with self._lock:
+            self._stale_frame = False
+        if frame is not None:
+            self.camera_feed.on_frame(frame)
 
     def _refresher(self) -> None:
         # Events only mark the view dirty; this thread draws the newest state, so a burst of events
@@ -147,6 +180,11 @@ class ConsoleController:
                 self._fault = event.reason
             elif isinstance(event, (StepCommitted, ProposalOpened)):
                 self._fault = None
+            if isinstance(event, StepCommitted):
+                self._progress = self._progress.after(event.record)
+            if isinstance(event, (StepCommitted, Finished)) or (isinstance(event, StateChanged)
+                                                                and event.state in ("stopped", "paused")):
+                self._stale_frame = True
             if isinstance(event, Observed):
                 self._observed = event
             elif isinstance(event, PosteriorReady) and self._observed is not None:
@@ -198,7 +236,8 @@ class ConsoleController:
         if isinstance(command, oc.ShowStep):
             self._show_step(command)
             return
-        meant = to_loop(command, self.port.snapshot())
+        on_screen = self.console.on_screen(command.client_id)  # what that tab showed as the command came
+        meant = to_loop(command, self.port.snapshot(), on_screen)
         if isinstance(meant, Refusal):
             self.console.refuse(command, meant.reason)
         elif isinstance(meant, Decide):

@@ -20,6 +20,14 @@ from bro_console.console.view_state import ConsoleView
 CAMERA_BUTTONS = (("Operator view (reset)", "operator"), ("Top view", "top"))
 
 
+def stored_notice(step: int, live_step: int) -> tuple[str, str]:
+    """(title, body) of the notice a tab shows while it looks at stored step ``step``: at the top of its panel
+    and over its 3D view."""
+    return (f"Viewing stored step {step}: back to live",
+            f"Nothing here is live (step {live_step} is). Approve, Skip and edits are off in this tab until "
+            "Back to live, at the top of the panel.")
+
+
 @dataclass
 class DisplayCallbacks:
     """What the display panel calls (they move nothing).
@@ -62,6 +70,10 @@ class DisplayPanel:
         self._live: ConsoleView | None = None
         self.shown: ConsoleView | None = None  # what this tab shows: the live view or a stored step
         gui = client.gui
+        # At the very top of the panel while this tab shows a stored step (above the status and proposal).
+        self.stored_banner = gui.add_markdown("", visible=False, order=-1000)
+        self.live = gui.add_button("Back to live", icon=viser.Icon.PLAYER_TRACK_NEXT, color="yellow", visible=False,
+                                   order=-999)
         with gui.add_folder("View", order=-700):
             self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",), visible=shared_controls)
             self.tissue = gui.add_dropdown("Tissue", TISSUE_STYLES, initial_value=tissue_style,
@@ -74,7 +86,6 @@ class DisplayPanel:
             self.step = gui.add_slider("Step", 0, 1, 1, 0)
             self.previous = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT)
             self.next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
-            self.live = gui.add_button("Back to live", icon=viser.Icon.PLAYER_TRACK_NEXT, visible=False)
             self.where = gui.add_markdown("")
         self._wire()
         if view is not None:
@@ -136,9 +147,12 @@ class DisplayPanel:
         self.step.value = view.step  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         self.previous.disabled = view.step == 0
         self.next.disabled = view.step >= newest
-        self.live.visible = view.stored
+        self.live.visible = self.stored_banner.visible = view.stored
         self.where.content = (f"Showing **stored step {view.step}** (nothing re-run); step {newest} is live. "
                               "Other browsers are not affected." if view.stored else "Showing the live step.")
+        if view.stored:
+            title, body = stored_notice(view.step, newest)
+            self.stored_banner.content = f"**{title}** - {body}"
 
     @property
     def own_controls(self) -> tuple[viser.GuiInputHandle | viser.GuiButtonHandle, ...]:

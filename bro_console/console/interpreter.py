@@ -15,7 +15,7 @@ import numpy as np
 
 from bro_console.console import operator_commands as oc
 from bro_console.core.acquisition import acquisition_spec
-from bro_console.loop.gates import Decision, IncisionProposal
+from bro_console.loop.gates import Decision, IncisionProposal, OnScreen
 from bro_console.loop.shared_state import (Command, Decide, LoopSnapshot, Pause, ResetStop, Resume, SetAcquisition,
                                            SetMode)
 from bro_console.records import DecisionKind, Gate
@@ -28,21 +28,26 @@ class Refusal:
     reason: str
 
 
-def _decision(gate: Gate, kind: DecisionKind, command: oc.OperatorCommand, proposal_id: tuple[int, int] | None, *,
-              q_star_index: int | None = None, plane: tuple[float, float, float] | None = None,
+def _decision(gate: Gate, kind: DecisionKind, command: oc.OperatorCommand, proposal_id: tuple[int, int] | None,
+              on_screen: OnScreen | None, *, q_star_index: int | None = None,
+              plane: tuple[float, float, float] | None = None,
               incision_indices: tuple[int, ...] | None = None) -> Decide:
-    """A decision naming the proposal (gate id, revision) the operator's command was made on."""
+    """A decision naming the proposal (gate id, revision) the operator's command was made on, and what the
+    tab showed when it was sent."""
     gate_id, revision = (None, None) if proposal_id is None else (int(proposal_id[0]), int(proposal_id[1]))
     return Decide(Decision(gate, kind, command.operator, q_star_index=q_star_index, plane=plane,
-                           incision_indices=incision_indices, gate_id=gate_id, revision=revision))
+                           incision_indices=incision_indices, gate_id=gate_id, revision=revision,
+                           on_screen=on_screen))
 
 
-def to_loop(command: oc.OperatorCommand, snapshot: LoopSnapshot) -> Command | Refusal | None:
+def to_loop(command: oc.OperatorCommand, snapshot: LoopSnapshot,
+            on_screen: OnScreen | None = None) -> Command | Refusal | None:
     """The loop command ``command`` means with the loop at ``snapshot``, a refusal, or None (nothing for the
     loop: an inspect click, an edit click with nothing pending).
 
     A decision about another step than the one pending is refused here; one about another proposal of
-    the same step is refused by the loop thread (it names the proposal id shown).
+    the same step, or from a tab that did not show it live long enough (``on_screen``, what the console
+    says the sending tab showed), is refused by the loop thread, which records the refusal.
     """
     if isinstance(command, oc.Pause):
         return Pause()
@@ -64,27 +69,28 @@ def to_loop(command: oc.OperatorCommand, snapshot: LoopSnapshot) -> Command | Re
         kinds: dict[type[oc.OperatorCommand], DecisionKind] = {oc.Approve: "approve", oc.Skip: "skip",
                                                                oc.Revert: "revert"}
         kind = kinds[type(command)]
-        return _decision(command.gate, kind, command, command.proposal_id)
+        return _decision(command.gate, kind, command, command.proposal_id, on_screen)
     if isinstance(command, oc.AdjustPlane):
         plane = (float(np.cos(command.angle_rad)), float(np.sin(command.angle_rad)), float(command.offset_m))
-        return _decision("retraction", "override", command, command.proposal_id, plane=plane)
+        return _decision("retraction", "override", command, command.proposal_id, on_screen, plane=plane)
     if isinstance(command, oc.Stop):
         if snapshot.gate is None:
             return Refusal("stop takes effect at a gate: wait for the next proposal")
         return Decide(Decision(snapshot.gate, "stop", command.operator))
     if isinstance(command, oc.PickQueryPoint):
-        return _pick(command, snapshot)
+        return _pick(command, snapshot, on_screen)
     return None
 
 
-def _pick(command: oc.PickQueryPoint, snapshot: LoopSnapshot) -> Decide | None:
+def _pick(command: oc.PickQueryPoint, snapshot: LoopSnapshot, on_screen: OnScreen | None) -> Decide | None:
     """An edit click: a new q* at the retraction gate, one point more or less to cut at the incision gate."""
     if not command.edit or command.gate is None or snapshot.gate is None:
         return None  # inspection only: a click changes nothing unless the operator chose an edit mode
     if command.gate == "retraction":
-        return _decision("retraction", "override", command, command.proposal_id, q_star_index=int(command.index))
+        return _decision("retraction", "override", command, command.proposal_id, on_screen,
+                         q_star_index=int(command.index))
     if isinstance(snapshot.proposal, IncisionProposal):
         chosen = {int(i) for i in snapshot.proposal.indices} ^ {int(command.index)}
-        return _decision("incision", "override", command, command.proposal_id,
+        return _decision("incision", "override", command, command.proposal_id, on_screen,
                          incision_indices=tuple(sorted(chosen)))
     return None

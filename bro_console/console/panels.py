@@ -17,19 +17,30 @@ Interaction model (what each control may do, by the state on screen)::
         +---- released <- incise <- incision proposed (skipped by the loop when it has no candidate)
                                             |  Edit cut click -> override; Revert; Approve; Skip
 
-    any state --Pause--> paused: Approve disabled (the loop refuses it too) until Resume
+    any state --Pause--> paused: Approve and Skip disabled (the loop refuses them too) until Resume
     any state --E-STOP--> stopped (latched): everything but Reset stop disabled; Reset stop -> paused
     supervised --Mode: autonomous--> confirmation dialog --Confirm--> autonomous (banner shown)
+    live --Previous step--> stored step k (this tab): Approve, Skip, Revert, edits disabled --Back to live--> live
 
 Every decision carries the proposal id (gate id, revision) shown in this tab: the loop refuses it when
 anything else is pending. After a click, Approve and Skip stay disabled until the next proposal is shown.
 An inspect click never changes anything: q* and the cut are edited only in the matching edit mode.
+
+A tab's controls act only on what that tab shows: while it shows a stored step (step-through) Approve,
+Skip, Revert and the edits are disabled there, and a new proposal (or revision) can be approved or
+skipped only once this tab has shown it for ``min_dwell_s`` (Approve counts down). The console stamps every
+decision with what this tab showed (:meth:`OperatorPanel.on_screen`), so the loop refuses one sent from a
+stepped-back tab, for a proposal this tab did not show, or too early, and records the refusal. Approve,
+Skip and Revert are made anew for each proposal (and revision) and name the one they were made for, so a
+click in a browser that lags behind the server names what that browser showed. A refusal notice belongs
+to the proposal on screen when it came and goes with it.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+import time
 from typing import Callable, Mapping
 
 import numpy as np
@@ -38,6 +49,9 @@ import viser
 from bro_console.console import operator_commands as oc
 from bro_console.console.layers import layer_style
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
+from bro_console.console.rules import MIN_DWELL_S
+from bro_console.loop.gates import OnScreen
+from bro_console.records import Gate
 from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTERIOR_MEAN, POSTERIOR_STD,
                                             ConsoleView)
 
@@ -45,6 +59,7 @@ INSPECT, EDIT_TARGET, EDIT_CUT = "inspects a point", "moves q* (retraction)", "a
 CLICK_MODES = (INSPECT, EDIT_TARGET, EDIT_CUT)
 PLANE_COMMIT_DELAY_S = 1.5
 """Typed plane values are committed this long after the last keystroke (or at once with Apply plane)."""
+APPROVE = "Approve"
 
 
 class OperatorPanel:
@@ -55,17 +70,28 @@ class OperatorPanel:
         emit: receives every :class:`OperatorCommand` this tab issues.
         view: the live view when the panel is built (None: before the first step).
         history: step -> that step's layers (the inspector's history; shared, owned by the caller).
+        min_dwell_s: how long this tab must have shown a proposal before it may approve or skip it.
     """
 
     def __init__(self, client: viser.ClientHandle, *, emit: oc.CommandCallback, view: ConsoleView | None,
-                 history: Mapping[int, Mapping[str, np.ndarray]]) -> None:
+                 history: Mapping[int, Mapping[str, np.ndarray]], min_dwell_s: float = MIN_DWELL_S) -> None:
+        if not (math.isfinite(min_dwell_s) and min_dwell_s >= 0.0):
+            raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
         self._client = client
         self._emit = emit
         self._view = view
         self._history = history
+        self._min_dwell_s = min_dwell_s
+        self._lock = threading.RLock()  # show(), the countdown's timer and on_screen() run on different threads
+        self._stored_step: int | None = None  # the stored step this tab shows (None: live)
+        self._drawn: tuple[tuple[int, int], float] | None = None  # the live proposal drawn, and when (monotonic s)
+        self._countdown: threading.Timer | None = None
+        self._notice_for: tuple[int, int] | None = None  # the proposal on screen when the notice came
         self._inspected: int | None = None
         self._shown_id: tuple[int, int] | None = None  # the proposal whose values fill the plane fields
         self._decided: tuple[int, int] | None = None  # the proposal this tab last approved or skipped
+        self._bound: tuple[int, int] | None = None  # the proposal Approve, Skip and Revert are made for
+        self._orders: tuple[float | None, float | None, float | None] = (None, None, None)  # their places
         self._typing: threading.Timer | None = None  # the pending commit of typed plane values
         self._typing_lock = threading.Lock()
         gui = client.gui
@@ -81,13 +107,13 @@ class OperatorPanel:
                                                   "and backs off; then press Resume to run the step again.")
         self.safety.float(x=15, y=-70)
         self.safety.set_width(300)
-        with gui.add_folder("Proposal", order=-900):
+        with gui.add_folder("Proposal", order=-900) as self._proposal_folder:
             self.proposal = gui.add_markdown("No proposal yet.")
+            self.proposal_tag = gui.add_markdown("", visible=False)
             self.notice = gui.add_markdown("", visible=False)
             self.dismiss = gui.add_button("Dismiss", visible=False)
-            self.approve = gui.add_button("Approve", color="green", icon=viser.Icon.CHECK)
-            self.skip = gui.add_button("Skip", icon=viser.Icon.PLAYER_SKIP_FORWARD)
-            self.revert = gui.add_button("Revert to planner", icon=viser.Icon.ARROW_BACK_UP, visible=False)
+            self.approve, self.skip, self.revert = self._decision_buttons(None, None)
+            self._orders = (self.approve.order, self.skip.order, self.revert.order)
             self.click_mode = gui.add_dropdown("Clicking the tissue", CLICK_MODES, initial_value=INSPECT,
                                                hint="Inspect never changes anything; choose an edit mode to move "
                                                     "q* (retraction) or add/remove cut points (incision).")
@@ -120,23 +146,6 @@ class OperatorPanel:
         for button, kind in simple:
             button.on_click(lambda _e, kind=kind: self._command(kind))  # type: ignore[misc]
 
-        def decide(kind: type[oc.Approve] | type[oc.Skip] | type[oc.Revert]) -> None:
-            view = self._view
-            if view is None or view.pending_gate is None or view.proposal_id is None:
-                return
-            gate, shown = view.pending_gate, view.proposal_id  # what the operator saw travels with it
-            if kind is not oc.Revert:
-                self._decided = shown
-                self.approve.disabled = self.skip.disabled = True  # until the next proposal is shown
-            if kind is not oc.Revert:  # answered at once, before the loop has taken it: the click was heard
-                verb = "Approved" if kind is oc.Approve else "Skipped"
-                self.proposal.content = (f"**{verb}** ({gate}): sent to the loop. The status above shows each "
-                                         "stage and its elapsed time as it runs.")
-            self._command(lambda c, s: kind(c, s, gate=gate, proposal_id=shown))
-
-        self.approve.on_click(lambda _e: decide(oc.Approve))
-        self.skip.on_click(lambda _e: decide(oc.Skip))
-        self.revert.on_click(lambda _e: decide(oc.Revert))
         self.dismiss.on_click(lambda _e: self._dismiss())
 
         def user(event: viser.GuiEvent) -> bool:  # server-side assignments (show()) carry no client
@@ -171,6 +180,38 @@ class OperatorPanel:
         self.plane_angle.on_update(typed)
         self.plane_offset.on_update(typed)
 
+    def _decision_buttons(self, gate: Gate | None, shown: tuple[int, int] | None,
+                          ) -> tuple[viser.GuiButtonHandle, viser.GuiButtonHandle, viser.GuiButtonHandle]:
+        """Approve, Skip and Revert made for proposal ``shown`` at ``gate`` (None: none): a click on them
+        names that proposal, whatever the server shows by the time the click arrives. The browser draws
+        buttons made for a newer proposal only after that proposal's text, so a click names what it showed."""
+        gui = self._client.gui
+        orders = self._orders
+        disabled = shown is None or shown == self._decided
+        approve = gui.add_button(APPROVE, color="green", icon=viser.Icon.CHECK, disabled=disabled, order=orders[0])
+        skip = gui.add_button("Skip", icon=viser.Icon.PLAYER_SKIP_FORWARD, disabled=disabled, order=orders[1])
+        revert = gui.add_button("Revert to planner", icon=viser.Icon.ARROW_BACK_UP, visible=False, order=orders[2])
+        approve.on_click(lambda _e: self._decide(oc.Approve, gate, shown))
+        skip.on_click(lambda _e: self._decide(oc.Skip, gate, shown))
+        revert.on_click(lambda _e: self._decide(oc.Revert, gate, shown))
+        return approve, skip, revert
+
+    def _decide(self, kind: type[oc.Approve] | type[oc.Skip] | type[oc.Revert], gate: Gate | None,
+                shown: tuple[int, int] | None) -> None:
+        """A click on Approve, Skip or Revert made for proposal ``shown``: send it, naming that proposal."""
+        if gate is None or shown is None:
+            return
+        with self._lock:
+            current = shown == self._bound  # not a click that arrived after a newer proposal was drawn
+        if kind is not oc.Revert and current:  # answered at once, before the loop has taken it: the click was heard
+            with self._lock:
+                self._decided = shown  # Approve and Skip stay disabled until the next proposal is shown
+                self._sync_decisions()
+            verb = "Approved" if kind is oc.Approve else "Skipped"
+            self.proposal.content = (f"**{verb}** ({gate}): sent to the loop. The status above shows each "
+                                     "stage and its elapsed time as it runs.")
+        self._command(lambda c, s: kind(c, s, gate=gate, proposal_id=shown))
+
     def _confirm_autonomous(self) -> None:
         """Ask before switching to autonomous: the robot would execute every proposal without approval."""
         self.mode.value = "supervised"  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
@@ -197,7 +238,7 @@ class OperatorPanel:
                 self._typing.cancel()
                 self._typing = None
         view = self._view
-        if view is None or view.pending_gate != "retraction":
+        if view is None or view.pending_gate != "retraction" or self._stored_step is not None:
             return
         angle, offset = float(self.plane_angle.value), float(self.plane_offset.value)
         if view.retraction_plane is not None and _plane_fields(view.retraction_plane) == (round(angle, 1), round(offset, 1)):
@@ -215,6 +256,10 @@ class OperatorPanel:
         if view is None:
             return
         mode = self.click_mode.value
+        if mode != INSPECT and self._stored_step is not None:
+            self.show_refusal(f"this tab shows stored step {self._stored_step}: edits act on the live proposal "
+                              "only (Back to live first); this click only inspected the point")
+            return
         edit = (mode == EDIT_TARGET and view.pending_gate == "retraction") or (
             mode == EDIT_CUT and view.pending_gate == "incision")
         if mode != INSPECT and not edit:
@@ -228,19 +273,27 @@ class OperatorPanel:
     def show(self, view: ConsoleView) -> None:
         """Bring the controls in line with the live ``view``; typed plane values are kept while the same
         proposal stays on screen (a redraw never eats what the operator is typing)."""
-        self._view = view
+        with self._lock:
+            self._view = view
+            if self._stored_step is None:
+                self._note_drawn(view)
+            shown = view.proposal_id if view.pending_gate is not None else None
+            if shown != self._bound:  # new buttons for the new proposal (in the browser, after its text)
+                self._bound = shown
+                self.proposal_tag.content = "" if shown is None else f"Proposal {shown[0]}, revision {shown[1]}"
+                self.proposal_tag.visible = shown is not None
+                for button in (self.approve, self.skip, self.revert):
+                    button.remove()  # first: the page never holds two buttons named Approve
+                with self._proposal_folder:
+                    self.approve, self.skip, self.revert = self._decision_buttons(view.pending_gate, shown)
+            self._sync_decisions()
+        if self.notice.visible and view.proposal_id != self._notice_for:
+            self._dismiss()  # a notice goes with the proposal it came under
         if view.mode is not None:
             self.mode.value = view.mode  # type: ignore[misc, assignment]  # viser's value setter; mypy reads it as read-only
         if view.acquisition_function in ACQUISITION_FUNCTIONS:
             self.acquisition.value = view.acquisition_function  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         stopped = view.emergency_stopped
-        can_decide = view.pending_gate is not None and not stopped and view.proposal_id != self._decided
-        self.approve.disabled = not can_decide or view.paused
-        self.approve.hint = "Paused: press Resume first (nothing moves while paused)." if view.paused else None
-        self.skip.disabled = not can_decide
-        self.revert.visible = view.overridden and view.pending_gate is not None
-        editing_plane = view.pending_gate == "retraction" and not stopped
-        self.plane_angle.disabled = self.plane_offset.disabled = self.apply_plane.disabled = not editing_plane
         for control in (self.pause, self.resume, self.stop, self.mode, self.acquisition):
             control.disabled = stopped or view.finished
         self.pause.disabled = self.pause.disabled or view.paused
@@ -258,11 +311,92 @@ class OperatorPanel:
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
 
+    def show_stored(self, step: int) -> None:
+        """This tab shows stored step ``step``: nothing it shows is live, so it decides and edits nothing."""
+        with self._lock:
+            self._stored_step, self._drawn = step, None
+            self._sync_decisions()
+
+    def show_live(self) -> None:
+        """This tab shows the live view again: its proposal counts as drawn now (the dwell starts again)."""
+        with self._lock:
+            self._stored_step = None
+            if self._view is not None:
+                self._note_drawn(self._view)
+            self._sync_decisions()
+
+    def on_screen(self) -> OnScreen:
+        """What this tab shows now, as the console stamps it on a decision: the live proposal its panel drew
+        (if any), since when, or the stored step it shows instead."""
+        with self._lock:
+            drawn, stored = self._drawn, self._stored_step
+        if drawn is None:
+            return OnScreen(None, stored, 0.0, self._min_dwell_s)
+        return OnScreen(drawn[0], stored, time.monotonic() - drawn[1], self._min_dwell_s)
+
+    def _note_drawn(self, view: ConsoleView) -> None:
+        """Remember when this tab's panel first drew the live proposal of ``view`` (under the lock)."""
+        shown = view.proposal_id if view.pending_gate is not None else None
+        if shown is None:
+            self._drawn = None
+        elif self._drawn is None or self._drawn[0] != shown:
+            self._drawn = (shown, time.monotonic())
+
+    def _sync_decisions(self) -> None:
+        """Approve, Skip, Revert and the plane fields as the state on screen allows (under the lock); while
+        the dwell runs, Approve counts the seconds down and a timer enables it when it is over."""
+        view = self._view
+        if view is None:
+            return
+        live = self._stored_step is None
+        pending = view.pending_gate is not None and not view.emergency_stopped and live
+        can_decide = pending and view.proposal_id != self._decided and not view.paused
+        left = 0.0 if self._drawn is None else self._min_dwell_s - (time.monotonic() - self._drawn[1])
+        waiting = can_decide and left > 0.0
+        self.approve.disabled = self.skip.disabled = not can_decide or waiting
+        self.approve.label = f"{APPROVE} ({math.ceil(left)})" if waiting else APPROVE
+        if not live:
+            hint: str | None = f"Viewing stored step {self._stored_step}: Back to live to decide."
+        elif view.paused:
+            hint = "Paused: press Resume first (nothing moves while paused)."
+        else:
+            hint = "Enabled once the proposal has been on screen for a moment, so it can be read." if waiting else None
+        self.approve.hint = self.skip.hint = hint
+        self.revert.visible = view.overridden and view.pending_gate is not None
+        self.revert.disabled = not pending
+        editing_plane = view.pending_gate == "retraction" and not view.emergency_stopped and live
+        self.plane_angle.disabled = self.plane_offset.disabled = self.apply_plane.disabled = not editing_plane
+        if self._countdown is not None:
+            self._countdown.cancel()
+            self._countdown = None
+        if waiting:  # the next tick: when the count shown drops by one (or the dwell is over)
+            self._countdown = threading.Timer(left - (math.ceil(left) - 1.0), self._tick)
+            self._countdown.daemon = True
+            self._countdown.start()
+
+    def close(self) -> None:
+        """The tab has gone: its pending timers (the countdown, typed plane values) do nothing more."""
+        with self._lock:
+            if self._countdown is not None:
+                self._countdown.cancel()
+            self._view = None  # a timer already running finds nothing to draw
+        with self._typing_lock:
+            if self._typing is not None:
+                self._typing.cancel()
+
+    def _tick(self) -> None:
+        with self._lock:
+            self._sync_decisions()
+
     def show_refusal(self, reason: str) -> None:
-        """Tell the operator why the loop refused this tab's last command (until dismissed or replaced)."""
+        """Tell the operator why the loop refused this tab's last command (until dismissed, or until the
+        proposal on screen now is replaced, decided or the step moves on)."""
+        with self._lock:
+            self._notice_for = None if self._view is None else self._view.proposal_id
+            self._decided = None  # a refused decision may be made again
+            self._sync_decisions()
         self.notice.content = f"**Refused:** {reason}"
         self.notice.visible = self.dismiss.visible = True
-        self._decided = None  # a refused decision may be made again
 
     def inspect(self, index: int) -> None:
         """Show query point ``index``'s values at this step and its history over the steps seen so far."""

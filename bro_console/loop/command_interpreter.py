@@ -2,7 +2,8 @@
 each in the audit trail (:mod:`bro_console.loop.shared_state`).
 
 A decision is checked against the gate it names (:class:`OpenGate`): its proposal id (gate id and
-revision), the gate, the kind, the pause; an override is validated and re-planned
+revision), the gate, what the console tab that sent it showed (the live proposal, drawn long enough:
+:class:`~bro_console.loop.gates.OnScreen`), the kind, the pause; an override is validated and re-planned
 (:mod:`bro_console.loop.gates`); at the cut gate only "cut made" (approve) or "not cut" (skip) naming the
 gate's proposal id are taken. A refusal's reason goes back to whoever sent the command.
 """
@@ -109,6 +110,10 @@ class CommandInterpreter:
         if decision.revision is not None and decision.revision != gate.revision:
             return (f"the {gate.name} proposal changed since it was shown (revision {decision.revision} shown, "
                     f"{gate.revision} pending): look at it again")
+        if decision.on_screen is not None:
+            refusal = decision.on_screen.refusal(decision)
+            if refusal:
+                return refusal
         if decision.kind not in DECISION_KINDS:
             return f"unknown decision kind {decision.kind!r}"
         if gate.name == "cut":
@@ -117,8 +122,10 @@ class CommandInterpreter:
                         "incision was made first")
             if decision.gate_id is None or decision.revision is None:
                 return "a cut confirmation must name the proposal (gate id and revision) it confirms"
-        if decision.kind == "approve" and self._shared.snapshot().paused:
-            return "the loop is paused: press Resume before approving (nothing moves while paused)"
+        if decision.kind in ("approve", "skip") and self._shared.snapshot().paused:
+            verb = "approving" if decision.kind == "approve" else "skipping"
+            return f"the loop is paused: press Resume before {verb} (nothing moves while paused)"
+        decision = decision.applied()  # stored with the time it was applied, not the gate's last decision's
         if decision.kind in ("override", "revert"):
             try:
                 if decision.kind == "revert":

@@ -70,6 +70,7 @@ from bro_console.loop.gates import (
     DecisionResult,
     GateContext,
     IncisionProposal,
+    NO_CANDIDATES,
     RetractionProposal,
 )
 from bro_console.loop.session_setup import create_session, proposal_from_record, stored_run
@@ -411,7 +412,8 @@ class DissectionLoop:
             if self._shared.emergency_stopped:
                 gate.decision = Decision(name, "stop", "emergency-stop")
             elif gate.decision is None and snap.mode == "autonomous" and not snap.paused and name != "cut":
-                gate.decision = Decision(name, "approve", "autonomous", gate_id=gate.gate_id, revision=gate.revision)
+                gate.decision = Decision(name, "approve", "autonomous", gate_id=gate.gate_id,
+                                         revision=gate.revision).applied()
             if gate.decision is not None:
                 break
             self._shared.wait(0.25)
@@ -528,7 +530,7 @@ class DissectionLoop:
         proposed_incision = stages.propose_incision(q, posterior, data.visible, committed.cut, settings.incision_rule)
         if proposed_incision.indices.size == 0 and not settings.confirm_empty_incisions:
             gate = OpenGate("incision", self._shared.snapshot().gate_id, proposed_incision, None)
-            gate.decision = Decision("incision", "skip", "auto: no incision candidates")
+            gate.decision = Decision("incision", "skip", NO_CANDIDATES).applied()
         else:
             gate = self._gate("incision", proposed_incision, None)
         incision = gate.proposal

@@ -10,6 +10,7 @@ to a robot: the loop executes what a gate returns.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 from typing import Union
 
@@ -17,6 +18,42 @@ import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, plan_retraction
 from bro_console.records import DecisionKind, Gate
+
+
+NO_CANDIDATES = "auto: no incision candidates"
+"""Who skipped an incision gate that had nothing to cut (stored as the decision's operator)."""
+
+
+@dataclass(frozen=True)
+class OnScreen:
+    """What the deciding console tab showed when the decision was sent: stamped on the server by the console
+    (what that tab's panel drew, and when), never taken from the browser.
+
+    Attributes:
+        proposal_id: (gate id, revision) of the live proposal the tab's panel drew, or None (none drawn).
+        stored_step: the stored step the tab showed instead of the live one (step-through), or None (live).
+        on_screen_s: seconds between the tab's panel drawing ``proposal_id`` and the decision being sent.
+        min_dwell_s: how long a proposal must have been on screen before it may be approved or skipped.
+    """
+
+    proposal_id: tuple[int, int] | None
+    stored_step: int | None
+    on_screen_s: float
+    min_dwell_s: float
+
+    def refusal(self, decision: "Decision") -> str:
+        """Why ``decision`` may not act on what this tab showed, or "" when it may."""
+        if self.stored_step is not None:
+            return (f"this tab shows stored step {self.stored_step}, not the live proposal: press Back to live "
+                    "and decide on what is pending")
+        named = None if decision.gate_id is None or decision.revision is None else (decision.gate_id,
+                                                                                      decision.revision)
+        if self.proposal_id is None or named != self.proposal_id:
+            return "this tab did not show that proposal when the decision was sent: look at the proposal again"
+        if decision.kind in ("approve", "skip") and self.on_screen_s < self.min_dwell_s:
+            return (f"this proposal has been on screen {self.on_screen_s:.1f} s; decisions need "
+                    f"{self.min_dwell_s:.1f} s")
+        return ""
 
 
 @dataclass(frozen=True)
@@ -37,6 +74,10 @@ class Decision:
             a decision for another proposal is refused. None: whichever proposal of ``gate`` is pending.
         revision: the proposal's revision shown (``LoopSnapshot.revision``: 0 as planned, +1 per accepted
             override or revert); a decision for another revision is refused. None: any.
+        on_screen: what the console tab that sent it showed (:class:`OnScreen`); a decision from a tab that
+            did not show this live proposal long enough is refused. None: not from a console tab.
+        sent_s: when it was sent, seconds since the epoch.
+        applied_s: when the loop thread applied it, seconds since the epoch (None until then).
     """
 
     gate: Gate
@@ -47,6 +88,13 @@ class Decision:
     incision_indices: tuple[int, ...] | None = None
     gate_id: int | None = None
     revision: int | None = None
+    on_screen: OnScreen | None = None
+    sent_s: float = field(default_factory=time.time)
+    applied_s: float | None = None
+
+    def applied(self) -> "Decision":
+        """This decision, stamped with the time the loop thread applies it (now)."""
+        return replace(self, applied_s=time.time())
 
     def proposal_id(self) -> dict[str, int]:
         """The proposal id the decision names (stored with it), as far as it names one."""
@@ -62,6 +110,8 @@ class Decision:
         if self.incision_indices is not None:
             data["incision_indices"] = [int(i) for i in self.incision_indices]
         data.update(self.proposal_id())
+        if self.on_screen is not None:
+            data["on_screen_s"] = round(float(self.on_screen.on_screen_s), 3)
         return data
 
 

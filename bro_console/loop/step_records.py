@@ -3,6 +3,7 @@ the operator decisions and driver state it stores."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -103,11 +104,14 @@ def driver_state(driver: RobotDriver) -> dict[str, Any]:
 
 def operator_decision(decision: Decision, proposal: RetractionProposal | None = None,
                       cut: CutRequest | None = None) -> OperatorDecision:
-    """``decision`` as stored: the proposal id it named, an approved retraction's q* and plane, and at the cut
-    gate the points the operator confirmed (or denied) were cut."""
+    """``decision`` as stored: the proposal id it named, an approved retraction's q* and plane, at the cut gate
+    the points the operator confirmed (or denied) were cut, and its own times: when it was applied (each
+    override and revert at its click, not at the gate's last decision) and when it was sent."""
     payload = decision.payload()  # includes the proposal id (gate_id, revision) the decision named
     if proposal is not None and decision.kind == "approve":
         payload.update(q_star_index=proposal.q_star_index, plane=list(proposal.plane.as_tuple()))
     if cut is not None:
         payload.update(incision_indices=[int(i) for i in cut.indices], performed=decision.kind == "approve")
-    return OperatorDecision(decision.gate, decision.kind, decision.operator, payload)
+    applied = decision.applied_s if decision.applied_s is not None else time.time()
+    return OperatorDecision(decision.gate, decision.kind, decision.operator, payload, time_s=applied,
+                            sent_s=decision.sent_s)

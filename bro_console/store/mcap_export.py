@@ -51,7 +51,8 @@ PROPOSAL_SCHEMA = _object_schema(
 """JSON schema of ``/session/proposals`` messages."""
 
 DECISION_SCHEMA = _object_schema("bro.OperatorDecision", step="integer", gate="string", kind="string",
-                                 operator="string", payload="object", time_s="number")
+                                 operator="string", payload="object", time_s="number",
+                                 sent_s="number")
 """JSON schema of ``/session/decisions`` messages."""
 
 _COLORS = {

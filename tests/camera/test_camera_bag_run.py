@@ -51,7 +51,8 @@ def _steps(session: Path) -> tuple[object, list]:
 def _comparable(record) -> tuple[dict, dict]:
     """(the step row without its wall-clock times, every array of the record)."""
     row = {k: v for k, v in step_row(record).items() if k not in UNTIMED}
-    row["decisions"] = [{k: v for k, v in d.to_json().items() if k != "time_s"} for d in record.decisions]
+    row["decisions"] = [{k: v for k, v in d.to_json().items() if k not in ("time_s", "sent_s")}
+                       for d in record.decisions]
     return row, {**step_arrays(record), **{f"sbhm.{k}": v for k, v in state_arrays(record.sbhm_state).items()}}
 
 

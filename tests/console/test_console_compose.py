@@ -6,19 +6,21 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from bro_console.console.app import Console
-from bro_console.console.compose import DecisionMap, Surroundings, compose, stored_view
+from bro_console.console.compose import DecisionMap, Progress, Surroundings, compose, stored_view, what_happened
 from bro_console.console.controller import ConsoleController
 from bro_console.console.replay import stored_step_view
 from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
 from bro_console.loop.events import Observed, PosteriorReady
-from bro_console.loop.gates import CutRequest, IncisionProposal
+from bro_console.loop.gates import NO_CANDIDATES, CutRequest, IncisionProposal
 from bro_console.loop.runner import LoopRunner
 from bro_console.loop.scene_surface import SimulatedSurface
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
+from bro_console.records import OperatorDecision
 from bro_console.store import SessionStore
 
 
@@ -79,7 +81,7 @@ def test_compose_numbers_the_live_step_as_replay_does_and_shows_each_gate(tmp_pa
         last = runner.last_record()
         live = compose(runner.snapshot(), runner.session, last, None, around)
         assert (live.step, live.metrics_step, live.auprc) == (2, 1, last.metrics.auprc)
-        assert live.status == "step 2: idle"
+        assert live.status.split("  \n")[0] == "step 2: idle"
         stored = stored_view(runner.stored_step(0), runner.session, around, live_step=2, acquisition="ei")
         replayed = stored_step_view(store.step(loop.session_id, 0), loop.query_points, runner.scene, "ei", 2)
         assert (stored.step, stored.metrics_step) == (replayed.step, replayed.metrics_step) == (0, 0)
@@ -114,5 +116,50 @@ def test_compose_numbers_the_live_step_as_replay_does_and_shows_each_gate(tmp_pa
         assert "not completed (LoopError: x)" in faulted.status
         done = compose(replace(runner.snapshot(), finished=True, step_index=3), runner.session, last, None, around)
         assert done.status.startswith("finished after 3 steps (the 3-step limit was reached)")
+    finally:
+        loop.events.close()
+
+
+def test_every_glyph_and_line_is_the_state_now(tmp_path, tiny_scene, untrained_ensemble):
+    """compose() alone (issue 22): without a gate the star and plane are the proposal the step starts from
+    (after an E-STOP, a pause, a fault), none once the run is over; candidates only at the incision gate;
+    paused says paused; an auto-skipped incision and steps that cut nothing are said."""
+    settings = LoopSettings(mode="autonomous", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(tiny_scene, 3, settings, classifier=untrained_ensemble)
+    try:
+        runner = LoopRunner(loop)
+        around = _surroundings(runner)
+        assert loop.step().record is not None
+        last = replace(runner.last_record(), proposal=replace(runner.last_record().proposal,
+                                                               incision_indices=np.array([2, 3])))
+        upcoming = loop.next_retraction
+        at_gate = replace(runner.snapshot(), gate="retraction", gate_id=3, proposal=upcoming, planned=upcoming,
+                          state="awaiting-retraction")
+        shown = compose(at_gate, runner.session, last, None, around)
+        assert shown.acquisition_index == upcoming.q_star_index and len(shown.incision_candidates) == 0
+        for state in (replace(runner.snapshot(), emergency_stopped=True, state="stopped"),
+                      replace(runner.snapshot(), paused=True, state="paused")):
+            view = compose(state, runner.session, last, None, around)
+            assert view.acquisition_index == upcoming.q_star_index, state  # not step 0's executed star
+            np.testing.assert_array_equal(view.lifted_mask, upcoming.lifted_mask)
+            assert view.retraction_plane == pytest.approx(upcoming.plane.as_tuple())
+            assert len(view.incision_candidates) == 0 and view.pending_gate is None
+        done = compose(replace(runner.snapshot(), finished=True), runner.session, last, None, around)
+        assert done.acquisition_index is None and done.retraction_plane is None and done.lifted_mask is None
+        assert len(done.incision_candidates) == 0
+
+        paused = compose(replace(at_gate, paused=True), runner.session, last, None, around)
+        assert paused.status.startswith("step 1: paused at the retraction proposal") and "waiting" not in paused.status
+
+        skipped = replace(last, decisions=(OperatorDecision("incision", "skip", NO_CANDIDATES),))
+        assert "Step 0 found no incision candidates" in compose(at_gate, runner.session, skipped, None, around).status
+        idle = Progress(limit=2).after(skipped).after(skipped)
+        stalled = compose(at_gate, runner.session, skipped, None, around, progress=idle).status
+        assert "not progressing" in stalled and "2 steps in a row cut nothing" in stalled and "Stop session" in stalled
+        cut = replace(skipped, executed_incision=np.array([2]))
+        assert idle.stalled and idle.after(cut).idle_steps == 0
+        assert "not progressing" not in compose(at_gate, runner.session, skipped, None, around,
+                                                progress=Progress(limit=2).after(skipped)).status
+        assert what_happened(replace(at_gate, emergency_stopped=True), skipped, idle) == ""
     finally:
         loop.events.close()

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from test_console_loop import _operated
+from test_console_loop import _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.cli import main as cli_main
@@ -55,7 +55,10 @@ def test_cut_confirmation_is_an_audited_gate_and_a_stale_one_is_refused(tmp_path
         approve.click()
         wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate (after the CRTK retraction)")
         visible = int(np.flatnonzero(loop.pending()[1].visible)[0])
-        controller.on_command(oc.PickQueryPoint(client_id=tab, step=0, index=visible, gate="incision", edit=True))
+        # An edit acts only on what the tab drew: wait until its panel shows the incision proposal.
+        wait_until(lambda: console.on_screen(tab).proposal_id == _pid(loop), what="the incision drawn in the tab")
+        controller.on_command(oc.PickQueryPoint(client_id=tab, step=0, index=visible, gate="incision", edit=True,
+                                                proposal_id=_pid(loop)))
         wait_until(lambda: visible in loop.pending()[1].indices, what="the incision override")
         incision = loop.snapshot()
         visible_text(page, "operator override")

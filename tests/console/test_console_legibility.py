@@ -12,7 +12,7 @@ import pytest
 from test_console_loop import _caught_up, _operated, _pid, _serving
 from waits import visible_count, visible_text, wait_until
 
-from bro_console.console import operator_commands as oc
+from bro_console.loop.gates import Decision
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -29,7 +29,7 @@ def _settings(**overrides) -> LoopSettings:
 def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_driver(tmp_path, tiny_scene,
                                                                                   untrained_ensemble):
     """Without a browser: what the console sends for the camera and arm panels (the panels' server-side
-    content), the approvals handed to the controller as the console hands on a click."""
+    content); the approvals go to the loop's port (no tab is open to click)."""
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, _settings(), store=store, classifier=untrained_ensemble)
     with _serving(loop, store) as (controller, _):
@@ -37,7 +37,8 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
 
         def approve(gate: str) -> None:
             wait_until(lambda: loop.pending()[0] == gate, what=f"the {gate} gate")
-            controller.on_command(oc.Approve(1, loop.step_index, gate=gate, proposal_id=_pid(loop)))
+            gate_id, revision = _pid(loop)
+            assert controller.port.submit(Decision(gate, "approve", "test", gate_id=gate_id, revision=revision)).accepted
 
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         wait_until(lambda: camera.shown >= 1, what="the simulated camera's frame before the first step")
@@ -61,7 +62,9 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
         approve("incision")
         approve("retraction")
         wait_until(lambda: loop.pending()[0] == "incision", what="the second incision gate")
-        wait_until(lambda: camera.caption.content.startswith("Frame 5"), what="the frame after the second retraction")
+        # Frames: the first, before and after each retraction, and one of the released tissue once step 0 is
+        # over (if the console drew it before the approval): from the fifth on, every frame is step 1's.
+        wait_until(lambda: int(camera.caption.content.split()[1]) >= 5, what="a frame of step 1")
         second = camera.image.image
         assert first.shape != second.shape or np.abs(first.astype(int) - second.astype(int)).max() > 0
         assert store.session(loop.session_id).n_steps == 1  # the first step is recorded, the second pending

@@ -16,8 +16,8 @@ from bro_console.console import web_guard
 from bro_console.console.access_probe import CAMERA, connect, demo_console, encode, login_cookie, until_closed, wait_until
 
 N_CYCLES = 1000
-EMPTY = {"panels": 0, "displays": 0, "stored": 0, "operators": 0, "display_controls": 0, "viewer_connections": 0,
-         "open_connections": 0, "sessions_of": 0,
+EMPTY = {"panels": 0, "displays": 0, "stored": 0, "overlays": 0, "operators": 0, "display_controls": 0,
+         "viewer_connections": 0, "open_connections": 0, "sessions_of": 0,
          "release_tasks": 0, "spent_action": 0, "spent_display": 0, "spent_camera": 0, "spent_other": 0,
          "viser_live_connections": 0}
 

@@ -12,6 +12,7 @@ from waits import close_contexts, visible_text, wait_until
 
 from bro_console.console.app import Console
 from bro_console.console.controller import ConsoleController
+from bro_console.console.rules import MIN_DWELL_S, STALL_STEPS
 from bro_console.console.scene import SceneOptions
 from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.runner import LoopRunner
@@ -54,14 +55,17 @@ def _handed_on(holder: dict, observe: Callable[[object], None] | None) -> Callab
 
 
 @contextlib.contextmanager
-def _serving(loop, store, browser=None, observe: Callable[[object], None] | None = None, world=None):
+def _serving(loop, store, browser=None, observe: Callable[[object], None] | None = None, world=None,
+             min_dwell_s: float = MIN_DWELL_S, stall_steps: int = STALL_STEPS):
     """The console serving ``loop`` (controller started) for the module's headless Chromium (or none); yields
     (controller, browser) and closes every tab opened in it. ``observe`` sees every command the console
-    hands to the controller, first; ``world``: the scene drawn (default: the simulated driver's)."""
+    hands to the controller, first; ``world``: the scene drawn (default: the simulated driver's);
+    ``min_dwell_s``, ``stall_steps``: the console's rules."""
     holder: dict = {}
     console = Console(on_command=_handed_on(holder, observe), port=0, print_url=False,
-                      scene_options=SceneOptions(environment_map=None))
-    controller = holder["c"] = ConsoleController(LoopRunner(loop, store, world=world), console)
+                      scene_options=SceneOptions(environment_map=None), min_dwell_s=min_dwell_s)
+    controller = holder["c"] = ConsoleController(LoopRunner(loop, store, world=world), console,
+                                                 stall_steps=stall_steps)
     controller.start()
     try:
         try:
@@ -76,9 +80,10 @@ def _serving(loop, store, browser=None, observe: Callable[[object], None] | None
 
 
 @contextlib.contextmanager
-def _operated(loop, store, browser, observe: Callable[[object], None] | None = None, world=None):
+def _operated(loop, store, browser, observe: Callable[[object], None] | None = None, world=None,
+              min_dwell_s: float = MIN_DWELL_S, stall_steps: int = STALL_STEPS):
     """``_serving`` plus one operator tab opened with the token URL; yields (page, controller)."""
-    with _serving(loop, store, browser, observe, world) as (controller, browser):
+    with _serving(loop, store, browser, observe, world, min_dwell_s, stall_steps) as (controller, browser):
         page = browser.new_context(viewport={"width": 1100, "height": 720}).new_page()
         page.goto(controller.console.url)
         page.get_by_role("button", name="Approve").wait_for(timeout=TIMEOUT_MS)

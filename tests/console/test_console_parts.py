@@ -236,7 +236,7 @@ def test_console_operator_panel_follows_the_view() -> None:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         host = type("GuiHost", (), {"gui": server.gui, "client_id": 5})()  # what the panels use of a client
-        panel = OperatorPanel(host, emit=emitted.append, view=view, history={2: view.layers})
+        panel = OperatorPanel(host, emit=emitted.append, view=view, history={2: view.layers}, min_dwell_s=0.0)
         display = DisplayPanel(host, callbacks=DisplayCallbacks(print, print, print, print, print), view=view,
                                layer=vs.POSTERIOR_MEAN)
         assert not panel.approve.disabled and not panel.plane_angle.disabled

@@ -3,10 +3,9 @@ to hand every approved incision to the operator, as the dVRK does."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 import pytest
+from loop_thread import one_step_on_a_thread
 from waits import wait_until
 
 from bro_console.loop import stages
@@ -54,14 +53,8 @@ def hand_cut_loop(tmp_path, tiny_scene, untrained_ensemble, monkeypatch):
     loop = build_loop(LoopParts(HandCutSimDriver(sim), sim.query_points, info), settings, store=store,
                       classifier=untrained_ensemble)
     assert isinstance(loop.driver, OperatorCuts)
-    worker = threading.Thread(target=loop.step, name="dissection-loop")
-    worker.start()
-    try:
+    with one_step_on_a_thread(loop) as worker:
         yield loop, store, worker
-    finally:
-        loop.emergency_stop()
-        worker.join(timeout=30)
-        loop.events.close()
 
 
 def test_the_cut_gate_waits_even_in_autonomous_mode_and_takes_only_a_named_answer(hand_cut_loop):
