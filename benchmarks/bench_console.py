@@ -80,7 +80,7 @@ def _panel_inputs(view):
 
 def time_full_update(app: Console, views: list, repeats: int) -> np.ndarray:
     """Seconds per full controller update: the view, the camera panel image and the arm panel."""
-    from bro_console.console.camera_image import camera_panel_images
+    from bro_console.console.camera_image import camera_panel_images, plan_overlay
 
     frame, readout = _panel_inputs(views[0])
     out = []
@@ -88,9 +88,7 @@ def time_full_update(app: Console, views: list, repeats: int) -> np.ndarray:
         view = views[i % len(views)]
         t0 = time.perf_counter()
         app.show(view)
-        rgb, depth = camera_panel_images(frame, region=view.query_points,
-                                         q_star=view.query_points[view.acquisition_index or 0],
-                                         candidates=view.query_points[view.incision_candidates])
+        rgb, depth = camera_panel_images(frame, region=view.query_points, plan=plan_overlay(view))
         app.camera.show(rgb, depth, f"frame {i}")
         app.arm.show(readout)
         app.server.flush()

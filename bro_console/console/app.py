@@ -29,6 +29,7 @@ import dataclasses
 import sys
 import threading
 import time
+from typing import Callable
 
 import numpy as np
 import viser
@@ -38,9 +39,11 @@ from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Sessio
 from bro_console.console.estop import EmergencyStopLine
 from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard, control_id
 from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel, stored_notice
+from bro_console.console.geometry import Viewpoint
 from bro_console.console.panels import OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
-from bro_console.console.status_panels import ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, dock_left_column
+from bro_console.console.status_panels import (ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, SummaryPanel,
+                                               dock_left_column)
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 from bro_console.console.rules import MIN_DWELL_S
 from bro_console.loop.gates import OnScreen
@@ -94,13 +97,16 @@ class Console:
                               viewer_admissions=viewer_admissions, refusal_delay_s=refusal_delay_s)
         self.server = self.guard.start(host=host, port=port, label="bro-console")
         self.server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
-        self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="medium")
+        self.server.gui.configure_theme(show_share_button=False, show_logo=False, control_width="large")
         self._scene_options = scene_options or SceneOptions()
         self.scene = ConsoleScene(self.server, options=self._scene_options)
         self.status = StatusPanel(self.server)
+        self.summary = SummaryPanel(self.server)
+        self._record_file: Callable[[], bytes] | None = None  # the finished run's record (the summary's download)
+        self.summary.download.on_click(self._download_record)
         self.camera = CameraPanel(self.server)
-        self.arm = ArmPanel(self.server)
-        dock_left_column(self.camera, self.arm, self.status)
+        self.arm = ArmPanel(self.server, panel=self.status.panel)
+        dock_left_column(self.camera, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
         self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer,
                                on_leave=self._remove_client)
@@ -175,6 +181,25 @@ class Console:
         self.status.status.content = f"step {0 if view is None else view.step}: {STOPPED_STATUS}"
         self.server.flush()
         time.sleep(alone_s)
+
+    def show_summary(self, text: str, record_file: Callable[[], bytes]) -> None:
+        """Show the end-of-run summary ``text`` (markdown) to every tab; its download button hands an operator
+        ``record_file()`` (the run's record, JSON)."""
+        with self._lock:
+            self._record_file = record_file
+        self.summary.show(text)
+
+    def _download_record(self, event: viser.GuiEvent) -> None:
+        client = event.client
+        with self._lock:
+            record_file = self._record_file
+        if client is None or record_file is None:
+            return
+        if not self.gate.is_operator(client.client_id):
+            client.add_notification("Operators only", "Log in as the operator to download the run's record.",
+                                    auto_close_seconds=5.0)
+            return
+        client.send_file_download("bro-console-run.json", record_file(), save_immediately=True)
 
     def show_stored(self, client_id: int, view: ConsoleView) -> None:
         """Tab ``client_id`` alone shows the stored step ``view`` (its scene nodes shadow the live ones)."""
@@ -282,15 +307,24 @@ class Console:
                 display.set_tissue(style)
 
     def camera_preset(self, client_id: int, preset: str) -> None:
-        """Move tab ``client_id``'s camera to ``preset`` ("operator" or "top")."""
+        """Move tab ``client_id``'s camera to ``preset`` (one of :data:`~bro_console.console.scene.CAMERA_PRESETS`):
+        "camera" puts it where the depth camera is, with its field of view and its image's up, so the 3D view
+        shows what the camera panel shows; the others restore the default field of view and z up."""
         client = self.server.get_clients().get(client_id)
         if client is None or self.scene.view is None:
             return
-        eye, target = self.scene.framing(preset)
+        if preset == "camera":
+            viewpoint = self.scene.camera_viewpoint()
+            if viewpoint is None:
+                return
+        else:
+            eye, target = self.scene.framing(preset)
+            viewpoint = Viewpoint(eye, target, np.array([0.0, 0.0, 1.0]), self.server.initial_camera.fov)
         with client.atomic():
-            client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = eye
-            client.camera.look_at = target
+            client.camera.fov = viewpoint.fov_rad
+            client.camera.up_direction = viewpoint.up
+            client.camera.position = viewpoint.eye
+            client.camera.look_at = viewpoint.target
 
     def _add_display(self, client: viser.ClientHandle, *, operator: bool) -> DisplayPanel:
         client_id = client.client_id
@@ -317,10 +351,11 @@ class Console:
 
     def _add_operator(self, client: viser.ClientHandle, session: Session) -> None:
         client_id = client.client_id
-        self._add_display(client, operator=True)
+        display = self._add_display(client, operator=True)
         with self._lock:
             panel = OperatorPanel(client, emit=lambda command: self._emit(client_id, command),
-                                  view=self.scene.view, history=self._history, min_dwell_s=self.min_dwell_s)
+                                  view=self.scene.view, history=self._history, min_dwell_s=self.min_dwell_s,
+                                  review=display.review)
             self._panels[client_id] = panel
 
         # The E-STOP skips viser's worker pool: an async callback runs on the event loop and only hands

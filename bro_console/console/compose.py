@@ -22,6 +22,7 @@ from bro_console.camera.frames import CameraPose
 from bro_console.console.exposure_note import exposure_note
 from bro_console.console.from_record import view_from_record
 from bro_console.console.rules import STALL_STEPS
+from bro_console.console.wording import counted, state_words
 from bro_console.console.view_state import (ACQUISITION, OCCLUSION, POSTERIOR_MEAN, POSTERIOR_STD, ArmLinkMesh,
                                             ConsoleView)
 from bro_console.loop.events import Observed, PosteriorReady
@@ -252,18 +253,21 @@ def _run_status(snapshot: LoopSnapshot, session: PortSession, last: StepRecord |
         return f"step {step}: not completed ({fault}); nothing was recorded. Resume to try again"
     if snapshot.paused:
         return f"step {step}: paused"
-    return f"step {step}: {snapshot.state}"
+    return f"step {step}: {state_words(snapshot.state)}"
+
+
+def finish_reason(steps: int, session: PortSession, last: StepRecord | None) -> str:
+    """Why a run that ended after ``steps`` steps ended, in words."""
+    if last is not None and last.metrics.discs_left == 0:
+        return "every attachment disc was cut"
+    if session.max_steps <= steps:
+        return f"the {session.max_steps}-step limit was reached"
+    return "the operator stopped the session"
 
 
 def summary_text(steps: int, session: PortSession, last: StepRecord | None, around: Surroundings) -> str:
     """What the dissection achieved, for the end of the run."""
     left = None if last is None else last.metrics.discs_left
-    if left == 0:
-        why = "every attachment disc was cut"
-    elif session.max_steps <= steps:
-        why = f"the {session.max_steps}-step limit was reached"
-    else:
-        why = "the operator stopped the session"
     cut = None if around.cut_discs is None else len(around.cut_discs[1])
     discs = "" if left is None else f"; discs cut {cut}, still attached {left}"
-    return f"finished after {steps} steps ({why}){discs}"
+    return f"finished after {counted(steps, 'step')} ({finish_reason(steps, session, last)}){discs}"

@@ -34,15 +34,17 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
-from bro_console.console.compose import DecisionMap, Progress, Surroundings, compose, stored_view
+from bro_console.console.compose import DecisionMap, Progress, Surroundings, compose, finish_reason, stored_view
 from bro_console.console.interpreter import Refusal, to_loop
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.console.registration_view import registration_markdown
 from bro_console.console.rules import STALL_STEPS
+from bro_console.console.run_summary import run_summary, summary_file, summary_markdown
 from bro_console.console.view_state import ConsoleView
 from bro_console.loop.arm_drawing import MotionPicture
 from bro_console.loop.engine import DECISION_TIMEOUT_S
@@ -50,6 +52,8 @@ from bro_console.loop.events import (Faulted, Finished, LoopEvent, MotionFramed,
                                      ProposalOpened, StateChanged, StepCommitted)
 from bro_console.loop.port import LoopPort
 from bro_console.loop.shared_state import Decide, ResetStop
+from bro_console.records import StepRecord
+from bro_console.store.session_store import step_json
 
 LOG = logging.getLogger(__name__)
 
@@ -81,6 +85,8 @@ class ConsoleController:
         self._motions: queue.Queue[MotionPicture] = queue.Queue(maxsize=1)
         self.progress = ProgressFeed()
         self.camera_feed = CameraFeed()
+        self._started_s = time.monotonic()
+        self._summarized = False  # the end-of-run summary is shown (once)
         self._unsubscribe = port.subscribe(self._on_event)
 
     @property
@@ -111,10 +117,32 @@ class ConsoleController:
         """Redraw the live view for every browser (a tab looking at a stored step keeps it) and the panels."""
         with self._lock:
             try:
-                self.console.show(self.live_view())
+                view = self.live_view()
+                self.console.show(view)
+                if view.finished and not self._summarized:
+                    self._summarized = True
+                    self._show_summary()
                 self.refresh_panels()
             except Exception:  # drawing must never take the loop down
                 LOG.exception("console refresh failed")
+
+    def _show_summary(self) -> None:
+        """The end-of-run summary panel, from the stored steps (read one at a time), and its download."""
+        snapshot, session = self.port.snapshot(), self.port.session
+        steps: list[dict[str, object]] = []
+
+        def records() -> Iterator[StepRecord]:
+            for index in range(snapshot.step_index):
+                record = self.port.stored_step(index)
+                if record is not None:
+                    steps.append(step_json(record))
+                    yield record
+
+        cut = self.port.scene.cut_discs()
+        summary = run_summary(records(), why=finish_reason(snapshot.step_index, session, self.port.last_record()),
+                              discs_cut=None if cut is None else len(cut[1]),
+                              elapsed_s=time.monotonic() - self._started_s, session_id=session.session_id)
+        self.console.show_summary(summary_markdown(summary), lambda: summary_file(summary, steps))
 
     def refresh_panels(self) -> None:
         """The progress line, the camera image (when a new frame or proposal came) and the arm panel."""
@@ -271,6 +299,7 @@ class ConsoleController:
     def start(self) -> None:
         """Start the loop (its port checks the registration, if asked), show the first view and redraw on
         every event."""
+        self._started_s = time.monotonic()
         self.port.start()
         self.console.arm.show_registration(registration_markdown(self.port.registration, self.port.start_check))
         frame = self.port.first_frame()

@@ -53,7 +53,7 @@ LEGEND_TEXT: dict[str, str] = {
     "cut_discs": "dark-red rings: discs cut so far",
     "observed_cloud": "grey points: the cloud the camera saw this step (lifted tissue)",
     "tissue": "salmon wireframe: the tissue surface",
-    "heat_map": "heat map on S: posterior mean p(attached), 0..1",
+    "heat_map": "heat map on the surface: chance the tissue is attached there, 0 to 1",
 }
 """Legend entry name -> its text; every entry is a label node ``LEGEND_ROOT/<name>/text``."""
 

@@ -14,10 +14,18 @@ from typing import Callable
 import viser
 
 from bro_console.console.layers import layer_style
+from bro_console.console.panels import proposal_text
 from bro_console.console.scene import TISSUE_STYLES
 from bro_console.console.view_state import ConsoleView
 
-CAMERA_BUTTONS = (("Operator view (reset)", "operator"), ("Top view", "top"))
+CAMERA_BUTTONS = (("Operator view (reset)", "operator"), ("Top view", "top"), ("Camera view", "camera"))
+"""(label, preset) of the camera buttons (:data:`~bro_console.console.scene.CAMERA_PRESETS`)."""
+WINDOW_WIDTH_PX = 340.0
+"""Width of the floating Step-through / Inspector window at the 3D view's bottom left (under an operator's
+Safety window; clear of the control panel down to a browser 1100 pixels wide), pixels."""
+CAMERA_HINTS = {"operator": "Above the tissue, across from the arm.", "top": "Straight down on the tissue.",
+                "camera": "From the depth camera, with its field of view: the 3D view then matches the camera "
+                          "panel (the picture left)."}
 
 
 def stored_notice(step: int, live_step: int) -> tuple[str, str]:
@@ -49,7 +57,8 @@ class DisplayCallbacks:
 
 
 class DisplayPanel:
-    """The "View" and "Step-through" folders of one browser tab.
+    """The "View" folder and the "Step-through" window (:attr:`window`, its one tab :attr:`review`) of one
+    browser tab, and for a viewer the proposal, read-only.
 
     Args:
         client: the browser's client handle (controls are local to it).
@@ -69,11 +78,15 @@ class DisplayPanel:
         self._layer_by_label: dict[str, str] = {}
         self._live: ConsoleView | None = None
         self.shown: ConsoleView | None = None  # what this tab shows: the live view or a stored step
+        self._viewer = not shared_controls
         gui = client.gui
         # At the very top of the panel while this tab shows a stored step (above the status and proposal).
         self.stored_banner = gui.add_markdown("", visible=False, order=-1000)
         self.live = gui.add_button("Back to live", icon=viser.Icon.PLAYER_TRACK_NEXT, color="yellow", visible=False,
                                    order=-999)
+        # A viewer reads what the operator is asked to decide (the operator's own panel says it already).
+        with gui.add_folder("Proposal (read-only)", order=-900, visible=self._viewer):
+            self.proposal = gui.add_markdown("No proposal yet.")
         with gui.add_folder("View", order=-700):
             self.layer = gui.add_dropdown("Heat-map layer", ("(no step yet)",), visible=shared_controls)
             self.tissue = gui.add_dropdown("Tissue", TISSUE_STYLES, initial_value=tissue_style,
@@ -81,8 +94,14 @@ class DisplayPanel:
                                            hint="A wireframe keeps the heat map's colours true to the colour bar.")
             self.show_cloud = gui.add_checkbox("Observed cloud", cloud_visible, visible=shared_controls,
                                                hint="The camera's point cloud of the step shown (grey).")
-            self.cameras = {preset: gui.add_button(label, icon=viser.Icon.CAMERA) for label, preset in CAMERA_BUTTONS}
-        with gui.add_folder("Step-through", order=-600):
+            self.cameras = {preset: gui.add_button(label, icon=viser.Icon.CAMERA, hint=CAMERA_HINTS[preset])
+                            for label, preset in CAMERA_BUTTONS}
+        # Step-through (and an operator's Inspector, added by the operator panel) in a window of their own at
+        # the bottom of the 3D view: in the control panel they sat below the fold at 1600 x 1000.
+        self.window = gui.add_panel()
+        self.window.float(x=15, y=-15, width=WINDOW_WIDTH_PX)
+        self.review = self.window.add_tab("Step-through", viser.Icon.HISTORY)  # an operator's Inspector below
+        with self.review:
             self.step = gui.add_slider("Step", 0, 1, 1, 0)
             self.previous = gui.add_button("Previous step", icon=viser.Icon.ARROW_LEFT)
             self.next = gui.add_button("Next step", icon=viser.Icon.ARROW_RIGHT)
@@ -137,6 +156,8 @@ class DisplayPanel:
             if self.shown is not None and self.shown.stored:
                 view = self.shown  # this tab keeps its stored step; only the slider's range grows
         self.shown = view
+        if self._viewer:
+            self.proposal.content = f"_Only the operator can approve or skip._  \n{proposal_text(view)}"
         newest = self._live.newest_step if self._live is not None else view.newest_step
         self._layer_by_label = {layer_style(name).label: name for name in view.layers}
         labels = tuple(self._layer_by_label)

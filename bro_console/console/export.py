@@ -15,11 +15,13 @@ The static player has a time slider, no step slider, so every stored step is one
 tissue names it. Each step replaces the one observed-cloud node's points, so a step shows its own cloud only.
 
 The folder plays in any browser from any static file server, no Python needed (browsers refuse to
-``fetch`` a recording from ``file://``; e.g. ``npx http-server DIR`` or GitHub Pages).
+``fetch`` a recording from ``file://``, so ``demo.html`` opened from disk says how to serve it instead of
+showing a blank player; e.g. ``python3 -m http.server``, ``npx http-server DIR`` or GitHub Pages).
 """
 
 from __future__ import annotations
 
+import html
 import json
 import shutil
 from dataclasses import dataclass
@@ -29,6 +31,7 @@ import viser
 
 from bro_console.console.demo_scene import DemoScene
 from bro_console.console.replay import stored_step_view
+from bro_console.console.wording import counted, decision_sentence
 from bro_console.records import StepRecord
 
 VIEWER = Path(viser.__file__).resolve().parent / "client" / "build" / "index.html"
@@ -37,14 +40,31 @@ LAUNCHER = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>bro-console demo: {title}</title>
 <style>html, body {{ margin: 0; height: 100%; font-family: sans-serif; }}
 body {{ display: flex; flex-direction: column; }} p {{ margin: 0.4em 0.8em; }}
-iframe {{ flex: 1; border: 0; width: 100%; }}</style>
-</head><body><p><b>{title}</b>, {steps} steps. The time slider at the bottom counts steps: second k is step k
+iframe {{ flex: 1; border: 0; width: 100%; }}
+#from-disk {{ margin: 1.5em auto; max-width: 44em; padding: 1em 1.4em; border: 2px solid #c62828;
+  border-radius: 6px; line-height: 1.45; }}</style>
+</head><body><p><b>{title}</b>, {steps}. The time slider at the bottom counts steps: second k is step k
 (0 to {last}; each step lasts exactly 1 s, use the speed menu to slow down, or type a step number into the time
 field). The caption above the tissue names the step and its status; the legend right of it names every glyph.
 <a href="index.html?playbackPath=recording.viser">Open the player alone</a>
 (serve this folder with any static file server).</p>
-<iframe src="index.html?playbackPath=recording.viser" title="{title} demo"></iframe></body></html>
+<div id="from-disk" hidden><b>This demo cannot play from a file opened on disk.</b> Browsers do not let a page
+opened from disk (an address starting with <code>file://</code>) load its recording, so the player would stay
+blank. Serve the folder that holds this page instead and open it over http, for example:
+<pre>cd path/to/this/folder
+python3 -m http.server 8000</pre>
+then open <a href="http://localhost:8000/demo.html">http://localhost:8000/demo.html</a>
+(any static file server works, e.g. <code>npx http-server</code>, or GitHub Pages).</div>
+<iframe src="index.html?playbackPath=recording.viser" title="{title} demo"></iframe>
+<script>
+if (location.protocol === "file:") {{
+  document.getElementById("from-disk").hidden = false;
+  document.querySelector("iframe").remove();
+}}
+</script></body></html>
 """
+"""``demo.html``: the reading notes and the player in a frame; opened from disk (``file://``, where the player
+cannot load its recording) it says how to serve the folder instead of showing a blank frame."""
 
 
 @dataclass(frozen=True)
@@ -56,13 +76,19 @@ class ExportedDemo:
     recording_bytes: int
 
 
+def launcher(title: str, steps: int) -> str:
+    """The text of ``demo.html`` for a demo called ``title`` of ``steps`` steps."""
+    return LAUNCHER.format(title=html.escape(title), steps=counted(steps, "step"), last=steps - 1)
+
+
 def step_caption(record: StepRecord, n_steps: int) -> str:
-    """The caption of a stored step: its number, its decisions and its metrics, one line each.
+    """The caption of a stored step: its number, its decisions (who decided, without session ids) and its
+    metrics, one line each.
 
     Args:
         record: the stored step.  n_steps: steps in the session.
     """
-    decisions = ", ".join(f"{d.gate} {d.kind} ({d.operator})" for d in record.decisions) or "no decisions"
+    decisions = ", ".join(decision_sentence(d.gate, d.kind, d.operator) for d in record.decisions) or "no decisions"
     m = record.metrics
     return (f"step {record.index} of {n_steps - 1}\n{decisions}\n"
             f"AUPRC {m.auprc:.3f}, discs left {m.discs_left}, "
@@ -120,7 +146,7 @@ def export_demo(store_path: str | Path, out_dir: str | Path, session_id: int | N
     (folder / "recording.viser").write_bytes(recording)
     shutil.copyfile(VIEWER, folder / "index.html")
     title = f"{stored.info.scene} seed {stored.info.settings['scene_seed']}"
-    (folder / "demo.html").write_text(LAUNCHER.format(title=title, steps=len(replay), last=len(replay) - 1))
+    (folder / "demo.html").write_text(launcher(title, len(replay)))
     (folder / "demo.json").write_text(json.dumps(
         {"scene": stored.info.scene, "scene_seed": stored.info.settings["scene_seed"], "session": stored.id,
          "acquisition": acquisition, "seconds_per_step": SECONDS_PER_STEP, "steps": metrics}, indent=1))

@@ -1,9 +1,12 @@
-"""Small geometric helpers of the console: the q* star, ray picking, the lifted-region polygon, disc rings.
+"""Small geometric helpers of the console: the q* star, ray picking, the lifted-region polygon, disc rings,
+camera framings (the presets, and the depth camera's own viewpoint).
 
 Pure numpy; all positions in the scene frame (metres), S is the plane z = 0.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -274,3 +277,65 @@ def framing(lo: np.ndarray, hi: np.ndarray, z0: float, away_from_xy: np.ndarray 
         if np.linalg.norm(offset) > 1e-9:
             side = offset / np.linalg.norm(offset)
     return centre + np.array([*(0.85 * extent * side), 0.95 * extent]), centre
+
+
+@dataclass(frozen=True)
+class Viewpoint:
+    """A 3D view's camera: where it is, where it looks, which way is up on screen, its vertical field of view.
+
+    Attributes:
+        eye, target: (3,) metres, scene frame.  up: (3,) unit vector, scene frame (screen up).
+        fov_rad: vertical field of view, radians.
+    """
+
+    eye: np.ndarray
+    target: np.ndarray
+    up: np.ndarray
+    fov_rad: float
+
+
+def vertical_fov(fy: float, height: int) -> float:
+    """Vertical field of view (radians) of a pinhole camera with focal length ``fy`` pixels, ``height`` rows."""
+    return float(2.0 * np.arctan2(height / 2.0, fy))
+
+
+def camera_viewpoint(camera_to_scene: np.ndarray, fy: float, height: int, centre: np.ndarray) -> Viewpoint:
+    """The 3D view that sees what a depth camera sees: its pose and its vertical field of view.
+
+    The eye is the camera's centre, the view looks along its optical axis (+z, OpenCV) and screen up is the
+    camera's image up (-y), so the picture is turned as the camera's image is; the look-at target is the
+    point of that axis nearest ``centre`` (the view then orbits about the tissue). A principal point off
+    the image centre is not reproduced (a 3D view's is always centred): a shift of (c - size / 2) pixels.
+
+    Args:
+        camera_to_scene: (4, 4) camera -> scene transform, OpenCV axes.
+        fy: focal length, pixels.  height: image height, pixels.
+        centre: (3,) metres, scene frame: what the view orbits about.
+    """
+    rotation = np.asarray(camera_to_scene, dtype=np.float64)[:3, :3]
+    eye = np.asarray(camera_to_scene, dtype=np.float64)[:3, 3]
+    forward, up = rotation[:, 2], -rotation[:, 1]
+    distance = max(float((np.asarray(centre, dtype=np.float64) - eye) @ forward), 1e-3)
+    return Viewpoint(eye.copy(), eye + distance * forward, up.copy(), vertical_fov(fy, height))
+
+
+def clear_direction(point_xy: np.ndarray, others_xy: np.ndarray, radius: float, *,
+                    prefer: np.ndarray | None = None, n_directions: int = 16) -> np.ndarray:
+    """(2,) unit xy direction from ``point_xy`` most clear of ``others_xy`` ((k, 2) metres) within ``radius``:
+    where a label of the point can go without covering them. Each point within ``radius`` weighs
+    max(0, cos a)^4 / d against a direction (a: its angle from the direction, d: its distance); the direction
+    of least weight wins, ties going to the one nearest ``prefer`` ((2,), e.g. towards the middle of the
+    view; default +x, a label reads rightwards)."""
+    p = np.asarray(point_xy, dtype=np.float64)[:2]
+    offsets = np.asarray(others_xy, dtype=np.float64).reshape(-1, 2)[:, :2] - p
+    dist = np.linalg.norm(offsets, axis=1)
+    keep = (dist < radius) & (dist > 1e-12)
+    angles = 2 * np.pi * np.arange(n_directions) / n_directions
+    directions = np.column_stack([np.cos(angles), np.sin(angles)])
+    towards = np.array([1.0, 0.0]) if prefer is None or np.linalg.norm(prefer) < 1e-12 else np.asarray(prefer)[:2]
+    weight = np.zeros(n_directions)
+    if np.any(keep):
+        cosines = (offsets[keep] / dist[keep, None]) @ directions.T
+        weight = (np.maximum(cosines, 0.0) ** 4 / dist[keep, None]).sum(axis=0)
+    order = np.lexsort((-(directions @ towards), np.round(weight, 9)))
+    return directions[order[0]]

@@ -10,6 +10,9 @@ import numpy as np
 
 from bro_console.console import view_state as vs
 
+UNITS = ("percent", "yes/no", "number")
+"""How a layer's value reads (:attr:`LayerStyle.unit`)."""
+
 
 @dataclass(frozen=True)
 class LayerStyle:
@@ -19,6 +22,9 @@ class LayerStyle:
         label: human-readable name shown in the selector and on the legend.
         colormap: matplotlib colormap name.
         vmin, vmax: the colour range; None means the layer's own minimum / maximum at this step.
+        info: what the layer means, in the surgeon's words (the legend says it under the colour bar).
+        unit: how one value reads (:data:`UNITS`): "percent" (0..1 as 0 % to 100 %), "yes/no" (0 or 1) or
+            "number".
     """
 
     label: str
@@ -26,31 +32,45 @@ class LayerStyle:
     vmin: float | None = None
     vmax: float | None = None
     info: str = ""
+    unit: str = "number"
+
+    def __post_init__(self) -> None:
+        if self.unit not in UNITS:
+            raise ValueError(f"unit must be one of {UNITS}, got {self.unit!r}")
+
+    def format(self, value: float) -> str:
+        """One value as the inspector shows it: "73 %", "yes", "0.12"."""
+        if self.unit == "percent":
+            return f"{100.0 * value:.0f} %"
+        if self.unit == "yes/no":
+            return "yes" if value >= 0.5 else "no"
+        return f"{value:.3g}"
 
 
 LAYER_STYLES: dict[str, LayerStyle] = {
     vs.POSTERIOR_MEAN: LayerStyle(
-        "Posterior mean p(attached)", "viridis", 0.0, 1.0,
-        "The SBHM's probability that the tissue is attached at each query point (probit approximation, SPEC "
-        "section 2). Unitless, 0 to 1; 0.5 means the map does not know."),
+        "Chance attached (map)", "viridis", 0.0, 1.0,
+        "The map's chance that the tissue is still attached at each point, from every camera frame so far: "
+        "0 loose, 1 attached, 0.5 not known yet.", unit="percent"),
     vs.POSTERIOR_STD: LayerStyle(
-        "Std of p(attached) over posterior weight samples", "magma", 0.0, 0.5,
-        "How unsure the map is: the standard deviation of p(attached) when the SBHM's weights are drawn "
-        "from their posterior (the diagonal of Sigma_f the acquisition uses). Unitless, 0 to 0.5 (0.5: "
-        "a fair coin)."),
+        "Uncertainty of the map", "magma", 0.0, 0.5,
+        "How unsure the map is at each point: 0 sure, 0.5 a coin toss. The next target q* is often where "
+        "this is high."),
     vs.ACQUISITION: LayerStyle(
-        "Acquisition value", "plasma", None, None,
-        "The acquisition function's score that chose this step's q* (its maximum); in the function's own "
-        "units, scaled to this step's range."),
+        "Worth looking at (target score)", "plasma", None, None,
+        "How much uncovering each point would teach the map; q* is where it is highest (scaled to this "
+        "step's range)."),
     vs.CLASSIFIER_VOTES: LayerStyle(
-        "Classifier votes (fraction attached)", "viridis", 0.0, 1.0,
-        "The fraction of ensemble members that labelled the point attached at this step (points the camera "
-        "did not see have no vote: 0)."),
+        "Seen attached this step", "viridis", 0.0, 1.0,
+        "The share of the image classifiers that saw the tissue attached in this step's camera frame (0 where "
+        "the camera could not see).", unit="percent"),
     vs.OCCLUSION: LayerStyle(
-        "Occluded", "Greys", 0.0, 1.0, "1 where the classifier ensemble called the point occluded at this step."),
+        "Hidden from the camera", "Greys", 0.0, 1.0,
+        "Dark where the camera could not see the surface in this step's frame (tissue or the arm in the way).",
+        unit="yes/no"),
     vs.GROUND_TRUTH: LayerStyle(
-        "Ground-truth attachment", "Reds", 0.0, 1.0,
-        "The simulator's truth: 1 where the tissue is attached (never shown to the planner)."),
+        "True attachment (simulation only)", "Reds", 0.0, 1.0,
+        "The simulator's truth: red where the tissue is attached (never shown to the planner).", unit="yes/no"),
 }
 
 

@@ -14,14 +14,13 @@ from typing import Callable
 import numpy as np
 
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
-from bro_console.console.camera_image import camera_panel_images
+from bro_console.console.camera_image import PlanOverlay, camera_panel_images, plan_overlay
 from bro_console.console.view_state import ConsoleView
+from bro_console.console.wording import STATE_WORDS
 
-RUNNING_STATES = {"planning-path": "planning the arm's path", "retracting": "retracting the tissue",
-                  "observing": "taking the camera frame", "classifying": "classifying the query points",
-                  "updating": "updating the map (EM)", "predicting": "predicting the map",
-                  "incising": "cutting", "releasing": "releasing the tissue", "planning": "choosing the next q*",
-                  "recording": "recording the step"}
+RUNNING_STATES = {state: STATE_WORDS[state] for state in (
+    "planning-path", "retracting", "observing", "classifying", "updating", "predicting", "incising", "releasing",
+    "planning", "recording")}
 """Loop states that are work in progress, and how the status line names them."""
 
 
@@ -82,33 +81,38 @@ class CameraFeed:
 
     def image_if_changed(self, view: ConsoleView | None, tool_tip: Callable[[CameraIntrinsics], tuple[float, float] | None]
                          | None = None) -> tuple[np.ndarray, np.ndarray, str] | None:
-        """The camera panel's RGB and depth images and caption for ``view``'s q* and candidates (framed on
-        its query grid), or None when nothing changed since the last call."""
+        """The camera panel's RGB and depth images and caption for ``view``'s plan (q*, candidates, grasp,
+        hinge, lifted outline; framed on its query grid), or None when nothing changed since the last call."""
         with self._lock:
             frame, count = self._frame, self._frames
         if frame is None:
             return None
-        q_star = missed = None
-        candidates = None
-        if view is not None:
-            if view.missed_q_star is not None:
-                missed = view.query_points[view.missed_q_star]
-            if view.acquisition_index is not None:
-                q_star = view.query_points[view.acquisition_index]
-            if len(view.incision_candidates):
-                candidates = view.query_points[view.incision_candidates]
+        plan = None if view is None else plan_overlay(view)
         uv = None if tool_tip is None else tool_tip(frame.intrinsics)
-        key = (count, None if q_star is None else tuple(q_star), None if missed is None else tuple(missed),
-               None if candidates is None else candidates.tobytes(), None if uv is None else (round(uv[0]), round(uv[1])))
+        key = (count, None if plan is None else plan.key(), None if uv is None else (round(uv[0]), round(uv[1])))
         if key == self._drawn_key:
             return None
         self._drawn_key = key
         region = None if view is None else view.query_points
-        rgb, depth = camera_panel_images(frame, region=region, q_star=q_star, candidates=candidates, tool_tip_uv=uv,
-                                         missed_q_star=missed)
-        k = frame.intrinsics
-        caption = (f"Frame {count} ({k.width} x {k.height}, cropped to the tissue): q* gold ring, incision "
-                   "candidates magenta"
-                   + (", orange cross: the q* the last retraction did not expose" if missed is not None else "")
-                   + ". Depth: blue near, red far, black no return.")
-        return rgb, depth, caption
+        rgb, depth = camera_panel_images(frame, region=region, plan=plan, tool_tip_uv=uv)
+        return rgb, depth, camera_caption(count, frame.intrinsics, plan)
+
+
+def camera_caption(count: int, intrinsics: CameraIntrinsics, plan: PlanOverlay | None) -> str:
+    """The camera panel's caption: which frame, that it is the camera's own view (turned as the camera stands),
+    and what is drawn over it."""
+    drawn = []
+    if plan is not None:
+        if plan.q_star is not None:
+            drawn.append("gold q*")
+        if plan.hinge is not None:
+            drawn.append("blue lifted region")
+        if plan.grasp is not None:
+            drawn.append("green grasp")
+        if len(plan.candidates):
+            drawn.append("magenta cuts")
+        if plan.missed_q_star is not None:
+            drawn.append("orange cross: q* missed last time")
+    k = intrinsics
+    return (f"Frame {count} ({k.width} x {k.height}, cropped to the tissue), as the camera sees it "
+            "(View: Camera view matches it)" + (": " + ", ".join(drawn) if drawn else "") + ".")

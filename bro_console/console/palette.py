@@ -24,6 +24,8 @@ MISSED_ORANGE: RGB = (255, 90, 0)
 """The q* the last retraction did not expose, in the camera image (a cross)."""
 TOOL_CYAN: RGB = (0, 220, 255)
 """The tool tip where the camera-arm registration puts it, in the camera image (dVRK only)."""
+HALO_DARK: RGB = (25, 25, 35)
+"""The dark halo around q* (and the grasp point) that keeps it visible over any colour, magenta included."""
 CLOUD_GREY: RGB = (110, 110, 110)
 """The observed point cloud of this step (off by default)."""
 TISSUE_COLOR: RGB = (214, 150, 128)
@@ -42,14 +44,13 @@ class LegendEntry:
 
 
 LEGEND: tuple[LegendEntry, ...] = (
-    LegendEntry("\u2605", GOLD, "gold star", "q*, the point the retraction is to expose (chosen by the acquisition function)"),
-    LegendEntry("\u25cf", GRASP_GREEN, "green ball and arrow", "where the arm grasps, and the way it pulls and lifts"),
-    LegendEntry("\u25a0", LIFT_BLUE, "blue region, line, shell",
-                "the tissue that lifts; it folds up about the blue hinge line to the faint blue shell (the goal shape)"),
-    LegendEntry("\u25cf", CANDIDATE_MAGENTA, "magenta points", "incision candidates: what Approve cuts at an incision gate"),
+    LegendEntry("\u2605", GOLD, "gold star", "q*, the target to uncover"),
+    LegendEntry("\u25cf", GRASP_GREEN, "green ball, arrow", "the grasp and the pull"),
+    LegendEntry("\u25a0", LIFT_BLUE, "blue", "what lifts, its hinge line, its folded shape"),
+    LegendEntry("\u25cf", CANDIDATE_MAGENTA, "magenta", "incision candidates (what Approve cuts)"),
     LegendEntry("\u25cb", CUT_RED, "dark-red rings", "attachment discs already cut"),
-    LegendEntry("\u00b7", CLOUD_GREY, "grey points", "the camera's point cloud of this step (View: Observed cloud)"),
-    LegendEntry("\u25a6", TISSUE_COLOR, "tissue wireframe", "the tissue surface; the heat map lies on the surface below it"),
+    LegendEntry("\u00b7", CLOUD_GREY, "grey points", "the camera's cloud (View: Observed cloud)"),
+    LegendEntry("\u25a6", TISSUE_COLOR, "wireframe", "the tissue, over the heat map"),
 )
 
 
@@ -63,4 +64,4 @@ def legend_html() -> str:
     rows = "".join(
         f'<tr><td style="color:{css(e.color)};font-size:1.3em;padding-right:6px">{e.symbol}</td>'
         f"<td><b>{e.name}</b>: {e.meaning}</td></tr>" for e in LEGEND)
-    return f'<table style="font-size:0.85em;line-height:1.25">{rows}</table>'
+    return f'<table style="font-size:0.8em;line-height:1.15">{rows}</table>'

@@ -46,10 +46,13 @@ from typing import Callable, Mapping
 import numpy as np
 import viser
 
+from bro_console.console import geometry
 from bro_console.console import operator_commands as oc
 from bro_console.console.layers import layer_style
-from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.console.rules import MIN_DWELL_S
+from bro_console.console.shortcuts import APPROVE, EMERGENCY_STOP, SKIP
+from bro_console.console.wording import placement_note, point_words, target_placement
+from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
 from bro_console.loop.gates import OnScreen
 from bro_console.records import Gate
 from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTERIOR_MEAN, POSTERIOR_STD,
@@ -59,7 +62,13 @@ INSPECT, EDIT_TARGET, EDIT_CUT = "inspects a point", "moves q* (retraction)", "a
 CLICK_MODES = (INSPECT, EDIT_TARGET, EDIT_CUT)
 PLANE_COMMIT_DELAY_S = 1.5
 """Typed plane values are committed this long after the last keystroke (or at once with Apply plane)."""
-APPROVE = "Approve"
+INSPECTOR_COLUMNS = ((POSTERIOR_MEAN, "chance attached"), (POSTERIOR_STD, "uncertainty"),
+                     (ACQUISITION, "target score"), (CLASSIFIER_VOTES, "seen attached"))
+"""The inspector's history table: the layer each column shows and its heading."""
+ACQUISITION_HINT = ("How the next target q* is chosen (the method's acquisition function): "
+                    + "; ".join(f"{spec.name} = {spec.label}" for spec in ACQUISITIONS.values()) + ".")
+INSPECTOR_STEPS = 3
+"""The inspector's history table shows this many of the latest steps (it stays small in its window)."""
 
 
 class OperatorPanel:
@@ -71,10 +80,13 @@ class OperatorPanel:
         view: the live view when the panel is built (None: before the first step).
         history: step -> that step's layers (the inspector's history; shared, owned by the caller).
         min_dwell_s: how long this tab must have shown a proposal before it may approve or skip it.
+        review: the tab of the browser's floating window (the display panel's, under its step-through) that
+            gets the Inspector.
     """
 
     def __init__(self, client: viser.ClientHandle, *, emit: oc.CommandCallback, view: ConsoleView | None,
-                 history: Mapping[int, Mapping[str, np.ndarray]], min_dwell_s: float = MIN_DWELL_S) -> None:
+                 history: Mapping[int, Mapping[str, np.ndarray]], review: viser.GuiTabHandle,
+                 min_dwell_s: float = MIN_DWELL_S) -> None:
         if not (math.isfinite(min_dwell_s) and min_dwell_s >= 0.0):
             raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
         self._client = client
@@ -99,13 +111,14 @@ class OperatorPanel:
         # A floating window of its own, so scrolling the control panel can never hide it.
         self.safety = gui.add_panel()
         with self.safety.add_tab("Safety", viser.Icon.ALERT_OCTAGON):
-            self.emergency_stop = gui.add_button("EMERGENCY STOP", color="red", icon=viser.Icon.ALERT_OCTAGON,
-                                                 hint="Halt the robot now (latched until Reset stop).")
+            self.emergency_stop = gui.add_button(EMERGENCY_STOP.label, color="red", icon=viser.Icon.ALERT_OCTAGON,
+                                                 hint=f"Halt the robot now (latched until Reset stop). Key: {EMERGENCY_STOP.key_name}, "
+                                                      "from anywhere on the page.")
             self.run_state = gui.add_markdown("")
             self.reset_stop = gui.add_button("Reset stop", icon=viser.Icon.REFRESH, visible=False,
                                              hint="Re-arm after the emergency stop: the arm lets go of the tissue "
                                                   "and backs off; then press Resume to run the step again.")
-        self.safety.float(x=15, y=-70)
+        self.safety.float(x=15, y=200)  # below viser's notices; the Step-through window is at the bottom
         self.safety.set_width(300)
         with gui.add_folder("Proposal", order=-900) as self._proposal_folder:
             self.proposal = gui.add_markdown("No proposal yet.")
@@ -127,9 +140,11 @@ class OperatorPanel:
             self.resume = gui.add_button("Resume", icon=viser.Icon.PLAYER_PLAY)
             self.stop = gui.add_button("Stop session", icon=viser.Icon.PLAYER_STOP)
             self.mode = gui.add_dropdown("Mode", oc.MODES, initial_value="supervised")
-            self.acquisition = gui.add_dropdown("Acquisition", ACQUISITION_FUNCTIONS, initial_value="ei")
-        with gui.add_folder("Inspector", order=-450):
-            self.inspector = gui.add_markdown("Click the tissue or the surface to inspect a query point.")
+            self.acquisition = gui.add_dropdown("Acquisition", ACQUISITION_FUNCTIONS, initial_value="ei",
+                                                hint=ACQUISITION_HINT)
+        with review:
+            self.inspector = gui.add_markdown("**Inspector:** click the tissue or the surface to see the map at "
+                                              "that point.")
 
         self._wire()
         if view is not None:
@@ -188,8 +203,10 @@ class OperatorPanel:
         gui = self._client.gui
         orders = self._orders
         disabled = shown is None or shown == self._decided
-        approve = gui.add_button(APPROVE, color="green", icon=viser.Icon.CHECK, disabled=disabled, order=orders[0])
-        skip = gui.add_button("Skip", icon=viser.Icon.PLAYER_SKIP_FORWARD, disabled=disabled, order=orders[1])
+        approve = gui.add_button(APPROVE.label, color="green", icon=viser.Icon.CHECK, disabled=disabled,
+                                 order=orders[0], hint=f"Do what the text above says. Key: {APPROVE.key_name}.")
+        skip = gui.add_button(SKIP.label, icon=viser.Icon.PLAYER_SKIP_FORWARD, disabled=disabled, order=orders[1],
+                              hint=f"Go on without it (the text above says what Skip does). Key: {SKIP.key_name}.")
         revert = gui.add_button("Revert to planner", icon=viser.Icon.ARROW_BACK_UP, visible=False, order=orders[2])
         approve.on_click(lambda _e: self._decide(oc.Approve, gate, shown))
         skip.on_click(lambda _e: self._decide(oc.Skip, gate, shown))
@@ -307,7 +324,7 @@ class OperatorPanel:
                 self.plane_angle.value = angle  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
                 self.plane_offset.value = offset  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         if not (view.pending_gate is not None and view.proposal_id == self._decided):
-            self.proposal.content = _proposal_text(view)  # (a decision not yet taken keeps its acknowledgement)
+            self.proposal.content = proposal_text(view)  # (a decision not yet taken keeps its acknowledgement)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
 
@@ -354,7 +371,7 @@ class OperatorPanel:
         left = 0.0 if self._drawn is None else self._min_dwell_s - (time.monotonic() - self._drawn[1])
         waiting = can_decide and left > 0.0
         self.approve.disabled = self.skip.disabled = not can_decide or waiting
-        self.approve.label = f"{APPROVE} ({math.ceil(left)})" if waiting else APPROVE
+        self.approve.label = f"{APPROVE.label} {math.ceil(left)} s" if waiting else APPROVE.label
         if not live:
             hint: str | None = f"Viewing stored step {self._stored_step}: Back to live to decide."
         elif view.paused:
@@ -399,22 +416,22 @@ class OperatorPanel:
         self.notice.visible = self.dismiss.visible = True
 
     def inspect(self, index: int) -> None:
-        """Show query point ``index``'s values at this step and its history over the steps seen so far."""
+        """Show query point ``index``'s values at this step and its history over the last
+        :data:`INSPECTOR_STEPS` steps, in the surgeon's words (the point by its position in mm, not its index)."""
         if self._view is None or not 0 <= index < self._view.n_query_points:
             return
         self._inspected = index
         view = self._view
-        q = view.query_points[index] * 1000.0
         rows = []
-        for step in sorted(self._history):
+        for step in sorted(self._history)[-INSPECTOR_STEPS:]:
             past = self._history[step]
-            cells = [_fmt(past.get(name), index) for name in (POSTERIOR_MEAN, POSTERIOR_STD, ACQUISITION,
-                                                              CLASSIFIER_VOTES)]
+            cells = [_fmt(past.get(name), name, index) for name, _ in INSPECTOR_COLUMNS]
             rows.append(f"| {step} | {' | '.join(cells)} |")
-        current = ", ".join(f"{layer_style(n).label}: {_fmt(v, index)}" for n, v in view.layers.items())
+        current = ", ".join(f"{layer_style(n).label}: {_fmt(v, n, index)}" for n, v in view.layers.items())
+        header = " | ".join(title for _, title in INSPECTOR_COLUMNS)
         self.inspector.content = (
-            f"**Point at ({q[0]:.1f}, {q[1]:.1f}) mm** (query point #{index})  \n{current}\n\n"
-            "| step | mean | std | acq. | votes |\n|---|---|---|---|---|\n" + "\n".join(rows))
+            f"**Inspector: {point_words(view.query_points[index])}**  \n{current}\n\n"
+            f"| step | {header} |\n|---|---|---|---|---|\n" + "\n".join(rows))
 
 
 def _plane_fields(plane: tuple[float, float, float]) -> tuple[float, float]:
@@ -434,8 +451,9 @@ def _mm(point: np.ndarray) -> str:
     return f"({point[0] * 1000:.1f}, {point[1] * 1000:.1f}) mm"
 
 
-def _proposal_text(view: ConsoleView) -> str:
-    """What Approve will do now, in words and millimetres (scene frame)."""
+def proposal_text(view: ConsoleView) -> str:
+    """What Approve will do now, in words and millimetres (scene frame): the operator's proposal panel and a
+    viewer's read-only copy of it."""
     who = "**operator override**" if view.overridden else "planner's proposal"
     if view.executing and view.retraction_plane is not None:
         return (f"**Executing** the approved retraction: exposing q* at {_point_mm(view, view.acquisition_index)}. "
@@ -452,7 +470,15 @@ def _proposal_text(view: ConsoleView) -> str:
         note = f"Note: {view.exposure_note[0].upper()}{view.exposure_note[1:]}. " if view.exposure_note else ""
         a, b, c = view.retraction_plane
         angle = math.degrees(math.atan2(b, a))
-        lifted = "" if view.lifted_mask is None else f" ({int(np.count_nonzero(view.lifted_mask))} query points)"
+        spacing = geometry.grid_spacing(view.query_points)
+        lifted = "" if view.lifted_mask is None else \
+            f" (about {np.count_nonzero(view.lifted_mask) * spacing ** 2 * 1e4:.0f} cm\u00b2)"
+        if view.acquisition_index is not None:
+            xy = view.tissue_vertices[:, :2]
+            placement = target_placement(view.query_points[view.acquisition_index, :2], view.retraction_plane,
+                                         (xy.min(axis=0), xy.max(axis=0)), spacing / 2)
+            warning = placement_note(placement)
+            note += f"**{warning.replace('*', chr(92) + '*')}** " if warning else ""  # q\* inside bold
         grasp = "the far edge of the blue region" if view.grasp_point is None else \
             f"the tissue at {_mm(view.grasp_point)} (green ball)"
         return (f"{note}**Retraction** ({who}): Approve will grasp {grasp}, pull it along the green arrow and fold "
@@ -478,5 +504,5 @@ def _run_state_text(view: ConsoleView) -> str:
     return "  \n".join(lines) or "Supervised: every retraction and incision waits for Approve."
 
 
-def _fmt(values: np.ndarray | None, index: int) -> str:
-    return "-" if values is None or index >= len(values) else f"{float(values[index]):.3f}"
+def _fmt(values: np.ndarray | None, name: str, index: int) -> str:
+    return "-" if values is None or index >= len(values) else layer_style(name).format(float(values[index]))

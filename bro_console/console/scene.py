@@ -20,13 +20,20 @@ from bro_console.console import geometry
 from bro_console.core.retraction import RetractionPlane, goal_shape
 from bro_console.console.layers import colorize, layer_style
 from bro_console.console.palette import (ARM_COLOR, CANDIDATE_MAGENTA, CLOUD_GREY, CUT_RED, GOLD, GRASP_GREEN,
-                                         LIFT_BLUE, SURFACE_COLOR, TISSUE_COLOR)
+                                         HALO_DARK, LIFT_BLUE, SURFACE_COLOR, TISSUE_COLOR)
 from bro_console.console.view_state import POSTERIOR_MEAN, ArmLinkMesh, ConsoleView
 
 TISSUE_STYLES = ("wireframe", "translucent", "hidden")
 """How the tissue is drawn over the heat map: a wireframe keeps the map's colours true to the colour bar."""
 
-CAMERA_PRESETS = ("operator", "top")
+FRAMED_PRESETS = ("operator", "top")
+CAMERA_PRESETS = (*FRAMED_PRESETS, "camera")
+"""Where a tab's camera can be put: above the tissue across from the arm, straight down, or the depth camera's
+own viewpoint (what the camera panel shows)."""
+
+PANEL_SHIFT = 0.18
+"""The framed presets look this many tissue extents right of the tissue's centre, so the tissue sits in the
+part of the 3D view the floating control panel leaves free."""
 
 PickCallback = Callable[[int, int], None]
 """Called as ``callback(client_id, query_index)`` when a browser clicks the tissue or the surface."""
@@ -65,8 +72,10 @@ class SceneHandles:
     hinge: viser.MeshHandle
     goal_ghost: viser.MeshHandle
     star: viser.MeshHandle
+    star_halo: viser.MeshHandle
     star_stem: viser.LineSegmentsHandle
     star_label: viser.LabelHandle
+    star_leader: viser.LineSegmentsHandle
     grasp: viser.IcosphereHandle
     grasp_label: viser.LabelHandle
     pull_arc: viser.LineSegmentsHandle
@@ -226,15 +235,31 @@ class ConsoleScene:
 
     def framing(self, preset: str) -> tuple[np.ndarray, np.ndarray]:
         """(eye, look-at target) of camera ``preset``: "operator" (above the tissue, across from the arm's
-        base) or "top" (straight down)."""
+        base) or "top" (straight down); "camera" is :meth:`camera_viewpoint`."""
         if self._view is None:
             raise RuntimeError("ConsoleScene.framing used before the first draw()")
-        if preset not in CAMERA_PRESETS:
-            raise ValueError(f"preset must be one of {CAMERA_PRESETS}, got {preset!r}")
+        if preset not in FRAMED_PRESETS:
+            raise ValueError(f"preset must be one of {FRAMED_PRESETS}, got {preset!r}")
         view = self._view
         lo, hi = self._footprint(view)
         base = _arm_base_xy(view)
-        return geometry.framing(lo, hi, float(view.query_points[:, 2].mean()), base, top=preset == "top")
+        eye, target = geometry.framing(lo, hi, float(view.query_points[:, 2].mean()), base, top=preset == "top")
+        # The control panel floats over the right of the 3D view: frame the tissue in the part left of it.
+        forward = target - eye
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        shift = PANEL_SHIFT * float(np.max(hi - lo)) * right / max(float(np.linalg.norm(right)), 1e-12)
+        return eye + shift, target + shift
+
+    def camera_viewpoint(self) -> geometry.Viewpoint | None:
+        """The depth camera's own viewpoint (pose and vertical field of view, orbiting the query grid's
+        centre): the 3D view then shows what the camera panel shows. None when the view has no camera."""
+        if self._view is None:
+            raise RuntimeError("ConsoleScene.camera_viewpoint used before the first draw()")
+        camera = self._view.camera
+        if camera is None:
+            return None
+        return geometry.camera_viewpoint(camera.camera_to_scene, camera.intrinsics.fy, camera.intrinsics.height,
+                                         self._view.query_points.mean(axis=0))
 
     def hide_arm_links(self, names: tuple[str, ...]) -> None:
         """Hide arm links ``names`` this scene does not draw (a client's scene: the live arm's links,
@@ -285,11 +310,18 @@ class ConsoleScene:
                                   side="double", material="toon3", cast_shadow=False, receive_shadow=False)
         ghost = s.add_mesh_simple("/goal_ghost", _DEGENERATE_VERTS, _DEGENERATE_FACES, color=LIFT_BLUE, opacity=0.16,
                                   side="double", visible=False, cast_shadow=False, receive_shadow=False)
-        sv, sf = geometry.star_mesh(max(1.6 * spacing, 0.006), thickness=0.0025)
+        star_radius = max(1.6 * spacing, 0.006)
+        sv, sf = geometry.star_mesh(star_radius, thickness=0.0025)
         star = s.add_mesh_simple("/acquisition_star", sv.astype(np.float32), sf, color=GOLD, flat_shading=True, cast_shadow=False, receive_shadow=False)
+        # A dark, larger star just under the gold one: an outline that keeps q* visible over magenta and yellow.
+        hv, hf = geometry.star_mesh(1.45 * star_radius, thickness=0.0015, inner_ratio=0.5)
+        halo = s.add_mesh_simple("/acquisition_halo", hv.astype(np.float32), hf, color=HALO_DARK, flat_shading=True,
+                                 cast_shadow=False, receive_shadow=False)
         stem = s.add_line_segments("/acquisition_stem", _EMPTY_SEGMENT, GOLD, thickness=3.0, thickness_units="screen")
-        star_label = s.add_label("/acquisition_label", "q*", font_screen_scale=0.8, anchor="bottom-left",
+        star_label = s.add_label("/acquisition_label", "q*", font_screen_scale=0.9, anchor="center-left",
                                  visible=False)
+        leader = s.add_line_segments("/acquisition_leader", _EMPTY_SEGMENT, HALO_DARK, thickness=2.0,
+                                     thickness_units="screen")
         grasp = s.add_icosphere("/grasp_point", radius=max(0.6 * spacing, 0.0022), color=GRASP_GREEN, cast_shadow=False, receive_shadow=False)
         grasp_label = s.add_label("/grasp_label", "grasp", font_screen_scale=0.8, anchor="top-left", visible=False)
         arc = s.add_line_segments("/pull_arc", _EMPTY_SEGMENT, GRASP_GREEN, thickness=3.0, thickness_units="screen")
@@ -304,8 +336,8 @@ class ConsoleScene:
         if self._clickable:
             for clickable in (surface, tissue, wireframe):
                 clickable.on_click(self._handle_click)
-        return SceneHandles(surface, tissue, wireframe, cloud, heat_map, lifted, outline, hinge, ghost, star, stem,
-                            star_label, grasp, grasp_label, arc, arrow, candidates, cuts, camera, {})
+        return SceneHandles(surface, tissue, wireframe, cloud, heat_map, lifted, outline, hinge, ghost, star, halo,
+                            stem, star_label, leader, grasp, grasp_label, arc, arrow, candidates, cuts, camera, {})
 
     def _update(self, view: ConsoleView) -> None:
         h = self.handles
@@ -324,18 +356,11 @@ class ConsoleScene:
         self._paint_heat_map(view, self._layer or "")
         self._draw_retraction(view, z0)
 
+        star_nodes = (h.star, h.star_halo, h.star_stem, h.star_label, h.star_leader)
         if view.acquisition_index is not None:
-            q = view.query_points[view.acquisition_index]
-            top = geometry.ray_mesh_hit(np.array([q[0], q[1], 1e3]), np.array([0.0, 0.0, -1.0]),
-                                        view.tissue_vertices, view.tissue_faces)
-            z_star = (q[2] if top is None else top[2]) + 0.008
-            h.star.position = (float(q[0]), float(q[1]), float(z_star))
-            h.star_stem.points = np.array([[[q[0], q[1], q[2]], [q[0], q[1], z_star]]], dtype=np.float32)
-            h.star_label.text = f"q* ({q[0] * 1000:.0f}, {q[1] * 1000:.0f}) mm"
-            h.star_label.position = (float(q[0]), float(q[1]), float(z_star) + 0.003)
-            h.star.visible = h.star_stem.visible = h.star_label.visible = True
-        else:
-            h.star.visible = h.star_stem.visible = h.star_label.visible = False
+            self._place_star(view, view.acquisition_index)
+        for node in star_nodes:
+            node.visible = view.acquisition_index is not None
 
         if len(view.incision_candidates):
             # On top of everything at S: a little above the surface, larger than a grid cell's dot.
@@ -359,7 +384,7 @@ class ConsoleScene:
         if view.camera is not None:
             k = view.camera.intrinsics
             t = view.camera.camera_to_scene
-            h.camera.fov = float(2 * np.arctan2(k.height / 2, k.fy))
+            h.camera.fov = geometry.vertical_fov(k.fy, k.height)
             h.camera.aspect = k.width / k.height
             h.camera.wxyz = vtf.SO3.from_matrix(t[:3, :3]).wxyz
             h.camera.position = t[:3, 3]
@@ -368,6 +393,29 @@ class ConsoleScene:
             h.camera.visible = False
 
         self._place_arm(view.arm_links)
+
+    def _place_star(self, view: ConsoleView, index: int) -> None:
+        """q*: the gold star on its stem above the tissue there, its dark halo just under it, and its label
+        off to the side with the fewest incision candidates (a leader line back to the star)."""
+        h = self.handles
+        q = view.query_points[index]
+        top = geometry.ray_mesh_hit(np.array([q[0], q[1], 1e3]), np.array([0.0, 0.0, -1.0]),
+                                    view.tissue_vertices, view.tissue_faces)
+        z_star = float(q[2] if top is None else top[2]) + 0.008
+        star = np.array([q[0], q[1], z_star])
+        h.star.position = tuple(star)
+        h.star_halo.position = (float(q[0]), float(q[1]), z_star - 0.0012)
+        h.star_stem.points = np.array([[q, star]], dtype=np.float32)
+        spacing = geometry.grid_spacing(view.query_points)
+        inward = view.query_points[:, :2].mean(axis=0) - q[:2]
+        inward = inward / max(float(np.linalg.norm(inward)), 1e-9)
+        away = geometry.clear_direction(q[:2], view.query_points[view.incision_candidates, :2], 8 * spacing,
+                                        prefer=inward + [0.0, 1.0])  # into the view, and towards its far side
+        label = star + np.array([*(away * 4.0 * spacing), 0.004])
+        h.star_label.text = f"q* target ({q[0] * 1000:.0f}, {q[1] * 1000:.0f}) mm"
+        h.star_label.anchor = "center-left" if away[0] >= -1e-9 else "center-right"
+        h.star_label.position = tuple(label)
+        h.star_leader.points = np.array([[star, label]], dtype=np.float32)
 
     def _draw_retraction(self, view: ConsoleView, z0: float) -> None:
         """The proposed (or executing) retraction: the lifted region bounded by the tissue's footprint,
@@ -379,7 +427,7 @@ class ConsoleScene:
                          h.pull_arc, h.pull_arrow):
                 node.visible = False
             return
-        if view.pending_gate == "retraction":  # the goal shape (SPEC section 5) as a faint ghost of the fold
+        if view.pending_gate == "retraction":  # the goal shape (the fold's end) as a faint ghost
             h.goal_ghost.vertices = goal_shape(view.tissue_vertices, RetractionPlane(plane[:2], plane[2])).astype(
                 np.float32)
             h.goal_ghost.faces = view.tissue_faces.astype(np.int32)

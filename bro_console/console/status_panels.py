@@ -6,6 +6,7 @@ Nothing here takes input; the controller feeds them (``show``, ``progress``, ``s
 
 from __future__ import annotations
 
+import html
 import math
 from dataclasses import dataclass
 from typing import Mapping
@@ -16,8 +17,14 @@ from viser import uplot
 
 from bro_console.console.layers import colorbar_image, layer_style
 from bro_console.console.palette import legend_html
+from bro_console.console.shortcuts import EMERGENCY_STOP
 from bro_console.console.view_state import ConsoleView
 from bro_console.loop.port import ArmReadout
+
+AUTONOMOUS_BANNER = ('<div style="background:#c62828;color:#fff;font-weight:bold;padding:8px 10px;border-radius:4px;'
+                     'text-align:center">AUTONOMOUS: the robot executes every retraction and incision without '
+                     f'asking. Pause, or {EMERGENCY_STOP.label}, to stop it.</div>')
+"""The autonomous-mode banner (inline styles only: the page's CSP allows no script)."""
 
 
 @dataclass(frozen=True)
@@ -35,27 +42,35 @@ class StepMetricsRow:
 
 class StatusPanel:
     """The status line, a progress bar for the stage running, the legend (glyphs, colour bar and what the
-    layer shown means) and the metrics over the steps (AUPRC and discs left in simulation, map entropy).
+    layer shown means), the metrics over the steps (AUPRC and discs left in simulation, map entropy) and the
+    autonomous-mode banner.
 
     Args:
         server: the viser server (every browser sees this panel).
     """
 
     def __init__(self, server: viser.ViserServer) -> None:
+        # A window of its own at the top of the 3D view, for every tab, while the robot acts on its own: the
+        # control panel scrolls, this does not.
+        self.autonomous_banner = server.gui.add_panel(visible=False)
+        with self.autonomous_banner.add_tab("Autonomous", viser.Icon.ROBOT):
+            server.gui.add_html(AUTONOMOUS_BANNER)
+        self.autonomous_banner.float(x=370, y=15, width=440)  # clear of viser's notices at the top left
         with server.gui.add_folder("Status", order=-950):
             self.status = server.gui.add_markdown("Waiting for the first step.")
             self.stage = server.gui.add_markdown("", visible=False)
             self.progress = server.gui.add_progress_bar(0.0, animated=True, visible=False)
-        self.panel = server.gui.add_panel()  # docked left of the 3D view, under the camera and arm panels
+        self.panel = server.gui.add_panel()  # docked left of the 3D view, under the camera; the arm's tabs too
         with self.panel.add_tab("Legend", viser.Icon.MAP):
             self.legend = server.gui.add_image(np.full((72, 320, 3), 255, dtype=np.uint8), format="png")
-            self.layer_info = server.gui.add_markdown("")
+            self.layer_info = server.gui.add_html("")
             self.glyphs = server.gui.add_html(legend_html())
         with server.gui.add_folder("Metrics over steps", order=20, expand_by_default=False):
             self.metrics = server.gui.add_uplot(
                 (np.zeros(1), np.zeros(1), np.zeros(1)),
-                (uplot.Series(label="step"), uplot.Series(label="AUPRC", stroke="#1f77b4", width=2),
-                 uplot.Series(label="entropy (bits)", stroke="#d62728", width=2)),
+                (uplot.Series(label="step"),
+                 uplot.Series(label="map accuracy (AUPRC, simulation)", stroke="#1f77b4", width=2),
+                 uplot.Series(label="map uncertainty (bits)", stroke="#d62728", width=2)),
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(range=(0.0, 1.0))},
                 aspect=1.6)
             self.discs = server.gui.add_markdown("")
@@ -63,6 +78,7 @@ class StatusPanel:
 
     def show(self, view: ConsoleView, layer: str, history: Mapping[int, StepMetricsRow]) -> None:
         """Show the status of ``view``, the legend of ``layer`` (a key of ``view.layers``) and ``history``."""
+        self.autonomous_banner.visible = view.mode == "autonomous" and not (view.finished or view.emergency_stopped)
         line = f"**Step {view.step}**" + (" (live)" if view.step == view.newest_step else f" of {view.newest_step}")
         self.status.content = f"{line}  \n{view.status}" if view.status else line
         values = view.layers[layer]
@@ -71,10 +87,9 @@ class StatusPanel:
         if legend is not self._legend_shown:  # cached images are shared: identity means unchanged
             self.legend.image = legend
             self._legend_shown = legend
-        prior = (" **Prior:** no observation has entered the map yet, so it shows what the SBHM assumes "
-                 "before seeing anything (no structure).") if view.prior else ""
-        self.layer_info.content = (f"**{style.label}.** {style.info}  \nThis step: {float(np.min(values)):.3g} to "
-                                   f"{float(np.max(values)):.3g}.{prior}")
+        prior = " <b>Before the first camera frame:</b> the map assumes no structure yet." if view.prior else ""
+        self.layer_info.content = (f'<div style="font-size:0.8em;line-height:1.2">{html.escape(style.info)} This '
+                                   f"step: {float(np.min(values)):.3g} to {float(np.max(values)):.3g}.{prior}</div>")
         steps = sorted(history)
         rows = [history[s] for s in steps]
         self.metrics.data = (np.array(steps, dtype=np.float64),
@@ -84,15 +99,36 @@ class StatusPanel:
         self.discs.content = ("Attached discs left, per step: " + ", ".join(discs)) if discs else ""
 
     def show_progress(self, stage: str | None, elapsed_s: float, fraction: float | None = None) -> None:
-        """The stage running and for how long (None: nothing running: hidden). ``fraction`` in [0, 1] fills
-        the bar (a retraction's load steps); without it the bar is full and animated."""
+        """For how long the stage running has run (None: nothing running: hidden; the status line above names
+        the stage). ``fraction`` in [0, 1] fills the bar (a retraction's load steps); without it the bar is
+        full and animated."""
         if stage is None:
             self.stage.visible = self.progress.visible = False
             return
-        done = "" if fraction is None else f", {100 * fraction:.0f} %"
-        self.stage.content = f"_{stage}_ ({elapsed_s:.1f} s{done})"
+        done = "" if fraction is None else f", {100 * fraction:.0f} % done"
+        self.stage.content = f"_{elapsed_s:.1f} s so far{done}_"
         self.progress.value = 100.0 if fraction is None else float(np.clip(100 * fraction, 0, 100))  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
         self.stage.visible = self.progress.visible = True
+
+
+class SummaryPanel:
+    """The end-of-run summary, first in the control panel once the run has finished: steps, discs, time,
+    decisions, and a button that downloads the run's record (see :mod:`~bro_console.console.run_summary`).
+
+    Args:
+        server: the viser server (every browser sees the summary; the caller decides who may download).
+    """
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        with server.gui.add_folder("Run summary", order=-990, visible=False) as self.folder:
+            self.text = server.gui.add_markdown("")
+            self.download = server.gui.add_button("Download the run's record", icon=viser.Icon.DOWNLOAD,
+                                                  hint="Every step of this run as one JSON file (operators only).")
+
+    def show(self, text: str) -> None:
+        """Show the summary ``text`` (markdown)."""
+        self.text.content = text
+        self.folder.visible = True
 
 
 class CameraPanel:
@@ -107,6 +143,7 @@ class CameraPanel:
             self.caption = server.gui.add_markdown("No frame yet: the first comes with the first observation.")
         with self.panel.add_tab("Depth", viser.Icon.RULER_MEASURE):
             self.depth = server.gui.add_image(blank, format="jpeg", jpeg_quality=85)
+            server.gui.add_markdown("Depth: blue near, red far, black no return.")
         self.shown = 0
 
     def show(self, rgb: np.ndarray, depth: np.ndarray, caption: str) -> None:
@@ -120,10 +157,16 @@ class CameraPanel:
 
 class ArmPanel:
     """The arm's state, colour-coded like the dVRK console: joints against their limits, tool tip in mm,
-    jaw, operating state and the last fault."""
+    jaw, operating state and the last fault.
 
-    def __init__(self, server: viser.ViserServer) -> None:
-        self.panel = server.gui.add_panel()
+    Args:
+        server: the viser server.
+        panel: the window whose tabs "Arm" and "Registration" are added (the legend's: at 1600 x 1000 a third
+            window in the left column left the legend too little height to be read without scrolling).
+    """
+
+    def __init__(self, server: viser.ViserServer, *, panel: viser.PanelHandle) -> None:
+        self.panel = panel
         with self.panel.add_tab("Arm", viser.Icon.ROBOT):
             self.table = server.gui.add_html("<i>No reading yet.</i>")
         with self.panel.add_tab("Registration", viser.Icon.TARGET):
@@ -176,10 +219,9 @@ def arm_html(r: ArmReadout) -> str:
             f'<table style="width:100%">{"".join(rows)}</table></div>')
 
 
-def dock_left_column(camera: CameraPanel, arm: ArmPanel, status: StatusPanel, width_px: float = 340.0) -> None:
-    """Dock the camera, arm and legend panels as one column left of the 3D view, in that order."""
+def dock_left_column(camera: CameraPanel, status: StatusPanel, width_px: float = 340.0) -> None:
+    """Dock the camera window and the legend's (with the arm's tabs) as one column left of the 3D view."""
     camera.panel.dock_left()
-    arm.panel.dock_below(camera.panel)
-    status.panel.dock_below(arm.panel)
-    for panel in (camera.panel, arm.panel, status.panel):
+    status.panel.dock_below(camera.panel)
+    for panel in (camera.panel, status.panel):
         panel.set_width(width_px)

@@ -45,6 +45,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import functools
+import gzip
 import hashlib
 import http
 import ipaddress
@@ -67,7 +68,7 @@ from websockets.asyncio.server import ServerConnection
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
-from bro_console.console import login_page
+from bro_console.console import login_page, shortcuts
 from bro_console.console.access import LINES, LOG, RateLimitedLog, Session, SessionRegistry, TokenBucket
 
 
@@ -155,13 +156,14 @@ def _viser_script_hashes() -> tuple[str, ...]:
 def page_policy(host: str) -> str:
     """The Content-Security-Policy of viser's page, as served to ``host`` (the request's Host header).
 
-    Scripts: viser's bootstrap by hash, and what it loads (``'strict-dynamic'``); no inline event handlers,
+    Scripts: viser's bootstrap and the console's keyboard shortcuts (:mod:`~bro_console.console.shortcuts`)
+    by hash, and what the bootstrap loads (``'strict-dynamic'``); no inline event handlers,
     so HTML rendered by viser cannot run script. Network: only this origin (``data:``/``blob:`` are
     in-page resources viser fetches, e.g. its WebAssembly decoders).
     """
     return "; ".join((
         "default-src 'none'",
-        f"script-src {' '.join(_viser_script_hashes())} 'strict-dynamic' 'wasm-unsafe-eval'",
+        f"script-src {' '.join(_viser_script_hashes())} {shortcuts.SCRIPT_HASH} 'strict-dynamic' 'wasm-unsafe-eval'",
         "worker-src 'self' blob: data:",
         "style-src 'self' 'unsafe-inline'",
         "img-src 'self' data: blob:",
@@ -440,6 +442,8 @@ class WebGuard:
             return _response(http.HTTPStatus.NOT_FOUND, "not found\n")
         response = original(connection, request)
         if response is not None:
+            if page and response.status_code == http.HTTPStatus.OK:
+                response = _with_shortcuts(response)
             _secure(response.headers, page_policy(host) if page else LOGIN_POLICY)
         return response
 
@@ -550,6 +554,25 @@ class WebGuard:
         self.events.append((kind, detail))
         LINES.warning("refused (%s %d): %s", kind, status.value, detail)
         return _response(status, f"{status.phrase}\n", policy=policy)
+
+
+def _with_shortcuts(response: Response) -> Response:
+    """viser's page ``response`` with the console's keyboard shortcuts in it (same encoding, new length)."""
+    gzipped = response.headers.get("Content-Encoding", "identity") == "gzip"
+    body = _page_with_shortcuts(bytes(response.body), gzipped)
+    headers = Headers(response.headers)
+    del headers["Content-Length"]  # websockets' Headers add a value on assignment: replace it
+    headers["Content-Length"] = str(len(body))
+    return Response(response.status_code, response.reason_phrase, headers, body)
+
+
+@functools.lru_cache(maxsize=2)
+def _page_with_shortcuts(body: bytes, gzipped: bool) -> bytes:
+    """``body`` (viser's page, gzip-compressed or not) with :data:`shortcuts.SCRIPT` in its head; viser serves
+    the same cached bytes each time, so this runs once per encoding."""
+    if not gzipped:
+        return shortcuts.with_shortcuts(body)
+    return gzip.compress(shortcuts.with_shortcuts(gzip.decompress(body)))
 
 
 def _without(query: list[tuple[str, str]], names: tuple[str, ...]) -> str:

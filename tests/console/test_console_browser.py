@@ -16,9 +16,10 @@ from bro_console.console.demo_view import demo_view
 from bro_console.console.layers import colorize, layer_style
 from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
+from bro_console.console.wording import point_words
 
 pytest.importorskip("playwright")
-VIEWPORT = {"width": 1100, "height": 720}
+VIEWPORT = {"width": 1600, "height": 1000}  # what the console is laid out for (README: the layout at 1600 x 1000)
 LOAD_TIMEOUT_MS = 90_000  # a page load of viser under software WebGL on a busy 2-core machine
 
 
@@ -149,7 +150,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     on_top = view.query_points[target] + [0.0, 0.0, 0.012]  # the box's top face above the query point
     x, y = _screen_point(app, client_id, on_top, page)
     page.mouse.click(x, y)  # the default mode inspects: the inspector shows the point, nothing is sent
-    visible_text(page, "(query point #")
+    visible_text(page, point_words(view.query_points[target]))
     page.get_by_role("combobox", name="Clicking the tissue").click()
     page.get_by_role("option", name="moves q* (retraction)").click()
     wait_until(lambda: app.operator_panel(client_id).click_mode.value == "moves q* (retraction)",
@@ -160,7 +161,7 @@ def test_console_click_on_surface_picks_query_point(console, operator) -> None:
     assert (pick.client_id, pick.gate, pick.edit, pick.proposal_id) == (client_id, "retraction", True, view.proposal_id)
     picked = view.query_points[pick.index]
     assert np.hypot(*(picked - view.query_points[target])[:2]) <= 0.0051  # the point or a grid neighbour
-    visible_text(page, f"query point #{pick.index}")
+    visible_text(page, point_words(view.query_points[pick.index]))
     page.get_by_role("combobox", name="Clicking the tissue").click()
     page.get_by_role("option", name="inspects a point").click()
 
@@ -281,7 +282,8 @@ def test_incision_candidates_are_visible_with_the_default_settings(console, oper
         visible_text(page, "no candidates")
         image = wait_drawn(lambda: screenshot(page), lambda image: distinct_colours(_scene_region(image)) > 200,
                            "the incision gate drawn without candidates")
-        assert _magenta(image).sum() == 0  # no candidates: the colour is nowhere
+        left = int(page.locator("canvas").first.bounding_box()["x"])  # the legend's magenta glyph is left of it
+        assert _magenta(image[:, left:]).sum() == 0  # no candidates: the colour is nowhere in the view
 
         def hits(image: np.ndarray) -> int:
             found = 0

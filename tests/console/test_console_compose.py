@@ -81,7 +81,7 @@ def test_compose_numbers_the_live_step_as_replay_does_and_shows_each_gate(tmp_pa
         last = runner.last_record()
         live = compose(runner.snapshot(), runner.session, last, None, around)
         assert (live.step, live.metrics_step, live.auprc) == (2, 1, last.metrics.auprc)
-        assert live.status.split("  \n")[0] == "step 2: idle"
+        assert live.status.split("  \n")[0] == "step 2: ready for the next step"
         stored = stored_view(runner.stored_step(0), runner.session, around, live_step=2, acquisition="ei")
         replayed = stored_step_view(store.step(loop.session_id, 0), loop.query_points, runner.scene, "ei", 2)
         assert (stored.step, stored.metrics_step) == (replayed.step, replayed.metrics_step) == (0, 0)

@@ -118,7 +118,7 @@ def test_the_legend_names_every_glyph_and_shows_the_colour_bar(exported):
     colours = {entry: tuple(int(c) for c in nodes[f"{LEGEND_ROOT}/{entry}/glyph"]["props"]["colors"][:3])
                for entry in ("incision_candidates", "observed_cloud")}
     assert colours == {"incision_candidates": (255, 0, 255), "observed_cloud": (110, 110, 110)}
-    assert "q*" in LEGEND_TEXT["acquisition_point"] and "0..1" in LEGEND_TEXT["heat_map"]
+    assert "q*" in LEGEND_TEXT["acquisition_point"] and "0 to 1" in LEGEND_TEXT["heat_map"]
     assert nodes[f"{LEGEND_ROOT}/heat_map/glyph"]["type"] == "ImageMessage"
 
 

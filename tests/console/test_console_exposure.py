@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
-from bro_console.console.camera_image import camera_panel_images, project
+from bro_console.console.camera_image import PlanOverlay, camera_panel_images, project
 from bro_console.console.exposure_note import exposure_note
 from bro_console.console.palette import MISSED_ORANGE
 from bro_console.core.exposure import ExposurePolicy
@@ -52,7 +52,7 @@ def test_the_camera_image_marks_the_missed_q_star_with_an_orange_cross():
     pose[:3, 3] = [0.0, 0.0, -0.3]  # the camera 30 cm in front of the plane z = 0, looking along +z
     frame = RGBDFrame(np.full((240, 320), 0.3, np.float32), np.zeros((240, 320, 3), np.uint8), k, pose)
     missed = np.array([0.01, 0.02, 0.0])
-    rgb, _ = camera_panel_images(frame, missed_q_star=missed, min_width=320)
+    rgb, _ = camera_panel_images(frame, plan=PlanOverlay(missed_q_star=missed), min_width=320)
     orange = np.all(rgb == MISSED_ORANGE, axis=-1)
     v, u = np.nonzero(orange)
     uv, inside = project(frame, missed[None])

@@ -101,7 +101,7 @@ def test_a_decision_sent_within_the_dwell_is_refused_and_approve_counts_down(tmp
         assert refused.command.decision.on_screen.on_screen_s < 5.0
         assert loop.pending()[0] == "retraction" and loop.driver.last_motion() is None  # nothing moved
         approve = page.get_by_role("button", name="Approve")
-        assert visible(page.get_by_role("button", name=re.compile(r"^Approve \(\d\)$")), "Approve counting down")
+        assert visible(page.get_by_role("button", name=re.compile(r"^Approve \(A\) \d s$")), "Approve counting down")
         assert approve.is_disabled()
         approve.click()  # Playwright waits until it is enabled: after the count
         wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")

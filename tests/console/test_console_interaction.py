@@ -19,6 +19,7 @@ from test_console_loop import TIMEOUT_MS, _caught_up, _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.console import operator_commands as oc
+from bro_console.console.wording import point_words
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.shared_state import Decide, ResetStop, Resume, SetMode
 from bro_console.loop.simulation import simulated_loop
@@ -85,7 +86,7 @@ def test_inspect_changes_nothing_edit_mode_overrides_and_revert_restores(tmp_pat
         other = (planned.q_star_index + len(loop.query_points) // 2) % len(loop.query_points)
         applied = len(loop.command_log())
         controller.console.pick(_tab(controller), other)  # an inspect click (the default mode), handled here
-        visible_text(page, f"query point #{other}")  # the inspector shows it
+        visible_text(page, point_words(loop.query_points[other]))  # the inspector shows it
         assert loop.pending()[1] is planned and len(loop.command_log()) == applied  # ... and nothing else changed
         _move_q_star(page, controller, other)
         page.get_by_role("button", name="Revert to planner").click()

@@ -145,10 +145,11 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         # The click is acknowledged in the panel at once, then the plan being executed is shown.
         visible_text(page, re.compile("sent to the loop|Executing"))
         acknowledged_after_s = time.monotonic() - clicked
-        # The first stage's line (planning the path, then retracting), with its elapsed time.
-        visible_text(page, re.compile(r"(planning the arm's path|retracting the tissue) \(\d+\.\d s"))
+        # The first stage on the status line (planning the path, then retracting), its elapsed time below.
+        visible_text(page, re.compile(r"step \d+: (planning the arm's path|retracting the tissue)"))
+        visible_text(page, re.compile(r"\d+\.\d s so far"))
         seen_after_s = time.monotonic() - clicked
-        visible_text(page, re.compile(r"retracting the tissue \(\d+\.\d s, \d+ %"))
+        visible_text(page, re.compile(r"\d+\.\d s so far, \d+ % done"))
         wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         # Some frame was drawn while the loop was still retracting and the solver had load steps to go.
         during = [fraction for state, fraction in drawn if state == "retracting" and fraction is not None

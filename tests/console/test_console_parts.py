@@ -236,9 +236,10 @@ def test_console_operator_panel_follows_the_view() -> None:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         host = type("GuiHost", (), {"gui": server.gui, "client_id": 5})()  # what the panels use of a client
-        panel = OperatorPanel(host, emit=emitted.append, view=view, history={2: view.layers}, min_dwell_s=0.0)
         display = DisplayPanel(host, callbacks=DisplayCallbacks(print, print, print, print, print), view=view,
                                layer=vs.POSTERIOR_MEAN)
+        panel = OperatorPanel(host, emit=emitted.append, view=view, history={2: view.layers}, review=display.review,
+                              min_dwell_s=0.0)
         assert not panel.approve.disabled and not panel.plane_angle.disabled
         assert display.step.value == 2 and display.step.max == 3 and not display.next.disabled
         assert "Retraction" in panel.proposal.content and emitted == []  # syncing the view emits nothing
@@ -246,10 +247,12 @@ def test_console_operator_panel_follows_the_view() -> None:
         panel.show(stored)
         display.show(stored, vs.POSTERIOR_STD, live=False)
         assert panel.approve.disabled and panel.skip.disabled and panel.plane_angle.disabled
-        assert panel.mode.value == "autonomous" and display.layer.value.startswith("Std of p(attached)")
+        assert panel.mode.value == "autonomous" and display.layer.value == layer_style(vs.POSTERIOR_STD).label
         assert "stored step 1" in display.where.content and display.live.visible
         assert "Nothing waiting" in panel.proposal.content and emitted == []
         panel.inspect(17)
-        assert "query point #17" in panel.inspector.content and "| 2 |" in panel.inspector.content
+        x, y = view.query_points[17, :2] * 1000.0
+        assert f"Point at ({x:.1f}, {y:.1f}) mm" in panel.inspector.content and "| 2 |" in panel.inspector.content
+        assert "query point" not in panel.inspector.content and "#17" not in panel.inspector.content
     finally:
         server.stop()

@@ -50,8 +50,8 @@ const text = document.body.innerText;
 const tag = text.match(/Proposal (\d+), revision (\d+)/);
 const stored = text.match(/Viewing stored step (\d+): back to live - Nothing/);  // the panel's banner
 const named = (name) => [...document.querySelectorAll("button")].filter(
-    (b) => shown(b) && (name === "Approve" ? /^Approve( \(\d+\))?$/.test(b.innerText.trim())
-                                          : b.innerText.trim() === name))[0] || null;
+    (b) => shown(b) && (name === "Approve" ? /^Approve \(A\)( \d+ s)?$/.test(b.innerText.trim())
+                        : name === "Skip" ? b.innerText.trim() === "Skip (S)" : b.innerText.trim() === name))[0] || null;
 """
 
 CLICK = "(name) => {" + _PAGE_STATE + """
