@@ -32,8 +32,8 @@ def stored_notice(step: int, live_step: int) -> tuple[str, str]:
     """(title, body) of the notice a tab shows while it looks at stored step ``step``: at the top of its panel
     and over its 3D view."""
     return (f"Viewing stored step {step}: back to live",
-            f"Nothing here is live (step {live_step} is). Approve, Skip and edits are off in this tab until "
-            "Back to live, at the top of the panel.")
+            f"Nothing here is live but the camera image (step {live_step} is live; the record keeps no camera "
+            "images). Approve, Skip and edits are off in this tab until Back to live, at the top of the panel.")
 
 
 @dataclass

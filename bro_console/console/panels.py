@@ -323,7 +323,9 @@ class OperatorPanel:
                 angle, offset = _plane_fields(view.retraction_plane)
                 self.plane_angle.value = angle  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
                 self.plane_offset.value = offset  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-        if not (view.pending_gate is not None and view.proposal_id == self._decided):
+        if self._stored_step is not None:
+            self.proposal.content = stored_proposal_text(self._stored_step, view)
+        elif not (view.pending_gate is not None and view.proposal_id == self._decided):
             self.proposal.content = proposal_text(view)  # (a decision not yet taken keeps its acknowledgement)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
@@ -333,6 +335,8 @@ class OperatorPanel:
         with self._lock:
             self._stored_step, self._drawn = step, None
             self._sync_decisions()
+            if self._view is not None:
+                self.proposal.content = stored_proposal_text(step, self._view)
 
     def show_live(self) -> None:
         """This tab shows the live view again: its proposal counts as drawn now (the dwell starts again)."""
@@ -340,6 +344,7 @@ class OperatorPanel:
             self._stored_step = None
             if self._view is not None:
                 self._note_drawn(self._view)
+                self.proposal.content = proposal_text(self._view)
             self._sync_decisions()
 
     def on_screen(self) -> OnScreen:
@@ -449,6 +454,15 @@ def _point_mm(view: ConsoleView, index: int | None) -> str:
 
 def _mm(point: np.ndarray) -> str:
     return f"({point[0] * 1000:.1f}, {point[1] * 1000:.1f}) mm"
+
+
+def stored_proposal_text(step: int, live: ConsoleView) -> str:
+    """The proposal panel of a tab that shows stored step ``step``: not the live proposal (the 3D view
+    beside it is the stored step's), only that one is waiting and how to get to it."""
+    waiting = (f"live step {live.step}'s {live.pending_gate} proposal is waiting" if live.pending_gate is not None
+               else f"live step {live.step} has nothing waiting for approval")
+    return (f"**Viewing stored step {step}**, not the live proposal: {waiting}. Press **Back to live** to "
+            "see it and decide.")
 
 
 def proposal_text(view: ConsoleView) -> str:

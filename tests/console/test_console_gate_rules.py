@@ -63,6 +63,9 @@ def test_a_stepped_back_tab_cannot_decide_and_a_forged_decision_is_refused(tmp_p
         wait_until(lambda: visible_count(page, banner) >= 2, what="the banner over the 3D view too")  # two places
         wait_until(lambda: approve.is_disabled() and skip.is_disabled(), what="Approve and Skip disabled")
         assert page.get_by_label("Plane offset (mm)").is_disabled()
+        # The proposal panel does not describe the live proposal beside the stored step's 3D view.
+        visible_text(page, "not the live proposal: live step 1's retraction proposal is waiting")
+        assert visible_count(page, "Approve will grasp") == 0
         # A decision sent anyway (as if the disabled button had been pressed), with what the panel had drawn.
         controller.on_command(oc.Approve(tab, loop.step_index, gate="retraction", proposal_id=_pid(loop)))
         visible_text(page, "this tab shows stored step 0")
@@ -72,6 +75,7 @@ def test_a_stepped_back_tab_cannot_decide_and_a_forged_decision_is_refused(tmp_p
         page.get_by_role("button", name="Back to live").click()
         wait_until(lambda: console.showing_stored(tab) is None, what="the tab back to live")
         wait_until(lambda: visible_count(page, banner) == 0, what="the banner and the overlay gone")
+        visible_text(page, "Approve will grasp")  # the live proposal's text again
         approve.click()  # enabled once the live proposal has been on screen for the dwell
         wait_until(lambda: loop.pending()[0] == "incision", what="step 1's incision gate")
         approve.click()

@@ -289,3 +289,14 @@ def test_demo_html_opened_from_disk_says_how_to_open_it() -> None:
     assert "</b>, 1 step." in launcher("ellipsoid", 1)
     assert 'id="from-disk" hidden' in page and 'location.protocol === "file:"' in page
     assert "python3 -m http.server 8000" in page and "http://localhost:8000/demo.html" in page
+
+
+def test_the_stored_step_notice_says_what_stays_live() -> None:
+    """A stepped-back tab shows the stored step everywhere but the camera panel (the record keeps no camera
+    image): its notice says so instead of claiming that nothing is live."""
+    from bro_console.console.display_panel import stored_notice
+
+    title, body = stored_notice(2, 5)
+    assert title == "Viewing stored step 2: back to live"
+    assert body.startswith("Nothing here is live but the camera image (step 5 is live")
+    assert "Approve, Skip and edits are off" in body
