@@ -459,10 +459,11 @@ def _mm(point: np.ndarray) -> str:
 def stored_proposal_text(step: int, live: ConsoleView) -> str:
     """The proposal panel of a tab that shows stored step ``step``: not the live proposal (the 3D view
     beside it is the stored step's), only that one is waiting and how to get to it."""
-    waiting = (f"live step {live.step}'s {live.pending_gate} proposal is waiting" if live.pending_gate is not None
-               else f"live step {live.step} has nothing waiting for approval")
-    return (f"**Viewing stored step {step}**, not the live proposal: {waiting}. Press **Back to live** to "
-            "see it and decide.")
+    if live.pending_gate is None:
+        return (f"**Viewing stored step {step}**, not the live proposal: live step {live.step} has nothing "
+                "waiting for approval. **Back to live** shows the live step.")
+    return (f"**Viewing stored step {step}**, not the live proposal: live step {live.step}'s {live.pending_gate} "
+            "proposal is waiting. Press **Back to live** to see it and decide.")
 
 
 def proposal_text(view: ConsoleView) -> str:
