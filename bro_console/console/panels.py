@@ -323,10 +323,7 @@ class OperatorPanel:
                 angle, offset = _plane_fields(view.retraction_plane)
                 self.plane_angle.value = angle  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
                 self.plane_offset.value = offset  # type: ignore[misc]  # viser's value setter; mypy reads it as read-only
-        if self._stored_step is not None:
-            self.proposal.content = stored_proposal_text(self._stored_step, view)
-        elif not (view.pending_gate is not None and view.proposal_id == self._decided):
-            self.proposal.content = proposal_text(view)  # (a decision not yet taken keeps its acknowledgement)
+        self._show_proposal_text(keep_acknowledgement=True)
         if self._inspected is not None and self._inspected < view.n_query_points:
             self.inspect(self._inspected)
 
@@ -335,8 +332,7 @@ class OperatorPanel:
         with self._lock:
             self._stored_step, self._drawn = step, None
             self._sync_decisions()
-            if self._view is not None:
-                self.proposal.content = stored_proposal_text(step, self._view)
+            self._show_proposal_text()
 
     def show_live(self) -> None:
         """This tab shows the live view again: its proposal counts as drawn now (the dwell starts again)."""
@@ -344,8 +340,19 @@ class OperatorPanel:
             self._stored_step = None
             if self._view is not None:
                 self._note_drawn(self._view)
-                self.proposal.content = proposal_text(self._view)
+            self._show_proposal_text()
             self._sync_decisions()
+
+    def _show_proposal_text(self, keep_acknowledgement: bool = False) -> None:
+        """The proposal panel's text: the live proposal's, or what waits while a stored step is shown.
+        ``keep_acknowledgement``: a decision sent but not yet taken keeps its "sent to the loop" line."""
+        view = self._view
+        if view is None:
+            return
+        if self._stored_step is not None:
+            self.proposal.content = stored_proposal_text(self._stored_step, view)
+        elif not (keep_acknowledgement and view.pending_gate is not None and view.proposal_id == self._decided):
+            self.proposal.content = proposal_text(view)
 
     def on_screen(self) -> OnScreen:
         """What this tab shows now, as the console stamps it on a decision: the live proposal its panel drew
