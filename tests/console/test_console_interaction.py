@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import math
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import TIMEOUT_MS, _caught_up, _operated, _pid
+from test_console_loop import TIMEOUT_MS, _caught_up, _loop_with_a_slow_arm, _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.console import operator_commands as oc
@@ -208,11 +207,12 @@ def test_after_e_stop_nothing_moves_until_reset_and_resume(tmp_path, tiny_scene,
 
 
 def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untrained_ensemble, browser):
+    """The box scene, the arm held still after the first load step until the star has been seen at the
+    executed q* (a retraction slow enough to watch on any machine), then checked at every poll to the release."""
     store = SessionStore(tmp_path / "s.db")
-    scene = tmp_path / "slow_box.toml"  # the box preset with many load steps: a retraction slow enough to watch
-    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text().replace("load_steps = 10",
-                                                                                             "load_steps = 60"))
-    loop = simulated_loop(str(scene), 4, _settings(), store=store, classifier=untrained_ensemble)
+    go_on = threading.Event()
+    loop = _loop_with_a_slow_arm("box", 4, _settings(), store, untrained_ensemble, from_retraction=1,
+                                 released=go_on.is_set)
     with _operated(loop, store, browser) as (page, controller):
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         planned = loop.pending()[1]
@@ -220,12 +220,16 @@ def test_during_the_motion_the_star_is_at_the_executed_q_star(tmp_path, untraine
         target = int(under[len(under) // 3]) if int(under[len(under) // 3]) != planned.q_star_index else int(under[0])
         _move_q_star(page, controller, target)
         page.get_by_role("button", name="Approve").click()
-        wait_until(lambda: loop.state == "retracting", what="the motion")
-        visible_text(page, "Executing")
-        assert controller.live_view().acquisition_index == target, (loop.command_log(), planned.q_star_index)
-        # From the approval to the release the star marks the executed q*, never the planner's.
-        wait_until(lambda: np.allclose(controller.console.scene.handles.star.position[:2], loop.query_points[target, :2],
-                                  atol=1e-6), what="the star at the executed q*")
+        try:
+            assert loop.driver.waiting_mid_motion.wait(90), "the arm never reached its first load step"
+            assert loop.state == "retracting"
+            visible_text(page, "Executing")
+            assert controller.live_view().acquisition_index == target, (loop.command_log(), planned.q_star_index)
+            # From the approval to the release the star marks the executed q*, never the planner's.
+            wait_until(lambda: np.allclose(controller.console.scene.handles.star.position[:2],
+                                           loop.query_points[target, :2], atol=1e-6), what="the star at the executed q*")
+        finally:
+            go_on.set()
 
         def released() -> bool:
             assert np.allclose(controller.console.scene.handles.star.position[:2], loop.query_points[target, :2],

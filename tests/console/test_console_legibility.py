@@ -4,12 +4,12 @@ panel, per-tab step-through, and progress while a retraction is solved (issue 13
 from __future__ import annotations
 
 import re
+import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_console_loop import _caught_up, _operated, _pid, _serving
+from test_console_loop import _caught_up, _loop_with_a_slow_arm, _operated, _pid, _serving
 from waits import visible_count, visible_text, wait_until
 
 from bro_console.loop.gates import Decision
@@ -111,13 +111,15 @@ def test_a_tab_stepping_back_leaves_the_other_tabs_live(tmp_path, tiny_scene, un
 
 
 def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp_path, untrained_ensemble, browser):
-    """The box scene with 60 load steps: after Approve the status shows the stage with its elapsed time
-    while the solver runs, and the tissue on screen moves before the solve has finished."""
+    """The box scene: after Approve the status shows the stage with its elapsed time and the fraction of
+    load steps settled while the solver runs, and the tissue on screen moves before the solve has finished.
+
+    The arm holds still after the first settled load step until the page has shown "% done" (however fast
+    the machine solves, the line is on screen while the test looks for it), then goes on."""
     store = SessionStore(tmp_path / "s.db")
-    scene = tmp_path / "slow_box.toml"
-    scene.write_text((Path(__file__).parents[2] / "scenes" / "box.toml").read_text()
-                     .replace("load_steps = 10", "load_steps = 60"))
-    loop = simulated_loop(str(scene), 4, _settings(), store=store, classifier=untrained_ensemble)
+    released = threading.Event()
+    loop = _loop_with_a_slow_arm("box", 4, _settings(), store, untrained_ensemble, from_retraction=1,
+                                 released=released.is_set)
     stamps: dict[str, float] = {}
 
     def command_arrives(command) -> None:  # the console hands each command on: the time it arrived
@@ -149,7 +151,11 @@ def test_progress_shows_during_the_solve_and_the_tissue_moves_before_it_ends(tmp
         visible_text(page, re.compile(r"step \d+: (planning the arm's path|retracting the tissue)"))
         visible_text(page, re.compile(r"\d+\.\d s so far"))
         seen_after_s = time.monotonic() - clicked
-        visible_text(page, re.compile(r"\d+\.\d s so far, \d+ % done"))
+        try:
+            assert loop.driver.waiting_mid_motion.wait(90), "the arm never reached its first load step"
+            visible_text(page, re.compile(r"\d+\.\d s so far, \d+ % done"))
+        finally:
+            released.set()
         wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         # Some frame was drawn while the loop was still retracting and the solver had load steps to go.
         during = [fraction for state, fraction in drawn if state == "retracting" and fraction is not None

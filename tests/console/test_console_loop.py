@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -116,15 +117,20 @@ def test_operator_approves_a_step_then_emergency_stops(tmp_path, tiny_scene, unt
 
 
 class _ArmThatWaitsMidRetraction(SimDriver):
-    """The simulated arm, slowed as a real one is: from the second retraction on, it holds still after the
-    first settled load step until an emergency stop arrives (at most a minute). The simulator's own abort
-    check before the next load step then ends the motion, so "an e-stop during the motion" is certain to
-    land during the motion, however slow the machine's clicks are."""
+    """The simulated arm, slowed as a real one is: from retraction ``from_retraction`` on (counted from 1), it
+    holds still after the first settled load step until ``released()`` (by default: until an emergency stop
+    arrives; at most the wait's timeout). With the default the simulator's own abort check before the next load
+    step then ends the motion, so "an e-stop during the motion" is certain to land during the motion, and
+    anything the console shows only mid-motion is certain to be on screen while the test looks for it,
+    however slow or fast the machine is."""
 
-    def __init__(self, sim: SimulatedDissection) -> None:
+    def __init__(self, sim: SimulatedDissection, from_retraction: int = 2,
+                 released: Callable[[], bool] | None = None) -> None:
         super().__init__(sim)
         self.retractions_started = 0
         self.waiting_mid_motion = threading.Event()
+        self._from_retraction = from_retraction
+        self._released = released if released is not None else (lambda: self.stopped)
 
     def execute_retraction(self, trajectory) -> None:
         self.retractions_started += 1
@@ -134,18 +140,19 @@ class _ArmThatWaitsMidRetraction(SimDriver):
         def held(frame: MotionFrame) -> None:
             if listener is not None:
                 listener(frame)
-            if frame.index == 1 and self.retractions_started >= 2:
+            if frame.index == 1 and self.retractions_started >= self._from_retraction:
                 self.waiting_mid_motion.set()
-                wait_until(lambda: self.stopped, what="the emergency stop mid-retraction")
+                wait_until(lambda: self._released() or self.stopped, what="the release of the arm mid-retraction")
 
         super().stream_motion(held)
 
 
-def _loop_with_a_slow_arm(scene: str, seed: int, settings: LoopSettings, store: SessionStore, classifier):
-    """:func:`simulated_loop` with :class:`_ArmThatWaitsMidRetraction` as its driver."""
+def _loop_with_a_slow_arm(scene: str, seed: int, settings: LoopSettings, store: SessionStore, classifier,
+                          **arm: Any):
+    """:func:`simulated_loop` with :class:`_ArmThatWaitsMidRetraction` (given ``arm``'s keywords) as its driver."""
     sim = SimulatedDissection.sample(load_scene_config(scene), seed)
     info = SessionInfo(scene=scene, settings={"scene_seed": seed}, seed=settings.seed, robot_backend="sim")
-    parts = LoopParts(_ArmThatWaitsMidRetraction(sim), sim.query_points, info)
+    parts = LoopParts(_ArmThatWaitsMidRetraction(sim, **arm), sim.query_points, info)
     return build_loop(parts, settings, store=store, classifier=classifier)
 
 

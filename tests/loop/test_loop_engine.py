@@ -159,10 +159,18 @@ def test_emergency_stop_during_retraction(tmp_path, tiny_scene, untrained_ensemb
     loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
     states = []
     loop.subscribe(lambda e: states.append(e.state) if isinstance(e, StateChanged) else None)
+    mid_motion = threading.Event()
+
+    def hold_after_the_first_load_step(frame) -> None:  # the arm waits mid-motion for the stop, on any machine
+        mid_motion.set()
+        wait_until(lambda: loop.emergency_stopped, 60.0, "the emergency stop mid-retraction")
+
+    loop.driver.stream_motion(hold_after_the_first_load_step)
     outcome = {}
     worker = threading.Thread(target=lambda: outcome.setdefault("o", loop.step()))
     worker.start()
-    wait_until(lambda: loop.state == "retracting" or not worker.is_alive(), 60.0, "the retraction", poll_s=0.001)
+    assert mid_motion.wait(60.0), "the retraction never settled a load step"
+    assert loop.state == "retracting"
     loop.emergency_stop()
     worker.join(timeout=30)
     assert outcome["o"].record is None and "emergency" in outcome["o"].reason.lower()
