@@ -117,6 +117,9 @@ def test_console_renders_non_blank_scene(console, operator) -> None:
                         lambda image: _gold(image).sum() > 20 and distinct_colours(image) > 200,
                         "the gold q* star in a drawn scene on the page")
     assert _gold(region).sum() > 20 and distinct_colours(region) > 200
+    # The test browser's script found viser's once-a-second idle redraw and its pixel-ratio setting
+    # (conftest.py's LIGHTER_SOFTWARE_RENDERING): the scene above was drawn all the same.
+    assert page.evaluate("window.__broIdleRedrawsStretched") >= 1 and page.evaluate("window.__broPixelRatioAsked") >= 1
 
 
 def test_console_operator_approves_and_steps(console, operator) -> None:
