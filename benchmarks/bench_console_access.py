@@ -3,7 +3,8 @@
 Each trial starts a simulated dissection loop (the tiny box scene of the tests, an untrained ensemble) behind
 a console, opens the operator URL in headless Chromium, waits for the retraction gate and clicks EMERGENCY
 STOP; the latency is from the browser's pointerdown on the button to ``loop.emergency_stopped`` (and, for
-reference, from Playwright's ``click`` call, which first waits for the button to be stable). With the
+reference, from Playwright's ``click`` call, which first waits for the button to be stable). The press takes
+both of its paths (viser's event loop and the console's E-STOP endpoint); each trial says which came first. With the
 flood (a process of its own, as an attacker's would be), 40 tokenless websocket clients (the console's own
 Origin: the most a web page can do) connect and reconnect every 10 s, and 500 empty login attempts are fired
 at the moment of the click. With ``--register`` (issue 24) the clients are tabs that register: each sends a
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +103,8 @@ def main() -> None:
                           f"{timing.from_pointerdown * 1000:7.1f} ms after the browser's click, "
                           f"{timing.from_server * 1000:6.1f} ms after the press reached the console "
                           f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call); status "
-                          f"{_ms(timing.status_from_pointerdown)} after the click", flush=True)
+                          f"{_ms(timing.status_from_pointerdown)} after the click; first path: {timing.first_path}",
+                          flush=True)
         finally:
             browser.close()
     print()
@@ -121,6 +124,9 @@ def main() -> None:
         if len(seen):
             print(f"E-STOP {label}, browser click -> status shows the stop: median {np.median(seen):.1f} ms, "
                   f"max {seen.max():.1f} ms ({len(seen)} of {len(shown)} seen)")
+        first = Counter(t.first_path for t in timings[flood])
+        print(f"E-STOP {label}, the path that reached the console first: "
+              + ", ".join(f"{path} {count}" for path, count in sorted(first.items())))
     print("flood outcomes (all trials):", ", ".join(f"{k}: {v}" for k, v in sorted(outcomes.items())))
 
 

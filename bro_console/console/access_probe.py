@@ -25,6 +25,7 @@ import websockets
 from websockets.asyncio.client import ClientConnection
 
 from bro_console.console import login_page
+from bro_console.console.estop import Press
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 
@@ -86,7 +87,10 @@ class StopTiming:
     from_server: float
     from_click_call: float
     status_from_pointerdown: float | None = None
-    """From the browser's pointerdown to the page's status line showing the stop (None: not seen in 30 s)."""
+    """From the browser's pointerdown to the page first showing the stop, the E-STOP endpoint's confirmation
+    or viser's status line (None: not seen in 30 s)."""
+    first_path: str = "viser"
+    """Which of the E-STOP's two paths reached the console first: "viser" or "endpoint"."""
 
 
 def _watch_status_script() -> str:
@@ -113,9 +117,12 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
     done = threading.Event()
     line, press, emergency_stop = console._estop, console._estop.press, loop.emergency_stop
 
-    def timed_press(client_id: int) -> None:
+    paths: list[str] = []
+
+    def timed_press(pressed: Press) -> None:
         received.append(time.time())
-        press(client_id)
+        paths.append("endpoint" if pressed.client_id is None else "viser")
+        press(pressed)
 
     def timed_stop() -> None:
         emergency_stop()
@@ -143,7 +150,7 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         page.wait_for_function("() => window.statusAt !== null", timeout=30_000)
     status_at = page.evaluate("window.statusAt")
     return StopTiming(stopped[0] - pressed_at, stopped[0] - received[0], stopped[0] - t0,
-                      None if status_at is None else status_at / 1000.0 - pressed_at)
+                      None if status_at is None else status_at / 1000.0 - pressed_at, paths[0])
 
 
 def http_get(port: int, path: str, headers: dict[str, str] | None = None,

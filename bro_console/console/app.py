@@ -36,7 +36,8 @@ import viser
 
 from bro_console.console import operator_commands as oc
 from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
-from bro_console.console.estop import EmergencyStopLine
+from bro_console.console.estop import STOPPED_STATUS, EmergencyStopLine, Press
+from bro_console.console.stop_endpoint import StopEndpoint
 from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard, control_id
 from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel, stored_notice
 from bro_console.console.geometry import Viewpoint
@@ -47,10 +48,6 @@ from bro_console.console.status_panels import (ArmPanel, CameraPanel, StatusPane
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 from bro_console.console.rules import MIN_DWELL_S
 from bro_console.loop.gates import OnScreen
-
-
-STOPPED_STATUS = "EMERGENCY STOP - the arm is halted"
-"""What every tab's status line says once the loop has stopped (the controller's status says the same)."""
 
 
 class ShareTunnelDisabledError(RuntimeError):
@@ -108,6 +105,9 @@ class Console:
         self.arm = ArmPanel(self.server, panel=self.status.panel)
         dock_left_column(self.camera, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
+        self.stop_endpoint = StopEndpoint(self.guard, host=host, console_port=self.server.get_port(),
+                                          press=self._endpoint_press)
+        self.guard.stop_port = self.stop_endpoint.port
         self.gate = AccessGate(self.server, self.guard, on_operator=self._add_operator, on_viewer=self._add_viewer,
                                on_leave=self._remove_client)
         self.scene.on_pick(self.pick)
@@ -275,6 +275,7 @@ class Console:
     def stop(self) -> None:
         """Close the server (every browser disconnects)."""
         self.guard.stop()
+        self.stop_endpoint.stop()
         self._estop.close()
         self.server.stop()
 
@@ -361,7 +362,7 @@ class Console:
         # The E-STOP skips viser's worker pool: an async callback runs on the event loop and only hands
         # the press to the E-STOP line's own thread (the panel's own pool callback is dropped in _emit).
         async def emergency_stop(_event: viser.GuiEvent) -> None:
-            self._estop.press(client_id)
+            self._estop.press(Press(client_id))
 
         panel.emergency_stop.on_click(emergency_stop)
 
@@ -379,12 +380,19 @@ class Console:
             return
         self._on_command(dataclasses.replace(command, session=session.label))
 
-    def _emergency_stop(self, client_id: int) -> None:
+    def _emergency_stop(self, press: Press) -> None:
         """On the E-STOP line's thread: stop, whatever the state of the session (stopping is always allowed)."""
         view = self.scene.view  # no lock: a stop must not wait for a redraw
-        session = self.gate.session(client_id)
-        self._on_command(oc.EmergencyStop(client_id, 0 if view is None else view.step,
-                                          session="" if session is None else session.label))
+        label = press.session
+        if not label and press.client_id is not None:
+            session = self.gate.session(press.client_id)
+            label = "" if session is None else session.label
+        self._on_command(oc.EmergencyStop(-1 if press.client_id is None else press.client_id,
+                                          0 if view is None else view.step, session=label))
+
+    def _endpoint_press(self, session: Session, latched: threading.Event) -> None:
+        """A press through the E-STOP endpoint (:mod:`~bro_console.console.stop_endpoint`), on its thread."""
+        self._estop.press(Press(None, session.label, latched))
 
     def _remove_client(self, client: viser.ClientHandle) -> None:
         """A tab left (called by the gate once per tab it built): forget everything kept for it."""

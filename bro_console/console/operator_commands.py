@@ -20,7 +20,8 @@ class OperatorCommand:
     """Base of every operator command.
 
     Attributes:
-        client_id: viser client id of the operator's browser tab.
+        client_id: viser client id of the operator's browser tab (-1: an E-STOP through the console's E-STOP
+            endpoint, which knows the session but not the tab).
         step: the step shown in that tab when the command was issued.
         session: label of the operator session the tab is logged in with (the console stamps it).
     """
@@ -32,7 +33,8 @@ class OperatorCommand:
     @property
     def operator(self) -> str:
         """Who issued it, as stored with a decision: ``console:<session>/tab<client id>``."""
-        return f"console:{self.session}/tab{self.client_id}" if self.session else f"console:{self.client_id}"
+        tab = "estop-endpoint" if self.client_id < 0 else f"tab{self.client_id}"  # the endpoint knows no tab
+        return f"console:{self.session}/{tab}" if self.session else f"console:{tab}"
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,12 @@ field; A and S do nothing while a field, a slider or a menu has the focus (they 
 A viewer's page has no such buttons: its keys do nothing.
 
 Each button shows its key in its label (:attr:`Shortcut.label`), so the shortcut is discoverable.
+
+The same script sends every E-STOP press (a click on the button, or Esc) a second way: ``POST /_bro/estop``
+to the console's E-STOP endpoint (:mod:`~bro_console.console.stop_endpoint`, whose port the page carries in
+``<meta name="bro-estop-port">``), which does not wait for viser's event loop. When the endpoint confirms
+(204: the loop has latched the stop), the page shows :data:`CONFIRMED_TEXT` at once, whatever viser's own
+status line is still waiting behind.
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ import base64
 import hashlib
 import json
 from dataclasses import dataclass
+
+from bro_console.console.estop import STOPPED_STATUS
 
 
 @dataclass(frozen=True)
@@ -65,17 +73,49 @@ _TEMPLATE = """"use strict";
     event.stopPropagation();
     button.click();
   }, true);
+  const stopPort = () => {
+    const meta = document.querySelector('meta[name="bro-estop-port"]');
+    return meta === null ? null : meta.getAttribute("content");
+  };
+  const confirmed = () => {
+    let note = document.getElementById("bro-estop-confirmed");
+    if (note === null) {
+      note = document.createElement("div");
+      note.id = "bro-estop-confirmed";
+      note.setAttribute("role", "alert");
+      note.style.cssText = "position:fixed;top:8px;left:50%%;transform:translateX(-50%%);z-index:2147483647;" +
+        "background:#b00020;color:#fff;font:600 15px sans-serif;padding:8px 14px;border-radius:6px;pointer-events:none";
+      document.body.appendChild(note);
+    }
+    note.textContent = %s;
+    clearTimeout(note.hideTimer);
+    note.hideTimer = setTimeout(() => note.remove(), 8000);
+  };
+  window.addEventListener("click", (event) => {
+    const button = event.target instanceof Element ? event.target.closest("button") : null;
+    const port = stopPort();
+    if (button === null || button.disabled || port === null || !button.textContent.trim().startsWith(%s)) return;
+    const url = new URL("/_bro/estop", window.location.href);
+    url.port = port;
+    fetch(url, {method: "POST", credentials: "include", cache: "no-store", keepalive: true, body: "stop"})
+      .then((answer) => { if (answer.status === 204) confirmed(); }, () => {});
+  }, true);
 })();
 """
 
-SCRIPT = _TEMPLATE % json.dumps([{"key": s.key, "button": s.button, "in_fields": s.in_fields} for s in SHORTCUTS])
+CONFIRMED_TEXT = f"{STOPPED_STATUS} (confirmed by the console)"
+"""What the page shows once the E-STOP endpoint has confirmed a press."""
+
+SCRIPT = _TEMPLATE % (json.dumps([{"key": s.key, "button": s.button, "in_fields": s.in_fields} for s in SHORTCUTS]),
+                      json.dumps(CONFIRMED_TEXT), json.dumps(EMERGENCY_STOP.button))
 """The page script (inline, allowed by :data:`SCRIPT_HASH`)."""
 SCRIPT_HASH = f"'sha256-{base64.b64encode(hashlib.sha256(SCRIPT.encode()).digest()).decode()}'"
 """The CSP source that allows :data:`SCRIPT`."""
 
 
-def with_shortcuts(page: bytes) -> bytes:
-    """viser's page (HTML, UTF-8) with :data:`SCRIPT` as the first element of its ``<head>``.
+def with_shortcuts(page: bytes, stop_port: int | None = None) -> bytes:
+    """viser's page (HTML, UTF-8) with :data:`SCRIPT` as the first element of its ``<head>`` (after the
+    ``<meta name="bro-estop-port">`` naming ``stop_port``, the E-STOP endpoint's port, if there is one).
 
     Raises:
         ValueError: the page has no ``<head>`` (viser's build changed): the console refuses to guess.
@@ -84,4 +124,5 @@ def with_shortcuts(page: bytes) -> bytes:
     if head < 0:
         raise ValueError("viser's page has no <head>: its build changed; cannot add the keyboard shortcuts")
     at = head + len(b"<head>")
-    return page[:at] + b"<script>" + SCRIPT.encode() + b"</script>" + page[at:]
+    meta = b"" if stop_port is None else f'<meta name="bro-estop-port" content="{int(stop_port)}">'.encode()
+    return page[:at] + meta + b"<script>" + SCRIPT.encode() + b"</script>" + page[at:]

@@ -20,8 +20,9 @@ What it enforces (nothing here waits on a browser or uses a worker thread):
 - **Login**: ``/?token=`` (the printed URL) and ``/_bro/session`` (the login page's request, token in a
   header) are rate-limited together (a token bucket); a good token sets an HttpOnly, SameSite=Strict
   cookie and the URL form redirects to ``/``, so the token leaves the address bar.
-- **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin,
-  ``frame-ancestors 'none'``, scripts only viser's own bootstrap by hash); a page load into a frame is
+- **The page**: served with a Content-Security-Policy (``connect-src`` the console's own origin and its
+  E-STOP endpoint, :mod:`~bro_console.console.stop_endpoint`, whose port the page carries in a ``<meta>``;
+  ``frame-ancestors 'none'``; scripts only viser's own bootstrap and the console's page script by hash); a page load into a frame is
   refused; ``?websocket=`` and ``?playbackPath=`` are redirected away before viser's page can read them.
   Which page a request is for is decided by :func:`served_file`, viser's own rule, for every decision: every
   spelling of the page path (``//``, ``/./``, ``/%69ndex.html``, ...) gets the redirect, the frame check and
@@ -153,8 +154,10 @@ def _viser_script_hashes() -> tuple[str, ...]:
     return tuple(f"'sha256-{base64.b64encode(hashlib.sha256(s.encode()).digest()).decode()}'" for s in scripts)
 
 
-def page_policy(host: str) -> str:
-    """The Content-Security-Policy of viser's page, as served to ``host`` (the request's Host header).
+def page_policy(host: str, stop_port: int | None = None) -> str:
+    """The Content-Security-Policy of viser's page, as served to ``host`` (the request's Host header);
+    ``stop_port``: the E-STOP endpoint's port on the same host (:mod:`~bro_console.console.stop_endpoint`),
+    the one other place the page may send to.
 
     Scripts: viser's bootstrap and the console's keyboard shortcuts (:mod:`~bro_console.console.shortcuts`)
     by hash, and what the bootstrap loads (``'strict-dynamic'``); no inline event handlers,
@@ -169,12 +172,20 @@ def page_policy(host: str) -> str:
         "img-src 'self' data: blob:",
         "font-src 'self' data:",
         "media-src 'self' data: blob:",
-        f"connect-src 'self' ws://{host} data: blob:",
+        f"connect-src 'self' ws://{host}{_stop_origin(host, stop_port)} data: blob:",
         "frame-ancestors 'none'",
         "base-uri 'none'",
         "form-action 'none'",
         "object-src 'none'",
     ))
+
+
+def _stop_origin(host: str, stop_port: int | None) -> str:
+    """`` http://<host's name>:<stop_port>`` for the page's ``connect-src`` (empty without an endpoint)."""
+    if stop_port is None:
+        return ""
+    name = host[: host.index("]") + 1] if host.startswith("[") else host.rpartition(":")[0] or host
+    return f" http://{name}:{stop_port}"
 
 
 LOGIN_POLICY = ("default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; img-src 'self'; "
@@ -237,6 +248,8 @@ class WebGuard:
         self._installed = False
         self._stop = threading.Event()
         self.events: deque[tuple[str, str]] = deque(maxlen=500)  # (kind, detail): what was refused, for tests
+        self.stop_port: int | None = None
+        """The E-STOP endpoint's port (:mod:`~bro_console.console.stop_endpoint`), told to the page."""
 
     # ------------------------------------------------------------------ starting viser behind the guard
     def start(self, *, host: str, port: int, label: str) -> viser.ViserServer:
@@ -407,7 +420,7 @@ class WebGuard:
     def _handle(self, connection: ServerConnection, request: Request,
                 original: Callable[[ServerConnection, Request], Response | None] | None) -> Response | None:
         hosts = request.headers.get_all("Host")
-        if len(hosts) != 1 or not self._host_allowed(hosts[0]):
+        if len(hosts) != 1 or not self.host_allowed(hosts[0]):
             return self._refuse(http.HTTPStatus.FORBIDDEN, "host", ascii(hosts[:2]))
         host = hosts[0].lower()
         if request.headers.get("Upgrade", "").lower() == "websocket":
@@ -429,7 +442,7 @@ class WebGuard:
         if page:
             if request.headers.get("Sec-Fetch-Dest", "document") not in ("document", "empty"):
                 return self._refuse(http.HTTPStatus.FORBIDDEN, "frame",
-                                    ascii(request.headers.get("Sec-Fetch-Dest", "")[:20]), policy=page_policy(host))
+                                    ascii(request.headers.get("Sec-Fetch-Dest", "")[:20]), policy=page_policy(host, self.stop_port))
             names = {name for name, _ in query}
             if "token" in names:
                 return self._url_login(query)
@@ -443,8 +456,8 @@ class WebGuard:
         response = original(connection, request)
         if response is not None:
             if page and response.status_code == http.HTTPStatus.OK:
-                response = _with_shortcuts(response)
-            _secure(response.headers, page_policy(host) if page else LOGIN_POLICY)
+                response = _with_shortcuts(response, self.stop_port)
+            _secure(response.headers, page_policy(host, self.stop_port) if page else LOGIN_POLICY)
         return response
 
     def _handshake(self, connection: ServerConnection, request: Request, host: str) -> Response | None:
@@ -493,7 +506,11 @@ class WebGuard:
                     ledger.pop(connection, None)
 
     def _cookie_session(self, request: Request) -> Session | None:
-        for header in request.headers.get_all("Cookie"):
+        return self.session_from_cookies(request.headers.get_all("Cookie"))
+
+    def session_from_cookies(self, headers: Iterable[str]) -> Session | None:
+        """The live operator session named by this console's cookie in ``headers`` (``Cookie`` values)."""
+        for header in headers:
             for part in header.split(";"):
                 name, _, value = part.strip().partition("=")
                 if name == self.cookie_name and value:
@@ -534,7 +551,9 @@ class WebGuard:
         return (f"{self.cookie_name}={secret}; Path=/; HttpOnly; SameSite=Strict; "
                 f"Max-Age={int(self.sessions.ttl_s)}")
 
-    def _host_allowed(self, host: str) -> bool:
+    def host_allowed(self, host: str) -> bool:
+        """``host`` (a Host header, or an origin's host and port) names this console: localhost, the bind name
+        or an IP literal (a name DNS could re-point is refused)."""
         host = host.strip().lower()
         if host.startswith("["):
             name = host[1:host.find("]")] if "]" in host else ""
@@ -556,23 +575,23 @@ class WebGuard:
         return _response(status, f"{status.phrase}\n", policy=policy)
 
 
-def _with_shortcuts(response: Response) -> Response:
-    """viser's page ``response`` with the console's keyboard shortcuts in it (same encoding, new length)."""
+def _with_shortcuts(response: Response, stop_port: int | None) -> Response:
+    """viser's page ``response`` with the console's page script in it (same encoding, new length)."""
     gzipped = response.headers.get("Content-Encoding", "identity") == "gzip"
-    body = _page_with_shortcuts(bytes(response.body), gzipped)
+    body = _page_with_shortcuts(bytes(response.body), gzipped, stop_port)
     headers = Headers(response.headers)
     del headers["Content-Length"]  # websockets' Headers add a value on assignment: replace it
     headers["Content-Length"] = str(len(body))
     return Response(response.status_code, response.reason_phrase, headers, body)
 
 
-@functools.lru_cache(maxsize=2)
-def _page_with_shortcuts(body: bytes, gzipped: bool) -> bytes:
+@functools.lru_cache(maxsize=8)
+def _page_with_shortcuts(body: bytes, gzipped: bool, stop_port: int | None) -> bytes:
     """``body`` (viser's page, gzip-compressed or not) with :data:`shortcuts.SCRIPT` in its head; viser serves
-    the same cached bytes each time, so this runs once per encoding."""
+    the same cached bytes each time, so this runs once per encoding (and E-STOP endpoint)."""
     if not gzipped:
-        return shortcuts.with_shortcuts(body)
-    return gzip.compress(shortcuts.with_shortcuts(gzip.decompress(body)))
+        return shortcuts.with_shortcuts(body, stop_port)
+    return gzip.compress(shortcuts.with_shortcuts(gzip.decompress(body), stop_port))
 
 
 def _without(query: list[tuple[str, str]], names: tuple[str, ...]) -> str:

@@ -79,7 +79,10 @@ def test_http_login_page_headers_and_redirects(console) -> None:
     status, headers, body = http_get(port, "/")
     policy = headers["Content-Security-Policy"]
     assert status == 200 and b"<script" in body
-    assert f"connect-src 'self' ws://127.0.0.1:{port} data: blob:" in policy and "frame-ancestors 'none'" in policy
+    # The page may send to its own origin and to the console's E-STOP endpoint, nowhere else.
+    assert (f"connect-src 'self' ws://127.0.0.1:{port} http://127.0.0.1:{app.stop_endpoint.port} data: blob:"
+            in policy and "frame-ancestors 'none'" in policy)
+    assert f'<meta name="bro-estop-port" content="{app.stop_endpoint.port}">'.encode() in body
     assert "'unsafe-inline'" not in policy.split("script-src")[1].split(";")[0]  # no inline handlers run
     assert headers["X-Frame-Options"] == "DENY" and headers["Cache-Control"] == "no-store"
     # The printed URL: a session cookie that page script cannot read, and the token leaves the address bar.

@@ -8,6 +8,7 @@
   it; a wrong token gets nothing.
 - Under load (40 tokenless websocket clients connecting and idling, 500 empty login attempts): the
   operator's E-STOP still changes the loop's state within 0.5 s of the click.
+- With viser's event loop held (issue 24): the E-STOP still stops the loop, through the E-STOP endpoint.
 """
 
 from __future__ import annotations
@@ -230,4 +231,38 @@ def test_estop_stops_the_loop_under_a_tokenless_flood(browser, tiny_scene, untra
             assert outcomes["login 429"] + outcomes["login error"] >= 488
         finally:
             flood.stop()
+            context.close()
+
+
+def test_estop_reaches_the_loop_while_visers_event_loop_is_held(browser, tiny_scene, untrained_ensemble) -> None:
+    """Issue 24: the E-STOP does not queue behind viser's event loop. A button's ``async`` handler holds that
+    loop (viser runs it inline there, as it would be held by serialising a flood's messages); while it is
+    held, the operator's E-STOP click still stops the loop, through the console's E-STOP endpoint, and the
+    page says the console confirmed it. viser's own path delivers the same press once the loop is free."""
+    from bro_console.console.shortcuts import CONFIRMED_TEXT
+    from waits import visible_text
+
+    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(tiny_scene, 3, settings, classifier=untrained_ensemble)
+    held, release = threading.Event(), threading.Event()
+    with served_loop(loop) as (console, _controller):
+        hold = console.server.gui.add_button("Hold the event loop")
+
+        @hold.on_click
+        async def _(_event) -> None:  # runs on viser's event loop: nothing else is served until it returns
+            held.set()
+            release.wait(60.0)
+
+        context, page = _logged_in(browser, console)
+        try:
+            wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
+            page.get_by_role("button", name="Hold the event loop").click()
+            assert held.wait(60.0), "viser never ran the holding handler"
+            page.get_by_role("button", name="EMERGENCY STOP").click()
+            wait_until(lambda: loop.emergency_stopped, 30.0, "the stop while viser's event loop is held")
+            assert not release.is_set() and console.stop_endpoint.presses == 1  # the endpoint's press, for certain
+            assert loop.driver.stopped and loop.state == "stopped"
+            visible_text(page, CONFIRMED_TEXT, timeout_s=30.0)  # the page heard the console confirm it
+        finally:
+            release.set()
             context.close()

@@ -13,8 +13,8 @@ from bro_console.console.access_probe import demo_console, http_get
 from bro_console.console.shortcuts import with_shortcuts
 from bro_console.console.web_guard import PAGE_FILE, served_file
 
-PAGE = with_shortcuts((Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes())
-"""viser's page as the console serves it (with the keyboard shortcuts' script)."""
+VISER_PAGE = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes()
+"""viser's page as viser ships it (the console serves it with its page script and E-STOP endpoint port in it)."""
 SPELLINGS = ("/", "/index.html", "//", "/./", "/.//index.html", "/%69ndex.html", "/%2e/", "//index.html",
              "/index.html/", "/%5Cindex.html", "/./%2E//index.html", "/%2F")
 
@@ -29,7 +29,7 @@ def console():
 def test_every_spelling_of_the_page_is_the_page_to_viser_and_to_the_guard(console, spelling):
     assert served_file(spelling) == PAGE_FILE
     status, headers, body = http_get(console.port, spelling, {"Accept-Encoding": "identity"})
-    assert (status, body == PAGE) == (200, True)  # viser serves its page for it (no byte diff of a page)...
+    assert (status, body == with_shortcuts(VISER_PAGE, console.guard.stop_port)) == (200, True)  # viser serves its page for it (no byte diff of a page)...
     assert "frame-ancestors 'none'" in headers["Content-Security-Policy"]  # ...and the guard knows it is the page
 
 
@@ -44,7 +44,7 @@ def test_websocket_parameter_is_redirected_away_for_every_spelling(console, spel
 @pytest.mark.parametrize("spelling", SPELLINGS)
 def test_the_page_is_refused_in_a_frame_for_every_spelling(console, spelling):
     status, _, body = http_get(console.port, spelling, {"Sec-Fetch-Dest": "iframe"})
-    assert (status, body == PAGE) == (403, False)
+    assert (status, body == with_shortcuts(VISER_PAGE, console.guard.stop_port)) == (403, False)
 
 
 def test_traversal_is_404_for_both():
