@@ -259,7 +259,7 @@ class ConsoleController:
         if isinstance(command, oc.EmergencyStop):
             self.port.emergency_stop()
             self.console.show_stopped()  # the status line first, ahead of the full redraw
-            self.refresh()
+            self.refresh_soon()  # on the redraw thread: the E-STOP line (and the endpoint's answer) never waits for it
             return
         if isinstance(command, oc.ShowStep):
             self._show_step(command)
