@@ -105,6 +105,7 @@ class Console:
         self.arm = ArmPanel(self.server, panel=self.status.panel)
         dock_left_column(self.camera, self.status)
         self._estop = EmergencyStopLine(self._emergency_stop)
+        self._latched_now: threading.Event | None = None  # the press being carried out, on the E-STOP line
         self.stop_endpoint = StopEndpoint(self.guard, host=host, console_port=self.server.get_port(),
                                           press=self._endpoint_press)
         self.guard.stop_port = self.stop_endpoint.port
@@ -176,7 +177,10 @@ class Console:
         """Put the E-STOP on every tab's status line at once: one small message, flushed and given
         ``alone_s`` to leave in a window of its own before the caller queues the full redraw, so no tab
         waits for the scene to be serialised (or parsed) to see the stop. Called after the loop has
-        stopped; takes no lock (a redraw may hold the console's)."""
+        stopped; takes no lock (a redraw may hold the console's). The E-STOP endpoint's press being carried
+        out is confirmed first (its answer need not wait for viser)."""
+        if self._latched_now is not None:
+            self._latched_now.set()
         view = self.scene.view
         self.status.status.content = f"step {0 if view is None else view.step}: {STOPPED_STATUS}"
         self.server.flush()
@@ -387,8 +391,12 @@ class Console:
         if not label and press.client_id is not None:
             session = self.gate.session(press.client_id)
             label = "" if session is None else session.label
-        self._on_command(oc.EmergencyStop(-1 if press.client_id is None else press.client_id,
-                                          0 if view is None else view.step, session=label))
+        self._latched_now = press.latched  # set by show_stopped, once the loop has latched the stop
+        try:
+            self._on_command(oc.EmergencyStop(-1 if press.client_id is None else press.client_id,
+                                              0 if view is None else view.step, session=label))
+        finally:
+            self._latched_now = None
 
     def _endpoint_press(self, session: Session, latched: threading.Event) -> None:
         """A press through the E-STOP endpoint (:mod:`~bro_console.console.stop_endpoint`), on its thread."""
