@@ -11,7 +11,7 @@ A viewer's page has no such buttons: its keys do nothing.
 
 Each button shows its key in its label (:attr:`Shortcut.label`), so the shortcut is discoverable.
 
-The same script sends every E-STOP press (a click on the button, or Esc) a second way: ``POST /_bro/estop``
+The same script sends every E-STOP press (the pointer going down on the button, or Esc) a second way: ``POST /_bro/estop``
 to the console's E-STOP endpoint (:mod:`~bro_console.console.stop_endpoint`, whose port the page carries in
 ``<meta name="bro-estop-port">``), which does not wait for viser's event loop. When the endpoint confirms
 (204: the loop has latched the stop), the page shows :data:`CONFIRMED_TEXT` at once, whatever viser's own
@@ -91,15 +91,20 @@ _TEMPLATE = """"use strict";
     clearTimeout(note.hideTimer);
     note.hideTimer = setTimeout(() => note.remove(), 8000);
   };
-  window.addEventListener("click", (event) => {
+  let sentAt = -Infinity;
+  const sideStop = (event) => {
     const button = event.target instanceof Element ? event.target.closest("button") : null;
     const port = stopPort();
     if (button === null || button.disabled || port === null || !button.textContent.trim().startsWith(%s)) return;
+    if (event.timeStamp - sentAt < 1000) return;  // the click that follows this press's pointerdown
+    sentAt = event.timeStamp;
     const url = new URL("/_bro/estop", window.location.href);
     url.port = port;
     fetch(url, {method: "POST", credentials: "include", cache: "no-store", keepalive: true, body: "stop"})
       .then((answer) => { if (answer.status === 204) confirmed(); }, () => {});
-  }, true);
+  };
+  window.addEventListener("pointerdown", sideStop, true);  // a stop acts on the press, as a physical one does
+  window.addEventListener("click", sideStop, true);  // Esc, and a click without a pointer
 })();
 """
 
