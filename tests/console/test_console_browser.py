@@ -132,7 +132,11 @@ def test_console_operator_approves_and_steps(console, operator) -> None:
     assert (approve.client_id, approve.step, approve.gate) == (client_id, 2, "retraction")
     assert approve.proposal_id == app.view.proposal_id  # the proposal the operator saw
     page.get_by_role("button", name="EMERGENCY STOP").click()
-    assert _next_command(commands, oc.EmergencyStop).client_id == client_id
+    # The press takes both of its paths (viser's, with the tab, and the E-STOP endpoint's, with the session):
+    # the one that arrives first is the command; presses waiting together are one stop.
+    stop = _next_command(commands, oc.EmergencyStop)
+    (label,) = app.sessions.labels
+    assert stop.client_id in (client_id, -1) and stop.session == label
     page.get_by_role("button", name="Previous step").click()
     assert _next_command(commands, oc.ShowStep).target_step == 1
     page.get_by_role("combobox", name="Mode", exact=True).click()

@@ -128,6 +128,10 @@ def test_typed_offset_is_the_offset_executed(tmp_path, tiny_scene, untrained_ens
         assert pending.offset == pytest.approx(offset_mm / 1000.0, abs=1e-12)
         assert math.degrees(pending.angle) == pytest.approx(angle_deg, abs=1e-9)
         wait_until(lambda: float(field.input_value()) == offset_mm, what="the field showing the planned value")
+        # The field holds what was typed even before the panel is redrawn for the new revision: wait for the
+        # tab's panel to show it (an Approve of the previous revision is refused as stale, rightly).
+        wait_until(lambda: controller.console.on_screen(_tab(controller)).proposal_id == _pid(loop),
+                   what="the tab's panel showing the typed plane's revision")
         page.get_by_role("button", name="Approve").click()
         wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="step 0 in the store")
         a, b, c = store.step(loop.session_id, 0).executed.plane
