@@ -48,6 +48,10 @@ LOCAL_MIN_DIM = 1600
 LOCAL_MAX_PRIOR_VARIANCE = 1.0
 """... when the hinges form a lattice and the prior variance is at most this (its windowed variances err by
 less than 1e-3 there; under the paper's 1e4 by 1e-2 to 1e-1, so "auto" stays exact)."""
+LOCAL_LOOSE_CG_TOL = 1e-3
+"""The local EM's first E-steps solve to this relative residual, later ones to ``LOCAL_CG_PER_CHANGE`` times the
+last xi change, never below ``LocalSettings.cg_tol`` (and the kept posterior always to ``cg_tol``)."""
+LOCAL_CG_PER_CHANGE = 1e-2
 
 
 @dataclass(frozen=True)
@@ -660,7 +664,8 @@ class SBHM:
             return weights
 
         def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
-            iterate = posterior.e_step(weights_at(xi))
+            tolerance = min(LOCAL_LOOSE_CG_TOL, max(settings.cg_tol, LOCAL_CG_PER_CHANGE * run.change))
+            iterate = posterior.e_step(weights_at(xi), tolerance=tolerance, reuse_within=settings.cg_tol)
             mean, variance = iterate.latent_mean[current], iterate.latent_variance[current]
             xi_new = np.sqrt(variance + mean**2)
             bound = 0.5 * (float(targets @ iterate.latent_mean) - iterate.log_det) + float(counts @ _bound_constant(xi))
@@ -669,9 +674,9 @@ class SBHM:
             return xi_new, -run.change
 
         (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
-        final = weights_at(run.posterior_xi)
-        if not np.array_equal(final, posterior.weights):  # a rejected extrapolation: back to its posterior
-            posterior.e_step(final)
+        # The kept posterior: factored at exactly its weights (a rejected extrapolation: back to its
+        # posterior) and solved to cg_tol, from the last solution.
+        posterior.e_step(weights_at(run.posterior_xi))
         return posterior, run
 
     def prior_kernel(self) -> PriorKernel:

@@ -21,15 +21,18 @@ enters by Sherman-Morrison on sigma 1 1^T:
     E a(q)   = k_g(q, X) x + rho(q) b,
     Var a(q) = [k_g(q, q) - k_g(q, X) H k_g(X, q)] + rho(q)^2 v_b.
 
-x and h come from conjugate gradients on M_g (eigenvalues >= 1), so the means, the bias terms and the
-cross-covariance nEI needs are exact to the solver's tolerance; K_g v costs O(G^(D+1)) on the hinge
-lattice (per-axis kernels, no u x u matrix). Only the bracket, the RBF part of the variance, is
-approximated: the bounding box of the hinges is cut into square tiles of side ``tile_m`` and each tile's
-bracket is computed from the pseudo-observations within ``halo_m`` of the tile (its window), ignoring
-farther data. The windows' Cholesky factors also precondition the conjugate gradients (additive
-Schwarz). Cost per EM iteration: the tiles times one window factorisation plus the CG iterations times
-the windows' triangular solves and one lattice product: linear in the number of points at a fixed tile
-and halo.
+x and h come from conjugate gradients on A = K_g + W^-1 (run as on M_g = W^1/2 A W^1/2, eigenvalues >= 1),
+so the means, the bias terms and the cross-covariance nEI needs are exact to the solver's tolerance;
+K_g v costs O(G^(D+1)) on the hinge lattice (per-axis kernels, no u x u matrix). Only the bracket, the RBF
+part of the variance, is approximated: the bounding box of the hinges is cut into square tiles of side
+``tile_m`` and each tile's bracket is computed from the pseudo-observations within ``halo_m`` of the tile
+(its window), ignoring farther data. The windows' Cholesky factors also precondition the conjugate
+gradients: additive Schwarz weighted by a smooth partition of unity, P = sum_w E_w D_w A_w^-1 D_w E_w^T
+with sum_w D_w^2 = I and D_w falling to 0 across the halo (:func:`partition_of_unity`), which needs about
+half the iterations of the unweighted sum, whose every point is counted once per window that holds it.
+Cost per EM iteration: the tiles times one window factorisation plus the CG iterations times the
+windows' triangular solves and one lattice product: linear in the number of points at a fixed tile and
+halo.
 
 The windowed variance is accurate where the posterior is local. Under the converged preset's prior
 (sigma = 1) a 3 cm halo gives std errors below 1e-3 at gamma = 1e4 m^-2 on a 5 mm grid; under the paper's
@@ -84,8 +87,9 @@ class PriorKernel:
         self.gamma, self.sigma = float(gamma), float(sigma)
         self.axes = lattice_axes(self.hinges)
         self.reach = float(np.sqrt(_REACH_EXPONENT / self.gamma))
-        self._axis_kernels = None if self.axes is None else [
-            self._axis_features(axis, axis) @ self._axis_features(axis, axis).T for axis in self.axes]
+        # Per lattice axis: F_k[l, h] = exp(-gamma (l_k - h_k)^2) over the axis' coordinates, and F_k F_k^T.
+        self._axis_matrices = None if self.axes is None else [self._axis_features(axis, axis) for axis in self.axes]
+        self._axis_kernels = None if self._axis_matrices is None else [f @ f.T for f in self._axis_matrices]
 
     def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """(len(a), len(b)) matrix k_g(a_i, b_j)."""
@@ -122,19 +126,22 @@ class PriorKernel:
         return tuple(index)
 
     def lattice_matvec(self, index: tuple[np.ndarray, ...], values: np.ndarray) -> np.ndarray:
-        """k_g(L, X) values over the whole lattice L, X the lattice points ``index``: values put on the
-        lattice and multiplied by the per-axis kernels sum_h exp(-gamma (l_k - h_k)^2) exp(-gamma (x_k - h_k)^2)
-        (O(G^(D+1)), no u x u matrix)."""
+        """k_g(L, X) values over the whole lattice L, X the lattice points ``index``: values (n,) or (n, c)
+        put on the lattice and multiplied by the per-axis kernels
+        sum_h exp(-gamma (l_k - h_k)^2) exp(-gamma (x_k - h_k)^2) (O(c G^(D+1)), no u x u matrix); the result
+        is indexed by lattice coordinates, then by column."""
         assert self._axis_kernels is not None
-        grid = np.zeros(tuple(len(axis) for axis in self._axis_kernels))
-        np.add.at(grid, index, values)
-        for k, kernel in enumerate(self._axis_kernels):
-            grid = np.moveaxis(np.tensordot(kernel, grid, axes=([1], [k])), 0, k)
-        return self.sigma * grid
+        return self.sigma * _lattice_product(self._axis_kernels, index, values)
 
     def weight_mean(self, points: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-        """sigma [1, Phi_rbf]^T alpha over the hinges: the weight-space mean behind dual coefficients alpha."""
-        if self.axes is not None:
+        """sigma [1, Phi_rbf]^T alpha over the hinges: the weight-space mean behind dual coefficients alpha
+        (points on the lattice: alpha put on it and multiplied by the per-axis F_k, O(G^(D+1)))."""
+        index = self.lattice_index(points)
+        if self.axes is not None and index is not None:
+            assert self._axis_matrices is not None
+            grid = _lattice_product(self._axis_matrices, index, alpha)
+            rbf = self.sigma * _lattice_to_hinges(grid, self.axes, self.hinges)
+        elif self.axes is not None:
             factors = [self._axis_features(points[:, k], axis) for k, axis in enumerate(self.axes)]
             if len(factors) == 2:  # one product, no (u, G, G) intermediate
                 grid = factors[0].T @ (alpha[:, None] * factors[1])
@@ -164,17 +171,42 @@ def lattice_axes(hinges: np.ndarray) -> list[np.ndarray] | None:
     return axes
 
 
+def _lattice_product(matrices: list[np.ndarray], index: tuple[np.ndarray, ...], values: np.ndarray) -> np.ndarray:
+    """(B_1 x ... x B_D) v for v = ``values`` (n,) or (n, c) put on the lattice at ``index`` (summed where
+    indices repeat), then along each axis k in turn multiplied by B_k (g'_..i.. = sum_j B_k[i, j] g_..j..)."""
+    grid = np.zeros(tuple(len(m) for m in matrices) + values.shape[1:])
+    np.add.at(grid, index, values)
+    for k, matrix in enumerate(matrices):
+        grid = np.moveaxis(np.tensordot(matrix, grid, axes=([1], [k])), 0, k)
+    return grid
+
+
 def _lattice_to_hinges(grid: np.ndarray, axes: list[np.ndarray], hinges: np.ndarray) -> np.ndarray:
     """Values on the lattice (indexed by per-axis coordinate) read off in the hinges' own order."""
     index = tuple(np.searchsorted(axis, hinges[:, k]) for k, axis in enumerate(axes))
     return grid[index]
 
 
+def partition_of_unity(points: np.ndarray, low: np.ndarray, high: np.ndarray, halo: float) -> np.ndarray:
+    """Unnormalised weight f(x) = prod_k sin^2(pi s_k^- / 2) sin^2(pi s_k^+ / 2) of each point for the
+    tile [low, high): s_k^- = (x_k - low_k + halo) / (2 halo) and s_k^+ = (high_k + halo - x_k) / (2 halo),
+    clipped to [0, 1], so f is 1 well inside the tile, about 1/2 on its edges and 0 at the window's edge
+    (with no halo: 1 in the tile). Points are first clipped into the tile's window."""
+    if halo == 0:
+        return np.ones(len(points))
+    x = np.clip(points, low - halo, high + halo)
+    weight = np.ones(len(points))
+    for s in ((x - low + halo) / (2 * halo), (high + halo - x) / (2 * halo)):
+        weight *= np.prod(np.sin(0.5 * np.pi * np.clip(s, 0.0, 1.0)) ** 2, axis=1)
+    return weight
+
+
 @dataclass(frozen=True, eq=False)
 class _Window:
     members: np.ndarray  # indices into the data points, the tile's own last
     n_owned: int
-    kernel: np.ndarray  # k_g(members, members)
+    rows: slice  # the window's rows in the stacked member list (LocalPosterior._stacked)
+    block: slice  # its n x n block in the flat kernel and factor buffers
 
 
 @dataclass(frozen=True, eq=False)
@@ -190,6 +222,14 @@ class LocalIterate:
 class LocalPosterior:
     """The posterior over data points X with pseudo-observations (w, t), moments as in the module docstring.
 
+    The solves and the windows work on A = K_g + W^-1 = W^-1/2 M_g W^-1/2 rather than on M_g: H = A^-1, so
+    x = A^-1 (t / w) and h = A^-1 1 directly, and a window's A_w = K_w + W_w^-1 is its kernel block with
+    1 / w added on the diagonal (no rescaling). Its Cholesky factor L_w gives M_w's as W_w^1/2 L_w, so the
+    conjugate gradients on A preconditioned by P run the very iterates of those on M_g preconditioned by
+    W^-1/2 P W^-1/2 (x = W^-1/2 z), stopped by the same residual, ||W^1/2 r_A|| = ||r_M||. The kernel
+    blocks K_w are computed once and kept in one flat buffer; each factorisation copies them into a second
+    one and factors there in place.
+
     Args:
         kernel: the prior kernel's RBF part.  points: (u, D) distinct data points.  targets: (u,) t.
         settings: tiles, halo and the conjugate-gradient tolerance.  bounds: (lo, hi) of the tiling.
@@ -204,16 +244,37 @@ class LocalPosterior:
         self._dense_kernel = kernel(points, points) if self.index is None else None
         tiles = self.tile_of(points)
         self.windows: list[_Window] = []
+        members_of: list[np.ndarray] = []
+        unity: list[np.ndarray] = []
+        rows = entries = 0
         for key in np.unique(tiles, axis=0):
             owned = np.flatnonzero(np.all(tiles == key, axis=1))
-            start = self.lo + key * settings.tile_m - settings.halo_m
-            stop = self.lo + (key + 1) * settings.tile_m + settings.halo_m
-            inside = np.all((points >= start) & (points < stop), axis=1)
+            low, high = self.lo + key * settings.tile_m, self.lo + (key + 1) * settings.tile_m
+            inside = np.all((points >= low - settings.halo_m) & (points < high + settings.halo_m), axis=1)
             inside[owned] = False
             members = np.concatenate([np.flatnonzero(inside), owned])
-            self.windows.append(_Window(members, len(owned), kernel(points[members], points[members])))
+            n = len(members)
+            self.windows.append(_Window(members, len(owned), slice(rows, rows + n), slice(entries, entries + n * n)))
+            members_of.append(members)
+            # Owned points outside the tile (beyond the bounds) count as on its edge.
+            unity.append(partition_of_unity(np.concatenate([points[members[:n - len(owned)]],
+                                                            np.clip(points[owned], low, high)]),
+                                            low, high, settings.halo_m))
+            rows, entries = rows + n, entries + n * n
+        self._stacked = np.concatenate(members_of)
+        weight = np.concatenate(unity)
+        self._unity = np.sqrt(weight / np.bincount(self._stacked, weights=weight, minlength=len(points))[self._stacked])
+        self._kernels = np.empty(entries)
+        for window in self.windows:
+            block = kernel(points[window.members], points[window.members])
+            self._kernels[window.block] = block.ravel()  # symmetric: the same in C and Fortran order
+        self._buffer = np.empty(entries)
+        self._factors = [self._buffer[w.block].reshape((len(w.members), len(w.members)), order="F")
+                         for w in self.windows]
+        self._factored: np.ndarray | None = None  # the weights the factors are of
+        self._rbf_variance = np.zeros(len(points))
+        self._rbf_log_det = 0.0
         self._window_tiles = {tuple(tiles[w.members[-1]]): i for i, w in enumerate(self.windows)}
-        self._factors: list[np.ndarray] = []
         self.weights = np.zeros(len(points))
         self.alpha_rbf = self.alpha_one = np.zeros(len(points))
         self.bias_mean = self.bias_variance = 0.0
@@ -223,65 +284,91 @@ class LocalPosterior:
         key = np.floor((points - self.lo) / self.settings.tile_m).astype(int)
         return np.clip(key, 0, self.shape - 1)
 
-    def e_step(self, weights: np.ndarray, solved: tuple[np.ndarray, np.ndarray] | None = None) -> LocalIterate:
+    def e_step(self, weights: np.ndarray, solved: tuple[np.ndarray, np.ndarray] | None = None,
+               tolerance: float | None = None, reuse_within: float = 0.0) -> LocalIterate:
         """Latent moments at the data points under pseudo-observation precisions ``weights`` (all > 0).
 
-        With M_g = I + W^1/2 K_g W^1/2 (RBF part only) and H = W^1/2 M_g^-1 W^1/2 = (K_g + W^-1)^-1, two
-        conjugate-gradient solves (preconditioned by the windows' factors, additive Schwarz) give
-        x = H (t / w) and h = H 1; the bias weight then enters exactly (Sherman-Morrison on sigma 1 1^T):
+        With A = K_g + W^-1 (RBF part only; H = A^-1), two conjugate-gradient solves (preconditioned by the
+        windows' factors, additive Schwarz), warm-started from the previous E-step's solution, give
+        x = A^-1 (t / w) and h = A^-1 1; the bias weight then enters exactly (Sherman-Morrison on sigma 1 1^T):
 
             v_b = 1 / (1 / sigma + 1^T h),   b = v_b 1^T x,   rho(q) = 1 - k_g(q, X) h,
             E a(q) = k_g(q, X) x + rho(q) b,   Var a(q) = Var_g a(q) + rho(q)^2 v_b,
 
-        and only Var_g a(q) = k_g(q, q) - ||L_w^-1 W^1/2 k_g(X_w, q)||^2 is windowed (the tile's window w).
-        ``solved`` = (x, h) restores a saved E-step without the solves (bit-identical moments after a load).
+        and only Var_g a(q) is windowed (:meth:`_factor`). The windows are refactored only when some weight
+        differs from the factored ones by more than the fraction ``reuse_within`` (0: unless identical).
+        Kept factors at w' with |w - w'| <= eps w' still precondition exactly (the solves use A at w), and
+        their windowed variances and log-determinant are those at w' (relative change at most about 2 eps:
+        d diag(M_w^-1) = -M_w^-1 dM_w M_w^-1 and ||M_w^-1 (M_w - I)|| <= 1). ``tolerance`` is the solves'
+        relative residual (default ``cg_tol``; the EM loosens it while xi still moves by much more, see
+        ``SBHM._local_em``). ``solved`` = (x, h) restores a saved E-step without the solves (bit-identical
+        moments after a load).
         """
+        if self._factored is None or not (
+                np.array_equal(weights, self._factored)
+                or (reuse_within > 0 and np.max(np.abs(weights - self._factored) / self._factored) <= reuse_within)):
+            self._factor(weights)
         self.weights = weights
-        root = np.sqrt(weights)
-        self._factors = []
-        variance = np.empty(len(weights))
-        log_det = 0.0
-        for window in self.windows:
-            r = root[window.members]
-            matrix = r[:, None] * window.kernel * r[None, :]
-            matrix[np.diag_indices(len(r))] += 1.0
-            # M_w is symmetric, so its transpose is the same matrix already in Fortran order (no copy).
-            chol, info = lapack.dpotrf(matrix.T, lower=1, clean=1, overwrite_a=1)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"dpotrf failed (info {info})")
-            self._factors.append(chol)
-            owned = window.members[-window.n_owned:]
-            corner = chol[-window.n_owned:, -window.n_owned:]
-            inverse, info = lapack.dtrtri(corner, lower=1)
-            if info != 0:
-                raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
-            # The owned block is last, so its entries of diag M_w^-1 need only the corner of L_w^-1.
-            variance[owned] = np.maximum((1.0 - np.einsum("ij,ij->j", inverse, inverse)) / weights[owned], 0.0)
-            log_det += 2.0 * float(np.sum(np.log(np.diag(corner))))
         iterations = 0
         if solved is None:
-            # Warm start from the previous E-step's solution (the EM changes W a little each iteration).
-            start = np.stack([self.alpha_rbf, self.alpha_one], axis=1) / root[:, None]
-            z, iterations = self._solve(np.stack([self.targets / root, root], axis=1), root, start)
-            solved = root * z[:, 0], root * z[:, 1]
+            rhs = np.stack([self.targets / weights, np.ones_like(weights)], axis=1)
+            z, iterations = self._solve(rhs, np.stack([self.alpha_rbf, self.alpha_one], axis=1),
+                                        self.settings.cg_tol if tolerance is None else tolerance)
+            solved = z[:, 0].copy(), z[:, 1].copy()
         self.alpha_rbf, self.alpha_one = solved
         total = float(np.sum(self.alpha_one))
         self.bias_variance = 1.0 / (1.0 / self.kernel.sigma + total)
         self.bias_mean = self.bias_variance * float(np.sum(self.alpha_rbf))
-        rho = 1.0 - self._kernel_times(self.points, self.alpha_one)
-        mean = self._kernel_times(self.points, self.alpha_rbf) + rho * self.bias_mean
-        variance += rho**2 * self.bias_variance
-        log_det += float(np.log1p(self.kernel.sigma * total))
+        products = self._kernel_times(self.points, np.stack([self.alpha_one, self.alpha_rbf], axis=1))
+        rho = 1.0 - products[:, 0]
+        mean = products[:, 1] + rho * self.bias_mean
+        variance = self._rbf_variance + rho**2 * self.bias_variance
+        log_det = self._rbf_log_det + float(np.log1p(self.kernel.sigma * total))
         return LocalIterate(mean, variance, log_det, iterations)
+
+    def _factor(self, weights: np.ndarray) -> None:
+        """Cholesky factors L_w of every window's A_w = K_w + W_w^-1, and from them the windowed RBF
+        variances and log-determinant at the data points.
+
+        With the owned block o last, (A_w^-1)_oo = (L_oo L_oo^T)^-1, so its diagonal needs only the corner
+        L_oo of the factor; since K_g - K_g A^-1 K_g = W^-1 - W^-1 A^-1 W^-1 at the data points,
+
+            Var_g a_j = (1 - (A_w^-1)_jj / w_j) / w_j,   log det M (RBF part) = sum_tiles sum_o (log w_o + 2 log (L_oo)_oo).
+        """
+        inverse_weights = 1.0 / weights
+        np.copyto(self._buffer, self._kernels)
+        inverse_diagonal, factor_diagonal = np.empty(len(weights)), np.empty(len(weights))  # per owned point
+        for i, window in enumerate(self.windows):
+            n = len(window.members)
+            self._buffer[window.block][:: n + 1] += inverse_weights[window.members]
+            # Fortran order, factored in place; only the lower triangle is read from here on.
+            chol, info = lapack.dpotrf(self._factors[i], lower=1, clean=0, overwrite_a=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dpotrf failed (info {info})")
+            self._factors[i] = chol
+            owned = window.members[-window.n_owned:]
+            corner = chol[-window.n_owned:, -window.n_owned:]
+            factor_diagonal[owned] = np.diag(corner)
+            # (L_oo L_oo^T)^-1 = (A_w^-1)_oo: its diagonal (dpotri reads and writes the lower triangle).
+            inverse, info = lapack.dpotri(corner, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dpotri failed (info {info})")
+            inverse_diagonal[owned] = np.diag(inverse)
+        # The tiles' owned points partition X, so every point got its entries once.
+        self._rbf_variance = np.maximum((1.0 - inverse_diagonal * inverse_weights) * inverse_weights, 0.0)
+        self._rbf_log_det = float(np.sum(np.log(weights)) + 2.0 * np.sum(np.log(factor_diagonal)))
+        self._factored = weights.copy()
 
     def alpha(self) -> np.ndarray:
         """(u,) dual coefficients of the full kernel: E a(q) = (sigma + k_g(q, X)) alpha."""
         return self.alpha_rbf - self.bias_mean * self.alpha_one
 
     def moments(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Latent mean (exact) and variance (RBF part from the window of the tile each query lies in)."""
-        rho = 1.0 - self._kernel_times(queries, self.alpha_one)
-        mean = self._kernel_times(queries, self.alpha_rbf) + rho * self.bias_mean
+        """Latent mean (exact) and variance (RBF part k_g(q, q) - ||L_w^-1 k_g(X_w, q)||^2 from the window
+        of the tile each query lies in)."""
+        products = self._kernel_times(queries, np.stack([self.alpha_one, self.alpha_rbf], axis=1))
+        rho = 1.0 - products[:, 0]
+        mean = products[:, 1] + rho * self.bias_mean
         variance = self.kernel.diagonal(queries)
         tiles = self.tile_of(queries)
         for key in np.unique(tiles, axis=0):
@@ -289,66 +376,69 @@ class LocalPosterior:
             index = self._window_of(key)
             window = self.windows[index]
             cross = self.kernel(self.points[window.members], queries[rows])
-            projected = solve_triangular(self._factors[index], np.sqrt(self.weights[window.members])[:, None] * cross,
-                                         lower=True, check_finite=False)
+            projected = solve_triangular(self._factors[index], cross, lower=True, check_finite=False)
             variance[rows] -= np.einsum("ij,ij->j", projected, projected)
         return mean, np.maximum(variance, 0.0) + rho**2 * self.bias_variance
 
     def covariance_with(self, queries: np.ndarray, point: np.ndarray) -> np.ndarray:
         """Cov(a(q), a(point)) for every query, exact to the solver's tolerance (nEI's joint quantity):
-        k_g(q, p) - k_g(q, X) H k_g(X, p) + rho(q) rho(p) v_b, H k_g(X, p) by one more conjugate-gradient solve."""
-        root = np.sqrt(self.weights)
+        k_g(q, p) - k_g(q, X) A^-1 k_g(X, p) + rho(q) rho(p) v_b, A^-1 k_g(X, p) by one more conjugate-gradient
+        solve."""
         k_point = self.kernel(self.points, point[None, :])
-        solved, _ = self._solve(root[:, None] * k_point, root, np.zeros_like(k_point))
-        rbf = self.kernel(queries, point[None, :])[:, 0] - self._kernel_times(queries, root * solved[:, 0])
-        rho = 1.0 - self._kernel_times(queries, self.alpha_one)
-        rho_point = 1.0 - float(self._kernel_times(point[None, :], self.alpha_one)[0])
+        solved, _ = self._solve(k_point, np.zeros_like(k_point), self.settings.cg_tol)
+        products = self._kernel_times(queries, np.stack([solved[:, 0], self.alpha_one], axis=1))
+        rbf = self.kernel(queries, point[None, :])[:, 0] - products[:, 0]
+        rho = 1.0 - products[:, 1]
+        rho_point = 1.0 - float(self._kernel_times(point[None, :], self.alpha_one[:, None])[0, 0])
         return rbf + rho * rho_point * self.bias_variance
 
     def _kernel_times(self, queries: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """k_g(queries, X) values: over the lattice when X and the queries are hinges, else a dense block."""
+        """k_g(queries, X) values for each column of values (u, c): over the lattice when X and the queries
+        are hinges, else a dense block."""
         query_index = None if self.index is None else self.kernel.lattice_index(queries)
         if self.index is not None and query_index is not None:
             return self.kernel.lattice_matvec(self.index, values)[query_index]
         return self.kernel(queries, self.points) @ values
 
-    def _matvec(self, root: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """M_g v = v + W^1/2 K_g W^1/2 v for each column of v (u, c)."""
-        scaled = root[:, None] * v
+    def _matvec(self, v: np.ndarray) -> np.ndarray:
+        """A v = K_g v + W^-1 v for each column of v (u, c)."""
         if self._dense_kernel is not None:
-            return v + root[:, None] * (self._dense_kernel @ scaled)
+            return self._dense_kernel @ v + v / self.weights[:, None]
         assert self.index is not None
-        product = np.stack([self.kernel.lattice_matvec(self.index, column)[self.index] for column in scaled.T], axis=1)
-        return v + root[:, None] * product
+        return self.kernel.lattice_matvec(self.index, v)[self.index] + v / self.weights[:, None]
 
     def _precondition(self, r: np.ndarray) -> np.ndarray:
-        """Additive Schwarz: the sum over windows of M_w^-1 applied to the window's rows of r (u, c)."""
-        z = np.zeros_like(r)
+        """P r = sum_w E_w D_w A_w^-1 D_w E_w^T r for each column of r (u, c): every window's rows gathered
+        and weighted at once, solved by its factor, and the sums scattered back at once."""
+        stacked = r[self._stacked] * self._unity[:, None]
         for window, chol in zip(self.windows, self._factors):
-            z[window.members] += lapack.dpotrs(chol, r[window.members], lower=1)[0]
-        return z
+            stacked[window.rows] = lapack.dpotrs(chol, stacked[window.rows], lower=1)[0]
+        stacked *= self._unity[:, None]
+        return np.stack([np.bincount(self._stacked, weights=column, minlength=r.shape[0]) for column in stacked.T],
+                        axis=1)
 
-    def _solve(self, rhs: np.ndarray, root: np.ndarray, start: np.ndarray) -> tuple[np.ndarray, int]:
-        """M_g^-1 rhs for each column of rhs (u, c), by preconditioned conjugate gradients (one per column,
-        run together) from ``start`` to ``cg_tol`` relative residual; returns (solution, iterations)."""
+    def _solve(self, rhs: np.ndarray, start: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
+        """A^-1 rhs for each column of rhs (u, c), by preconditioned conjugate gradients (one per column,
+        run together) from ``start`` until ||W^1/2 r|| <= tolerance ||W^1/2 rhs|| (M_g's relative residual);
+        returns (solution, iterations). A start that already meets the tolerance costs one product."""
+        root = np.sqrt(self.weights)[:, None]
         x = start.copy()
-        r = rhs - self._matvec(root, x)
-        z = self._precondition(r)
-        p = z.copy()
-        rz = np.sum(r * z, axis=0)
-        target = self.settings.cg_tol * np.linalg.norm(rhs, axis=0)
+        r = rhs - self._matvec(x)
+        target = tolerance * np.linalg.norm(root * rhs, axis=0)
+        p = np.zeros_like(r)
+        rz = np.ones(r.shape[1])
         for iteration in range(self.settings.cg_max_iterations + 1):
-            if np.all(np.linalg.norm(r, axis=0) <= target):
+            if np.all(np.linalg.norm(root * r, axis=0) <= target):
                 return x, iteration
-            q = self._matvec(root, p)
+            z = self._precondition(r)
+            rz, rz_old = np.sum(r * z, axis=0), rz
+            p = z + np.divide(rz, rz_old, out=np.zeros_like(rz), where=rz_old > 0) * p  # p = z at the start
+            q = self._matvec(p)
             curvature = np.sum(p * q, axis=0)
             step = np.divide(rz, curvature, out=np.zeros_like(rz), where=curvature > 0)  # 0: a solved column
             x += step * p
             r -= step * q
-            z = self._precondition(r)
-            rz, rz_old = np.sum(r * z, axis=0), rz
-            p = z + np.divide(rz, rz_old, out=np.zeros_like(rz), where=rz_old > 0) * p
-        raise np.linalg.LinAlgError(f"conjugate gradients did not reach {self.settings.cg_tol:g} in "
+        raise np.linalg.LinAlgError(f"conjugate gradients did not reach {tolerance:g} in "
                                     f"{self.settings.cg_max_iterations} iterations")
 
     def _window_of(self, key: np.ndarray) -> int:
