@@ -85,15 +85,20 @@ def test_the_console_reaches_the_robot_and_the_simulator_only_through_the_loop_p
 
 
 def test_mypy_forbids_explicit_any_across_the_port():
-    """The port's modules are checked with ``disallow_any_explicit`` (pyproject.toml): no dict[str, Any] or
-    bare ndarray crosses between the loop and the console."""
+    """Every module of the loop and the console is checked with ``disallow_any_explicit`` (pyproject.toml): no
+    dict[str, Any] or bare ndarray crosses between the loop and the console."""
     import tomllib
 
     config = tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["mypy"]
-    strict = {m for o in config.get("overrides", []) if o.get("disallow_any_explicit") for m in o["module"]}
-    assert {"bro_console.loop.port", "bro_console.loop.events", "bro_console.loop.shared_state",
-            "bro_console.console.compose", "bro_console.console.controller",
-            "bro_console.console.interpreter"} <= strict
+    strict = [m for o in config.get("overrides", []) if o.get("disallow_any_explicit") for m in o["module"]]
+
+    def checked(module: str) -> bool:  # mypy's patterns: "a.b" is that module, "a.b.*" it and its submodules
+        return any(module == p or (p.endswith(".*") and (module == p[:-2] or module.startswith(p[:-1])))
+                   for p in strict)
+
+    assert checked("bro_console.loop.port") and not checked("bro_console.robot.dvrk")
+    unchecked = [m for m, _ in _modules() if _part(m) in ("loop", "console") and not checked(m)]
+    assert unchecked == []
 
 
 @pytest.mark.parametrize("source, module", [

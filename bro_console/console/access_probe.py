@@ -17,7 +17,8 @@ import time
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, Callable
+from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING, Callable, Literal, TypedDict, Unpack
 
 import msgspec
 import viser
@@ -25,9 +26,23 @@ import websockets
 from websockets.asyncio.client import ClientConnection
 
 from bro_console.console import login_page
+from bro_console.console import operator_commands as oc
 from bro_console.console.estop import Press
 
+if TYPE_CHECKING:  # imported where they are used: the probe's import stays light (the flood's child process)
+    from playwright.sync_api import Page
+
+    from bro_console.console.app import Console
+    from bro_console.console.controller import ConsoleController
+    from bro_console.loop.engine import DissectionLoop
+
 SUBPROTOCOL = f"viser-v{viser.__version__}"
+
+_FloodRequest = (tuple[Literal["ready", "stop", "outcomes"]] | tuple[Literal["idle_viewers"], int, float, bool]
+                 | tuple[Literal["logins"], int])
+"""What :class:`FloodProcess` asks its child: a :class:`Flood` method's name and its arguments."""
+_FloodAnswer = dict[str, int] | None
+"""The child's answer: counts (``outcomes``, ``logins``) or None."""
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: str = "condition") -> None:
@@ -39,8 +54,22 @@ def wait_until(predicate: Callable[[], object], timeout_s: float = 60.0, what: s
         raise TimeoutError(f"timed out waiting for {what}")
 
 
+class ConsoleOptions(TypedDict, total=False):
+    """The :class:`~bro_console.console.app.Console` options a probe's console may be given (the port is a
+    free one, no URL is printed, the scene has no environment map)."""
+
+    host: str
+    token: str | None
+    viewers: bool
+    max_viewers: int
+    session_ttl_s: float
+    viewer_admissions: tuple[float, float]
+    refusal_delay_s: float
+    min_dwell_s: float
+
+
 @contextlib.contextmanager
-def demo_console(on_command: Callable[[Any], None], **options: Any) -> Iterator[Any]:
+def demo_console(on_command: oc.CommandCallback, **options: Unpack[ConsoleOptions]) -> Iterator[Console]:
     """A console on any free port showing the demo step 2 of 3 (no loop); stopped at exit."""
     from bro_console.console.app import Console
     from bro_console.console.demo_view import demo_view
@@ -56,7 +85,7 @@ def demo_console(on_command: Callable[[Any], None], **options: Any) -> Iterator[
 
 
 @contextlib.contextmanager
-def served_loop(loop: Any, **options: Any) -> Iterator[tuple[Any, Any]]:
+def served_loop(loop: DissectionLoop, **options: Unpack[ConsoleOptions]) -> Iterator[tuple[Console, ConsoleController]]:
     """``loop`` behind a console (controller started, ``options`` for :class:`Console`); yields (console,
     controller); stops it all at exit."""
     from bro_console.console.app import Console
@@ -64,7 +93,7 @@ def served_loop(loop: Any, **options: Any) -> Iterator[tuple[Any, Any]]:
     from bro_console.console.scene import SceneOptions
     from bro_console.loop.runner import LoopRunner
 
-    holder: dict[str, Any] = {}
+    holder: dict[str, ConsoleController] = {}
     console = Console(on_command=lambda c: holder["c"].on_command(c), port=0, print_url=False,
                       scene_options=SceneOptions(environment_map=None), **options)
     controller = holder["c"] = ConsoleController(LoopRunner(loop), console)
@@ -106,7 +135,7 @@ def _watch_status_script() -> str:
 }}"""
 
 
-def press_emergency_stop(page: Any, loop: Any, console: Any,
+def press_emergency_stop(page: Page, loop: DissectionLoop, console: Console,
                          before_click: Callable[[], object] | None = None) -> StopTiming:
     """Click the page's EMERGENCY STOP and time it (:class:`StopTiming`); ``before_click`` runs just before.
 
@@ -129,7 +158,8 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         stopped.append(time.time())
         done.set()
 
-    line.press, loop.emergency_stop = timed_press, timed_stop
+    setattr(line, "press", timed_press)  # wrapped for the timing, restored below
+    setattr(loop, "emergency_stop", timed_stop)
     try:
         button = page.get_by_role("button", name="EMERGENCY STOP")
         button.wait_for(timeout=120_000)
@@ -142,7 +172,8 @@ def press_emergency_stop(page: Any, loop: Any, console: Any,
         button.click()
         done.wait(30.0)
     finally:
-        line.press, loop.emergency_stop = press, emergency_stop
+        setattr(line, "press", press)
+        setattr(loop, "emergency_stop", emergency_stop)
     if not (stopped and received and loop.emergency_stopped):
         raise TimeoutError("the loop did not stop within 30 s of the click")
     pressed_at = page.evaluate("window.pressedAt") / 1000.0
@@ -174,7 +205,7 @@ def login_cookie(port: int, token: str) -> str:
     return cookie.split(";", 1)[0]
 
 
-def encode(message_type: str, **fields: Any) -> bytes:
+def encode(message_type: str, **fields: object) -> bytes:
     """A client -> server message in viser's wire format (msgpack with a ``type`` key)."""
     return msgspec.msgpack.encode({"type": message_type, **fields})
 
@@ -302,9 +333,10 @@ class FloodProcess:
         self._lock = threading.Lock()
         self._process = context.Process(target=_flood_main, args=(port, child), name="flood", daemon=True)
         self._process.start()
-        self._ask("ready")
+        self._ask(("ready",))
 
-    def _ask(self, *request: Any, timeout_s: float = 120.0) -> Any:
+    def _ask(self, request: _FloodRequest, *, timeout_s: float = 120.0) -> _FloodAnswer:
+        """Send ``request`` (a method's name and arguments) to the flood process; its answer (counts or None)."""
         with self._lock:
             self._pipe.send(request)
             if not self._pipe.poll(timeout_s):
@@ -312,14 +344,14 @@ class FloodProcess:
             return self._pipe.recv()
 
     def idle_viewers(self, n: int, every_s: float = 10.0, register: bool = False) -> None:
-        self._ask("idle_viewers", n, every_s, register)
+        self._ask(("idle_viewers", n, every_s, register))
 
     @property
     def outcomes(self) -> Counter[str]:
-        return Counter(self._ask("outcomes"))
+        return Counter(self._ask(("outcomes",)) or {})
 
     def logins(self, n: int) -> Counter[str]:
-        return Counter(self._ask("logins", n))
+        return Counter(self._ask(("logins", n)) or {})
 
     def logins_now(self, n: int) -> threading.Thread:
         """Start :meth:`logins` on a thread and return it once the attempts are on their way (5 ms)."""
@@ -329,11 +361,11 @@ class FloodProcess:
         return thread
 
     def stop(self) -> None:
-        self._ask("stop")
+        self._ask(("stop",))
         self._process.join(timeout=30)
 
 
-def _flood_main(port: int, pipe: Any) -> None:
+def _flood_main(port: int, pipe: Connection[_FloodAnswer, _FloodRequest]) -> None:
     flood = Flood(port)
     while True:
         request = pipe.recv()

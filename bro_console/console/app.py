@@ -41,12 +41,13 @@ from bro_console.console.stop_endpoint import StopEndpoint
 from bro_console.console.web_guard import CLOSE_SESSION_ENDED, WebGuard, control_id
 from bro_console.console.display_panel import DisplayCallbacks, DisplayPanel, stored_notice
 from bro_console.console.geometry import Viewpoint
-from bro_console.console.panels import OperatorPanel
+from bro_console.console.panels import INSPECTOR_STEPS, OperatorPanel
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.status_panels import (ArmPanel, CameraPanel, StatusPanel, StepMetricsRow, SummaryPanel,
                                                dock_left_column)
 from bro_console.console.view_state import ArmLinkMesh, ConsoleView
 from bro_console.console.rules import MIN_DWELL_S
+from bro_console.loop.array_types import Floats
 from bro_console.loop.gates import OnScreen
 
 
@@ -86,7 +87,7 @@ class Console:
         self._displays: dict[int, DisplayPanel] = {}
         self._stored: dict[int, ConsoleScene] = {}  # tabs looking at a stored step: their shadowing scene
         self._overlays: dict[int, viser.NotificationHandle] = {}  # ... and the notice over their 3D view
-        self._history: dict[int, dict[str, np.ndarray]] = {}
+        self._history: dict[int, dict[str, Floats]] = {}  # the inspector's: the last INSPECTOR_STEPS steps' layers
         self._metrics: dict[int, StepMetricsRow] = {}
         self.token = token or new_token()
         self.sessions = SessionRegistry(self.token, ttl_s=session_ttl_s)
@@ -166,6 +167,8 @@ class Console:
             layer = self.scene.layer or next(iter(view.layers))
             if view.metrics_step is not None:  # plotted at the step they belong to, as a replay does
                 self._history[view.metrics_step] = {name: np.asarray(v).copy() for name, v in view.layers.items()}
+                for old in sorted(self._history)[:-INSPECTOR_STEPS]:  # kept: what the inspector draws, no more
+                    del self._history[old]
                 self._metrics[view.metrics_step] = StepMetricsRow.of(view)
             self.status.show(view, layer, self._metrics)
             for panel in self._panels.values():
@@ -259,7 +262,7 @@ class Console:
         layer = self.scene.layer
         return layer if layer in view.layers else next(iter(view.layers))
 
-    def animate(self, tissue_vertices: np.ndarray, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
+    def animate(self, tissue_vertices: Floats, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
         """One animation frame of a retraction: move the tissue surface (and the arm), nothing else.
 
         Args:

@@ -22,9 +22,10 @@ from bro_console.console import geometry
 from bro_console.console.palette import (CANDIDATE_MAGENTA, GOLD, GRASP_GREEN, HALO_DARK, LIFT_BLUE, MISSED_ORANGE,
                                          RGB, TOOL_CYAN)
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop.array_types import Depth, Floats, Image, Mask
 
 
-def project(frame: RGBDFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(frame: RGBDFrame, points: Floats) -> tuple[Floats, Mask]:
     """Pixel coordinates of scene points in ``frame``'s image.
 
     Args:
@@ -44,7 +45,7 @@ def project(frame: RGBDFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return uv, inside
 
 
-def _disc(image: np.ndarray, centre: np.ndarray, radius: float, color: RGB, *, ring: bool = False) -> None:
+def _disc(image: Image, centre: Floats, radius: float, color: RGB, *, ring: bool = False) -> None:
     h, w = image.shape[:2]
     r = int(np.ceil(radius)) + 1
     u0, v0 = int(round(centre[0])), int(round(centre[1]))
@@ -54,7 +55,7 @@ def _disc(image: np.ndarray, centre: np.ndarray, radius: float, color: RGB, *, r
     image[vs[mask], us[mask]] = color
 
 
-def depth_colormap(depth_m: np.ndarray) -> np.ndarray:
+def depth_colormap(depth_m: Depth) -> Image:
     """(H, W, 3) uint8: depth through the 'turbo' colour map over its valid range; no return is black."""
     import matplotlib
 
@@ -69,7 +70,7 @@ def depth_colormap(depth_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def crop_box(frame: RGBDFrame, region: np.ndarray, margin: float = 0.25,
+def crop_box(frame: RGBDFrame, region: Floats, margin: float = 0.25,
              min_aspect: float = 4.0 / 3.0) -> tuple[int, int, int, int]:
     """(u0, v0, u1, v1) pixel box around the projection of scene points ``region`` (e.g. the query grid),
     grown by ``margin`` of its size on each side and widened (inside the image) to at least ``min_aspect``
@@ -103,12 +104,12 @@ class PlanOverlay:
         missed_q_star: (3,) metres, or None: the q* the last retraction did not expose (an orange cross).
     """
 
-    q_star: np.ndarray | None = None
-    candidates: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    grasp: np.ndarray | None = None
-    hinge: np.ndarray | None = None
-    lifted_outline: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    missed_q_star: np.ndarray | None = None
+    q_star: Floats | None = None
+    candidates: Floats = field(default_factory=lambda: np.zeros((0, 3)))
+    grasp: Floats | None = None
+    hinge: Floats | None = None
+    lifted_outline: Floats = field(default_factory=lambda: np.zeros((0, 3)))
+    missed_q_star: Floats | None = None
 
     def key(self) -> bytes:
         """The overlay's content as bytes (equal overlays, equal keys): what decides a redraw."""
@@ -137,9 +138,9 @@ def plan_overlay(view: ConsoleView) -> PlanOverlay:
         missed_q_star=None if view.missed_q_star is None else q[view.missed_q_star])
 
 
-def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, plan: PlanOverlay | None = None,
+def camera_panel_images(frame: RGBDFrame, *, region: Floats | None = None, plan: PlanOverlay | None = None,
                         tool_tip_uv: tuple[float, float] | None = None,
-                        min_width: int = 320) -> tuple[np.ndarray, np.ndarray]:
+                        min_width: int = 320) -> tuple[Image, Image]:
     """The camera panel's RGB image with ``plan`` drawn over it in the camera's own projection, and its depth
     image colour-mapped, both cropped to ``region``'s projection (the tissue) and upscaled (nearest) to at
     least ``min_width`` pixels wide.
@@ -161,10 +162,10 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, p
     depth = np.repeat(np.repeat(depth[v0:v1, u0:u1], zoom, axis=0), zoom, axis=1)
     offset = np.array([u0, v0], dtype=np.float64)
 
-    def shown(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def shown(points: Floats) -> tuple[Floats, Mask]:
         """Pixels of ``points`` in the cropped, zoomed image, and which lie in front of the camera."""
         uv = project(frame, points)[0]
-        return (uv - offset + 0.5) * zoom, np.isfinite(uv).all(axis=1)
+        return (uv - offset + 0.5) * zoom, np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
 
     if plan is not None:
         _draw_plan(rgb, plan, shown, zoom)
@@ -174,7 +175,7 @@ def camera_panel_images(frame: RGBDFrame, *, region: np.ndarray | None = None, p
     return np.ascontiguousarray(rgb), np.ascontiguousarray(depth)
 
 
-def _draw_plan(rgb: np.ndarray, plan: PlanOverlay, shown: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+def _draw_plan(rgb: Image, plan: PlanOverlay, shown: Callable[[Floats], tuple[Floats, Mask]],
                zoom: int) -> None:
     """Draw ``plan`` into ``rgb``, the q* last so nothing hides it: outline, hinge, candidates, grasp, q*."""
     if len(plan.lifted_outline) >= 3:
@@ -210,7 +211,7 @@ def _draw_plan(rgb: np.ndarray, plan: PlanOverlay, shown: Callable[[np.ndarray],
             _disc(rgb, uv[0], 0.8 * zoom + 1.0, GOLD)
 
 
-def _line(image: np.ndarray, p0: np.ndarray, p1: np.ndarray, half_width: float, color: RGB) -> None:
+def _line(image: Image, p0: Floats, p1: Floats, half_width: float, color: RGB) -> None:
     """A straight line from pixel ``p0`` to ``p1`` (either may lie outside the image), ``2 half_width`` thick."""
     h, w = image.shape[:2]
     clipped = _clip_segment(p0, p1, np.array([-half_width - 1, -half_width - 1]),
@@ -231,7 +232,7 @@ def _line(image: np.ndarray, p0: np.ndarray, p1: np.ndarray, half_width: float, 
             image[v[keep], u[keep]] = color
 
 
-def _clip_segment(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _clip_segment(p0: Floats, p1: Floats, lo: Floats, hi: Floats) -> tuple[Floats, Floats] | None:
     """The part of segment ``p0``-``p1`` (pixels) inside the box [lo, hi] (Liang-Barsky), or None."""
     d = p1 - p0
     t0, t1 = 0.0, 1.0
@@ -245,7 +246,7 @@ def _clip_segment(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray
     return None if t1 < t0 else (p0 + t0 * d, p0 + t1 * d)
 
 
-def _diagonal_cross(image: np.ndarray, centre: np.ndarray, half: float, color: RGB) -> None:
+def _diagonal_cross(image: Image, centre: Floats, half: float, color: RGB) -> None:
     """An X of half-width ``half`` pixels, two pixels thick."""
     h, w = image.shape[:2]
     steps = np.arange(-int(round(half)), int(round(half)) + 1)
@@ -255,7 +256,7 @@ def _diagonal_cross(image: np.ndarray, centre: np.ndarray, half: float, color: R
         image[v[keep], u[keep]] = color
 
 
-def _cross(image: np.ndarray, centre: np.ndarray, half: float, color: RGB) -> None:
+def _cross(image: Image, centre: Floats, half: float, color: RGB) -> None:
     h, w = image.shape[:2]
     u, v = int(round(centre[0])), int(round(centre[1]))
     r = int(round(half))

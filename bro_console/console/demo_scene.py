@@ -23,6 +23,7 @@ from bro_console.console import geometry, palette
 from bro_console.console.layers import colorbar_image, layer_style
 from bro_console.console.scene import ConsoleScene, SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, ConsoleView
+from bro_console.loop.array_types import Floats
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ class DemoScene:
                         anchor="center-left")
         self._frame_camera(lo, np.array([x + 0.6 * extent, float(hi[1])]), z0)
 
-    def _frame_camera(self, lo: np.ndarray, hi: np.ndarray, z0: float) -> None:
+    def _frame_camera(self, lo: Floats, hi: Floats, z0: float) -> None:
         """Look from the front (-y) and above at the box ``lo`` (2,) .. ``hi`` (2,) metres: tissue and legend."""
         extent = float(np.max(hi - lo))
         target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z0])
@@ -159,7 +160,7 @@ def cloud_stride(n_points: int) -> int:
     return max(1, -(-n_points // CLOUD_MAX_POINTS))
 
 
-def _extent(view: ConsoleView) -> tuple[np.ndarray, np.ndarray, float]:
+def _extent(view: ConsoleView) -> tuple[Floats, Floats, float]:
     """xy bounding box (lo (2,), hi (2,)) of the query grid and the tissue, and the tissue's top z, metres."""
     xy = np.vstack([view.query_points[:, :2], view.tissue_vertices[:, :2]])
     return xy.min(axis=0), xy.max(axis=0), float(view.tissue_vertices[:, 2].max())

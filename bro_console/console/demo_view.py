@@ -10,9 +10,10 @@ import numpy as np
 
 from bro_console.camera.frames import CameraIntrinsics, CameraPose, look_at
 from bro_console.console import view_state as vs
+from bro_console.loop.array_types import Floats, Indices
 
 
-def box_mesh(size_m: tuple[float, float, float], *, subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
+def box_mesh(size_m: tuple[float, float, float], *, subdivisions: int = 3) -> tuple[Floats, Indices]:
     """A closed box resting on z = 0, centred on the origin in xy, subdivided into small triangles.
 
     Returns vertices (V, 3) metres, faces (F, 3) int.

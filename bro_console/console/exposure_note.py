@@ -6,17 +6,18 @@ import numpy as np
 
 from bro_console.core.exposure import ExposurePolicy, plane_kind
 from bro_console.core.retraction import RetractionPlane
+from bro_console.loop.array_types import Floats
 from bro_console.records import StepRecord
 
 KIND_WORDS = {"centre": "a half-plane through the tissue centre", "free": "a free-offset plane"}
 
 
-def _mm(point: np.ndarray) -> str:
+def _mm(point: Floats) -> str:
     return f"({point[0] * 1000:.1f}, {point[1] * 1000:.1f}) mm"
 
 
-def exposure_note(record: StepRecord | None, query_points: np.ndarray, next_q_star: int | None,
-                  next_plane: tuple[float, float, float] | None, tissue_centre: np.ndarray,
+def exposure_note(record: StepRecord | None, query_points: Floats, next_q_star: int | None,
+                  next_plane: tuple[float, float, float] | None, tissue_centre: Floats,
                   policy: ExposurePolicy) -> str:
     """"the last retraction did not expose q* at (x, y) mm; this proposal ..." when ``record``'s retraction
     failed to expose its q* (``record.q_star_exposed`` False), else "".

@@ -14,11 +14,12 @@ from bro_console.console import view_state as vs
 from bro_console.core.acquisition import acquisition_values_from_moments
 from bro_console.core.retraction import RetractionPlane
 from bro_console.core.sbhm import SBHM, PredictiveMoments
+from bro_console.loop.array_types import Floats, Indices, Labels, Mask
 from bro_console.records import Gate, StepRecord
 
 
 def record_layers(record: StepRecord, *, acquisition: str = "ei",
-                  ground_truth: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  ground_truth: Labels | Mask | None = None) -> dict[str, Floats]:
     """The heat-map layers of one step (N,) each.
 
     - posterior mean: mu_f; posterior std: the exact marginal std of f (:func:`record_moments`);
@@ -63,11 +64,11 @@ def record_moments(record: StepRecord) -> PredictiveMoments:
     return PredictiveMoments.from_covariance(record.mu_f, record.sigma_f)
 
 
-def view_from_record(record: StepRecord, *, query_points: np.ndarray, tissue_vertices: np.ndarray,
-                     tissue_faces: np.ndarray, acquisition: str = "ei", ground_truth: np.ndarray | None = None,
+def view_from_record(record: StepRecord, *, query_points: Floats, tissue_vertices: Floats,
+                     tissue_faces: Indices, acquisition: str = "ei", ground_truth: Labels | Mask | None = None,
                      pending_gate: Gate | None = None, mode: str | None = None,
                      latest_step: int | None = None,
-                     cut_disc_centres: np.ndarray | None = None, cut_disc_radii: np.ndarray | None = None,
+                     cut_disc_centres: Floats | None = None, cut_disc_radii: Floats | None = None,
                      arm_links: tuple[vs.ArmLinkMesh, ...] = (), camera: CameraPose | None = None,
                      status: str = "") -> vs.ConsoleView:
     """Everything the console shows for ``record``.

@@ -11,9 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bro_console.loop.array_types import Faces32, Floats, Indices
+
 
 def star_mesh(outer_radius: float, *, inner_ratio: float = 0.45, thickness: float = 0.002,
-              n_tips: int = 5) -> tuple[np.ndarray, np.ndarray]:
+              n_tips: int = 5) -> tuple[Floats, Faces32]:
     """A flat star prism centred at the origin, lying in the xy plane.
 
     Args:
@@ -47,8 +49,8 @@ def star_mesh(outer_radius: float, *, inner_ratio: float = 0.45, thickness: floa
     return vertices, faces.astype(np.int32)
 
 
-def ray_mesh_hit(origin: np.ndarray, direction: np.ndarray, vertices: np.ndarray,
-                 faces: np.ndarray) -> np.ndarray | None:
+def ray_mesh_hit(origin: Floats, direction: Floats, vertices: Floats,
+                 faces: Indices) -> Floats | None:
     """First intersection of a ray with a triangle mesh (Moller-Trumbore, both faces count).
 
     Args:
@@ -79,7 +81,7 @@ def ray_mesh_hit(origin: np.ndarray, direction: np.ndarray, vertices: np.ndarray
     return o + np.min(t[hit]) * d
 
 
-def grid_spacing(query_points: np.ndarray) -> float:
+def grid_spacing(query_points: Floats) -> float:
     """Median nearest-neighbour distance of the query points in the xy plane (metres); 5 mm for one point."""
     xy = np.asarray(query_points)[:, :2]
     if len(xy) < 2:
@@ -88,8 +90,8 @@ def grid_spacing(query_points: np.ndarray) -> float:
     return float(np.median(dist[:, 1]))
 
 
-def pick_query_point(ray_origin: np.ndarray, ray_direction: np.ndarray, query_points: np.ndarray,
-                     tissue_vertices: np.ndarray, tissue_faces: np.ndarray) -> int | None:
+def pick_query_point(ray_origin: Floats, ray_direction: Floats, query_points: Floats,
+                     tissue_vertices: Floats, tissue_faces: Indices) -> int | None:
     """The query point a click ray selects.
 
     The ray hits the tissue surface if it can (the query point under the hit, nearest in xy), otherwise the
@@ -120,7 +122,7 @@ def pick_query_point(ray_origin: np.ndarray, ray_direction: np.ndarray, query_po
     return j if dist[j] <= 1.5 * grid_spacing(q) else None
 
 
-def half_plane_polygon(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[float, float, float]) -> np.ndarray:
+def half_plane_polygon(xy_min: Floats, xy_max: Floats, plane: tuple[float, float, float]) -> Floats:
     """The part of an axis-aligned rectangle on the lifted side a x + b y >= c (Sutherland-Hodgman clip).
 
     Args:
@@ -134,7 +136,7 @@ def half_plane_polygon(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[floa
     corners = np.array([[xy_min[0], xy_min[1]], [xy_max[0], xy_min[1]],
                         [xy_max[0], xy_max[1]], [xy_min[0], xy_max[1]]], dtype=np.float64)
     sd = corners @ np.array([a, b]) - c
-    out: list[np.ndarray] = []
+    out: list[Floats] = []
     for i in range(4):
         p, r = corners[i], corners[(i + 1) % 4]
         sp, sr = sd[i], sd[(i + 1) % 4]
@@ -145,14 +147,14 @@ def half_plane_polygon(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[floa
     return np.array(out).reshape(-1, 2)
 
 
-def fan_triangles(n_vertices: int) -> np.ndarray:
+def fan_triangles(n_vertices: int) -> Faces32:
     """(n - 2, 3) int32 fan triangulation of a convex polygon with n vertices."""
     i = np.arange(1, max(n_vertices - 1, 1))
     return np.column_stack([np.zeros_like(i), i, i + 1]).astype(np.int32)
 
 
-def hinge_quad(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[float, float, float],
-               height: float, z0: float) -> tuple[np.ndarray, np.ndarray] | None:
+def hinge_quad(xy_min: Floats, xy_max: Floats, plane: tuple[float, float, float],
+               height: float, z0: float) -> tuple[Floats, Faces32] | None:
     """The retraction plane drawn as a vertical rectangle over the hinge line inside the rectangle.
 
     Args:
@@ -184,7 +186,7 @@ def hinge_quad(xy_min: np.ndarray, xy_max: np.ndarray, plane: tuple[float, float
     return vertices, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
 
 
-def ring_segments(centres: np.ndarray, radii: np.ndarray, *, n: int = 32) -> np.ndarray:
+def ring_segments(centres: Floats, radii: Floats, *, n: int = 32) -> Floats:
     """Horizontal circles as line segments.
 
     Args:
@@ -199,7 +201,7 @@ def ring_segments(centres: np.ndarray, radii: np.ndarray, *, n: int = 32) -> np.
     return np.stack([pts[:, :-1], pts[:, 1:]], axis=2).reshape(-1, 2, 3)
 
 
-def grid_raster(query_points: np.ndarray, *, pixels_per_cell: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def grid_raster(query_points: Floats, *, pixels_per_cell: int = 8) -> tuple[Indices, Floats, Floats]:
     """Which query point each pixel of a top-down image of the grid shows (nearest in xy).
 
     The heat map is drawn as one unlit image lying on S, so it keeps its true colours under any lighting and
@@ -232,8 +234,8 @@ def grid_raster(query_points: np.ndarray, *, pixels_per_cell: int = 8) -> tuple[
     return index, xy_min, xy_max
 
 
-def pull_arc(grasp: np.ndarray, plane: tuple[float, float, float], z0: float, *, angle: float = np.pi / 2,
-             n: int = 12) -> np.ndarray:
+def pull_arc(grasp: Floats, plane: tuple[float, float, float], z0: float, *, angle: float = np.pi / 2,
+             n: int = 12) -> Floats:
     """The path of the grasp point when the lifted side folds ``angle`` about the hinge line.
 
     With n = (a, b, 0) the plane's normal, d = n . g - c the grasp's distance from the hinge and
@@ -259,8 +261,8 @@ def pull_arc(grasp: np.ndarray, plane: tuple[float, float, float], z0: float, *,
     return foot + d * (np.cos(theta) * normal + np.sin(theta) * up) + t * (-np.sin(theta) * normal + np.cos(theta) * up)
 
 
-def framing(lo: np.ndarray, hi: np.ndarray, z0: float, away_from_xy: np.ndarray | None = None,
-            *, top: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def framing(lo: Floats, hi: Floats, z0: float, away_from_xy: Floats | None = None,
+            *, top: bool = False) -> tuple[Floats, Floats]:
     """A camera (eye, look-at target) that frames the footprint [lo, hi] on S.
 
     The eye is above and to the side of the footprint, on the side opposite ``away_from_xy`` (the arm's
@@ -288,9 +290,9 @@ class Viewpoint:
         fov_rad: vertical field of view, radians.
     """
 
-    eye: np.ndarray
-    target: np.ndarray
-    up: np.ndarray
+    eye: Floats
+    target: Floats
+    up: Floats
     fov_rad: float
 
 
@@ -299,7 +301,7 @@ def vertical_fov(fy: float, height: int) -> float:
     return float(2.0 * np.arctan2(height / 2.0, fy))
 
 
-def camera_viewpoint(camera_to_scene: np.ndarray, fy: float, height: int, centre: np.ndarray) -> Viewpoint:
+def camera_viewpoint(camera_to_scene: Floats, fy: float, height: int, centre: Floats) -> Viewpoint:
     """The 3D view that sees what a depth camera sees: its pose and its vertical field of view.
 
     The eye is the camera's centre, the view looks along its optical axis (+z, OpenCV) and screen up is the
@@ -319,8 +321,8 @@ def camera_viewpoint(camera_to_scene: np.ndarray, fy: float, height: int, centre
     return Viewpoint(eye.copy(), eye + distance * forward, up.copy(), vertical_fov(fy, height))
 
 
-def clear_direction(point_xy: np.ndarray, others_xy: np.ndarray, radius: float, *,
-                    prefer: np.ndarray | None = None, n_directions: int = 16) -> np.ndarray:
+def clear_direction(point_xy: Floats, others_xy: Floats, radius: float, *,
+                    prefer: Floats | None = None, n_directions: int = 16) -> Floats:
     """(2,) unit xy direction from ``point_xy`` most clear of ``others_xy`` ((k, 2) metres) within ``radius``:
     where a label of the point can go without covering them. Each point within ``radius`` weighs
     max(0, cos a)^4 / d against a direction (a: its angle from the direction, d: its distance); the direction

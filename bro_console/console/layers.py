@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bro_console.console import view_state as vs
+from bro_console.loop.array_types import Colors, Floats, Image
 
 UNITS = ("percent", "yes/no", "number")
 """How a layer's value reads (:attr:`LayerStyle.unit`)."""
@@ -79,7 +80,7 @@ def layer_style(name: str) -> LayerStyle:
     return LAYER_STYLES.get(name, LayerStyle(name.replace("_", " ").capitalize(), "viridis"))
 
 
-def color_range(style: LayerStyle, values: np.ndarray) -> tuple[float, float]:
+def color_range(style: LayerStyle, values: Floats) -> tuple[float, float]:
     """(vmin, vmax) for ``values`` (N,) under ``style``; a constant layer gets a unit-wide range."""
     lo = float(np.min(values)) if style.vmin is None else style.vmin
     hi = float(np.max(values)) if style.vmax is None else style.vmax
@@ -88,7 +89,7 @@ def color_range(style: LayerStyle, values: np.ndarray) -> tuple[float, float]:
     return lo, hi
 
 
-def colorize(style: LayerStyle, values: np.ndarray) -> np.ndarray:
+def colorize(style: LayerStyle, values: Floats) -> Colors:
     """(N, 3) uint8 RGB colours of ``values`` (N,) under ``style``."""
     import matplotlib
 
@@ -97,7 +98,7 @@ def colorize(style: LayerStyle, values: np.ndarray) -> np.ndarray:
     return (rgba[:, :3] * 255).round().astype(np.uint8)
 
 
-def colorbar_image(style: LayerStyle, values: np.ndarray, *, width_px: int = 320, height_px: int = 72) -> np.ndarray:
+def colorbar_image(style: LayerStyle, values: Floats, *, width_px: int = 320, height_px: int = 72) -> Image:
     """A horizontal colour bar with ticks and the layer's label.
 
     Rendering costs tens of milliseconds, so images are cached per (style, range rounded to 3 significant
@@ -115,7 +116,7 @@ def colorbar_image(style: LayerStyle, values: np.ndarray, *, width_px: int = 320
 
 
 @functools.lru_cache(maxsize=64)
-def _render_colorbar(style: LayerStyle, lo: float, hi: float, width_px: int, height_px: int) -> np.ndarray:
+def _render_colorbar(style: LayerStyle, lo: float, hi: float, width_px: int, height_px: int) -> Image:
     import matplotlib
     from matplotlib.colorbar import ColorbarBase
     from matplotlib.colors import Normalize

@@ -11,12 +11,11 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
-
 from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.console.camera_image import PlanOverlay, camera_panel_images, plan_overlay
 from bro_console.console.view_state import ConsoleView
 from bro_console.console.wording import STATE_WORDS
+from bro_console.loop.array_types import Image
 
 RUNNING_STATES = {state: STATE_WORDS[state] for state in (
     "planning-path", "retracting", "observing", "classifying", "updating", "predicting", "incising", "releasing",
@@ -72,7 +71,7 @@ class CameraFeed:
         self._lock = threading.Lock()
         self._frame: RGBDFrame | None = None
         self._frames = 0
-        self._drawn_key: tuple | None = None
+        self._drawn_key: tuple[int, bytes | None, tuple[int, int] | None] | None = None
 
     def on_frame(self, frame: RGBDFrame) -> None:
         with self._lock:
@@ -80,7 +79,7 @@ class CameraFeed:
             self._frames += 1
 
     def image_if_changed(self, view: ConsoleView | None, tool_tip: Callable[[CameraIntrinsics], tuple[float, float] | None]
-                         | None = None) -> tuple[np.ndarray, np.ndarray, str] | None:
+                         | None = None) -> tuple[Image, Image, str] | None:
         """The camera panel's RGB and depth images and caption for ``view``'s plan (q*, candidates, grasp,
         hinge, lifted outline; framed on its query grid), or None when nothing changed since the last call."""
         with self._lock:

@@ -53,6 +53,7 @@ from bro_console.console.rules import MIN_DWELL_S
 from bro_console.console.shortcuts import APPROVE, EMERGENCY_STOP, SKIP
 from bro_console.console.wording import placement_note, point_words, target_placement
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
+from bro_console.loop.array_types import Floats
 from bro_console.loop.gates import OnScreen
 from bro_console.records import Gate
 from bro_console.console.view_state import (ACQUISITION, CLASSIFIER_VOTES, POSTERIOR_MEAN, POSTERIOR_STD,
@@ -78,14 +79,15 @@ class OperatorPanel:
         client: the operator's client handle (controls are local to this tab).
         emit: receives every :class:`OperatorCommand` this tab issues.
         view: the live view when the panel is built (None: before the first step).
-        history: step -> that step's layers (the inspector's history; shared, owned by the caller).
+        history: step -> that step's layers (the inspector's history; shared, owned by the caller, which keeps
+            the last :data:`INSPECTOR_STEPS` steps).
         min_dwell_s: how long this tab must have shown a proposal before it may approve or skip it.
         review: the tab of the browser's floating window (the display panel's, under its step-through) that
             gets the Inspector.
     """
 
     def __init__(self, client: viser.ClientHandle, *, emit: oc.CommandCallback, view: ConsoleView | None,
-                 history: Mapping[int, Mapping[str, np.ndarray]], review: viser.GuiTabHandle,
+                 history: Mapping[int, Mapping[str, Floats]], review: viser.GuiTabHandle,
                  min_dwell_s: float = MIN_DWELL_S) -> None:
         if not (math.isfinite(min_dwell_s) and min_dwell_s >= 0.0):
             raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
@@ -435,8 +437,9 @@ class OperatorPanel:
         self._inspected = index
         view = self._view
         rows = []
-        for step in sorted(self._history)[-INSPECTOR_STEPS:]:
-            past = self._history[step]
+        history = dict(self._history)  # a snapshot: the console drops the oldest step as a new one comes
+        for step in sorted(history)[-INSPECTOR_STEPS:]:
+            past = history[step]
             cells = [_fmt(past.get(name), name, index) for name, _ in INSPECTOR_COLUMNS]
             rows.append(f"| {step} | {' | '.join(cells)} |")
         current = ", ".join(f"{layer_style(n).label}: {_fmt(v, n, index)}" for n, v in view.layers.items())
@@ -459,7 +462,7 @@ def _point_mm(view: ConsoleView, index: int | None) -> str:
     return f"({x:.1f}, {y:.1f}) mm"
 
 
-def _mm(point: np.ndarray) -> str:
+def _mm(point: Floats) -> str:
     return f"({point[0] * 1000:.1f}, {point[1] * 1000:.1f}) mm"
 
 
@@ -526,5 +529,5 @@ def _run_state_text(view: ConsoleView) -> str:
     return "  \n".join(lines) or "Supervised: every retraction and incision waits for Approve."
 
 
-def _fmt(values: np.ndarray | None, name: str, index: int) -> str:
+def _fmt(values: Floats | None, name: str, index: int) -> str:
     return "-" if values is None or index >= len(values) else layer_style(name).format(float(values[index]))

@@ -6,18 +6,17 @@ map, cloud, proposals and decisions come from the store.
 
 from __future__ import annotations
 
-import numpy as np
-
 from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop.array_types import Floats
 from bro_console.loop.scene_surface import SimulatedSurface
 from bro_console.records import StepRecord
 from bro_console.store import Replay
 
 
-def stored_step_view(record: StepRecord, query_points: np.ndarray, scene: SimulatedSurface, acquisition: str,
+def stored_step_view(record: StepRecord, query_points: Floats, scene: SimulatedSurface, acquisition: str,
                      n_steps: int) -> ConsoleView:
     """The console view of a stored simulated step: its map, cloud, proposals, decisions and cut discs.
 
@@ -49,7 +48,7 @@ class ReplayController:
         acquisition: the session's acquisition function name.
     """
 
-    def __init__(self, replay: Replay, console: Console, query_points: np.ndarray, scene: SimulatedSurface,
+    def __init__(self, replay: Replay, console: Console, query_points: Floats, scene: SimulatedSurface,
                  acquisition: str) -> None:
         self.replay, self.console, self.query_points, self.scene = replay, console, query_points, scene
         self.acquisition = acquisition

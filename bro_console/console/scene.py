@@ -22,6 +22,7 @@ from bro_console.console.layers import colorize, layer_style
 from bro_console.console.palette import (ARM_COLOR, CANDIDATE_MAGENTA, CLOUD_GREY, CUT_RED, GOLD, GRASP_GREEN,
                                          HALO_DARK, LIFT_BLUE, SURFACE_COLOR, TISSUE_COLOR)
 from bro_console.console.view_state import POSTERIOR_MEAN, ArmLinkMesh, ConsoleView
+from bro_console.loop.array_types import Colors, Floats, Indices
 
 TISSUE_STYLES = ("wireframe", "translucent", "hidden")
 """How the tissue is drawn over the heat map: a wireframe keeps the map's colours true to the colour bar."""
@@ -125,8 +126,8 @@ class ConsoleScene:
         self._layer: str | None = None
         self._handles: SceneHandles | None = None
         self._pick_callbacks: list[PickCallback] = []
-        self._raster: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._heat_colors: np.ndarray | None = None
+        self._raster: tuple[Indices, Floats, Floats, Floats] | None = None
+        self._heat_colors: Colors | None = None
         self._arm_meshes: dict[str, tuple[int, int]] = {}
         if scene is None:
             server.scene.configure_environment_map(self._options.environment_map)  # type: ignore[arg-type]  # a viser HDRI name, checked by viser
@@ -145,7 +146,7 @@ class ConsoleScene:
         return self._view
 
     @property
-    def heat_map_colors(self) -> np.ndarray | None:
+    def heat_map_colors(self) -> Colors | None:
         """(N, 3) uint8 colour of each query point in the heat map shown (None before the first draw)."""
         return self._heat_colors
 
@@ -180,7 +181,7 @@ class ConsoleScene:
         if first:
             self._frame_camera(view)
 
-    def animate(self, tissue_vertices: np.ndarray, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
+    def animate(self, tissue_vertices: Floats, *, arm_links: tuple[ArmLinkMesh, ...] | None = None) -> None:
         """Move the tissue surface (and the arm) without redrawing anything else: one solver frame.
 
         Args:
@@ -233,7 +234,7 @@ class ConsoleScene:
             self._handles.tissue.visible = style == "translucent"
             self._handles.tissue_wireframe.visible = style == "wireframe"
 
-    def framing(self, preset: str) -> tuple[np.ndarray, np.ndarray]:
+    def framing(self, preset: str) -> tuple[Floats, Floats]:
         """(eye, look-at target) of camera ``preset``: "operator" (above the tissue, across from the arm's
         base) or "top" (straight down); "camera" is :meth:`camera_viewpoint`."""
         if self._view is None:
@@ -438,7 +439,7 @@ class ConsoleScene:
         if len(poly) >= 3:
             ring = np.column_stack([poly, np.full(len(poly), z0 + 0.001)]).astype(np.float32)
             h.lifted_region.vertices = ring
-            h.lifted_region.faces = geometry.fan_triangles(len(poly))
+            h.lifted_region.faces = geometry.fan_triangles(len(poly)).astype(np.uint32)  # viser's face dtype
             h.lifted_outline.points = np.stack([ring, np.roll(ring, -1, axis=0)], axis=1)
         # The fill only while the retraction is proposed: afterwards it would hide the map it exposed.
         h.lifted_outline.visible = len(poly) >= 3
@@ -446,7 +447,7 @@ class ConsoleScene:
         quad = geometry.hinge_quad(lo, hi, plane, 0.006, z0)
         if quad is not None:
             h.hinge.vertices = quad[0].astype(np.float32)
-            h.hinge.faces = quad[1]
+            h.hinge.faces = quad[1].astype(np.uint32)
         h.hinge.visible = quad is not None
         grasp = view.grasp_point
         if grasp is None:
@@ -504,7 +505,7 @@ class ConsoleScene:
         self._heat_colors = colors
 
     @staticmethod
-    def _footprint(view: ConsoleView) -> tuple[np.ndarray, np.ndarray]:
+    def _footprint(view: ConsoleView) -> tuple[Floats, Floats]:
         """xy bounding box (lo (2,), hi (2,)) of the query grid and the tissue, metres."""
         xy = np.vstack([view.query_points[:, :2], view.tissue_vertices[:, :2]])
         return xy.min(axis=0), xy.max(axis=0)
@@ -534,7 +535,7 @@ class ConsoleScene:
             callback(event.client_id, index)
 
 
-def _arm_base_xy(view: ConsoleView) -> np.ndarray | None:
+def _arm_base_xy(view: ConsoleView) -> Floats | None:
     """(2,) xy of the arm link farthest from the tissue (its base), or None without an arm."""
     if not view.arm_links:
         return None

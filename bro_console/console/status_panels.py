@@ -19,6 +19,7 @@ from bro_console.console.layers import colorbar_image, layer_style
 from bro_console.console.palette import legend_html
 from bro_console.console.shortcuts import EMERGENCY_STOP
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop.array_types import Image
 from bro_console.loop.port import ArmReadout
 
 AUTONOMOUS_BANNER = ('<div style="background:#c62828;color:#fff;font-weight:bold;padding:8px 10px;border-radius:4px;'
@@ -74,7 +75,7 @@ class StatusPanel:
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(range=(0.0, 1.0))},
                 aspect=1.6)
             self.discs = server.gui.add_markdown("")
-        self._legend_shown: np.ndarray | None = None
+        self._legend_shown: Image | None = None
 
     def show(self, view: ConsoleView, layer: str, history: Mapping[int, StepMetricsRow]) -> None:
         """Show the status of ``view``, the legend of ``layer`` (a key of ``view.layers``) and ``history``."""
@@ -146,7 +147,7 @@ class CameraPanel:
             server.gui.add_markdown("Depth: blue near, red far, black no return.")
         self.shown = 0
 
-    def show(self, rgb: np.ndarray, depth: np.ndarray, caption: str) -> None:
+    def show(self, rgb: Image, depth: Image, caption: str) -> None:
         """Show ``rgb`` and ``depth`` ((h, w, 3) uint8 each) with ``caption``."""
         self.image.image = rgb
         self.depth.image = depth

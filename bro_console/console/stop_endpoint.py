@@ -32,7 +32,7 @@ import socket
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
 from bro_console.console.access import LINES, Session
@@ -46,6 +46,9 @@ MAX_CONCURRENT = 16
 REQUEST_TIMEOUT_S = 2.0
 CONFIRM_TIMEOUT_S = 5.0
 """How long a request waits for the stop to be latched before it answers 503 ("not confirmed")."""
+
+_Peer = tuple[str, int] | tuple[str, int, int, int]
+"""A TCP client's address: (host, port) over IPv4, (host, port, flowinfo, scope_id) over IPv6."""
 
 PressFn = Callable[[Session, threading.Event], None]
 """Press the E-STOP for ``session``; set the event once the loop has latched the stop."""
@@ -61,14 +64,15 @@ class _Server(ThreadingHTTPServer):
         self._slots = threading.BoundedSemaphore(MAX_CONCURRENT)
         super().__init__(address, _Handler)
 
-    def process_request(self, request: Any, client_address: Any) -> None:
+    def process_request(self, request: socket.socket | tuple[bytes, socket.socket], client_address: _Peer) -> None:
         if not self._slots.acquire(blocking=False):  # a flood: closed at once, no thread spent on it
             self.endpoint.refused("busy", str(client_address[0]))
             self.shutdown_request(request)
             return
         super().process_request(request, client_address)
 
-    def process_request_thread(self, request: Any, client_address: Any) -> None:
+    def process_request_thread(self, request: socket.socket | tuple[bytes, socket.socket],
+                               client_address: _Peer) -> None:
         try:
             super().process_request_thread(request, client_address)
         finally:
@@ -90,10 +94,10 @@ class _Handler(BaseHTTPRequestHandler):
 
     do_GET = do_HEAD = do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _not_allowed  # noqa: N815
 
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (http.server's signature)
+    def log_message(self, format: str, *args: object) -> None:  # noqa: A002 (http.server's signature)
         pass  # refusals are logged by the endpoint, rate-limited
 
-    def log_error(self, format: str, *args: Any) -> None:  # noqa: A002
+    def log_error(self, format: str, *args: object) -> None:  # noqa: A002
         self.server.endpoint.refused("bad-request", ascii(format % args)[:100])
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from bro_console.camera.frames import CameraPose
 from bro_console.loop.arm_drawing import ArmLinkMesh
+from bro_console.loop.array_types import Colors, Floats, Indices, Mask
 from bro_console.records import GATES, Gate
 
 # Layer names of the heat map, in the paper's vocabulary (SPEC sections 2-5).
@@ -73,18 +74,18 @@ class ConsoleView:
     """
 
     step: int
-    tissue_vertices: np.ndarray
-    tissue_faces: np.ndarray
-    query_points: np.ndarray
-    layers: dict[str, np.ndarray]
-    cloud_points: np.ndarray | None = None
-    cloud_colors: np.ndarray | None = None
+    tissue_vertices: Floats
+    tissue_faces: Indices
+    query_points: Floats
+    layers: dict[str, Floats]
+    cloud_points: Floats | None = None
+    cloud_colors: Colors | None = None
     acquisition_index: int | None = None
     retraction_plane: tuple[float, float, float] | None = None
-    lifted_mask: np.ndarray | None = None
-    incision_candidates: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    cut_disc_centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    cut_disc_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lifted_mask: Mask | None = None
+    incision_candidates: Indices = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    cut_disc_centres: Floats = field(default_factory=lambda: np.zeros((0, 3)))
+    cut_disc_radii: Floats = field(default_factory=lambda: np.zeros(0))
     arm_links: tuple[ArmLinkMesh, ...] = ()
     camera: CameraPose | None = None
     latest_step: int | None = None
@@ -102,7 +103,7 @@ class ConsoleView:
     paused: bool = False
     emergency_stopped: bool = False
     finished: bool = False
-    grasp_point: np.ndarray | None = None
+    grasp_point: Floats | None = None
     metrics_step: int | None = None
     prior: bool = False
     stored: bool = False
@@ -182,7 +183,7 @@ class ConsoleView:
         return self.step if self.latest_step is None else self.latest_step
 
 
-def _check_points(name: str, points: np.ndarray) -> int:
+def _check_points(name: str, points: Floats) -> int:
     shape = np.shape(points)
     if len(shape) != 2 or shape[1] != 3:
         raise ValueError(f"{name} must have shape (n, 3), got {shape}")
@@ -191,7 +192,7 @@ def _check_points(name: str, points: np.ndarray) -> int:
     return int(shape[0])
 
 
-def _check_mesh(name: str, vertices: np.ndarray, faces: np.ndarray) -> None:
+def _check_mesh(name: str, vertices: Floats, faces: Indices) -> None:
     v = _check_points(f"{name} vertices", vertices)
     shape = np.shape(faces)
     if len(shape) != 2 or shape[1] != 3:

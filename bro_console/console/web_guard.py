@@ -59,7 +59,7 @@ import weakref
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Awaitable, Callable, Iterable
+from typing import Awaitable, Callable, Iterable, ParamSpec, TypeVar, cast
 from urllib.parse import parse_qsl, unquote, urlencode
 
 import viser
@@ -192,7 +192,27 @@ LOGIN_POLICY = ("default-src 'none'; script-src 'self'; style-src 'self'; connec
                 "frame-ancestors 'none'; base-uri 'none'; form-action 'none'")
 
 
-def control_id(handle: Any) -> str:
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+_ProcessRequest = Callable[[ServerConnection, Request], Response | None]
+"""A websockets ``process_request`` hook (viser's)."""
+_GuardedProcessRequest = Callable[[ServerConnection, Request], Response | None | Awaitable[Response]]
+"""The guard's hook in front of it (it may answer later: a refusal's delay)."""
+
+
+def _with_process_request(real: Callable[_P, _R], when: Callable[[], bool],
+                          install: Callable[[_ProcessRequest | None], _GuardedProcessRequest]) -> Callable[_P, _R]:
+    """``real`` (websockets' ``serve``) whose ``process_request`` keyword is replaced by ``install(it)`` on the
+    calls made while ``when()`` holds."""
+    def serve(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        if when():
+            original = cast("_ProcessRequest | None", kwargs.get("process_request"))  # viser's: synchronous
+            kwargs["process_request"] = install(original)
+        return real(*args, **kwargs)
+    return serve
+
+
+def control_id(handle: viser.GuiInputHandle | viser.GuiButtonHandle) -> str:
     """The id viser's wire messages address GUI control ``handle`` by (a ``GuiUpdateMessage``'s ``uuid``)."""
     return str(handle._impl.uuid)
 
@@ -258,12 +278,16 @@ class WebGuard:
         real_serve = ws_server.serve
         guard = self
 
-        def serve(*args: Any, **kwargs: Any) -> Any:
+        def viser_serving() -> bool:
             infra = server.__dict__.get("_websock_server")
-            if infra is not None and infra.__dict__.get("_server_thread") is threading.current_thread():
-                kwargs["process_request"] = guard._wrap(kwargs.get("process_request"))
-                guard._installed = True
-            return real_serve(*args, **kwargs)
+            return infra is not None and infra.__dict__.get("_server_thread") is threading.current_thread()
+
+        def install(original: _ProcessRequest | None) -> _GuardedProcessRequest:
+            wrapped = guard._wrap(original)
+            guard._installed = True
+            return wrapped
+
+        serve = _with_process_request(real_serve, viser_serving, install)
 
         with _START_LOCK:
             setattr(ws_server, "serve", serve)
@@ -297,8 +321,7 @@ class WebGuard:
         """Limit token-bearing requests (all sources together) by ``bucket`` from now on."""
         self._logins = bucket
 
-    def _wrap(self, original: Callable[[ServerConnection, Request], Response | None] | None
-              ) -> Callable[[ServerConnection, Request], Response | None | Awaitable[Response]]:
+    def _wrap(self, original: _ProcessRequest | None) -> _GuardedProcessRequest:
         def process_request(connection: ServerConnection, request: Request) -> Response | None | Awaitable[Response]:
             try:
                 response = self._handle(connection, request, original)

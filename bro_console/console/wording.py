@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats
+
 STATE_WORDS: dict[str, str] = {
     "idle": "ready for the next step", "awaiting-retraction": "waiting for a decision on the retraction",
     "planning-path": "planning the arm's path", "retracting": "retracting the tissue",
@@ -55,7 +57,7 @@ def decision_sentence(gate: str, kind: str, operator: str) -> str:
     return f"{gate} {DECISION_WORDS.get(kind, kind)} {decided_by(operator)}"
 
 
-def point_words(point_m: np.ndarray) -> str:
+def point_words(point_m: Floats) -> str:
     """A point of the surface as the inspector names it, by position ((2,) or (3,) metres, scene frame):
     "Point at (12.5, -3.0) mm"."""
     return f"Point at ({point_m[0] * 1000:.1f}, {point_m[1] * 1000:.1f}) mm"
@@ -91,7 +93,7 @@ class TargetPlacement:
         return self.on_tissue and self.distance_m >= self.margin_m
 
 
-def target_placement(q_star_xy: np.ndarray, plane: tuple[float, float, float], footprint: tuple[np.ndarray, np.ndarray],
+def target_placement(q_star_xy: Floats, plane: tuple[float, float, float], footprint: tuple[Floats, Floats],
                      margin_m: float) -> TargetPlacement:
     """Where q* lies against the retraction about ``plane``.
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bro_console.loop.array_types import Floats, Indices
 from bro_console.robot.arm_mesh import ArmMesh
 from bro_console.robot.driver import MotionFrame
 
@@ -26,9 +27,9 @@ class ArmLinkMesh:
     """
 
     name: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    link_to_scene: np.ndarray
+    vertices: Floats
+    faces: Indices
+    link_to_scene: Floats
 
     def __post_init__(self) -> None:
         v, f = np.shape(self.vertices), np.shape(self.faces)
@@ -50,13 +51,13 @@ class MotionPicture:
         load_step, load_steps: load step ``load_step`` of ``load_steps`` (1-based).
     """
 
-    tissue: np.ndarray
+    tissue: Floats
     arm_links: tuple[ArmLinkMesh, ...] | None
     load_step: int
     load_steps: int
 
 
-def arm_link_meshes(arm: ArmMesh, joints: np.ndarray, jaw_rad: float) -> tuple[ArmLinkMesh, ...]:
+def arm_link_meshes(arm: ArmMesh, joints: Floats, jaw_rad: float) -> tuple[ArmLinkMesh, ...]:
     """The arm's visual meshes at a joint state, one :class:`ArmLinkMesh` per geometry of the URDF scene.
 
     Args:

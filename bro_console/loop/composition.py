@@ -14,8 +14,7 @@ import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
+from bro_console.loop.array_types import Floats
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.stages import Classifier
@@ -81,9 +80,9 @@ class LoopParts:
     """
 
     driver: RobotDriver
-    query_points: np.ndarray
+    query_points: Floats
     session: SessionInfo
-    tissue_centre: np.ndarray | None = None
+    tissue_centre: Floats | None = None
     kinematics: SerialKinematics | None = None
 
 

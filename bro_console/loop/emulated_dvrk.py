@@ -13,11 +13,12 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.array_types import Floats
 from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.settings import LoopSettings
@@ -26,15 +27,19 @@ from bro_console.records import SessionInfo, StepStore
 from bro_console.registration.calibration import Registration
 from bro_console.robot.transport import TransportFactory, ros1_transport
 
+if TYPE_CHECKING:  # imported where they are used: rospy and the simulator load only for this backend
+    from bro_console.robot.ros_processes import EmulatorProcess, RosMaster
+    from bro_console.sim.dissection import SimulatedDissection
+
 
 @dataclass
 class EmulatedDvrkSession:
     """What :func:`emulated_dvrk_loop` started; :meth:`close` stops the processes it owns."""
 
     loop: DissectionLoop
-    world: Any
-    emulator: Any
-    owned: list[Any] = field(default_factory=list)
+    world: SimulatedDissection
+    emulator: EmulatorProcess
+    owned: list[RosMaster] = field(default_factory=list)
 
     def close(self) -> None:
         """Stop the emulator (and the ROS master if this session started it)."""
@@ -43,7 +48,7 @@ class EmulatedDvrkSession:
             process.stop()
 
 
-def calibrated_camera(world: Any, registration: Registration) -> tuple[Callable[[], RGBDFrame], np.ndarray]:
+def calibrated_camera(world: SimulatedDissection, registration: Registration) -> tuple[Callable[[], RGBDFrame], Floats]:
     """The simulator's camera as a calibrated real one would be: each frame carries the registration's
     ``camera_to_scene`` (not the simulator's true pose), and the tissue centre (2,) moved into that frame."""
     estimated_from_true = registration.camera_to_scene @ np.linalg.inv(world.camera.camera_to_scene)

@@ -50,6 +50,7 @@ from bro_console.core.acquisition import acquisition_spec
 from bro_console.core.exposure import ExposureMemory
 from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
+from bro_console.loop.array_types import Floats, Mask
 from bro_console.loop.command_interpreter import CommandInterpreter, OpenGate
 from bro_console.loop.events import (
     DecisionRefused,
@@ -77,6 +78,7 @@ from bro_console.loop.session_setup import create_session, proposal_from_record,
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.step_records import StepResults, build_record, driver_state, operator_decision
 from bro_console.loop.shared_state import (
+    AppliedCommand,
     Command,
     CommandResult,
     Decide,
@@ -125,7 +127,7 @@ class CommittedState:
 
     step_index: int
     sbhm: SBHM
-    cut: np.ndarray
+    cut: Mask
     last_record: StepRecord | None
     next_retraction: RetractionProposal | None
     finished: bool
@@ -189,13 +191,13 @@ class DissectionLoop:
         self,
         driver: RobotDriver,
         classifier: Classifier,
-        query_points: np.ndarray,
+        query_points: Floats,
         settings: LoopSettings,
         store: StepStore | None = None,
         session_id: int | None = None,
         session_info: SessionInfo | None = None,
         kinematics: SerialKinematics | None = None,
-        tissue_centre: np.ndarray | None = None,
+        tissue_centre: Floats | None = None,
     ) -> None:
         q = np.asarray(query_points, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 3 or q.shape[0] == 0 or not np.all(np.isfinite(q)):
@@ -274,7 +276,7 @@ class DissectionLoop:
         return self._committed.sbhm
 
     @property
-    def cut(self) -> np.ndarray:
+    def cut(self) -> Mask:
         """(N,) bool, query points cut so far."""
         return self._committed.cut
 
@@ -328,7 +330,7 @@ class DissectionLoop:
         snap = self._shared.snapshot()
         return (snap.gate, snap.proposal) if snap.gate is not None else (None, None)
 
-    def command_log(self) -> tuple:
+    def command_log(self) -> tuple[AppliedCommand, ...]:
         """The audit trail of applied operator commands (:class:`~bro_console.loop.shared_state.AppliedCommand`)."""
         return self._shared.audit()
 

@@ -17,6 +17,8 @@ from typing import Union
 import numpy as np
 
 from bro_console.core.retraction import RetractionPlane, plan_retraction
+from bro_console.loop.array_types import Floats, Indices, Mask
+from bro_console.loop.json_types import JsonObject
 from bro_console.records import DecisionKind, Gate
 
 
@@ -100,9 +102,9 @@ class Decision:
         """The proposal id the decision names (stored with it), as far as it names one."""
         return {k: int(v) for k, v in (("gate_id", self.gate_id), ("revision", self.revision)) if v is not None}
 
-    def payload(self) -> dict:
+    def payload(self) -> JsonObject:
         """The override's details as JSON (stored with the step)."""
-        data: dict = {}
+        data: JsonObject = {}
         if self.q_star_index is not None:
             data["q_star_index"] = int(self.q_star_index)
         if self.plane is not None:
@@ -129,7 +131,7 @@ class RetractionProposal:
 
     q_star_index: int
     plane: RetractionPlane
-    lifted_mask: np.ndarray
+    lifted_mask: Mask
     cost: float
     overridden: bool = False
 
@@ -144,8 +146,8 @@ class IncisionProposal:
         overridden: True when an operator changed the set.
     """
 
-    indices: np.ndarray
-    visible: np.ndarray
+    indices: Indices
+    visible: Mask
     overridden: bool = False
 
 
@@ -158,8 +160,8 @@ class CutRequest:
         points: (k, 3) float64, metres, scene frame: where to cut.
     """
 
-    indices: np.ndarray
-    points: np.ndarray
+    indices: Indices
+    points: Floats
 
 
 GateProposal = Union[RetractionProposal, IncisionProposal, CutRequest]
@@ -179,12 +181,12 @@ class GateContext:
     """What validation of a retraction override needs: the grid, the current map, the planner's rng seed
     and plane family (a re-planned q* uses the loop's own planner)."""
 
-    query_points: np.ndarray
-    p_attached: np.ndarray
+    query_points: Floats
+    p_attached: Floats
     plane_samples: int
     planner_seed: list[int] = field(default_factory=list)
     plane_family: str = "centre"
-    tissue_centre: np.ndarray | None = None
+    tissue_centre: Floats | None = None
 
 
 def apply_retraction_override(

@@ -18,6 +18,7 @@ import numpy as np
 from bro_console.camera.frames import RGBDFrame, depth_to_cloud
 from bro_console.camera.segmentation import segment_tissue
 from bro_console.camera.observed_world import ObservedWorld
+from bro_console.loop.array_types import Floats
 from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
 from bro_console.loop.settings import LoopSettings
@@ -26,7 +27,7 @@ from bro_console.records import SessionInfo, StepStore
 from bro_console.robot.transport import TransportFactory, ros1_transport
 
 
-def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: float = 0.01) -> np.ndarray:
+def query_grid_over(points: Floats, spacing_m: float = 0.005, margin_m: float = 0.01) -> Floats:
     """A regular grid on z = 0 covering the (x, y) bounding box of ``points`` plus a margin.
 
     Args:
@@ -46,7 +47,7 @@ def query_grid_over(points: np.ndarray, spacing_m: float = 0.005, margin_m: floa
     return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
 
 
-def first_view(frame: RGBDFrame, spacing_m: float = 0.005, margin_m: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+def first_view(frame: RGBDFrame, spacing_m: float = 0.005, margin_m: float = 0.01) -> tuple[Floats, Floats]:
     """The tissue in the first frame (segmented) and the query grid over it (:func:`query_grid_over`).
 
     Returns:
@@ -76,7 +77,7 @@ class RealDvrkSession:
 def dvrk_loop(read_frame: Callable[[], RGBDFrame], settings: LoopSettings, store: StepStore | None = None,
               classifier: Classifier | None = None, arm: str = "PSM1", spacing_m: float = 0.005,
               margin_m: float = 0.01, weights: str | Path | None = None, *,
-              scene_from_arm: np.ndarray, transport: TransportFactory = ros1_transport) -> RealDvrkSession:
+              scene_from_arm: Floats, transport: TransportFactory = ros1_transport) -> RealDvrkSession:
     """A loop on the dVRK arm ``arm`` and the camera ``read_frame``; ``transport`` makes the arm's CRTK
     transport (default: ROS 1, ROS_MASTER_URI from the environment).
 

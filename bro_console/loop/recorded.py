@@ -12,13 +12,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from bro_console.camera.frames import RGBDFrame
+from bro_console.loop.array_types import Floats
 from bro_console.loop.composition import LoopParts, build_loop
 from bro_console.loop.engine import DissectionLoop
+from bro_console.loop.json_types import JsonObject
 from bro_console.loop.real_dvrk import first_view
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.stages import Classifier
@@ -39,8 +38,8 @@ class RecordedView:
     """
 
     frames: list[RGBDFrame]
-    tissue: np.ndarray
-    query_points: np.ndarray
+    tissue: Floats
+    query_points: Floats
     psm: list[PsmReading] | None = None
 
 
@@ -58,7 +57,7 @@ def recorded_view(frames: Sequence[RGBDFrame], max_steps: int, *, spacing_m: flo
     return RecordedView(used, tissue, query_points)
 
 
-def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: dict[str, Any],
+def recorded_loop(view: RecordedView, settings: LoopSettings, *, source: JsonObject,
                   store: StepStore | None = None, classifier: Classifier | None = None,
                   weights: str | Path | None = None) -> DissectionLoop:
     """A loop on the frames of ``view``; its step limit is the number of frames.

@@ -10,6 +10,7 @@ import numpy as np
 
 from bro_console.camera.frames import CameraPose
 from bro_console.camera.observed_world import ObservedWorld
+from bro_console.loop.array_types import Floats, Indices
 from bro_console.records import StepRecord
 from bro_console.sim.dissection import SimulatedDissection
 
@@ -26,18 +27,18 @@ class SimulatedSurface:
     def camera_pose(self) -> CameraPose:
         return self._camera
 
-    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def surface(self) -> tuple[Floats, Indices]:
         vertices, faces = self._sim.surface()
         return np.asarray(vertices), np.asarray(faces)
 
-    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def rest_surface(self) -> tuple[Floats, Indices]:
         _, faces = self._sim.surface()
         return np.asarray(self._sim.mechanics.rest), np.asarray(faces)
 
-    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+    def cut_discs(self) -> tuple[Floats, Floats] | None:
         return self.disc_geometry(self._sim.cut_discs())
 
-    def disc_geometry(self, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    def disc_geometry(self, indices: Sequence[int]) -> tuple[Floats, Floats]:
         """Centres (D, 3) and radii (D,) of the scene's attachment discs ``indices`` (a stored step names its
         cut discs in its driver state, ``removed_discs``)."""
         return self._sim.disc_geometry(indices) if len(indices) else (np.zeros((0, 3)), np.zeros(0))
@@ -68,7 +69,7 @@ class ObservedSurface:
     def camera_pose(self) -> CameraPose:
         return self._world.camera
 
-    def surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def surface(self) -> tuple[Floats, Indices]:
         record = self._last_record()
         with self._lock:
             if record is not None and record.index != self._shown:
@@ -77,8 +78,8 @@ class ObservedSurface:
             vertices, faces = self._world.surface()
         return np.asarray(vertices), np.asarray(faces)
 
-    def rest_surface(self) -> tuple[np.ndarray, np.ndarray]:
+    def rest_surface(self) -> tuple[Floats, Indices]:
         return self.surface()
 
-    def cut_discs(self) -> tuple[np.ndarray, np.ndarray] | None:
+    def cut_discs(self) -> tuple[Floats, Floats] | None:
         return None

@@ -12,13 +12,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from bro_console.core.retraction import RetractionPlane
+from bro_console.loop.array_types import Floats
 from bro_console.loop.gates import RetractionProposal
 from bro_console.loop.settings import LoopSettings
 from bro_console.records import SessionInfo, StepRecord, StepStore
 
 
 def create_session(store: StepStore, info: SessionInfo | None, settings: LoopSettings,
-                   query_points: np.ndarray, tissue_centre: np.ndarray) -> int:
+                   query_points: Floats, tissue_centre: Floats) -> int:
     """Insert the session row of a new run (``info`` with the loop's settings, seed, grid and plane centre)."""
     info = info or SessionInfo(scene="unknown", settings={}, seed=settings.seed, robot_backend="unknown")
     info = replace(info, settings={**info.settings, "loop": settings.to_json(),
@@ -39,8 +40,8 @@ class StoredRun:
     """
 
     settings: LoopSettings
-    query_points: np.ndarray
-    tissue_centre: np.ndarray | None
+    query_points: Floats
+    tissue_centre: Floats | None
     last: StepRecord | None
 
 
@@ -66,7 +67,7 @@ def stored_run(store: StepStore, session_id: int) -> StoredRun:
     return StoredRun(settings, query_points, None if centre is None else np.asarray(centre, np.float64), last)
 
 
-def proposal_from_record(record: StepRecord, query_points: np.ndarray) -> RetractionProposal:
+def proposal_from_record(record: StepRecord, query_points: Floats) -> RetractionProposal:
     """The next step's retraction proposal as ``record`` stored it (lifted points and cost recomputed)."""
     assert record.proposal.plane is not None and record.proposal.acquisition_index is not None
     plane = RetractionPlane.from_coefficients(*record.proposal.plane)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from typing import TypedDict, cast
 
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS
 from bro_console.core.exposure import ExposurePolicy
@@ -13,6 +13,37 @@ from bro_console.core.sbhm import SOLVERS, EMSettings
 
 GATE_MODES = ("autonomous", "supervised")
 CLASSIFIERS = ("ensemble", "single-noisy")
+
+
+class LoopSettingsJson(TypedDict, total=False):
+    """:meth:`LoopSettings.to_json`: one key per field of :class:`LoopSettings` (a stored one may lack the
+    fields added since it was written)."""
+
+    acquisition: str
+    eps: float | None
+    gamma: float
+    prior_variance: float
+    em_iterations: int
+    em_tol: float | None
+    em_warm_start: bool
+    em_accelerate: bool
+    sbhm_solver: str
+    incision_preset: str
+    classifier: str
+    logit_noise_std: float
+    mc_samples: int
+    plane_samples: int
+    plane_family: str
+    exposure_policy: str
+    exposure_margin_m: float
+    exposure_radius_m: float
+    exposure_memory_steps: int
+    max_steps: int
+    confirm_empty_incisions: bool
+    blas_threads: int | None
+    segment_tissue: bool
+    mode: str
+    seed: int
 
 
 @dataclass(frozen=True)
@@ -129,12 +160,12 @@ class LoopSettings:
         """The incision rule of the preset."""
         return PRESETS[self.incision_preset]
 
-    def to_json(self) -> dict[str, Any]:
+    def to_json(self) -> LoopSettingsJson:
         """Plain-JSON form (stored in the session row)."""
-        return asdict(self)
+        return cast(LoopSettingsJson, asdict(self))  # the fields are str, float, int, bool or None
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> "LoopSettings":
+    def from_json(cls, data: LoopSettingsJson) -> "LoopSettings":
         """Inverse of :meth:`to_json`; unknown keys are refused with their names.
 
         Settings stored before ``plane_family`` existed were run with free-offset planes, so a missing
@@ -145,4 +176,5 @@ class LoopSettings:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"LoopSettings: unknown settings {unknown}")
-        return cls(**{"plane_family": "free", "exposure_policy": "none", **data})
+        stored: LoopSettingsJson = {"plane_family": "free", "exposure_policy": "none", **data}
+        return cls(**stored)

@@ -33,6 +33,7 @@ from bro_console.core.incision import IncisionRule, candidates_with_rule
 from bro_console.core.metrics import auprc
 from bro_console.core.retraction import plan_retraction
 from bro_console.core.sbhm import SBHM, PredictiveMoments, with_marginal_variances
+from bro_console.loop.array_types import Colors, Floats, Mask
 from bro_console.loop.gates import IncisionProposal, RetractionProposal
 from bro_console.loop.settings import LoopSettings
 from bro_console.perception.observations import Observations, observations
@@ -49,7 +50,7 @@ class LoopError(RuntimeError):
 class Classifier(Protocol):
     """What the loop needs of the attachment classifier (see :mod:`bro_console.perception.ensemble`)."""
 
-    def predict_proba(self, cloud: np.ndarray, query_points: np.ndarray) -> np.ndarray: ...
+    def predict_proba(self, cloud: Floats, query_points: Floats) -> Floats: ...
 
 
 @runtime_checkable
@@ -71,8 +72,8 @@ class ScoredIncision(Protocol):
 class Observation:
     """One checked observation: the (segmented) cloud P_t, its colours and the frame it came from."""
 
-    cloud: np.ndarray
-    colors: np.ndarray | None
+    cloud: Floats
+    colors: Colors | None
     frame: RGBDFrame
 
 
@@ -80,7 +81,7 @@ class Observation:
 class Classification:
     """The ensemble's output on P_t: probabilities (N_e, N, 3) and the data set D built from them."""
 
-    probabilities: np.ndarray
+    probabilities: Floats
     data: Observations
 
 
@@ -103,10 +104,10 @@ class Posterior:
     """
 
     moments: PredictiveMoments
-    cov: np.ndarray
+    cov: Floats
 
     @property
-    def mu(self) -> np.ndarray:
+    def mu(self) -> Floats:
         """mu_f, the probit-approximated predictive mean (N,)."""
         return self.moments.mu
 
@@ -116,7 +117,7 @@ class IncisionOutcome:
     """What an incision did: the query points cut now (none when the driver reports the cut was not made),
     whether it was made, and its accuracy where the backend knows it."""
 
-    cut_now: np.ndarray
+    cut_now: Mask
     accuracy: float | None = None
     accuracy_any_disc: float | None = None
     performed: bool = True
@@ -127,7 +128,7 @@ class NextProposal:
     """The proposal for the next step (None at the last step) and the acquisition values behind it."""
 
     retraction: RetractionProposal | None
-    acquisition_values: np.ndarray
+    acquisition_values: Floats
 
 
 def observe(driver: RobotDriver, segment: bool) -> Observation:
@@ -142,7 +143,7 @@ def observe(driver: RobotDriver, segment: bool) -> Observation:
     if np.isnan(frame.depth_m).all():
         raise LoopError("observation: the depth image is all NaN (camera fault)")
     cloud, colors = depth_to_cloud(frame)
-    kept_colors: np.ndarray | None = colors
+    kept_colors: Colors | None = colors
     if cloud.shape[0] == 0:
         raise LoopError("observation: the point cloud is empty (no valid depth in range)")
     if segment:
@@ -153,7 +154,7 @@ def observe(driver: RobotDriver, segment: bool) -> Observation:
     return Observation(cloud, kept_colors, frame)
 
 
-def plan_trajectory(cloud: np.ndarray, proposal: RetractionProposal,
+def plan_trajectory(cloud: Floats, proposal: RetractionProposal,
                     kinematics: SerialKinematics) -> RetractionTrajectory | None:
     """Tool waypoints for the approved retraction, planned on the tissue as the camera sees it now.
 
@@ -167,7 +168,7 @@ def plan_trajectory(cloud: np.ndarray, proposal: RetractionProposal,
     return plan_retraction_trajectory(grasp, proposal.plane, kinematics)
 
 
-def classify(classifier: Classifier, cloud: np.ndarray, query_points: np.ndarray,
+def classify(classifier: Classifier, cloud: Floats, query_points: Floats,
              noise_seed: list[int]) -> Classification:
     """Class probabilities at every query point and the data set D (SPEC section 3).
 
@@ -194,7 +195,7 @@ def update_map(sbhm: SBHM, data: Observations, settings: LoopSettings) -> MapUpd
     return MapUpdate(updated, int(result.iterations))
 
 
-def predict(sbhm: SBHM, query_points: np.ndarray, settings: LoopSettings, rng: np.random.Generator) -> Posterior:
+def predict(sbhm: SBHM, query_points: Floats, settings: LoopSettings, rng: np.random.Generator) -> Posterior:
     """The exact predictive moments over the grid and Sigma_f for the record (``rng`` draws only Sigma_f's
     correlations). A map updated by the local solver records the marginal variances alone: its joint
     Monte-Carlo covariance would need the d x d factorisation the solver avoids (issue 25)."""
@@ -205,26 +206,26 @@ def predict(sbhm: SBHM, query_points: np.ndarray, settings: LoopSettings, rng: n
     return Posterior(moments, with_marginal_variances(cov, moments.variance))
 
 
-def propose_incision(query_points: np.ndarray, posterior: Posterior, visible: np.ndarray, cut: np.ndarray,
+def propose_incision(query_points: Floats, posterior: Posterior, visible: Mask, cut: Mask,
                      rule: IncisionRule) -> IncisionProposal:
     """The incision candidates of the rule (SPEC section 4) not cut before, among the visible points."""
     candidates = candidates_with_rule(query_points, posterior.mu, visible, rule) & ~cut
     return IncisionProposal(np.flatnonzero(candidates).astype(np.int64), visible)
 
 
-def incise(driver: RobotDriver, query_points: np.ndarray, proposal: IncisionProposal) -> IncisionOutcome:
+def incise(driver: RobotDriver, query_points: Floats, proposal: IncisionProposal) -> IncisionOutcome:
     """Have the driver cut at the proposal's points; the cut mask and, from a simulator, the accuracy."""
     return _outcome(driver.execute_incision(query_points[proposal.indices]), query_points, proposal)
 
 
-def operator_incision(driver: OperatorCuts, query_points: np.ndarray, proposal: IncisionProposal,
+def operator_incision(driver: OperatorCuts, query_points: Floats, proposal: IncisionProposal,
                       performed: bool, seconds: float) -> IncisionOutcome:
     """The incision the operator made by hand (``performed``) or not, as the driver reports it."""
     return _outcome(driver.operator_incision(query_points[proposal.indices], performed, seconds), query_points,
                     proposal)
 
 
-def _outcome(report: IncisionReport, query_points: np.ndarray, proposal: IncisionProposal) -> IncisionOutcome:
+def _outcome(report: IncisionReport, query_points: Floats, proposal: IncisionProposal) -> IncisionOutcome:
     cut_now = np.zeros(query_points.shape[0], dtype=bool)
     if not report.performed:  # the operator said "not cut", or a recording: nothing is marked cut
         return IncisionOutcome(cut_now, performed=False)
@@ -249,8 +250,8 @@ def measure(truth: GroundTruth | None, after: GroundTruth | None, posterior: Pos
     )
 
 
-def plan(query_points: np.ndarray, p_attached: np.ndarray, q_star: int, settings: LoopSettings,
-         tissue_centre: np.ndarray, rng: np.random.Generator,
+def plan(query_points: Floats, p_attached: Floats, q_star: int, settings: LoopSettings,
+         tissue_centre: Floats, rng: np.random.Generator,
          memory: ExposureMemory | None = None) -> RetractionProposal:
     """The retraction proposal exposing ``q_star``. Without ``memory`` (step 0, the paper's initial
     retraction): the planner's plane of the settings' family with the paper's clearance. With it: the
@@ -266,8 +267,8 @@ def plan(query_points: np.ndarray, p_attached: np.ndarray, q_star: int, settings
     return RetractionProposal(q_star, result.plane, result.lifted_mask, result.cost)
 
 
-def judge(classification: Classification, retraction: RetractionProposal, step: int, tissue_centre: np.ndarray,
-          memory: ExposureMemory, settings: LoopSettings, query_points: np.ndarray,
+def judge(classification: Classification, retraction: RetractionProposal, step: int, tissue_centre: Floats,
+          memory: ExposureMemory, settings: LoopSettings, query_points: Floats,
           previous_q_star: int | None) -> tuple[bool, ExposureMemory]:
     """Whether the executed retraction exposed its q* (the ensemble's occlusion mask on this step's
     observation, :func:`~bro_console.core.exposure.judge_exposure`) and the memory for step ``step + 1``
@@ -280,8 +281,8 @@ def judge(classification: Classification, retraction: RetractionProposal, step: 
     return exposed, memory.after(failure, step + 1, settings.exposure.memory_steps, repeats)
 
 
-def propose_next(acquisition: str, posterior: Posterior, query_points: np.ndarray, settings: LoopSettings,
-                 tissue_centre: np.ndarray, acquire_rng: np.random.Generator,
+def propose_next(acquisition: str, posterior: Posterior, query_points: Floats, settings: LoopSettings,
+                 tissue_centre: Floats, acquire_rng: np.random.Generator,
                  plan_rng: np.random.Generator, memory: ExposureMemory = ExposureMemory()) -> NextProposal:
     """q*_{t+1} = argmax of the acquisition function over the points the exposure policy allows, and the
     plane that exposes it (paper Sec. BRO; the policy "none" allows every point, as the paper)."""

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from bro_console.loop import stages
+from bro_console.loop.array_types import Floats, Indices, Mask
 from bro_console.loop.gates import CutRequest, Decision, IncisionProposal, RetractionProposal
+from bro_console.loop.json_types import JsonObject
 from bro_console.records import (ExecutedRetraction, LabelCounts, OperatorDecision, Proposal, RetractionChoice,
                                  StepMetrics, StepRecord)
 from bro_console.robot.driver import GroundTruth, RobotDriver, SimulatedBackend
@@ -47,15 +48,15 @@ class StepResults:
     decisions: tuple[OperatorDecision, ...]
     timings_s: dict[str, float]
     metrics: StepMetrics
-    executed_incision: np.ndarray | None
-    cut: np.ndarray
+    executed_incision: Indices | None
+    cut: Mask
     acquisition: str
     truth: GroundTruth | None
-    rng_state: dict[str, Any]
-    driver_state: dict[str, Any]
+    rng_state: JsonObject
+    driver_state: JsonObject
 
 
-def build_record(results: StepResults, query_points: np.ndarray) -> StepRecord:
+def build_record(results: StepResults, query_points: Floats) -> StepRecord:
     """The step's record: D_t aggregated per query point seen, the map after the update, the proposals."""
     r, data = results, results.classification.data
     seen = data.votes > 0
@@ -89,9 +90,9 @@ def build_record(results: StepResults, query_points: np.ndarray) -> StepRecord:
     )
 
 
-def driver_state(driver: RobotDriver) -> dict[str, Any]:
+def driver_state(driver: RobotDriver) -> JsonObject:
     """The driver's joint state (protocol) plus a simulated backend's own state, as stored with a step."""
-    state: dict[str, Any] = {"driver": type(driver).__name__}
+    state: JsonObject = {"driver": type(driver).__name__}
     try:
         joints = driver.joint_state()
         state.update(joints=[float(v) for v in joints.positions], jaw_rad=float(joints.jaw_rad))

@@ -164,6 +164,29 @@ def test_console_scene_updates_in_place() -> None:
         app.stop()
 
 
+def test_console_keeps_only_the_steps_the_inspector_draws() -> None:
+    """The inspector's history (step -> layers) holds the last INSPECTOR_STEPS steps shown, not every step of
+    a long run; the metrics plot keeps one small row per step."""
+    from bro_console.console.app import Console
+    from bro_console.console.panels import INSPECTOR_STEPS
+    from bro_console.console.scene import SceneOptions
+
+    app = Console(on_command=queue.Queue().put, port=0, print_url=False,
+                  scene_options=SceneOptions(environment_map=None))
+    try:
+        views = [demo_view(step, subdivisions=0) for step in range(INSPECTOR_STEPS + 5)]
+        for view in views:
+            app.show(view)
+        history = app._history  # what every operator panel's inspector reads (panels get this dict)
+        assert sorted(history) == [v.step for v in views[-INSPECTOR_STEPS:]]
+        for view in views[-INSPECTOR_STEPS:]:
+            assert history[view.step].keys() == view.layers.keys()
+            assert all(np.array_equal(history[view.step][n], v) for n, v in view.layers.items())
+        assert sorted(app._metrics) == [v.step for v in views]
+    finally:
+        app.stop()
+
+
 def test_console_view_from_step_record() -> None:
     from bro_console.console.from_record import view_from_record
     from bro_console.records import LabelCounts, Proposal, StepRecord, rng_state

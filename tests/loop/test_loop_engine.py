@@ -20,6 +20,19 @@ def settings(**overrides):
     return LoopSettings(**base)
 
 
+def test_settings_json_names_every_field_and_round_trips():
+    """The stored form's type (LoopSettingsJson) has one key per settings field, with the same types."""
+    from dataclasses import fields
+    from typing import get_type_hints
+
+    from bro_console.loop.settings import LoopSettingsJson
+
+    settings = LoopSettings(acquisition="ucb", eps=2.5, em_tol=1e-4, blas_threads=None, seed=9)
+    assert get_type_hints(LoopSettingsJson) == get_type_hints(LoopSettings)
+    assert list(settings.to_json()) == [f.name for f in fields(LoopSettings)]
+    assert LoopSettings.from_json(settings.to_json()) == settings
+
+
 def test_autonomous_run_commits_every_step_and_is_deterministic(tmp_path, tiny_scene, untrained_ensemble):
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, settings(), store=store, classifier=untrained_ensemble)
