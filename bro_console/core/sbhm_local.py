@@ -133,6 +133,15 @@ class PriorKernel:
         assert self._axis_kernels is not None
         return self.sigma * _lattice_product(self._axis_kernels, index, values)
 
+    def lattice_block(self, a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> np.ndarray:
+        """(len(a), len(b)) matrix k_g between lattice points given by per-axis indices a and b:
+        sigma prod_k (F_k F_k^T)[a_k, b_k], read off the per-axis kernels."""
+        assert self._axis_kernels is not None
+        product = np.ones((len(a[0]), len(b[0])))
+        for kernel, i, j in zip(self._axis_kernels, a, b):
+            product *= kernel[np.ix_(i, j)]
+        return self.sigma * product
+
     def weight_mean(self, points: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """sigma [1, Phi_rbf]^T alpha over the hinges: the weight-space mean behind dual coefficients alpha
         (points on the lattice: alpha put on it and multiplied by the per-axis F_k, O(G^(D+1)))."""
@@ -190,8 +199,9 @@ def _lattice_to_hinges(grid: np.ndarray, axes: list[np.ndarray], hinges: np.ndar
 def partition_of_unity(points: np.ndarray, low: np.ndarray, high: np.ndarray, halo: float) -> np.ndarray:
     """Unnormalised weight f(x) = prod_k sin^2(pi s_k^- / 2) sin^2(pi s_k^+ / 2) of each point for the
     tile [low, high): s_k^- = (x_k - low_k + halo) / (2 halo) and s_k^+ = (high_k + halo - x_k) / (2 halo),
-    clipped to [0, 1], so f is 1 well inside the tile, about 1/2 on its edges and 0 at the window's edge
-    (with no halo: 1 in the tile). Points are first clipped into the tile's window."""
+    clipped to [0, 1], so f is 1 from a halo inside the tile on, 1/2 on its edges (where no other edge is
+    within 2 halos) and 0 at the window's edge (with no halo: 1 in the tile). Points are first clipped into
+    the tile's window."""
     if halo == 0:
         return np.ones(len(points))
     x = np.clip(points, low - halo, high + halo)
@@ -266,14 +276,13 @@ class LocalPosterior:
         self._unity = np.sqrt(weight / np.bincount(self._stacked, weights=weight, minlength=len(points))[self._stacked])
         self._kernels = np.empty(entries)
         for window in self.windows:
-            block = kernel(points[window.members], points[window.members])
-            self._kernels[window.block] = block.ravel()  # symmetric: the same in C and Fortran order
-        self._buffer = np.empty(entries)
+            self._kernels[window.block] = self._kernel_block(window.members, points[window.members]).ravel()
+        self._buffer = np.empty(entries)  # symmetric blocks: the same in C and Fortran order
         self._factors = [self._buffer[w.block].reshape((len(w.members), len(w.members)), order="F")
                          for w in self.windows]
-        self._factored: np.ndarray | None = None  # the weights the factors are of
+        self._factored: np.ndarray | None = None  # (stacked) the weights each window's factor is of
         self._rbf_variance = np.zeros(len(points))
-        self._rbf_log_det = 0.0
+        self._log_det_terms = np.zeros(len(points))
         self._window_tiles = {tuple(tiles[w.members[-1]]): i for i, w in enumerate(self.windows)}
         self.weights = np.zeros(len(points))
         self.alpha_rbf = self.alpha_one = np.zeros(len(points))
@@ -295,19 +304,17 @@ class LocalPosterior:
             v_b = 1 / (1 / sigma + 1^T h),   b = v_b 1^T x,   rho(q) = 1 - k_g(q, X) h,
             E a(q) = k_g(q, X) x + rho(q) b,   Var a(q) = Var_g a(q) + rho(q)^2 v_b,
 
-        and only Var_g a(q) is windowed (:meth:`_factor`). The windows are refactored only when some weight
-        differs from the factored ones by more than the fraction ``reuse_within`` (0: unless identical).
-        Kept factors at w' with |w - w'| <= eps w' still precondition exactly (the solves use A at w), and
+        and only Var_g a(q) is windowed (:meth:`_factor`). A window is refactored only when one of its
+        weights differs from those it was factored at by more than the fraction ``reuse_within`` (0: unless
+        identical), so the windows away from an update's points are factored once per update. Kept factors
+        at w' with |w - w'| <= eps w' still precondition exactly (the solves use A at w), and
         their windowed variances and log-determinant are those at w' (relative change at most about 2 eps:
         d diag(M_w^-1) = -M_w^-1 dM_w M_w^-1 and ||M_w^-1 (M_w - I)|| <= 1). ``tolerance`` is the solves'
         relative residual (default ``cg_tol``; the EM loosens it while xi still moves by much more, see
         ``SBHM._local_em``). ``solved`` = (x, h) restores a saved E-step without the solves (bit-identical
         moments after a load).
         """
-        if self._factored is None or not (
-                np.array_equal(weights, self._factored)
-                or (reuse_within > 0 and np.max(np.abs(weights - self._factored) / self._factored) <= reuse_within)):
-            self._factor(weights)
+        self._factor(weights, reuse_within)
         self.weights = weights
         iterations = 0
         if solved is None:
@@ -323,41 +330,46 @@ class LocalPosterior:
         rho = 1.0 - products[:, 0]
         mean = products[:, 1] + rho * self.bias_mean
         variance = self._rbf_variance + rho**2 * self.bias_variance
-        log_det = self._rbf_log_det + float(np.log1p(self.kernel.sigma * total))
+        log_det = float(np.sum(self._log_det_terms)) + float(np.log1p(self.kernel.sigma * total))
         return LocalIterate(mean, variance, log_det, iterations)
 
-    def _factor(self, weights: np.ndarray) -> None:
-        """Cholesky factors L_w of every window's A_w = K_w + W_w^-1, and from them the windowed RBF
-        variances and log-determinant at the data points.
+    def _factor(self, weights: np.ndarray, reuse_within: float) -> None:
+        """Cholesky factors L_w of the windows' A_w = K_w + W_w^-1 whose weights moved by more than the
+        fraction ``reuse_within`` (all on the first call), and from them the windowed RBF variances and
+        log-determinant terms of their owned points.
 
         With the owned block o last, (A_w^-1)_oo = (L_oo L_oo^T)^-1, so its diagonal needs only the corner
         L_oo of the factor; since K_g - K_g A^-1 K_g = W^-1 - W^-1 A^-1 W^-1 at the data points,
 
             Var_g a_j = (1 - (A_w^-1)_jj / w_j) / w_j,   log det M (RBF part) = sum_tiles sum_o (log w_o + 2 log (L_oo)_oo).
         """
-        inverse_weights = 1.0 / weights
-        np.copyto(self._buffer, self._kernels)
-        inverse_diagonal, factor_diagonal = np.empty(len(weights)), np.empty(len(weights))  # per owned point
-        for i, window in enumerate(self.windows):
+        current = weights[self._stacked]
+        if self._factored is None:
+            self._factored = current
+            stale = np.ones(len(self.windows), dtype=bool)
+        else:
+            change = np.abs(current - self._factored) / self._factored
+            stale = np.maximum.reduceat(change, [w.rows.start for w in self.windows]) > reuse_within
+        for i in np.flatnonzero(stale):
+            window = self.windows[i]
             n = len(window.members)
-            self._buffer[window.block][:: n + 1] += inverse_weights[window.members]
+            self._factored[window.rows] = current[window.rows]
+            block = self._buffer[window.block]
+            np.copyto(block, self._kernels[window.block])
+            block[:: n + 1] += 1.0 / current[window.rows]
             # Fortran order, factored in place; only the lower triangle is read from here on.
             chol, info = lapack.dpotrf(self._factors[i], lower=1, clean=0, overwrite_a=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"dpotrf failed (info {info})")
             self._factors[i] = chol
-            owned = window.members[-window.n_owned:]
+            owned, owned_weights = window.members[-window.n_owned:], current[window.rows][-window.n_owned:]
             corner = chol[-window.n_owned:, -window.n_owned:]
-            factor_diagonal[owned] = np.diag(corner)
             # (L_oo L_oo^T)^-1 = (A_w^-1)_oo: its diagonal (dpotri reads and writes the lower triangle).
+            self._log_det_terms[owned] = np.log(owned_weights) + 2.0 * np.log(np.diag(corner))
             inverse, info = lapack.dpotri(corner, lower=1)
             if info != 0:
                 raise np.linalg.LinAlgError(f"dpotri failed (info {info})")
-            inverse_diagonal[owned] = np.diag(inverse)
-        # The tiles' owned points partition X, so every point got its entries once.
-        self._rbf_variance = np.maximum((1.0 - inverse_diagonal * inverse_weights) * inverse_weights, 0.0)
-        self._rbf_log_det = float(np.sum(np.log(weights)) + 2.0 * np.sum(np.log(factor_diagonal)))
-        self._factored = weights.copy()
+            self._rbf_variance[owned] = np.maximum((1.0 - np.diag(inverse) / owned_weights) / owned_weights, 0.0)
 
     def alpha(self) -> np.ndarray:
         """(u,) dual coefficients of the full kernel: E a(q) = (sigma + k_g(q, X)) alpha."""
@@ -375,7 +387,7 @@ class LocalPosterior:
             rows = np.flatnonzero(np.all(tiles == key, axis=1))
             index = self._window_of(key)
             window = self.windows[index]
-            cross = self.kernel(self.points[window.members], queries[rows])
+            cross = self._kernel_block(window.members, queries[rows])
             projected = solve_triangular(self._factors[index], cross, lower=True, check_finite=False)
             variance[rows] -= np.einsum("ij,ij->j", projected, projected)
         return mean, np.maximum(variance, 0.0) + rho**2 * self.bias_variance
@@ -391,6 +403,13 @@ class LocalPosterior:
         rho = 1.0 - products[:, 1]
         rho_point = 1.0 - float(self._kernel_times(point[None, :], self.alpha_one[:, None])[0, 0])
         return rbf + rho * rho_point * self.bias_variance
+
+    def _kernel_block(self, members: np.ndarray, queries: np.ndarray) -> np.ndarray:
+        """k_g(X_members, queries): from the per-axis lattice kernels when both lie on the lattice."""
+        query_index = None if self.index is None else self.kernel.lattice_index(queries)
+        if self.index is not None and query_index is not None:
+            return self.kernel.lattice_block(tuple(i[members] for i in self.index), query_index)
+        return self.kernel(self.points[members], queries)
 
     def _kernel_times(self, queries: np.ndarray, values: np.ndarray) -> np.ndarray:
         """k_g(queries, X) values for each column of values (u, c): over the lattice when X and the queries

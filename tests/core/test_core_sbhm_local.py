@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from test_core_sbhm import ensemble_data, grid, naive_features, naive_update
 
+from bro_console.core import sbhm as sbhm_module
 from bro_console.core.sbhm import SBHM, sigmoid, sigmoid_gaussian_difference_variance, sigmoid_gaussian_moments
-from bro_console.core.sbhm_local import LocalSettings, PriorKernel, lattice_axes
+from bro_console.core.sbhm_local import LocalPosterior, LocalSettings, PriorKernel, lattice_axes, partition_of_unity
 
 WHOLE = LocalSettings(tile_m=1.0, halo_m=1.0)  # one window holding every point: the local solver is then exact
 
@@ -151,6 +152,18 @@ def test_prior_kernel_matches_the_feature_sums():
     values = np.array([1.0, -2.0, 0.5])
     np.testing.assert_allclose(kernel.lattice_matvec(index, values)[kernel.lattice_index(hinges)],
                                kernel(hinges, hinges[[3, 8, 20]]) @ values, rtol=1e-10, atol=1e-12)
+    columns = np.stack([values, -3.0 * values], axis=1)
+    np.testing.assert_allclose(kernel.lattice_matvec(index, columns)[kernel.lattice_index(hinges)],
+                               kernel(hinges, hinges[[3, 8, 20]]) @ columns, rtol=1e-10, atol=1e-12)
+    other = kernel.lattice_index(hinges[[0, 8, 35, 14]])
+    assert other is not None
+    np.testing.assert_allclose(kernel.lattice_block(index, other), kernel(hinges[[3, 8, 20]], hinges[[0, 8, 35, 14]]),
+                               rtol=1e-12, atol=1e-14)
+    # The weight-space mean sigma [1, Phi^T] alpha, on and off the lattice.
+    phi_hinges = naive_features(hinges[[3, 8, 20]], hinges, 1e4)
+    np.testing.assert_allclose(kernel.weight_mean(hinges[[3, 8, 20]], values), 3.0 * phi_hinges.T @ values, rtol=1e-12)
+    np.testing.assert_allclose(kernel.weight_mean(a[:3], values), 3.0 * naive_features(a[:3], hinges, 1e4).T @ values,
+                               rtol=1e-12)
     # Off the lattice the kernel sums over every hinge.
     scattered = PriorKernel(hinges[:-1], 1e4, 3.0)
     phi_short = naive_features(a, hinges[:-1], 1e4)[:, 1:]
@@ -182,3 +195,84 @@ def test_accelerated_local_em_reaches_plain_local_ems_fixed_point():
     assert results[True].converged and results[False].converged
     assert results[True].iterations <= results[False].iterations
     np.testing.assert_allclose(maps[True].predict_mean(queries), maps[False].predict_mean(queries), atol=1e-5)
+
+
+def _local_map(seed, settings=LocalSettings(0.02, 0.015)):
+    rng = np.random.default_rng(seed)
+    queries = grid(16)
+    sbhm = SBHM(queries, prior_variance=1.0)
+    sbhm.update(*ensemble_data(rng, queries, members=4), solver="local", local_settings=settings)
+    windowed = sbhm.local_posterior()
+    assert windowed is not None and len(windowed.windows) > 4
+    return rng, sbhm, windowed
+
+
+def test_partition_of_unity_weights():
+    rng = np.random.default_rng(10)
+    low, high, halo = np.array([0.0, 0.0]), np.array([0.08, 0.08]), 0.03
+    x = rng.uniform(-halo, 0.08 + halo, size=(200, 2))
+    f = partition_of_unity(x, low, high, halo)
+    assert np.all((f >= 0) & (f <= 1))
+    np.testing.assert_allclose(partition_of_unity(np.array([[0.04, 0.04]]), low, high, halo), 1.0)  # a halo inside
+    np.testing.assert_allclose(partition_of_unity(np.array([[-halo, 0.04], [0.0, 0.04]]), low, high, halo), [0.0, 0.5],
+                               atol=1e-15)
+    np.testing.assert_array_equal(partition_of_unity(x, low, high, 0.0), 1.0)
+
+
+@pytest.mark.parametrize("seed", [11, 12])
+def test_weighted_schwarz_preconditioner_is_spd_and_the_solves_exact(seed):
+    """P = sum_w E_w D_w A_w^-1 D_w E_w^T with sum_w D_w^2 = 1; CG on A = K_g + W^-1 against a dense solve."""
+    rng, _, windowed = _local_map(seed)
+    u = len(windowed.weights)
+    np.testing.assert_allclose(np.bincount(windowed._stacked, weights=windowed._unity ** 2, minlength=u), 1.0,
+                               rtol=1e-12)
+    preconditioner = windowed._precondition(np.eye(u))
+    np.testing.assert_allclose(preconditioner, preconditioner.T, atol=1e-10 * np.abs(preconditioner).max())
+    assert np.linalg.eigvalsh(preconditioner).min() > 0
+    matrix = windowed.kernel(windowed.points, windowed.points) + np.diag(1.0 / windowed.weights)
+    rhs = rng.standard_normal((u, 2))
+    solved, iterations = windowed._solve(rhs, np.zeros_like(rhs), 1e-12)
+    np.testing.assert_allclose(solved, np.linalg.solve(matrix, rhs), rtol=1e-8, atol=1e-10 * np.abs(solved).max())
+    assert 0 < iterations < 40
+
+
+def test_windows_are_refactored_only_where_their_weights_moved():
+    """An E-step refactors just the windows holding a changed weight, and its moments are a fresh
+    posterior's at those weights; weights within reuse_within keep every factor."""
+    rng, sbhm, windowed = _local_map(13)
+    weights = windowed.weights.copy()
+    first = windowed.windows[0]
+    moved = weights.copy()
+    moved[first.members[-first.n_owned:]] *= 1.5
+    before = [factor.copy() for factor in windowed._factors]
+    iterate = windowed.e_step(moved)
+    touched = [np.any(np.isin(w.members, first.members[-first.n_owned:])) for w in windowed.windows]
+    assert 0 < sum(touched) < len(touched)
+    for factor, old, hit in zip(windowed._factors, before, touched):
+        assert np.array_equal(factor, old) != hit
+    fresh = LocalPosterior(windowed.kernel, windowed.points, windowed.targets, windowed.settings, sbhm._bounds())
+    exact = fresh.e_step(moved)
+    np.testing.assert_allclose(iterate.latent_variance, exact.latent_variance, rtol=1e-9)
+    np.testing.assert_allclose(iterate.latent_mean, exact.latent_mean, atol=1e-8 * np.abs(exact.latent_mean).max())
+    np.testing.assert_allclose(iterate.log_det, exact.log_det, rtol=1e-9)
+    # Within the reuse fraction every factor is kept; the windowed variances move by about 2 eps at most.
+    nudged = moved * (1.0 + 1e-9 * rng.random(len(moved)))
+    kept = [factor.copy() for factor in windowed._factors]
+    close = windowed.e_step(nudged, reuse_within=1e-8)
+    assert all(np.array_equal(factor, old) for factor, old in zip(windowed._factors, kept))
+    np.testing.assert_allclose(close.latent_variance, fresh.e_step(nudged).latent_variance, rtol=1e-8)
+
+
+def test_loose_early_solves_reach_the_strict_posterior(monkeypatch):
+    """The EM's loosely solved early E-steps end at the posterior of E-steps all solved to cg_tol."""
+    rng = np.random.default_rng(14)
+    queries = grid(20)
+    pts, labels = ensemble_data(rng, queries, members=10)
+    loose = SBHM(queries, prior_variance=1.0)
+    loose.update(pts, labels, solver="local")
+    monkeypatch.setattr(sbhm_module, "LOCAL_LOOSE_CG_TOL", LocalSettings().cg_tol)
+    monkeypatch.setattr(sbhm_module, "LOCAL_CG_PER_CHANGE", 0.0)
+    strict = SBHM(queries, prior_variance=1.0)
+    strict.update(pts, labels, solver="local")
+    np.testing.assert_allclose(loose.predict_mean(queries), strict.predict_mean(queries), atol=1e-7)
+    np.testing.assert_allclose(loose.predict_std(queries), strict.predict_std(queries), atol=1e-7)
