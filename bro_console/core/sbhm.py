@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
-from scipy.special import ndtr, ndtri
+from scipy.special import expit, ndtr, ndtri
 
 from bro_console.core.sbhm_local import LocalPosterior, LocalSettings, PriorKernel, lattice_axes
 
@@ -244,7 +244,7 @@ def sigmoid_gaussian_difference_variance(mean: np.ndarray, variance: np.ndarray,
     for start in range(0, mean.shape[0], _JOINT_CHUNK):  # (chunk, points) at a time: bounded memory
         rows = slice(start, start + _JOINT_CHUNK)
         a = mean[rows, None] + loading[rows, None] * z[None, :, 0] + residual[rows, None] * z[None, :, 1]
-        result[rows] = np.var(sigmoid(a) - f_b[None, :], axis=1)
+        result[rows] = np.var(expit(a) - f_b[None, :], axis=1)  # scipy's logistic: as stable, 5x faster here
     result[best] = 0.0
     return result
 

@@ -137,10 +137,10 @@ class PriorKernel:
         """(len(a), len(b)) matrix k_g between lattice points given by per-axis indices a and b:
         sigma prod_k (F_k F_k^T)[a_k, b_k], read off the per-axis kernels."""
         assert self._axis_kernels is not None
-        product = np.ones((len(a[0]), len(b[0])))
+        product = np.full((len(a[0]), len(b[0])), self.sigma)
         for kernel, i, j in zip(self._axis_kernels, a, b):
-            product *= kernel[np.ix_(i, j)]
-        return self.sigma * product
+            product *= kernel[i][:, j]
+        return product
 
     def weight_mean(self, points: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         """sigma [1, Phi_rbf]^T alpha over the hinges: the weight-space mean behind dual coefficients alpha
