@@ -11,7 +11,9 @@ points (u distinct points; labels 1 with probability 0.3). Printed per grid, all
   (``predict_mean``), exact std of f (``predict_std``), and nEI's sigma_hat^2 (``difference_variance``).
 - ``predictive_moments`` (every acquisition's moments) of each map, and the dense map's Monte-Carlo
   N x N covariance (500 draws) that the loop records for small grids.
-- peak memory of each (tracemalloc: numpy's buffers, not BLAS workspace).
+- peak memory of each (tracemalloc: numpy's buffers, not BLAS workspace), from a second run: the times are
+  of an untraced run (tracing every allocation slows the local solver's many small ones by about 40 %), after
+  a warm-up of both solvers on a small grid (one-off imports and first calls stay out of the timings).
 Above ``--dense-max-grid`` the dense update runs 1 and ``--short-iterations`` iterations and its 20-iteration time
 is extrapolated from the two (set-up plus 20 times the time per iteration; said so); the differences are then
 taken between both solvers at ``--short-iterations``.
@@ -36,16 +38,35 @@ def grid(n: int) -> np.ndarray:
     return np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
 
 
-def measured(fn: Callable[[], Any]) -> tuple[Any, float, float]:
-    """(result, CPU seconds of this process, peak MB of numpy buffers). CPU time, not wall time: with one BLAS
-    thread it is the work done, whatever else shares the machine."""
-    tracemalloc.start()
+def timed(fn: Callable[[], Any]) -> tuple[Any, float]:
+    """(result, CPU seconds of this process). CPU time, not wall time: with one BLAS thread it is the work
+    done, whatever else shares the machine."""
     start = time.process_time()
     result = fn()
-    seconds = time.process_time() - start
+    return result, time.process_time() - start
+
+
+def measured(fn: Callable[[], Any]) -> tuple[Any, float, float]:
+    """(result, CPU seconds, peak MB of numpy buffers): the time of one untraced run, the peak of a second,
+    traced one."""
+    result, seconds = timed(fn)
+    tracemalloc.start()
+    fn()
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
     return result, seconds, peak
+
+
+def warm_up(local: LocalSettings) -> None:
+    """Both solvers and the moments once on a small grid, so no grid's timings carry one-off costs."""
+    rng = np.random.default_rng(1)
+    queries = grid(12)
+    points = np.repeat(queries, 3, axis=0)
+    labels = (rng.random(len(points)) < 0.3).astype(float)
+    for solver in ("data", "local"):
+        sbhm = SBHM(queries, prior_variance=1.0)
+        sbhm.update(points, labels, n_iter=2, solver=solver, local_settings=local)
+        sbhm.predictive_moments(queries)
 
 
 def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: int, local: LocalSettings,
@@ -67,10 +88,10 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
     windowed, local_s, local_mb = measured(lambda: fitted("local", 20))
     dense, dense_s, dense_mb = measured(lambda: fitted("data", dense_iters))
     if short:  # set-up + 20 iterations, from the times of 1 and dense_iters iterations
-        one_s = measured(lambda: fitted("data", 1))[1]
+        one_s = timed(lambda: fitted("data", 1))[1]
         dense_s = one_s + (20 - 1) * (dense_s - one_s) / (dense_iters - 1)
     compared = windowed if not short else fitted("local", dense_iters)
-    dense.predictive_moments(queries[:2])  # one-off: scipy.stats import and the fixed Sobol points
+    dense.predictive_moments(queries[:2])  # one-off: the dense map's precision and factor, built on first use
     dense_moments, dense_moments_s, dense_moments_mb = measured(lambda: dense.predictive_moments(queries))
     _, mc_s, mc_mb = measured(lambda: dense.predict(queries, n_samples=500, rng=np.random.default_rng(1)))
     local_moments, local_moments_s, local_moments_mb = measured(lambda: windowed.predictive_moments(queries))
@@ -116,6 +137,7 @@ def main() -> None:
         from threadpoolctl import threadpool_limits
 
         threadpool_limits(args.threads)
+    warm_up(LocalSettings(args.tile, args.halo))
     for g in (int(v) for v in args.grids.split(",")):
         for sigma in (float(v) for v in args.prior_variances.split(",")):
             bench(g, args.members, args.dense_max_grid, args.short_iterations, LocalSettings(args.tile, args.halo),
