@@ -44,7 +44,8 @@ _DATA_KEYS = ("data_points", "data_weights", "data_targets")
 SOLVERS = ("auto", "data", "weight", "local")
 LOCAL_MIN_DIM = 1600
 """``solver="auto"`` takes the local E-step (:mod:`bro_console.core.sbhm_local`) from this many weights on
-(benchmarks/bench_sbhm.py: below it the exact data-space form is as fast) ..."""
+(benchmarks/bench_sbhm.py: below it the exact data-space form takes well under a second, so the exact posterior
+is kept there) ..."""
 LOCAL_MAX_PRIOR_VARIANCE = 1.0
 """... when the hinges form a lattice and the prior variance is at most this (its windowed variances err by
 less than 1e-3 there; under the paper's 1e4 by 1e-2 to 1e-1, so "auto" stays exact)."""

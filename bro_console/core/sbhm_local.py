@@ -28,8 +28,8 @@ part of the variance, is approximated: the bounding box of the hinges is cut int
 ``tile_m`` and each tile's bracket is computed from the pseudo-observations within ``halo_m`` of the tile
 (its window), ignoring farther data. The windows' Cholesky factors also precondition the conjugate
 gradients: additive Schwarz weighted by a smooth partition of unity, P = sum_w E_w D_w A_w^-1 D_w E_w^T
-with sum_w D_w^2 = I and D_w falling to 0 across the halo (:func:`partition_of_unity`), which needs about
-half the iterations of the unweighted sum, whose every point is counted once per window that holds it.
+with sum_w D_w^2 = I and D_w falling to 0 across the halo (:func:`partition_of_unity`): 9 iterations from
+zero on a 50 x 50 grid where the unweighted sum, which counts every point once per window holding it, took 24.
 Cost per EM iteration: the tiles times one window factorisation plus the CG iterations times the
 windows' triangular solves and one lattice product: linear in the number of points at a fixed tile and
 halo.
