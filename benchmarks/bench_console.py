@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.demo_view import demo_view
 from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
+from bro_console.loop import commands as oc
 
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]

@@ -26,7 +26,7 @@ import websockets
 from websockets.asyncio.client import ClientConnection
 
 from bro_console.console import login_page
-from bro_console.console import operator_commands as oc
+from bro_console.loop import commands as oc
 from bro_console.console.estop import Press
 
 if TYPE_CHECKING:  # imported where they are used: the probe's import stays light (the flood's child process)

@@ -34,7 +34,7 @@ from typing import Callable
 import numpy as np
 import viser
 
-from bro_console.console import operator_commands as oc
+from bro_console.loop import commands as oc
 from bro_console.console.access import DEFAULT_SESSION_TTL_S, AccessGate, Session, SessionRegistry, new_token, operator_url
 from bro_console.console.estop import STOPPED_STATUS, EmergencyStopLine, Press
 from bro_console.console.stop_endpoint import StopEndpoint
@@ -349,7 +349,8 @@ class Console:
     def _request_step(self, client_id: int, step: int) -> None:
         """Step-through is display-only: any tab (viewer or operator) may look at a stored step."""
         view = self.scene.view
-        self._on_command(oc.ShowStep(client_id, 0 if view is None else view.step, target_step=step))
+        self._on_command(oc.ShowStep(client_id=client_id, step=0 if view is None else view.step,
+                                     target_step=step))
 
     def _add_viewer(self, client: viser.ClientHandle) -> None:
         """A viewer tab arrived (called by the gate, never at the same time as :meth:`_remove_client`)."""
@@ -396,8 +397,9 @@ class Console:
             label = "" if session is None else session.label
         self._latched_now = press.latched  # set by show_stopped, once the loop has latched the stop
         try:
-            self._on_command(oc.EmergencyStop(-1 if press.client_id is None else press.client_id,
-                                              0 if view is None else view.step, session=label))
+            self._on_command(oc.EmergencyStop(
+                client_id=oc.ESTOP_ENDPOINT if press.client_id is None else press.client_id,
+                step=0 if view is None else view.step, session=label))
         finally:
             self._latched_now = None
 

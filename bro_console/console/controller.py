@@ -1,16 +1,17 @@
 """Connect the operator console to a running loop through its port: loop events -> views, operator
-commands -> loop commands.
+commands -> the port.
 
 The controller knows the loop only as a :class:`~bro_console.loop.port.LoopPort` (typed snapshot, typed
 events, typed commands; :class:`~bro_console.loop.runner.LoopRunner` implements it and owns the loop
 thread): it never touches the driver, the simulator or the loop's internals. What it shows is
-:func:`~bro_console.console.compose.compose` of what the port says; what an operator's command means is
-:func:`~bro_console.console.interpreter.to_loop`.
+:func:`~bro_console.console.compose.compose` of what the port says; an operator's command (the loop's own
+vocabulary, :mod:`bro_console.loop.commands`) goes to :meth:`~bro_console.loop.port.LoopPort.send` with
+what the sending tab showed, and a refusal's reason goes back to that tab.
 
-Threads: the console's callbacks run on viser's worker threads and only put commands into the loop's
-queue and read snapshots: a decision is validated by the loop thread and a refusal's reason goes back to
-the tab that sent it; nothing reaches the robot until the loop thread accepts an approval. The emergency
-stop is handled directly in the callback, never queued. Loop events arrive on the event bus's thread and
+Threads: the console's callbacks run on viser's worker threads and only send commands through the port
+(into the loop's queue) and read snapshots: a decision is validated by the loop thread and a refusal's
+reason goes back to the tab that sent it; nothing reaches the robot until the loop thread accepts an
+approval. The emergency stop is handled directly in the callback, never queued. Loop events arrive on the event bus's thread and
 only mark the view dirty; the ``console-refresh`` thread redraws (and keeps the progress line, the camera
 image and the arm panel current); the ``console-animation`` thread draws a simulated retraction's load
 steps (motion-frame events) as the solver settles them. The controller's own shared fields (the fault
@@ -37,21 +38,19 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.compose import DecisionMap, Progress, Surroundings, compose, finish_reason, stored_view
-from bro_console.console.interpreter import Refusal, to_loop
 from bro_console.console.live_feeds import CameraFeed, ProgressFeed
 from bro_console.console.registration_view import registration_markdown
 from bro_console.console.rules import STALL_STEPS
 from bro_console.console.run_summary import run_summary, summary_file, summary_markdown
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop import commands as oc
 from bro_console.loop.arm_drawing import MotionPicture
-from bro_console.loop.engine import DECISION_TIMEOUT_S
+from bro_console.loop.command_meaning import Refusal
 from bro_console.loop.events import (Faulted, Finished, LoopEvent, MotionFramed, Observed, PosteriorReady,
                                      ProposalOpened, StateChanged, StepCommitted)
 from bro_console.loop.port import LoopPort
-from bro_console.loop.shared_state import Decide, ResetStop
 from bro_console.records import StepRecord
 from bro_console.store.session_store import step_json
 
@@ -265,19 +264,9 @@ class ConsoleController:
             self._show_step(command)
             return
         on_screen = self.console.on_screen(command.client_id)  # what that tab showed as the command came
-        meant = to_loop(command, self.port.snapshot(), on_screen)
-        if isinstance(meant, Refusal):
-            self.console.refuse(command, meant.reason)
-        elif isinstance(meant, Decide):
-            result = self.port.submit(meant.decision)
-            if not result.accepted:
-                self.console.refuse(command, result.reason)
-        elif isinstance(meant, ResetStop):
-            answer = self.port.put(meant).result(timeout=DECISION_TIMEOUT_S)
-            if not answer.accepted:
-                self.console.refuse(command, answer.reason)
-        elif meant is not None:
-            self.port.put(meant)  # applied by the loop thread at its next stage boundary
+        outcome = self.port.send(command, on_screen)
+        if isinstance(outcome, Refusal):
+            self.console.refuse(command, outcome.reason)
         self.refresh()
 
     def _show_step(self, command: oc.ShowStep) -> None:

@@ -3,7 +3,7 @@ browser gets in ``display_panel.py``).
 
 The operator panel is built per client (``client.gui``) and only for a client that presented the operator
 token (see ``access.py``). Its controls never act themselves: each one emits a typed
-:class:`~bro_console.console.operator_commands.OperatorCommand` to the callback the caller gave. Nothing
+:class:`~bro_console.loop.commands.OperatorCommand` to the callback the caller gave. Nothing
 here talks to the robot.
 
 Interaction model (what each control may do, by the state on screen)::
@@ -47,12 +47,12 @@ import numpy as np
 import viser
 
 from bro_console.console import geometry
-from bro_console.console import operator_commands as oc
 from bro_console.console.layers import layer_style
 from bro_console.console.rules import MIN_DWELL_S
 from bro_console.console.shortcuts import APPROVE, EMERGENCY_STOP, SKIP
 from bro_console.console.wording import placement_note, point_words, target_placement
 from bro_console.core.acquisition import ACQUISITION_FUNCTIONS, ACQUISITIONS
+from bro_console.loop import commands as oc
 from bro_console.loop.array_types import Floats
 from bro_console.loop.gates import OnScreen
 from bro_console.records import Gate
@@ -161,7 +161,8 @@ class OperatorPanel:
             (self.emergency_stop, oc.EmergencyStop), (self.pause, oc.Pause), (self.resume, oc.Resume),
             (self.stop, oc.Stop), (self.reset_stop, oc.ResetStop)]
         for button, kind in simple:
-            button.on_click(lambda _e, kind=kind: self._command(kind))  # type: ignore[misc]
+            button.on_click(lambda _e, kind=kind: self._command(  # type: ignore[misc]
+                lambda c, s: kind(client_id=c, step=s)))
 
         self.dismiss.on_click(lambda _e: self._dismiss())
 
@@ -175,12 +176,12 @@ class OperatorPanel:
             if self.mode.value == "autonomous" and (self._view is None or self._view.mode != "autonomous"):
                 self._confirm_autonomous()
             else:
-                self._command(lambda c, s: oc.SetMode(c, s, mode=self.mode.value))
+                self._command(lambda c, s: oc.SetMode(client_id=c, step=s, mode=self.mode.value))
 
         @self.acquisition.on_update
         def _(event: viser.GuiEvent) -> None:
             if user(event):
-                self._command(lambda c, s: oc.SetAcquisition(c, s, name=self.acquisition.value))
+                self._command(lambda c, s: oc.SetAcquisition(client_id=c, step=s, name=self.acquisition.value))
 
         self.apply_plane.on_click(lambda _e: self._commit_plane())
 
@@ -229,7 +230,7 @@ class OperatorPanel:
             verb = "Approved" if kind is oc.Approve else "Skipped"
             self.proposal.content = (f"**{verb}** ({gate}): sent to the loop. The status above shows each "
                                      "stage and its elapsed time as it runs.")
-        self._command(lambda c, s: kind(c, s, gate=gate, proposal_id=shown))
+        self._command(lambda c, s: kind(client_id=c, step=s, gate=gate, proposal_id=shown))
 
     def _confirm_autonomous(self) -> None:
         """Ask before switching to autonomous: the robot would execute every proposal without approval."""
@@ -244,7 +245,7 @@ class OperatorPanel:
             @confirm.on_click
             def _(_event: viser.GuiEvent) -> None:
                 modal.close()
-                self._command(lambda c, s: oc.SetMode(c, s, mode="autonomous"))
+                self._command(lambda c, s: oc.SetMode(client_id=c, step=s, mode="autonomous"))
 
             @cancel.on_click
             def _(_event: viser.GuiEvent) -> None:
@@ -262,8 +263,8 @@ class OperatorPanel:
         angle, offset = float(self.plane_angle.value), float(self.plane_offset.value)
         if view.retraction_plane is not None and _plane_fields(view.retraction_plane) == (round(angle, 1), round(offset, 1)):
             return  # the plane on screen already is the one typed: nothing to re-plan
-        self._command(lambda c, s: oc.AdjustPlane(c, s, angle_rad=math.radians(angle), offset_m=offset / 1000.0,
-                                                  proposal_id=view.proposal_id))
+        self._command(lambda c, s: oc.AdjustPlane(client_id=c, step=s, angle_rad=math.radians(angle),
+                                                  offset_m=offset / 1000.0, proposal_id=view.proposal_id))
 
     def _dismiss(self) -> None:
         self.notice.visible = self.dismiss.visible = False
@@ -286,8 +287,8 @@ class OperatorPanel:
                               "is proposed; this click only inspected the point")
         if not edit:
             return  # inspecting is local to this tab: nothing is sent to the loop
-        self._command(lambda c, s: oc.PickQueryPoint(c, s, index=index, gate=view.pending_gate, edit=edit,
-                                                     proposal_id=view.proposal_id))
+        self._command(lambda c, s: oc.PickQueryPoint(client_id=c, step=s, index=index, gate=view.pending_gate,
+                                                     edit=edit, proposal_id=view.proposal_id))
 
     def show(self, view: ConsoleView) -> None:
         """Bring the controls in line with the live ``view``; typed plane values are kept while the same

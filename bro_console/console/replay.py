@@ -6,10 +6,10 @@ map, cloud, proposals and decisions come from the store.
 
 from __future__ import annotations
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.from_record import view_from_record
 from bro_console.console.view_state import ConsoleView
+from bro_console.loop import commands as oc
 from bro_console.loop.array_types import Floats
 from bro_console.loop.scene_surface import SimulatedSurface
 from bro_console.records import StepRecord

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from bro_console.loop.commands import Pause, ResetStop, Resume, SetAcquisition, SetMode
 from bro_console.loop.events import DecisionRefused, LoopEvent, ProposalOpened, StateChanged
 from bro_console.loop.gates import (Decision, GateContext, GateProposal, IncisionProposal, RetractionProposal,
                                     apply_incision_override, apply_retraction_override)
-from bro_console.loop.shared_state import (Command, CommandResult, Pause, ResetStop, Resume, SetAcquisition, SetMode,
-                                           SharedLoopState)
+from bro_console.loop.shared_state import Command, CommandResult, SharedLoopState
 from bro_console.records import DECISION_KINDS, Gate
 from bro_console.robot.driver import RobotDriver
 

@@ -52,6 +52,7 @@ from bro_console.core.sbhm import SBHM
 from bro_console.loop import stages
 from bro_console.loop.array_types import Floats, Mask
 from bro_console.loop.command_interpreter import CommandInterpreter, OpenGate
+from bro_console.loop.commands import Pause, Resume, SetAcquisition, SetMode, as_mode
 from bro_console.loop.events import (
     DecisionRefused,
     EventBus,
@@ -77,18 +78,7 @@ from bro_console.loop.gates import (
 from bro_console.loop.session_setup import create_session, proposal_from_record, stored_run
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.step_records import StepResults, build_record, driver_state, operator_decision
-from bro_console.loop.shared_state import (
-    AppliedCommand,
-    Command,
-    CommandResult,
-    Decide,
-    LoopSnapshot,
-    Pause,
-    Resume,
-    SetAcquisition,
-    SetMode,
-    SharedLoopState,
-)
+from bro_console.loop.shared_state import AppliedCommand, Command, CommandResult, Decide, LoopSnapshot, SharedLoopState
 from bro_console.loop.stages import Classifier, LoopError
 from bro_console.records import Gate, OperatorDecision, SessionInfo, StepRecord, StepStore, rng_state
 from bro_console.robot.dh_kinematics import DhKinematics
@@ -372,9 +362,7 @@ class DissectionLoop:
 
     def set_mode(self, mode: str) -> Future[CommandResult]:
         """Switch between "autonomous" and "supervised" (queued; ValueError at once for another mode)."""
-        if mode not in ("autonomous", "supervised"):
-            raise ValueError(f"mode must be 'autonomous' or 'supervised', got {mode!r}")
-        return self.put(SetMode(mode))
+        return self.put(SetMode(as_mode(mode)))
 
     def set_acquisition(self, name: str) -> Future[CommandResult]:
         """Use ``name`` for the next proposals (queued; ValueError at once for an unknown name)."""

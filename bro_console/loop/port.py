@@ -3,8 +3,11 @@
 A front end never touches the driver, the simulator or the loop's internals. It reads a typed snapshot
 (:class:`~bro_console.loop.shared_state.LoopSnapshot`) and the committed records, hears typed events
 (:data:`~bro_console.loop.events.LoopEvent`, motion frames of a simulated retraction included), and sends
-typed commands (:data:`~bro_console.loop.shared_state.Command`, a :class:`~bro_console.loop.gates.Decision`
-for a gate) into the loop's queue; the emergency stop alone acts at once. What it draws around the map
+typed commands, one vocabulary from the browser to the loop thread (:mod:`bro_console.loop.commands`),
+through one entry point, :meth:`LoopPort.send`: the port says what each means now
+(:func:`~bro_console.loop.command_meaning.to_loop`), queues it for the loop thread (a gate decision with the
+proposal and what the sending tab showed) and answers :data:`~bro_console.loop.command_meaning.Outcome`
+(accepted, or the refusal's reason); the emergency stop alone acts at once. What it draws around the map
 (the tissue surface, the camera, the cut discs, the arm) comes through :class:`SceneSurface` and the arm
 methods of :class:`LoopPort`, already in scene-frame arrays.
 
@@ -14,7 +17,6 @@ methods of :class:`LoopPort`, already in scene-frame arrays.
 from __future__ import annotations
 
 from collections.abc import Callable
-from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -24,9 +26,11 @@ from bro_console.core.exposure import ExposurePolicy
 from bro_console.loop.array_types import Floats, Indices
 from bro_console.camera.frames import CameraIntrinsics, CameraPose, RGBDFrame
 from bro_console.loop.arm_drawing import ArmLinkMesh
+from bro_console.loop.command_meaning import Outcome
+from bro_console.loop.commands import OperatorCommand
 from bro_console.loop.events import LoopEvent
-from bro_console.loop.gates import Decision, DecisionResult, RetractionProposal
-from bro_console.loop.shared_state import Command, CommandResult, LoopSnapshot
+from bro_console.loop.gates import OnScreen, RetractionProposal
+from bro_console.loop.shared_state import LoopSnapshot
 from bro_console.records import StepRecord
 from bro_console.registration.calibration import Registration
 from bro_console.registration.session_check import StartCheck
@@ -113,12 +117,13 @@ class LoopPort(Protocol):
         """Hear every later event on a thread of its own; returns an unsubscribe function."""
         ...
 
-    def put(self, command: Command) -> Future[CommandResult]:
-        """Queue ``command`` for the loop thread."""
-        ...
-
-    def submit(self, decision: Decision) -> DecisionResult:
-        """Offer ``decision`` to the gate it names and wait for the loop thread's answer."""
+    def send(self, command: OperatorCommand, on_screen: OnScreen | None = None) -> Outcome:
+        """Hand ``command`` to the loop (from any thread): what it means now, with ``on_screen`` what the
+        sending tab showed (a decision is bound to it), queued for the loop thread. A decision or Reset stop
+        waits for the loop thread's answer; Pause, Resume and the settings are queued (applied at the next
+        stage boundary); an :class:`~bro_console.loop.commands.EmergencyStop` stops at once. Returns
+        :class:`~bro_console.loop.command_meaning.Accepted` or the
+        :class:`~bro_console.loop.command_meaning.Refusal` with its reason."""
         ...
 
     def emergency_stop(self) -> None:

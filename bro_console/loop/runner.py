@@ -1,5 +1,8 @@
 """The loop thread and the loop's port: :class:`LoopRunner` runs a :class:`DissectionLoop` on its own thread
-(``dissection-loop``) and is the :class:`~bro_console.loop.port.LoopPort` a front end uses.
+(``dissection-loop``) and is the :class:`~bro_console.loop.port.LoopPort` a front end uses: a command comes in
+through :meth:`LoopRunner.send` (what it means is :func:`~bro_console.loop.command_meaning.to_loop`; a
+decision is offered to its gate with :data:`~bro_console.loop.engine.DECISION_TIMEOUT_S`, Reset stop waits
+as long for its answer, anything else is queued).
 
 The runner thread runs steps; after a fault it holds (paused) until Resume, after an emergency stop until
 Reset stop and Resume (the interrupted step then runs again from its start); it ends when the dissection
@@ -14,7 +17,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import TimeoutError as FutureTimeout
 
 import numpy as np
 
@@ -23,12 +26,14 @@ from bro_console.camera.frames import CameraIntrinsics, RGBDFrame
 from bro_console.camera.observed_world import ObservedWorld
 from bro_console.core.retraction import RetractionPlane
 from bro_console.loop.arm_drawing import ArmLinkMesh, arm_link_meshes, motion_picture
+from bro_console.loop.command_meaning import Accepted, Outcome, Refusal, to_loop
+from bro_console.loop.commands import EmergencyStop, OperatorCommand, ResetStop
 from bro_console.loop.engine import DECISION_TIMEOUT_S, DissectionLoop
 from bro_console.loop.events import LoopEvent, MotionFramed
-from bro_console.loop.gates import Decision, DecisionResult
+from bro_console.loop.gates import OnScreen
 from bro_console.loop.port import PortSession, SceneSurface
 from bro_console.loop.scene_surface import ObservedSurface, SimulatedSurface
-from bro_console.loop.shared_state import Command, CommandResult, LoopSnapshot
+from bro_console.loop.shared_state import Decide, LoopSnapshot
 from bro_console.records import StepRecord, StepStore
 from bro_console.registration.calibration import Registration
 from bro_console.registration.session_check import StartCheck, start_check, tool_tip_pixel
@@ -120,11 +125,28 @@ class LoopRunner:
     def subscribe(self, callback: Callable[[LoopEvent], None]) -> Callable[[], None]:
         return self._loop.subscribe(callback)
 
-    def put(self, command: Command) -> Future[CommandResult]:
-        return self._loop.put(command)
-
-    def submit(self, decision: Decision) -> DecisionResult:
-        return self._loop.submit(decision, DECISION_TIMEOUT_S)
+    def send(self, command: OperatorCommand, on_screen: OnScreen | None = None) -> Outcome:
+        if isinstance(command, EmergencyStop):
+            self.emergency_stop()  # never queued
+            return Accepted()
+        meant = to_loop(command, self._loop.snapshot(), on_screen)
+        if meant is None:
+            return Accepted()  # nothing for the loop (an inspect click, step-through)
+        if isinstance(meant, Refusal):
+            return meant
+        if isinstance(meant, Decide):
+            result = self._loop.submit(meant.decision, DECISION_TIMEOUT_S)
+            return Accepted() if result.accepted else Refusal(result.reason)
+        future = self._loop.put(meant)
+        if not isinstance(meant, ResetStop):
+            return Accepted()  # applied by the loop thread at its next stage boundary
+        try:  # the arm lets go before the answer: wait for it, like a decision
+            answer = future.result(timeout=DECISION_TIMEOUT_S)
+        except FutureTimeout:
+            if future.cancel():
+                return Refusal(f"the loop did not take Reset stop within {DECISION_TIMEOUT_S:g} s")
+            answer = future.result()
+        return Accepted() if answer.accepted else Refusal(answer.reason)
 
     def emergency_stop(self) -> None:
         self._loop.emergency_stop()

@@ -6,8 +6,9 @@ Threads (who owns what):
   and is the only thread that applies operator commands: it takes them from the queue in the order they
   were put there, at a gate while it waits for a decision and between a step's stages;
 - **any other thread** (viser's workers, scripts, tests) reads :class:`LoopSnapshot` objects (immutable,
-  replaced as a whole under the lock) and puts :class:`Command` objects into the queue; each put returns
-  a :class:`concurrent.futures.Future` that the loop thread completes with a :class:`CommandResult`;
+  replaced as a whole under the lock) and puts :data:`Command` objects (:mod:`bro_console.loop.commands`)
+  into the queue; each put returns a :class:`concurrent.futures.Future` that the loop thread completes with
+  a :class:`CommandResult`;
 - the **emergency stop** is the one exception: it is never queued. ``DissectionLoop.emergency_stop`` sets
   the latched flag here and stops the driver on the calling thread, so nothing the loop does can delay it.
 
@@ -23,38 +24,9 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import TypedDict, Union, Unpack
 
+from bro_console.loop.commands import Pause, ResetStop, Resume, SetAcquisition, SetMode
 from bro_console.loop.gates import Decision, GateProposal, RetractionProposal
 from bro_console.records import Gate
-
-
-@dataclass(frozen=True)
-class Pause:
-    """Hold at the next gate (in any mode) until :class:`Resume`."""
-
-
-@dataclass(frozen=True)
-class Resume:
-    """Release a pause; in autonomous mode a waiting gate then approves."""
-
-
-@dataclass(frozen=True)
-class SetMode:
-    """Switch between "autonomous" and "supervised" (takes effect at the next gate check)."""
-
-    mode: str
-
-
-@dataclass(frozen=True)
-class SetAcquisition:
-    """Use acquisition function ``name`` for the next proposals (recorded with every later step)."""
-
-    name: str
-
-
-@dataclass(frozen=True)
-class ResetStop:
-    """Re-arm after an emergency stop: the latch clears, the arm lets go of the tissue and backs off, and
-    the loop stays paused until :class:`Resume` (which re-runs the interrupted step from its start)."""
 
 
 @dataclass(frozen=True)
@@ -65,6 +37,8 @@ class Decide:
 
 
 Command = Union[Pause, Resume, SetMode, SetAcquisition, ResetStop, Decide]
+"""What the loop thread's queue holds: the loop's own commands (:mod:`bro_console.loop.commands`, as a
+front end sent them, naming its tab and step) and gate decisions."""
 
 
 @dataclass(frozen=True)

@@ -14,12 +14,12 @@ import time
 import pytest
 import websockets
 
-from bro_console.console import operator_commands as oc
 from bro_console.console import web_guard
 from bro_console.console.access import SessionRegistry, TokenBucket
 from bro_console.console.access_probe import CAMERA, connect, demo_console, encode, http_get, login_cookie, until_closed
 from bro_console.console.app import Console
 from bro_console.console.web_guard import control_id
+from bro_console.loop import commands as oc
 from waits import taken_until, wait_until
 
 

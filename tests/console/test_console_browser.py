@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from waits import distinct_colours, screenshot, taken_until, visible_text, wait_drawn, wait_until
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console, ShareTunnelDisabledError
 from bro_console.console.demo_view import demo_view
 from bro_console.console.layers import colorize, layer_style
 from bro_console.console.scene import SceneOptions
 from bro_console.console.view_state import POSTERIOR_MEAN, POSTERIOR_STD
 from bro_console.console.wording import point_words
+from bro_console.loop import commands as oc
 
 pytest.importorskip("playwright")
 VIEWPORT = {"width": 1600, "height": 1000}  # what the console is laid out for (README: the layout at 1600 x 1000)

@@ -19,7 +19,7 @@ from test_console_loop import _operated, _pid
 from waits import visible_text, wait_until
 
 from bro_console.cli import main as cli_main
-from bro_console.console import operator_commands as oc
+from bro_console.loop import commands as oc
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.shared_state import Decide
 from bro_console.store import SessionStore

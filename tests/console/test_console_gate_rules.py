@@ -14,8 +14,8 @@ from test_console_interaction import _settings, _tab
 from test_console_loop import TIMEOUT_MS, _operated, _pid
 from waits import visible, visible_count, visible_text, wait_until
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.live_feeds import CameraFeed
+from bro_console.loop import commands as oc
 from bro_console.loop.gates import NO_CANDIDATES
 from bro_console.loop.shared_state import Decide
 from bro_console.loop.simulation import simulated_loop
@@ -67,7 +67,7 @@ def test_a_stepped_back_tab_cannot_decide_and_a_forged_decision_is_refused(tmp_p
         visible_text(page, "not the live proposal: live step 1's retraction proposal is waiting")
         assert visible_count(page, "Approve will grasp") == 0
         # A decision sent anyway (as if the disabled button had been pressed), with what the panel had drawn.
-        controller.on_command(oc.Approve(tab, loop.step_index, gate="retraction", proposal_id=_pid(loop)))
+        controller.on_command(oc.Approve(client_id=tab, step=loop.step_index, gate="retraction", proposal_id=_pid(loop)))
         visible_text(page, "this tab shows stored step 0")
         (refused,) = _refused_decisions(loop)
         assert refused.command.decision.on_screen.stored_step == 0 and "stored step 0" in refused.result.reason
@@ -95,10 +95,10 @@ def test_a_decision_sent_within_the_dwell_is_refused_and_approve_counts_down(tmp
         planned = loop.pending()[1]
         other = (planned.q_star_index + len(loop.query_points) // 2) % len(loop.query_points)
         # An override makes a new proposal (revision 1), drawn now; an Approve of it at once is too early.
-        controller.on_command(oc.PickQueryPoint(tab, 0, index=other, gate="retraction", edit=True,
+        controller.on_command(oc.PickQueryPoint(client_id=tab, step=0, index=other, gate="retraction", edit=True,
                                                 proposal_id=_pid(loop)))
         assert _pid(loop)[1] == 1
-        controller.on_command(oc.Approve(tab, 0, gate="retraction", proposal_id=_pid(loop)))
+        controller.on_command(oc.Approve(client_id=tab, step=0, gate="retraction", proposal_id=_pid(loop)))
         notice = visible_text(page, "decisions need 5.0 s")
         assert "this proposal has been on screen 0." in notice.inner_text()
         (refused,) = _refused_decisions(loop)

@@ -17,10 +17,11 @@ import pytest
 from test_console_loop import TIMEOUT_MS, _caught_up, _loop_with_a_slow_arm, _operated, _pid
 from waits import visible_text, wait_until
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.wording import point_words
+from bro_console.loop import commands as oc
+from bro_console.loop.commands import ResetStop, Resume, SetMode
 from bro_console.loop.settings import LoopSettings
-from bro_console.loop.shared_state import Decide, ResetStop, Resume, SetMode
+from bro_console.loop.shared_state import Decide
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
 
@@ -170,7 +171,8 @@ def test_autonomous_needs_confirmation_and_pause_blocks_approval(tmp_path, tiny_
         assert loop.mode == "supervised" and store.session(loop.session_id).n_steps == 0  # nothing changed
         assert not any(isinstance(e.command, SetMode) for e in loop.command_log())
         wait_until(lambda: page.get_by_role("button", name="Approve").is_disabled(), what="Approve disabled while paused")
-        controller.on_command(oc.Approve(_tab(controller), 0, gate="retraction", proposal_id=_pid(loop)))  # forged
+        controller.on_command(oc.Approve(client_id=_tab(controller), step=0, gate="retraction",  # forged
+                                         proposal_id=_pid(loop)))
         _serviced(loop)  # (on_command waited for the loop's answer; this also lets a motion it started show)
         assert not any(e.result.accepted for e in loop.command_log() if isinstance(e.command, Decide))
         assert loop.pending()[0] == "retraction" and loop.driver.last_motion() is None  # nothing moved
@@ -195,7 +197,7 @@ def test_after_e_stop_nothing_moves_until_reset_and_resume(tmp_path, tiny_scene,
         wait_until(lambda: loop.emergency_stopped, what="the emergency stop")
         visible_text(page, "Reset stop (the arm lets go")
         assert page.get_by_role("button", name="Approve").is_disabled()
-        controller.on_command(oc.Resume(_tab(controller), 0))  # Resume alone does nothing after an e-stop
+        controller.on_command(oc.Resume(client_id=_tab(controller), step=0))  # Resume alone does nothing after an e-stop
         _applied(loop, Resume)
         assert loop.emergency_stopped and loop.pending()[0] is None and loop.driver.last_motion() is None
         page.get_by_role("button", name="Reset stop").click()
@@ -258,11 +260,11 @@ def test_an_approve_made_on_gate_a_never_approves_gate_b(tmp_path, tiny_scene, u
         page.get_by_role("button", name="Approve").click()  # the first click: approves the retraction
         wait_until(lambda: loop.pending()[0] == "incision", what="the incision gate")
         late = threading.Thread(target=controller.on_command,  # the second click, handled late
-                                args=(oc.Approve(tab, 0, gate="retraction", proposal_id=shown),))
+                                args=(oc.Approve(client_id=tab, step=0, gate="retraction", proposal_id=shown),))
         late.start()
         late.join(timeout=30)
         stale_incision = threading.Thread(target=controller.on_command,
-                                          args=(oc.Approve(tab, 0, gate="incision", proposal_id=shown),))
+                                          args=(oc.Approve(client_id=tab, step=0, gate="incision", proposal_id=shown),))
         stale_incision.start()
         stale_incision.join(timeout=30)
         assert not late.is_alive() and not stale_incision.is_alive()  # each waited for the loop's answer

@@ -12,7 +12,8 @@ import pytest
 from test_console_loop import _caught_up, _loop_with_a_slow_arm, _operated, _pid, _serving
 from waits import visible_count, visible_text, wait_until
 
-from bro_console.loop.gates import Decision
+from bro_console.loop import commands as oc
+from bro_console.loop.command_meaning import Accepted
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
@@ -38,7 +39,7 @@ def test_camera_image_changes_after_a_retraction_and_arm_panel_matches_the_drive
         def approve(gate: str) -> None:
             wait_until(lambda: loop.pending()[0] == gate, what=f"the {gate} gate")
             gate_id, revision = _pid(loop)
-            assert controller.port.submit(Decision(gate, "approve", "test", gate_id=gate_id, revision=revision)).accepted
+            assert controller.port.send(oc.Approve(gate=gate, proposal_id=(gate_id, revision))) == Accepted()
 
         wait_until(lambda: loop.pending()[0] == "retraction", what="the retraction gate")
         wait_until(lambda: camera.shown >= 1, what="the simulated camera's frame before the first step")

@@ -19,11 +19,11 @@ import viser.transforms as vtf
 from test_console_loop import _caught_up, _operated
 from waits import screenshot, visible, visible_count, visible_text, wait_drawn, wait_until
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.app import Console
 from bro_console.console.demo_view import demo_view
 from bro_console.console.export import launcher
 from bro_console.console.scene import SceneOptions
+from bro_console.loop import commands as oc
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.shared_state import Decide
 from bro_console.loop.simulation import simulated_loop

@@ -25,7 +25,7 @@ import pytest
 from test_console_loop import _pid, _serving
 from waits import visible, wait_until
 
-from bro_console.console import operator_commands as oc
+from bro_console.loop import commands as oc
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.shared_state import Decide
 from bro_console.loop.simulation import simulated_loop
@@ -255,7 +255,7 @@ def test_random_clicks_decide_only_what_the_clicking_tab_showed(tmp_path, tiny_s
         # long enough (so the loop takes it; the step then waits at its incision gate: the store never has it).
         page, tab = tabs.tabs[0]
         console.show_live(tab)  # (not a click: nothing to pair)
-        controller.on_command(oc.Resume(tab, loop.step_index))  # (no decision: nothing to pair)
+        controller.on_command(oc.Resume(client_id=tab, step=loop.step_index))  # (no decision: nothing to pair)
         wait_until(lambda: loop.pending()[0] is not None and not loop.paused, what="a gate open, not paused")
         if loop.pending()[0] == "incision":
             _when_ready(page, "Approve")
@@ -263,12 +263,12 @@ def test_random_clicks_decide_only_what_the_clicking_tab_showed(tmp_path, tiny_s
         wait_until(lambda: loop.pending()[0] == "retraction" and console.on_screen(tab).proposal_id == _pid(loop),
                    what="a retraction gate drawn in tab 0")
         other = (loop.pending()[1].q_star_index + 1) % len(loop.query_points)
-        controller.on_command(oc.PickQueryPoint(tab, loop.step_index, index=other, gate="retraction", edit=True,
-                                                proposal_id=_pid(loop)))
+        controller.on_command(oc.PickQueryPoint(client_id=tab, step=loop.step_index, index=other, gate="retraction",
+                                                edit=True, proposal_id=_pid(loop)))
         wait_until(lambda: console.on_screen(tab).proposal_id == _pid(loop) and _pid(loop)[1] >= 1
                    and console.on_screen(tab).on_screen_s >= MIN_DWELL_S, what="the edited retraction in tab 0")
         forged = _pid(loop)
-        controller.on_command(oc.Approve(tab, loop.step_index, gate="retraction", proposal_id=forged,
+        controller.on_command(oc.Approve(client_id=tab, step=loop.step_index, gate="retraction", proposal_id=forged,
                                          session=console.gate.session(tab).label))  # as the tab's own would be
         audited = _audited_decisions(loop)
         stored = _stored_decisions(store, loop.session_id)

@@ -12,9 +12,9 @@ import threading
 import pytest
 from waits import wait_until
 
-from bro_console.console import operator_commands as oc
 from bro_console.console.access_probe import demo_console, login_cookie
 from bro_console.console.stop_endpoint import MAX_BODY_BYTES, MAX_CONCURRENT, REQUEST_TIMEOUT_S, STOP_PATH
+from bro_console.loop import commands as oc
 
 
 @pytest.fixture

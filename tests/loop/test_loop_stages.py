@@ -11,9 +11,10 @@ import pytest
 from waits import wait_until
 
 from bro_console.loop import stages
+from bro_console.loop.commands import Pause, Resume, SetAcquisition
 from bro_console.loop.gates import Decision
 from bro_console.loop.settings import LoopSettings
-from bro_console.loop.shared_state import Decide, Pause, Resume, SetAcquisition
+from bro_console.loop.shared_state import Decide
 from bro_console.loop.simulation import simulated_loop
 from bro_console.store import SessionStore
 
@@ -224,7 +225,7 @@ def test_an_incision_gate_without_candidates_needs_no_click(tmp_path, tiny_scene
 
 
 def test_approve_while_paused_moves_nothing_and_reset_stop_rearms(tmp_path, tiny_scene, untrained_ensemble):
-    from bro_console.loop.shared_state import ResetStop
+    from bro_console.loop.commands import ResetStop
 
     store = SessionStore(tmp_path / "s.db")
     loop = simulated_loop(tiny_scene, 3, settings(mode="supervised"), store=store, classifier=untrained_ensemble)

@@ -1,10 +1,12 @@
-"""What an operator's command means to the loop now: one pure function from the browser's vocabulary
-(:mod:`bro_console.console.operator_commands`, which names the tab, the step and the proposal on screen)
-to the loop's (:data:`~bro_console.loop.shared_state.Command`; a gate decision is a
-:class:`~bro_console.loop.shared_state.Decide` of a :class:`~bro_console.loop.gates.Decision`).
+"""What a command means to the loop now: one pure function, :func:`to_loop`, from the loop port's vocabulary
+(:mod:`bro_console.loop.commands`, which names the tab, the step and the proposal on screen) to what the
+loop thread's queue takes (:data:`~bro_console.loop.shared_state.Command`: Pause, Resume, SetMode,
+SetAcquisition and ResetStop as they are; a gate decision as a :class:`~bro_console.loop.shared_state.Decide`
+of a :class:`~bro_console.loop.gates.Decision`), or a :class:`Refusal`.
+:meth:`~bro_console.loop.runner.LoopRunner.send` applies it and answers :data:`Outcome`.
 
-The emergency stop (never queued) and step-through (display only) are not loop commands; the controller
-handles them itself.
+The emergency stop (never queued) and step-through (display only) are not queued commands: ``send`` stops
+at once, and a front end shows a stored step itself.
 """
 
 from __future__ import annotations
@@ -13,19 +15,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bro_console.console import operator_commands as oc
 from bro_console.core.acquisition import acquisition_spec
+from bro_console.loop import commands as oc
 from bro_console.loop.gates import Decision, IncisionProposal, OnScreen
-from bro_console.loop.shared_state import (Command, Decide, LoopSnapshot, Pause, ResetStop, Resume, SetAcquisition,
-                                           SetMode)
+from bro_console.loop.shared_state import Command, Decide, LoopSnapshot
 from bro_console.records import DecisionKind, Gate
 
 
 @dataclass(frozen=True)
+class Accepted:
+    """Nothing refused the command: the loop thread applied it (a decision, Reset stop), it is queued for the
+    loop thread's next stage boundary (Pause, Resume, a setting), or it means nothing to the loop (an inspect
+    click)."""
+
+
+@dataclass(frozen=True)
 class Refusal:
-    """The command cannot mean anything now; ``reason`` goes back to the tab that sent it."""
+    """The command cannot mean anything now, or the loop thread refused it; ``reason`` goes back to whoever
+    sent it (the console shows it to the tab)."""
 
     reason: str
+
+
+Outcome = Accepted | Refusal
+"""What became of a command sent through the port (:meth:`~bro_console.loop.port.LoopPort.send`)."""
 
 
 def _decision(gate: Gate, kind: DecisionKind, command: oc.OperatorCommand, proposal_id: tuple[int, int] | None,
@@ -45,25 +58,22 @@ def to_loop(command: oc.OperatorCommand, snapshot: LoopSnapshot,
     """The loop command ``command`` means with the loop at ``snapshot``, a refusal, or None (nothing for the
     loop: an inspect click, an edit click with nothing pending).
 
-    A decision about another step than the one pending is refused here; one about another proposal of
-    the same step, or from a tab that did not show it live long enough (``on_screen``, what the console
-    says the sending tab showed), is refused by the loop thread, which records the refusal.
+    A decision about another step than the one pending is refused here (one sent from no console may name
+    no step, :data:`~bro_console.loop.commands.NO_STEP`); one about another proposal of the same step, or
+    from a tab that did not show it live long enough (``on_screen``, what the console says the sending tab
+    showed), is refused by the loop thread, which records the refusal.
     """
-    if isinstance(command, oc.Pause):
-        return Pause()
-    if isinstance(command, oc.Resume):
-        return Resume()
-    if isinstance(command, oc.SetMode):
-        return SetMode(command.mode)
+    if isinstance(command, (oc.Pause, oc.Resume, oc.SetMode, oc.ResetStop)):
+        return command  # the loop thread's queue takes these as they are (its audit trail names the sender)
     if isinstance(command, oc.SetAcquisition):
         try:
             acquisition_spec(command.name)
         except ValueError as error:
             return Refusal(str(error))
-        return SetAcquisition(command.name)  # applied by the loop thread at its next stage boundary
-    if isinstance(command, oc.ResetStop):
-        return ResetStop()
-    if snapshot.gate is not None and command.step != snapshot.step_index:
+        return command  # applied by the loop thread at its next stage boundary
+    if isinstance(command, (oc.EmergencyStop, oc.ShowStep)):
+        return None  # not queued: the stop acts at once (``send``), a stored step is the front end's to show
+    if snapshot.gate is not None and command.step not in (oc.NO_STEP, snapshot.step_index):
         return Refusal(f"that was step {command.step}; step {snapshot.step_index} is pending now")
     if isinstance(command, (oc.Approve, oc.Skip, oc.Revert)):
         kinds: dict[type[oc.OperatorCommand], DecisionKind] = {oc.Approve: "approve", oc.Skip: "skip",
