@@ -68,6 +68,7 @@ from viser import _messages
 from websockets.asyncio.server import ServerConnection
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
+from websockets.protocol import State
 
 from bro_console.console import login_page, shortcuts
 from bro_console.console.access import LINES, LOG, RateLimitedLog, Session, SessionRegistry, TokenBucket
@@ -329,15 +330,23 @@ class WebGuard:
                 LINES.warning("request %s failed: %s", ascii(request.path[:80]), type(error).__name__)
                 return _response(http.HTTPStatus.INTERNAL_SERVER_ERROR, "internal error\n")
             if response is not None and response.status_code == http.HTTPStatus.SERVICE_UNAVAILABLE:
-                return self._after_delay(response)  # a refused viewer waits: its retries cost the loop less
+                return self._after_delay(connection, response)  # a refused viewer waits: its retries cost less
             return response
         return process_request
 
-    async def _after_delay(self, response: Response) -> Response:
+    async def _after_delay(self, connection: ServerConnection, response: Response) -> Response:
         """``response`` after :attr:`refusal_delay_s`: a page that retries as soon as it is refused (a viewer
         over the cap or the admission rate) then retries once per delay, not as fast as the event loop
-        can refuse it (each handshake is parsed on the loop that reads the operator's E-STOP)."""
-        await asyncio.sleep(self.refusal_delay_s)
+        can refuse it (each handshake is parsed on the loop that reads the operator's E-STOP).
+
+        A client that leaves during the delay gets no answer: websockets would write the refusal to a closed
+        connection and log that as an internal error with its traceback, once per such client (a flood that
+        gives up and reconnects). Its handshake is abandoned instead, as a cancelled one is (quietly, the
+        transport aborted by websockets)."""
+        gone = connection.connection_lost_waiter
+        await asyncio.wait([gone], timeout=self.refusal_delay_s)
+        if gone.done() or connection.protocol.state is State.CLOSED:
+            raise asyncio.CancelledError  # the only exception websockets' handshake lets pass without logging
         return response
 
     # ------------------------------------------------------------------ sessions and tabs

@@ -125,3 +125,30 @@ def test_viewer_admissions_are_rate_limited():
         admitted, refused = asyncio.run(burst())
         assert admitted == 8 and refused == [503] * 12
         assert [k for k, _ in app.guard.events].count("viewer-rate") == 12
+
+
+def test_a_refused_viewer_that_leaves_during_the_refusal_delay_leaves_no_traceback(caplog, capfd):
+    """A viewer over the cap is answered 503 only after the refusal delay; one that gives up meanwhile (a page
+    closed, a flood that reconnects at once) must end quietly, not as websockets' "unexpected internal error"
+    traceback from answering a connection that is gone."""
+    caplog.set_level(logging.WARNING)
+    with demo_console(lambda _command: None, max_viewers=1, refusal_delay_s=0.3) as app:
+
+        async def leave_early() -> int:
+            admitted = await connect(app.port)  # the one viewer the cap allows
+            left = 0
+            for _ in range(10):
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(connect(app.port), timeout=0.05)  # gives up before the 503
+                left += 1
+            with pytest.raises(websockets.InvalidStatus):  # one that waits is refused, as before
+                await connect(app.port)
+            await asyncio.sleep(0.5)  # every delayed answer has come due
+            await admitted.close()
+            return left
+
+        assert asyncio.run(leave_early()) == 10
+        assert [k for k, _ in app.guard.events].count("viewer-cap") >= 11
+    errors = capfd.readouterr().err
+    assert "Traceback" not in errors and "unexpected internal error" not in errors
+    assert not [r for r in caplog.records if r.exc_info is not None]
