@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bro_console.console.access_probe import FloodProcess, StopTiming, press_emergency_stop, served_loop, wait_until
+from bro_console.console.access_probe import EndpointStages, FloodProcess, StopTiming, press_emergency_stop, served_loop, wait_until
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 
@@ -103,8 +103,8 @@ def main() -> None:
                           f"{timing.from_pointerdown * 1000:7.1f} ms after the browser's click, "
                           f"{timing.from_server * 1000:6.1f} ms after the press reached the console "
                           f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call); status "
-                          f"{_ms(timing.status_from_pointerdown)} after the click; first path: {timing.first_path}",
-                          flush=True)
+                          f"{_ms(timing.status_from_pointerdown)} after the click; first path: {timing.first_path}"
+                          + _stages(timing.endpoint), flush=True)
         finally:
             browser.close()
     print()
@@ -132,6 +132,15 @@ def main() -> None:
 
 def _ms(seconds: float | None) -> str:
     return "not seen" if seconds is None else f"{seconds * 1000:.1f} ms"
+
+
+def _stages(stages: EndpointStages | None) -> str:
+    """The endpoint path's stages after the click (where a slow press spent its time)."""
+    if stages is None:
+        return "; endpoint path: no request seen"
+    return (f"; endpoint path after the click: fetch {_ms(stages.fetch_started)}, request sent "
+            f"{_ms(stages.request_sent)}, at the endpoint {_ms(stages.reached_endpoint)}, "
+            f"pressed {_ms(stages.pressed)}")
 
 
 if __name__ == "__main__":

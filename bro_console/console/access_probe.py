@@ -120,6 +120,20 @@ class StopTiming:
     or viser's status line (None: not seen in 30 s)."""
     first_path: str = "viser"
     """Which of the E-STOP's two paths reached the console first: "viser" or "endpoint"."""
+    endpoint: EndpointStages | None = None
+    """Where the E-STOP endpoint's path spent its time (None: the page sent no request the probe could see)."""
+
+
+@dataclass
+class EndpointStages:
+    """The E-STOP endpoint's path of one press, each in seconds after the browser's pointerdown: the page's
+    ``fetch`` started, the browser sent the request (None where the browser does not say), the connection
+    reached the endpoint's thread, the endpoint pressed the stop."""
+
+    fetch_started: float
+    request_sent: float | None
+    reached_endpoint: float | None
+    pressed: float | None
 
 
 def _watch_status_script() -> str:
@@ -142,6 +156,7 @@ def press_emergency_stop(page: Page, loop: DissectionLoop, console: Console,
     The stop's time is taken when ``loop.emergency_stop()`` returns (latched, driver stopped), by a wrapper
     around it, so nothing polls the loop meanwhile."""
     received: list[float] = []
+    by_path: dict[str, float] = {}
     stopped: list[float] = []
     done = threading.Event()
     line, press, emergency_stop = console._estop, console._estop.press, loop.emergency_stop
@@ -151,6 +166,7 @@ def press_emergency_stop(page: Page, loop: DissectionLoop, console: Console,
     def timed_press(pressed: Press) -> None:
         received.append(time.time())
         paths.append("endpoint" if pressed.client_id is None else "viser")
+        by_path.setdefault(paths[-1], received[-1])
         press(pressed)
 
     def timed_stop() -> None:
@@ -181,7 +197,31 @@ def press_emergency_stop(page: Page, loop: DissectionLoop, console: Console,
         page.wait_for_function("() => window.statusAt !== null", timeout=30_000)
     status_at = page.evaluate("window.statusAt")
     return StopTiming(stopped[0] - pressed_at, stopped[0] - received[0], stopped[0] - t0,
-                      None if status_at is None else status_at / 1000.0 - pressed_at, paths[0])
+                      None if status_at is None else status_at / 1000.0 - pressed_at, paths[0],
+                      _endpoint_stages(page, console, pressed_at, by_path.get("endpoint")))
+
+
+_RESOURCE_TIMING = """() => {
+    const entry = performance.getEntriesByType("resource").filter((e) => e.name.includes("/_bro/estop")).pop();
+    if (entry === undefined) return null;
+    const at = (t) => t > 0 ? (performance.timeOrigin + t) / 1000 : null;
+    return [at(entry.startTime), at(entry.requestStart)];
+}"""
+
+
+def _endpoint_stages(page: Page, console: Console, pressed_at: float,
+                     pressed: float | None) -> EndpointStages | None:
+    """The endpoint path's stages of the press just made (the page's Resource Timing of its POST, which the
+    endpoint's ``Timing-Allow-Origin`` exposes, and the endpoint's own arrival time)."""
+    timing = page.evaluate(_RESOURCE_TIMING)
+    if not isinstance(timing, list) or timing[0] is None:
+        return None
+    arrived = console.stop_endpoint.arrived_at
+
+    def after(t: float | None) -> float | None:
+        return None if t is None else float(t) - pressed_at
+
+    return EndpointStages(float(timing[0]) - pressed_at, after(timing[1]), after(arrived), after(pressed))
 
 
 def http_get(port: int, path: str, headers: dict[str, str] | None = None,

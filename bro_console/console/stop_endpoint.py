@@ -30,6 +30,7 @@ from __future__ import annotations
 import http
 import socket
 import threading
+import time
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING
@@ -65,6 +66,7 @@ class _Server(ThreadingHTTPServer):
         super().__init__(address, _Handler)
 
     def process_request(self, request: socket.socket | tuple[bytes, socket.socket], client_address: _Peer) -> None:
+        self.endpoint.arrived_at = time.time()
         if not self._slots.acquire(blocking=False):  # a flood: closed at once, no thread spent on it
             self.endpoint.refused("busy", str(client_address[0]))
             self.shutdown_request(request)
@@ -120,6 +122,8 @@ class StopEndpoint:
         self.port: int = self._server.server_address[1]
         self.presses = 0
         """Presses accepted so far (each answered 204 or 503)."""
+        self.arrived_at: float | None = None
+        """When the latest connection reached the endpoint's thread (epoch seconds; for latency measurements)."""
         self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="console-estop-http", daemon=True)
         self._thread.start()
@@ -178,6 +182,7 @@ class StopEndpoint:
             handler.send_header("Access-Control-Allow-Origin", origin)
             handler.send_header("Access-Control-Allow-Credentials", "true")
             handler.send_header("Vary", "Origin")
+            handler.send_header("Timing-Allow-Origin", origin)  # the page may time its own press
         if status != http.HTTPStatus.NO_CONTENT:
             handler.send_header("Connection", "close")
             handler.close_connection = True
