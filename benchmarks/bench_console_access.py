@@ -14,12 +14,19 @@ viewer admission limit and refusal delay (every retry admitted up to the cap, re
 before issue 24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
 alternate, ``--repeats`` trials each.
 
+With ``--raw-probes N`` it then also probes the E-STOP endpoint N times without a browser, under the same
+registering flood and login bursts: a plain socket connects, sends a POST the endpoint refuses (a foreign
+Origin, so nothing is pressed) and reads the answer; it prints connect, arrival at the endpoint's thread and
+answer times. Slow presses that the browser shows and these probes do not lie in the browser's path.
+
     python benchmarks/bench_console_access.py [--repeats 3] [--viewers 40] [--logins 500] [--register]
+        [--raw-probes 40]
 """
 
 from __future__ import annotations
 
 import argparse
+import socket
 import threading
 import time
 from collections import Counter
@@ -27,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bro_console.console.access_probe import EndpointStages, FloodProcess, StopTiming, press_emergency_stop, served_loop, wait_until
+from bro_console.console.access_probe import (EndpointStages, FloodProcess, StopTiming, demo_console, press_emergency_stop,
+                                              served_loop, wait_until)
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 
@@ -72,12 +80,43 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
             context.close()
 
 
+def raw_probes(n: int, viewers: int, logins: int) -> None:
+    """``n`` socket probes of the E-STOP endpoint under the registering flood (module docstring)."""
+    times = []
+    with demo_console(lambda _command: None) as app:
+        endpoint = app.stop_endpoint
+        attack = FloodProcess(app.port)
+        try:
+            attack.idle_viewers(viewers, every_s=10.0, register=True)
+            wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
+            time.sleep(3.0)
+            request = (f"POST /_bro/estop HTTP/1.1\r\nHost: 127.0.0.1:{endpoint.port}\r\n"
+                       "Origin: http://attacker.example\r\nContent-Length: 4\r\n\r\nstop").encode()
+            for _ in range(n):
+                burst = attack.logins_now(logins)
+                t0 = time.time()
+                with socket.create_connection(("127.0.0.1", endpoint.port), timeout=30) as probe:
+                    connected = time.time()
+                    probe.sendall(request)
+                    probe.recv(4096)
+                    answered = time.time()
+                times.append((connected - t0, (endpoint.arrived_at or t0) - t0, answered - t0))
+                burst.join(timeout=120)
+        finally:
+            attack.stop()
+    ms = np.array(times) * 1000
+    for column, title in enumerate(("connected", "at the endpoint's thread", "answered")):
+        print(f"raw probe under the flood ({viewers} registering tabs, {logins} logins per probe), {title}: "
+              f"median {np.median(ms[:, column]):.1f} ms, max {ms[:, column].max():.1f} ms ({n} probes)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--viewers", type=int, default=40)
     parser.add_argument("--logins", type=int, default=500)
     parser.add_argument("--register", action="store_true", help="the clients register as tabs (issue 24)")
+    parser.add_argument("--raw-probes", type=int, default=0, help="then probe the endpoint this often without a browser")
     args = parser.parse_args()
 
     from playwright.sync_api import sync_playwright
@@ -128,6 +167,8 @@ def main() -> None:
         print(f"E-STOP {label}, the path that reached the console first: "
               + ", ".join(f"{path} {count}" for path, count in sorted(first.items())))
     print("flood outcomes (all trials):", ", ".join(f"{k}: {v}" for k, v in sorted(outcomes.items())))
+    if args.raw_probes:
+        raw_probes(args.raw_probes, args.viewers, args.logins)
 
 
 def _ms(seconds: float | None) -> str:
