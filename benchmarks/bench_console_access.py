@@ -14,8 +14,9 @@ viewer admission limit and refusal delay (every retry admitted up to the cap, re
 before issue 24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
 alternate, ``--repeats`` trials each.
 
-With ``--raw-probes N`` it then also probes the E-STOP endpoint N times without a browser, under the same
-registering flood and login bursts: a plain socket connects, sends a POST the endpoint refuses (a foreign
+With ``--raw-probes N`` it then also probes the E-STOP endpoint N times without the browser's help, in the
+trials' setting (the loop at its gate, the operator's tab open) under the same registering flood and login
+bursts: a plain socket connects, sends a POST the endpoint refuses (a foreign
 Origin, so nothing is pressed) and reads the answer; it prints connect, arrival at the endpoint's thread and
 answer times. Slow presses that the browser shows and these probes do not lie in the browser's path.
 
@@ -34,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bro_console.console.access_probe import (EndpointStages, FloodProcess, StopTiming, demo_console, press_emergency_stop,
-                                              served_loop, wait_until)
+from bro_console.console.access_probe import (EndpointStages, FloodProcess, StopTiming, press_emergency_stop, served_loop,
+                                              wait_until)
 from bro_console.loop.settings import LoopSettings
 from bro_console.loop.simulation import simulated_loop
 
@@ -80,16 +81,24 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
             context.close()
 
 
-def raw_probes(n: int, viewers: int, logins: int) -> None:
-    """``n`` socket probes of the E-STOP endpoint under the registering flood (module docstring)."""
+def raw_probes(browser, classifier, n: int, viewers: int, logins: int) -> None:
+    """``n`` socket probes of the E-STOP endpoint under the registering flood, in the trials' setting (the
+    loop waiting at its retraction gate, the operator's tab open in Chromium; module docstring)."""
+    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
     times = []
-    with demo_console(lambda _command: None) as app:
-        endpoint = app.stop_endpoint
-        attack = FloodProcess(app.port)
+    with served_loop(loop) as (console, _controller):
+        attack = FloodProcess(console.port)
+        context = browser.new_context(viewport={"width": 1100, "height": 720})
         try:
+            page = context.new_page()
+            page.goto(console.url)
+            page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=120_000)
+            wait_until(lambda: loop.pending()[0] == "retraction", 120.0, "the retraction gate")
             attack.idle_viewers(viewers, every_s=10.0, register=True)
             wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
             time.sleep(3.0)
+            endpoint = console.stop_endpoint
             request = (f"POST /_bro/estop HTTP/1.1\r\nHost: 127.0.0.1:{endpoint.port}\r\n"
                        "Origin: http://attacker.example\r\nContent-Length: 4\r\n\r\nstop").encode()
             for _ in range(n):
@@ -104,10 +113,12 @@ def raw_probes(n: int, viewers: int, logins: int) -> None:
                 burst.join(timeout=120)
         finally:
             attack.stop()
+            context.close()
     ms = np.array(times) * 1000
     for column, title in enumerate(("connected", "at the endpoint's thread", "answered")):
-        print(f"raw probe under the flood ({viewers} registering tabs, {logins} logins per probe), {title}: "
-              f"median {np.median(ms[:, column]):.1f} ms, max {ms[:, column].max():.1f} ms ({n} probes)")
+        print(f"raw probe under the flood ({viewers} registering tabs, {logins} logins per probe; loop at its "
+              f"gate, operator tab open), {title}: median {np.median(ms[:, column]):.1f} ms, "
+              f"max {ms[:, column].max():.1f} ms, over 100 ms {int((ms[:, column] > 100).sum())} of {n}")
 
 
 def main() -> None:
@@ -144,6 +155,8 @@ def main() -> None:
                           f"({timing.from_click_call * 1000:7.1f} ms after Playwright's click call); status "
                           f"{_ms(timing.status_from_pointerdown)} after the click; first path: {timing.first_path}"
                           + _stages(timing.endpoint), flush=True)
+            if args.raw_probes:
+                raw_probes(browser, classifier, args.raw_probes, args.viewers, args.logins)
         finally:
             browser.close()
     print()
@@ -167,8 +180,6 @@ def main() -> None:
         print(f"E-STOP {label}, the path that reached the console first: "
               + ", ".join(f"{path} {count}" for path, count in sorted(first.items())))
     print("flood outcomes (all trials):", ", ".join(f"{k}: {v}" for k, v in sorted(outcomes.items())))
-    if args.raw_probes:
-        raw_probes(args.raw_probes, args.viewers, args.logins)
 
 
 def _ms(seconds: float | None) -> str:
