@@ -81,7 +81,7 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
             context.close()
 
 
-def raw_probes(browser, classifier, n: int, viewers: int, logins: int) -> None:
+def raw_probes(browser, classifier, n: int, viewers: int, logins: int, delay_s: float) -> None:
     """``n`` socket probes of the E-STOP endpoint under the registering flood, in the trials' setting (the
     loop waiting at its retraction gate, the operator's tab open in Chromium; module docstring)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
@@ -103,6 +103,7 @@ def raw_probes(browser, classifier, n: int, viewers: int, logins: int) -> None:
                        "Origin: http://attacker.example\r\nContent-Length: 4\r\n\r\nstop").encode()
             for _ in range(n):
                 burst = attack.logins_now(logins)
+                time.sleep(delay_s)  # where a browser's press falls in the burst (Playwright's click call takes ~70 ms)
                 t0 = time.time()
                 with socket.create_connection(("127.0.0.1", endpoint.port), timeout=30) as probe:
                     connected = time.time()
@@ -117,7 +118,7 @@ def raw_probes(browser, classifier, n: int, viewers: int, logins: int) -> None:
     ms = np.array(times) * 1000
     for column, title in enumerate(("connected", "at the endpoint's thread", "answered")):
         print(f"raw probe under the flood ({viewers} registering tabs, {logins} logins per probe; loop at its "
-              f"gate, operator tab open), {title}: median {np.median(ms[:, column]):.1f} ms, "
+              f"gate, operator tab open, {delay_s * 1000:.0f} ms into each burst), {title}: median {np.median(ms[:, column]):.1f} ms, "
               f"max {ms[:, column].max():.1f} ms, over 100 ms {int((ms[:, column] > 100).sum())} of {n}")
 
 
@@ -128,6 +129,8 @@ def main() -> None:
     parser.add_argument("--logins", type=int, default=500)
     parser.add_argument("--register", action="store_true", help="the clients register as tabs (issue 24)")
     parser.add_argument("--raw-probes", type=int, default=0, help="then probe the endpoint this often without a browser")
+    parser.add_argument("--probe-delay-ms", type=float, default=70.0,
+                        help="each raw probe this long after its login burst starts (a browser press lands ~70 ms in)")
     args = parser.parse_args()
 
     from playwright.sync_api import sync_playwright
@@ -156,7 +159,8 @@ def main() -> None:
                           f"{_ms(timing.status_from_pointerdown)} after the click; first path: {timing.first_path}"
                           + _stages(timing.endpoint), flush=True)
             if args.raw_probes:
-                raw_probes(browser, classifier, args.raw_probes, args.viewers, args.logins)
+                raw_probes(browser, classifier, args.raw_probes, args.viewers, args.logins,
+                           args.probe_delay_ms / 1000)
         finally:
             browser.close()
     print()
