@@ -27,6 +27,7 @@ answer times. Slow presses that the browser shows and these probes do not lie in
 from __future__ import annotations
 
 import argparse
+import contextlib
 import socket
 import threading
 import time
@@ -49,10 +50,12 @@ UNLIMITED = {"viewer_admissions": (1e9, 1e9), "refusal_delay_s": 0.0}
 """Viewer admissions without a limit and refusals answered at once (the console before issue 24)."""
 
 
-def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
-          register: bool, admissions: dict[str, object] | None = None) -> tuple[StopTiming, dict[str, int]]:
-    """One E-STOP press; (its timing, the flood's outcomes). ``admissions``: the console's viewer admission
-    options (None: its defaults)."""
+@contextlib.contextmanager
+def _at_the_gate(browser, classifier, *, flood: bool, viewers: int, register: bool,
+                 admissions: dict[str, object] | None = None):
+    """A simulated loop waiting at its retraction gate behind a console (``admissions``: the console's viewer
+    admission options, None: its defaults), the operator's tab open in Chromium and, with ``flood``, the
+    tokenless clients connected; yields (loop, console, page, the flood or None)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
     with served_loop(loop, **(admissions or {})) as (console, _controller):
@@ -63,58 +66,51 @@ def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
             page.goto(console.url)
             page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=120_000)
             wait_until(lambda: loop.pending()[0] == "retraction", 120.0, "the retraction gate")
-            bursts: list[threading.Thread] = []
             if attack is not None:
                 attack.idle_viewers(viewers, every_s=10.0, register=register)
                 wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
                 if register:
                     time.sleep(3.0)  # the tabs built, streamed to and refused and retrying by the click
-            timing = press_emergency_stop(
-                page, loop, console,
-                before_click=None if attack is None else lambda: bursts.append(attack.logins_now(logins)))
-            for burst in bursts:
-                burst.join(timeout=120)
-            return timing, dict(attack.outcomes) if attack is not None else {}
+            yield loop, console, page, attack
         finally:
             if attack is not None:
                 attack.stop()
             context.close()
 
 
+def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
+          register: bool, admissions: dict[str, object] | None = None) -> tuple[StopTiming, dict[str, int]]:
+    """One E-STOP press; (its timing, the flood's outcomes)."""
+    with _at_the_gate(browser, classifier, flood=flood, viewers=viewers, register=register,
+                      admissions=admissions) as (loop, console, page, attack):
+        bursts: list[threading.Thread] = []
+        timing = press_emergency_stop(
+            page, loop, console,
+            before_click=None if attack is None else lambda: bursts.append(attack.logins_now(logins)))
+        for burst in bursts:
+            burst.join(timeout=120)
+        return timing, dict(attack.outcomes) if attack is not None else {}
+
+
 def raw_probes(browser, classifier, n: int, viewers: int, logins: int, delay_s: float) -> None:
-    """``n`` socket probes of the E-STOP endpoint under the registering flood, in the trials' setting (the
-    loop waiting at its retraction gate, the operator's tab open in Chromium; module docstring)."""
-    settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
-    loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
+    """``n`` socket probes of the E-STOP endpoint under the registering flood, in the trials' setting
+    (module docstring), each ``delay_s`` after its burst of ``logins`` starts."""
     times = []
-    with served_loop(loop) as (console, _controller):
-        attack = FloodProcess(console.port)
-        context = browser.new_context(viewport={"width": 1100, "height": 720})
-        try:
-            page = context.new_page()
-            page.goto(console.url)
-            page.get_by_role("button", name="EMERGENCY STOP").wait_for(timeout=120_000)
-            wait_until(lambda: loop.pending()[0] == "retraction", 120.0, "the retraction gate")
-            attack.idle_viewers(viewers, every_s=10.0, register=True)
-            wait_until(lambda: sum(attack.outcomes.values()) >= viewers, 120.0, "the tokenless clients")
-            time.sleep(3.0)
-            endpoint = console.stop_endpoint
-            request = (f"POST /_bro/estop HTTP/1.1\r\nHost: 127.0.0.1:{endpoint.port}\r\n"
-                       "Origin: http://attacker.example\r\nContent-Length: 4\r\n\r\nstop").encode()
-            for _ in range(n):
-                burst = attack.logins_now(logins)
-                time.sleep(delay_s)  # where a browser's press falls in the burst (Playwright's click call takes ~70 ms)
-                t0 = time.time()
-                with socket.create_connection(("127.0.0.1", endpoint.port), timeout=30) as probe:
-                    connected = time.time()
-                    probe.sendall(request)
-                    probe.recv(4096)
-                    answered = time.time()
-                times.append((connected - t0, (endpoint.arrived_at or t0) - t0, answered - t0))
-                burst.join(timeout=120)
-        finally:
-            attack.stop()
-            context.close()
+    with _at_the_gate(browser, classifier, flood=True, viewers=viewers, register=True) as (_, console, _page, attack):
+        endpoint = console.stop_endpoint
+        request = (f"POST /_bro/estop HTTP/1.1\r\nHost: 127.0.0.1:{endpoint.port}\r\n"
+                   "Origin: http://attacker.example\r\nContent-Length: 4\r\n\r\nstop").encode()
+        for _ in range(n):
+            burst = attack.logins_now(logins)
+            time.sleep(delay_s)  # where a browser's press falls in the burst (Playwright's click call takes ~70 ms)
+            t0 = time.time()
+            with socket.create_connection(("127.0.0.1", endpoint.port), timeout=30) as probe:
+                connected = time.time()
+                probe.sendall(request)
+                probe.recv(4096)
+                answered = time.time()
+            times.append((connected - t0, (endpoint.arrived_at or t0) - t0, answered - t0))
+            burst.join(timeout=120)
     ms = np.array(times) * 1000
     for column, title in enumerate(("connected", "at the endpoint's thread", "answered")):
         print(f"raw probe under the flood ({viewers} registering tabs, {logins} logins per probe; loop at its "
