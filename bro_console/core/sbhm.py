@@ -38,10 +38,11 @@ from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import expit, ndtr, ndtri
 
 from bro_console.core.sbhm_local import LocalPosterior, LocalSettings, PriorKernel, lattice_axes
+from bro_console.core.sbhm_spectral import SpectralBasis, SpectralPosterior, SpectralSettings
 
 _DENSE_KEYS = ("mean", "precision")
 _DATA_KEYS = ("data_points", "data_weights", "data_targets")
-SOLVERS = ("auto", "data", "weight", "local")
+SOLVERS = ("auto", "data", "weight", "local", "spectral")
 LOCAL_MIN_DIM = 1600
 """``solver="auto"`` takes the local E-step (:mod:`bro_console.core.sbhm_local`) from this many weights on
 (benchmarks/bench_sbhm.py: below it the exact data-space form takes well under a second, so the exact posterior
@@ -53,6 +54,13 @@ LOCAL_LOOSE_CG_TOL = 1e-3
 """The local EM's first E-steps solve to this relative residual, later ones to ``LOCAL_CG_PER_CHANGE`` times the
 last xi change, never below ``LocalSettings.cg_tol`` (and the kept posterior always to ``cg_tol``)."""
 LOCAL_CG_PER_CHANGE = 1e-2
+SPECTRAL_MAX_SHARE = 0.35
+"""``solver="auto"`` takes the spectral E-step (:mod:`bro_console.core.sbhm_spectral`) when the hinge lattice's
+eigenbasis keeps at most this share of the weights: a lattice finer than its RBF (2.5 mm at gamma = 1e4: 0.17
+under sigma = 1, 0.28 under 1e4; 5 mm keeps 0.55-0.89, so the 5 mm scenes and their studies are unchanged) ..."""
+SPECTRAL_DATA_RATIO = 1.5
+"""... and the exact data-space form would cost more: (2/3) u^3 > d'^3 (one factorisation and inverse), i.e.
+u^3 > 1.5 d'^3."""
 
 
 @dataclass(frozen=True)
@@ -408,7 +416,8 @@ class SBHM:
     After a ``solver="local"`` update the map holds only the pseudo-observations (``local`` is set): its
     moments come from the windowed E-step, and ``mean`` and ``precision`` are built from the
     pseudo-observations when asked (exact, O(d^3)). A map restored from a state without them (saved before
-    issue 25) cannot take the local solver.
+    issue 25) cannot take the local solver. After a ``solver="spectral"`` update (``spectral`` is set) the
+    same holds with the moments from the reduced posterior of :mod:`bro_console.core.sbhm_spectral`.
     """
 
     def __init__(self, hinge_points: np.ndarray, gamma: float = 1e4, prior_variance: float = 1e4) -> None:
@@ -439,6 +448,9 @@ class SBHM:
         self.local: LocalSettings | None = None  # set while the map holds the windowed posterior
         self._local_posterior: LocalPosterior | None = None
         self._local_solution: tuple[np.ndarray, np.ndarray] | None = None  # a loaded state's (x, h)
+        self.spectral: SpectralSettings | None = None  # set while the map holds the reduced posterior
+        self._spectral_posterior: SpectralPosterior | None = None
+        self._spectral_basis: SpectralBasis | None = None
 
     @property
     def dim(self) -> int:
@@ -529,6 +541,7 @@ class SBHM:
         accelerate: bool = False,
         solver: str = "auto",
         local_settings: LocalSettings | None = None,
+        spectral_settings: SpectralSettings | None = None,
     ) -> SBHMUpdateResult:
         """One time step: posterior of the current map given the dataset D = (points, labels).
 
@@ -546,12 +559,18 @@ class SBHM:
             solver: "data" (the u x u data-space form, (2/3) u^3 per iteration), "weight" (the d x d
                 weight-space form, 2 u d^2 + d^3 / 3: the reference), "local" (the windowed E-step of
                 :mod:`bro_console.core.sbhm_local` with ``local_settings``: exact means, windowed variances,
-                linear in the number of points) or "auto": "local" from ``LOCAL_MIN_DIM`` weights on when the
+                linear in the number of points), "spectral" (the d' weights of the hinge lattice's per-axis
+                eigenbasis, :mod:`bro_console.core.sbhm_spectral` with ``spectral_settings``: exact to the
+                dropped modes' prior variance, for a lattice finer than its RBF and points on it) or "auto":
+                "spectral" when the map has its pseudo-observations, the points lie on the hinge lattice,
+                its basis keeps at most ``SPECTRAL_MAX_SHARE`` of the weights and u^3 > ``SPECTRAL_DATA_RATIO``
+                d'^3; else "local" from ``LOCAL_MIN_DIM`` weights on when the
                 hinges form a lattice, the prior variance is at most ``LOCAL_MAX_PRIOR_VARIANCE`` and the map
                 has its pseudo-observations, else data space when the update has
                 fewer distinct points u than weights d, else weight space. "data" and "weight" are exact; they
                 agree to rounding.
             local_settings: tiles and halo of the local solver (default ``LocalSettings()``).
+            spectral_settings: the spectral solver's truncation (default ``SpectralSettings()``).
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -585,24 +604,35 @@ class SBHM:
         counts = np.bincount(inverse, minlength=unique.shape[0]).astype(np.float64)
         ones = np.bincount(inverse, weights=y.astype(np.float64), minlength=unique.shape[0])
         xi_init = self._remembered_xi(unique) if warm_start else np.zeros(unique.shape[0])
+        spectral_settings = spectral_settings or SpectralSettings()
         if solver == "auto":
-            solver = self.auto_solver(unique.shape[0])
-        if solver == "local" and self.data_points is None:
-            raise ValueError("solver='local' needs the map's pseudo-observations (a state saved before issue 25 has none)")
+            solver = self.auto_solver(unique.shape[0], unique, spectral_settings)
+        if solver in ("local", "spectral") and self.data_points is None:
+            raise ValueError(f"solver={solver!r} needs the map's pseudo-observations (a state saved before issue 25 "
+                             "has none)")
         merged = self._merged_data(unique, counts, ones)
-        if solver == "local":
+        if solver == "spectral":
+            basis = self.spectral_basis(spectral_settings)
+            assert merged is not None
+            if basis.lattice_index(merged[0]) is None:
+                raise ValueError("solver='spectral' needs every point on the hinge lattice")
+            reduced, run = self._spectral_em(basis, merged, counts, ones, n_iter, tol, xi_init, accelerate)
+        elif solver == "local":
             posterior, run = self._local_em(merged, counts, n_iter, tol, xi_init, accelerate,
                                             local_settings or LocalSettings())
         else:
             mean, precision, chol, run = self._em(self._features(unique), counts, ones, n_iter, tol, xi_init,
                                                   accelerate, solver == "data")
         # Commit the new state only after every step succeeded (bad input never half-applies).
+        self.local = self._local_posterior = self.spectral = self._spectral_posterior = None
         if solver == "local":
             self._mean = self._precision = self._cholesky = None
             self.local, self._local_posterior, self._local_solution = posterior.settings, posterior, None
+        elif solver == "spectral":
+            self._mean = self._precision = self._cholesky = None
+            self.spectral, self._spectral_posterior = spectral_settings, reduced
         else:
             self._mean, self._precision, self._cholesky = mean, precision, chol
-            self.local = self._local_posterior = None
         if merged is not None:
             points, weights, targets, current = merged
             weights = weights.copy()
@@ -614,8 +644,20 @@ class SBHM:
         return SBHMUpdateResult(int(pts.shape[0]), int(unique.shape[0]), run.iterations, run.change, run.converged,
                                 tuple(run.elbo), tuple(run.norms), run.bound)
 
-    def auto_solver(self, n_points: int) -> str:
-        """The solver ``solver="auto"`` takes for an update with ``n_points`` distinct points (see :meth:`update`)."""
+    def auto_solver(self, n_points: int, points: np.ndarray | None = None,
+                    spectral_settings: SpectralSettings | None = None) -> str:
+        """The solver ``solver="auto"`` takes for an update with ``n_points`` distinct points (see :meth:`update`);
+        "spectral" only when ``points`` (the update's, all on the hinge lattice) are given."""
+        if points is not None and self.data_points is not None:
+            try:
+                basis = self.spectral_basis(spectral_settings or SpectralSettings())
+            except ValueError:
+                basis = None
+            if (basis is not None and basis.dim <= SPECTRAL_MAX_SHARE * self.dim
+                    and float(n_points) ** 3 > SPECTRAL_DATA_RATIO * float(basis.dim) ** 3
+                    and basis.lattice_index(points) is not None
+                    and (len(self.data_points) == 0 or basis.lattice_index(self.data_points) is not None)):
+                return "spectral"
         if (self.dim >= LOCAL_MIN_DIM and self.prior_variance <= LOCAL_MAX_PRIOR_VARIANCE
                 and self.data_points is not None and lattice_axes(self.hinge_points) is not None):
             return "local"
@@ -679,6 +721,79 @@ class SBHM:
         # posterior) and solved to cg_tol, from the last solution.
         posterior.e_step(weights_at(run.posterior_xi))
         return posterior, run
+
+    def spectral_basis(self, settings: SpectralSettings) -> SpectralBasis:
+        """The hinge lattice's eigenbasis under ``settings`` (cached; ValueError when the hinges are no 2D lattice)."""
+        if self._spectral_basis is None or self._spectral_basis.settings != settings:
+            self._spectral_basis = SpectralBasis(self.hinge_points, self.gamma, self.prior_variance, settings)
+        return self._spectral_basis
+
+    def _spectral_em(
+        self,
+        basis: SpectralBasis,
+        merged: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        counts: np.ndarray,
+        ones: np.ndarray,
+        n_iter: int,
+        tol: float | None,
+        xi_init: np.ndarray,
+        accelerate: bool,
+    ) -> tuple[SpectralPosterior, "_EMRun"]:
+        """The EM of :meth:`_em` in the reduced basis over all pseudo-observations (exact bound).
+
+        Each E-step factors P = I / sigma + Psi^T W Psi at every pseudo-observation's weight (the earlier
+        updates' fixed, this update's 2 n lambda(xi)); the bound is :class:`SBHMUpdateResult`'s L with the
+        previous posterior's log det P_prev and rhs_prev^T m_prev from one factorisation at the start, so it
+        is the exact solvers' L up to the dropped modes.
+        """
+        points, base, targets, current = merged
+        index = basis.lattice_index(points)
+        assert index is not None
+        before = targets.copy()
+        before[current] -= ones - 0.5 * counts
+        previous = SpectralPosterior(basis, self.prior_variance, index, before).e_step(base, moments=False)
+        posterior = SpectralPosterior(basis, self.prior_variance, index, targets)
+        run = _EMRun(n_iter, tol)
+        factored_at: list[np.ndarray] = []  # the xi of the posterior's current factor
+
+        def weights_at(xi: np.ndarray) -> np.ndarray:
+            weights = base.copy()
+            weights[current] += 2.0 * counts * jaakkola_lambda(xi)
+            return weights
+
+        def em_map(xi: np.ndarray) -> tuple[np.ndarray, float]:
+            factored_at[:] = [xi]
+            iterate = posterior.e_step(weights_at(xi))
+            mean, variance = iterate.latent_mean[current], iterate.latent_variance[current]
+            xi_new = np.sqrt(variance + mean**2)
+            bound = 0.5 * (previous.log_det_precision - iterate.log_det_precision + iterate.rhs_dot_mean
+                           - previous.rhs_dot_mean) + float(counts @ _bound_constant(xi))
+            run.record(xi, xi_new, bound, float(np.linalg.norm(posterior.mean)))
+            return xi_new, bound
+
+        (_squarem if accelerate else _plain_em)(em_map, xi_init, run)
+        if not np.array_equal(factored_at[0], run.posterior_xi):  # a rejected extrapolation: back to its posterior
+            posterior.e_step(weights_at(run.posterior_xi))
+        return posterior, run
+
+    def spectral_posterior(self) -> SpectralPosterior | None:
+        """The reduced posterior while the map holds one (rebuilt from the pseudo-observations after a load)."""
+        if self.spectral is None:
+            return None
+        if self._spectral_posterior is None:
+            assert self.data_points is not None
+            basis = self.spectral_basis(self.spectral)
+            index = basis.lattice_index(self.data_points)
+            assert index is not None  # from_dict checked it
+            self._spectral_posterior = SpectralPosterior(basis, self.prior_variance, index, self.data_targets)
+            self._spectral_posterior.e_step(self.data_weights)
+        return self._spectral_posterior
+
+    @property
+    def compact(self) -> bool:
+        """True while the posterior is held without a d x d matrix (after a local or spectral update): its
+        joint Monte-Carlo covariance would need the d x d factorisation these solvers avoid."""
+        return self.local is not None or self.spectral is not None
 
     def prior_kernel(self) -> PriorKernel:
         """The latent prior kernel k(q, q') = sigma (1 + phi_rbf(q)^T phi_rbf(q')) of S_0 = sigma I."""
@@ -820,6 +935,9 @@ class SBHM:
         windowed = self.local_posterior()
         if windowed is not None:
             return windowed.moments(self._check_points(points))
+        reduced = self.spectral_posterior()
+        if reduced is not None:
+            return reduced.moments(self._check_points(points))
         phi = self.features(points)
         projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
         return phi @ self.mean, np.einsum("ij,ij->j", projected, projected)
@@ -862,15 +980,19 @@ class SBHM:
         Phi S phi(q+) and a fixed quasi-Monte-Carlo rule (:func:`sigmoid_gaussian_difference_variance`). The same map gives
         bit-identical moments, so the same data gives the same q* whatever generator the loop holds. After a
         local update every moment is the windowed one and the cross-covariance with q+ comes from q+'s window
-        (:meth:`LocalPosterior.covariance_with`): no d x d matrix is formed.
+        (:meth:`LocalPosterior.covariance_with`); after a spectral update all come from the reduced posterior
+        (:class:`~bro_console.core.sbhm_spectral.SpectralPosterior`): no d x d matrix is formed.
 
         Args:
             points: (n, D) float64, metres.
         """
         windowed = self.local_posterior()
+        reduced = self.spectral_posterior()
         pts = self._check_points(points)
         if windowed is not None:
             latent_mean, latent_variance = windowed.moments(pts)
+        elif reduced is not None:
+            latent_mean, latent_variance = reduced.moments(pts)
         else:
             phi = self._features(pts)
             projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
@@ -879,8 +1001,8 @@ class SBHM:
         mu = sigmoid(latent_mean / np.sqrt(1.0 + np.pi * latent_variance / 8.0))
         variance = sigmoid_gaussian_moments(latent_mean, latent_variance)[1]
         best = int(np.argmax(mu))
-        if windowed is not None:
-            cross = windowed.covariance_with(pts, pts[best])
+        if windowed is not None or reduced is not None:
+            cross = (windowed or reduced).covariance_with(pts, pts[best])  # type: ignore[union-attr]
             cross[best] = latent_variance[best]
         else:
             cross = projected.T @ projected[:, best]
@@ -895,7 +1017,8 @@ class SBHM:
         mu_f is the probit approximation of :meth:`predict_mean`; Sigma_f is the sample covariance of f
         over ``n_samples`` draws w = m + L^-T z, z ~ N(0, I), L the Cholesky factor of the precision. This is
         the joint quantity: after a local update it factors the exact d x d precision built from the
-        pseudo-observations (O(d^3)); the loop then records the marginal variances instead.
+        pseudo-observations (O(d^3)); after a spectral update the draws are of the d' reduced weights
+        (w' = m' + L'^-T z, f = sigmoid(Psi w')). The loop records the marginal variances instead for both.
 
         Args:
             points: (n, D) float64, metres.
@@ -908,6 +1031,11 @@ class SBHM:
         if n_samples < 2:
             raise ValueError(f"n_samples must be at least 2, got {n_samples}")
         rng = np.random.default_rng(0) if rng is None else rng
+        reduced = self.spectral_posterior()
+        if reduced is not None:
+            psi = reduced.basis.features(self._check_points(points))
+            f = sigmoid(psi @ reduced.sample_weights(rng.standard_normal((reduced.basis.dim, n_samples))))
+            return self.predict_mean(points), np.cov(f)
         phi = self.features(points)
         z = rng.standard_normal((self.dim, n_samples))
         weights = self.mean[:, None] + solve_triangular(
@@ -927,8 +1055,8 @@ class SBHM:
         """State as plain arrays and numbers (for ``np.savez`` or the session store); exact round trip.
 
         The pseudo-observations whenever the map has them; ``mean`` and ``precision`` when the map holds
-        them (not after a local update, whose ``local_*`` entries say so, nor before the dense posterior
-        was first needed); at least one of the two.
+        them (not after a local or spectral update, whose ``local_*`` or ``spectral_tol`` entries say so, nor
+        before the dense posterior was first needed); at least one of the two.
         """
         state: dict[str, np.ndarray | float | int] = {
             "hinge_points": self.hinge_points.copy(),
@@ -943,6 +1071,8 @@ class SBHM:
             assert windowed is not None
             state.update(local_tile_m=self.local.tile_m, local_halo_m=self.local.halo_m,
                          local_alpha=windowed.alpha_rbf.copy(), local_alpha_one=windowed.alpha_one.copy())
+        elif self.spectral is not None:
+            state.update(spectral_tol=self.spectral.tol)
         elif self._precision is not None or self.data_points is None:
             state.update(mean=self.mean.copy(), precision=self.precision.copy())
         if self.data_points is not None:
@@ -973,6 +1103,11 @@ class SBHM:
             if "local_alpha" in state and "local_alpha_one" in state:
                 sbhm._local_solution = (np.array(state["local_alpha"], dtype=np.float64).reshape(-1),
                                         np.array(state["local_alpha_one"], dtype=np.float64).reshape(-1))
+        elif "spectral_tol" in state and has_data:
+            sbhm.spectral = SpectralSettings(float(state["spectral_tol"]))
+            assert sbhm.data_points is not None
+            if sbhm.spectral_basis(sbhm.spectral).lattice_index(sbhm.data_points) is None:
+                raise ValueError("SBHM state: a spectral map's pseudo-observations are not on its hinge lattice")
         elif has_dense:
             mean = np.array(state["mean"], dtype=np.float64)
             precision = np.array(state["precision"], dtype=np.float64)

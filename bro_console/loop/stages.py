@@ -197,10 +197,10 @@ def update_map(sbhm: SBHM, data: Observations, settings: LoopSettings) -> MapUpd
 
 def predict(sbhm: SBHM, query_points: Floats, settings: LoopSettings, rng: np.random.Generator) -> Posterior:
     """The exact predictive moments over the grid and Sigma_f for the record (``rng`` draws only Sigma_f's
-    correlations). A map updated by the local solver records the marginal variances alone: its joint
-    Monte-Carlo covariance would need the d x d factorisation the solver avoids (issue 25)."""
+    correlations). A map updated by the local or the spectral solver (``SBHM.compact``) records the marginal
+    variances alone: an N x N covariance is what those solvers avoid on large grids (issue 25)."""
     moments = sbhm.predictive_moments(query_points)
-    if sbhm.local is not None:
+    if sbhm.compact:
         return Posterior(moments, moments.variance.copy())
     _, cov = sbhm.predict(query_points, n_samples=settings.mc_samples, rng=rng)
     return Posterior(moments, with_marginal_variances(cov, moments.variance))
