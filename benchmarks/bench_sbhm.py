@@ -1,6 +1,6 @@
 """SBHM update and predict, the exact dense solver and the windowed (local) one side by side (issue 25).
 
-Run: ``python benchmarks/bench_sbhm.py [--grids 30,50,70] [--members 20] [--threads 1]``.
+Run: ``python benchmarks/bench_sbhm.py [--grids 30,50,70] [--fine-grids 69] [--members 20] [--threads 1]``.
 
 For each G x G query grid (5 mm, hinges = queries, d = G^2 + 1), N_e ensemble members label 70 % of the
 points (u distinct points; labels 1 with probability 0.3). Printed per grid, all in this run:
@@ -17,6 +17,12 @@ points (u distinct points; labels 1 with probability 0.3). Printed per grid, all
 Above ``--dense-max-grid`` the dense update runs 1 and ``--short-iterations`` iterations and its 20-iteration time
 is extrapolated from the two (set-up plus 20 times the time per iteration; said so); the differences are then
 taken between both solvers at ``--short-iterations``.
+
+``--fine-grids`` (default 69: the 15 cm BOX with its 1 cm margins on a 2.5 mm grid, ``--fine-spacing``) runs
+the three solvers on a grid finer than the RBF, 20 EM iterations each, all in this run: the exact data-space
+form, the spectral one (:mod:`bro_console.core.sbhm_spectral`, default truncation) and, under a prior variance
+of at most 1, the local one; each against the exact map (p, std, nEI's sigma_hat) with update, moments and
+peak memory. Its labels are a disc pattern (six 1 cm discs, 10 % of labels flipped) with an occluded band.
 """
 
 from __future__ import annotations
@@ -31,10 +37,11 @@ import numpy as np
 
 from bro_console.core.sbhm import SBHM
 from bro_console.core.sbhm_local import LocalSettings
+from bro_console.core.sbhm_spectral import SpectralSettings
 
 
-def grid(n: int) -> np.ndarray:
-    g = (np.arange(n) - (n - 1) / 2) * 0.005
+def grid(n: int, spacing: float = 0.005) -> np.ndarray:
+    g = (np.arange(n) - (n - 1) / 2) * spacing
     return np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
 
 
@@ -119,9 +126,49 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
     )
 
 
+def bench_fine(grid_size: int, spacing: float, members: int, prior_variance: float) -> None:
+    """The exact, spectral and (sigma <= 1) local solvers at 20 EM iterations on a fine grid, side by side."""
+    rng = np.random.default_rng(0)
+    queries = grid(grid_size, spacing)
+    centres = rng.uniform(-0.3, 0.3, (6, 2)) * grid_size * spacing
+    attached = (np.linalg.norm(queries[:, None] - centres[None], axis=2) < 0.01).any(axis=1)
+    visible = ~((queries[:, 1] > 0.0) & (queries[:, 1] < 0.12 * grid_size * spacing))
+    points = np.repeat(queries[visible], members, axis=0)
+    labels = (np.repeat(attached[visible], members) ^ (rng.random(len(points)) < 0.1)).astype(float)
+
+    def fitted(solver: str) -> SBHM:
+        sbhm = SBHM(queries, prior_variance=prior_variance)
+        sbhm.update(points, labels, n_iter=20, solver=solver)
+        return sbhm
+
+    solvers = ["data", "spectral"] + (["local"] if prior_variance <= 1.0 else [])
+    maps, lines = {}, []
+    for solver in solvers:
+        maps[solver], update_s, update_mb = measured(lambda: fitted(solver))
+        maps[solver].predictive_moments(queries[:2])  # one-off: the dense map's factor, built on first use
+        moments, moments_s, moments_mb = measured(lambda: maps[solver].predictive_moments(queries))
+        maps[solver] = (maps[solver], moments)
+        lines.append((solver, update_s, update_mb, moments_s, moments_mb, moments))
+    exact = lines[0][5]
+    dim = maps["spectral"][0].spectral_basis(SpectralSettings()).dim
+    print(f"fine grid {grid_size}x{grid_size} at {spacing * 1000:g} mm (d={len(queries) + 1}, spectral d'={dim}, "
+          f"{len(points)} labels at u={int(visible.sum())} points), prior variance {prior_variance:g}, 20 EM iterations:")
+    for solver, update_s, update_mb, moments_s, moments_mb, moments in lines:
+        against = "" if solver == "data" else (
+            f" | vs exact: max |p diff| {np.abs(moments.mu - exact.mu).max():.1e}, max |std diff| "
+            f"{np.abs(moments.std - exact.std).max():.1e}, max |sigma_hat diff| "
+            f"{np.abs(np.sqrt(moments.difference_variance) - np.sqrt(exact.difference_variance)).max():.1e}, "
+            f"best point {'same' if moments.best_index == exact.best_index else 'differs'}, update "
+            f"{lines[0][1] / update_s:.1f}x faster")
+        print(f"  {solver:8s} update {update_s:7.2f} s ({update_mb:5.0f} MB), moments {moments_s:5.2f} s "
+              f"({moments_mb:5.0f} MB){against}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--grids", default="30,50,70")
+    parser.add_argument("--grids", default="30,50,70", help="5 mm grids (hinges = queries); '' for none")
+    parser.add_argument("--fine-grids", default="69", help="grids at --fine-spacing; '' for none")
+    parser.add_argument("--fine-spacing", type=float, default=0.0025, help="metres")
     parser.add_argument("--members", type=int, default=20)
     parser.add_argument("--tile", type=float, default=LocalSettings().tile_m, help="local tile side, metres")
     parser.add_argument("--halo", type=float, default=LocalSettings().halo_m, help="local halo, metres")
@@ -138,10 +185,14 @@ def main() -> None:
 
         threadpool_limits(args.threads)
     warm_up(LocalSettings(args.tile, args.halo))
-    for g in (int(v) for v in args.grids.split(",")):
-        for sigma in (float(v) for v in args.prior_variances.split(",")):
+    sigmas = [float(v) for v in args.prior_variances.split(",")]
+    for g in (int(v) for v in args.grids.split(",") if v):
+        for sigma in sigmas:
             bench(g, args.members, args.dense_max_grid, args.short_iterations, LocalSettings(args.tile, args.halo),
                   sigma)
+    for g in (int(v) for v in args.fine_grids.split(",") if v):
+        for sigma in sigmas:
+            bench_fine(g, args.fine_spacing, args.members, sigma)
 
 
 if __name__ == "__main__":

@@ -37,8 +37,9 @@ def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--em-accelerate", action="store_true",
                         help="SQUAREM-accelerated EM (same fixed point in fewer iterations; use with --em-tol)")
     parser.add_argument("--sbhm-solver", default="auto", choices=SOLVERS,
-                        help="SBHM update solver: auto (by size; default), the exact data or weight form, or local "
-                             "(exact means, windowed variances; issue 25)")
+                        help="SBHM update solver: auto (by size; default), the exact data or weight form, local "
+                             "(exact means, windowed variances) or spectral (the hinge lattice's eigenbasis, for "
+                             "grids finer than the RBF such as 2.5 mm; issue 25)")
     parser.add_argument("--incision-preset", default="simulation", choices=["simulation", "real-world"])
     parser.add_argument("--classifier", default="ensemble", choices=["ensemble", "single-noisy"],
                         help="the shipped ensemble, or member 0 with logit noise (noise study)")

@@ -61,9 +61,10 @@ class LoopSettings:
         em_accelerate: SQUAREM-accelerated EM (see ``SBHM.update``; meant with ``em_tol``).
             ``core.sbhm.EM_PRESETS`` names the paper's and our settings of these five fields
             (:meth:`with_em`).
-        sbhm_solver: the SBHM update's solver (``SBHM.update``): "auto" (by size: the exact data- or
-            weight-space form, or from ``core.sbhm.LOCAL_MIN_DIM`` weights under a prior variance of at most
-            ``LOCAL_MAX_PRIOR_VARIANCE`` the local solver, issue 25), "data", "weight" or "local".
+        sbhm_solver: the SBHM update's solver (``SBHM.update``): "auto" (by size: the spectral solver on
+            a hinge lattice finer than its RBF such as 2.5 mm, else the exact data- or weight-space form, or
+            from ``core.sbhm.LOCAL_MIN_DIM`` weights under a prior variance of at most
+            ``LOCAL_MAX_PRIOR_VARIANCE`` the local solver, issue 25), "data", "weight", "local" or "spectral".
         incision_preset: "simulation" (0.9, 50 %) or "real-world" (0.83, 41 %).
         classifier: "ensemble" (all members) or "single-noisy" (member 0 with Gaussian logit noise).
         logit_noise_std: std of the logit noise for "single-noisy" (paper: 2).

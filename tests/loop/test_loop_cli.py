@@ -71,3 +71,29 @@ def test_dissection_removes_every_disc_or_says_why(scene, seed):
     assert summary["complete"] == (summary["discs_left"] == 0)
     assert summary["reason"] in ("all discs removed", "step limit"), err
     assert process.returncode == 0
+
+
+def test_a_2_5_mm_grid_runs_on_the_spectral_solver_and_agrees_with_the_exact_one(tmp_path):
+    """The tiny BOX on a 2.5 mm query grid (issue 25): ``auto`` takes the spectral solver, the session
+    records its reduced map and marginal variances, and every step's p, q* and incision candidates match a
+    run on the exact data-space solver."""
+    fine = tmp_path / "tiny_fine.toml"
+    fine.write_text(Path(TINY).read_text().replace("spacing_m = 0.01", "spacing_m = 0.0025"))
+    runs = {}
+    for solver in ("auto", "data"):
+        process = _run("--scene", str(fine), "--seed", "3", "--steps", "2", "--prior-variance", "1", "--json",
+                       "--sbhm-solver", solver, "--session", str(tmp_path / f"{solver}.db"))
+        out, err = process.communicate(timeout=600)
+        assert process.returncode in (0, 1), err
+        store = SessionStore(tmp_path / f"{solver}.db")
+        (session,) = store.sessions()
+        runs[solver] = list(store.steps(session.id))
+    spectral, exact = runs["auto"], runs["data"]
+    assert len(spectral) == len(exact) >= 1
+    for a, b in zip(spectral, exact):
+        assert "spectral_tol" in a.sbhm_state and "spectral_tol" not in b.sbhm_state
+        assert a.sigma_f.ndim == 1 and b.sigma_f.ndim == 2  # the compact map records marginal variances
+        np.testing.assert_allclose(a.mu_f, b.mu_f, atol=1e-4)
+        np.testing.assert_allclose(a.sigma_f, np.diag(b.sigma_f), atol=0.02)  # b: Monte-Carlo, 500 draws
+        assert a.proposal.acquisition_index == b.proposal.acquisition_index
+        assert a.metrics == pytest.approx(b.metrics, abs=1e-3)
