@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bro_console.cli import main
 from bro_console.experiments.config import ExperimentConfig
 from bro_console.experiments.trial import COLUMNS
 
@@ -28,12 +29,14 @@ def test_cli_runs_a_tiny_study_and_reports_it(tmp_path):
     assert (tmp_path / "steps.csv").read_text().count("\n") == 1 + 2 * 2
 
 
-def test_cli_quick_preset_takes_seed_plane_family_and_em_iterations(tmp_path):
-    done = _cli("--preset", "quick", "--seed", "11", "--scenes", TINY_SCENE, "--trials", "1", "--steps", "2",
-                "--acq", "random", "--mc-samples", "20", "--plane-samples", "50", "--em-iterations", "3",
-                "--plane-family", "free", "--untrained-members", "2", "--workers", "1", "--out", str(tmp_path),
-                "--no-progress")
-    assert done.returncode == 0, done.stderr
+def test_cli_quick_preset_takes_seed_plane_family_and_em_iterations(tmp_path, units_in_this_process, capsys):
+    # in this process: the command's options reach the study (the console script and its process pool run
+    # in test_cli_runs_a_tiny_study_and_reports_it)
+    code = main(["experiment", "--preset", "quick", "--seed", "11", "--scenes", TINY_SCENE, "--trials", "1",
+                 "--steps", "2", "--acq", "random", "--mc-samples", "20", "--plane-samples", "50",
+                 "--em-iterations", "3", "--plane-family", "free", "--untrained-members", "2", "--workers", "1",
+                 "--out", str(tmp_path), "--no-progress"])
+    assert code == 0, capsys.readouterr().err
     with (tmp_path / "steps.csv").open(newline="") as file:
         reader = csv.DictReader(file)
         rows = list(reader)
@@ -50,9 +53,10 @@ def test_cli_quick_preset_takes_seed_plane_family_and_em_iterations(tmp_path):
         assert needle in report, needle
 
 
-def test_cli_refuses_unknown_acquisitions_and_missing_weights(tmp_path):
-    bad = _cli("--acq", "ei,thompson", "--out", str(tmp_path / "a"))
-    assert bad.returncode == 2 and "thompson" in bad.stderr
-    missing = _cli("--scenes", TINY_SCENE, "--weights", str(tmp_path / "none.pt"), "--out", str(tmp_path / "b"))
-    assert missing.returncode == 2 and "no ensemble weights" in missing.stderr
-    assert not (tmp_path / "b").exists()
+def test_cli_refuses_unknown_acquisitions_and_missing_weights(tmp_path, capsys):
+    assert main(["experiment", "--acq", "ei,thompson", "--out", str(tmp_path / "a")]) == 2
+    assert "thompson" in capsys.readouterr().err
+    assert main(["experiment", "--scenes", TINY_SCENE, "--weights", str(tmp_path / "none.pt"), "--out",
+                 str(tmp_path / "b")]) == 2
+    assert "no ensemble weights" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -1,17 +1,17 @@
 """Paired comparison of two studies (``bro-console experiment --compare A B``): a study against a rerun
 of itself agrees everywhere; one with another setting is named and paired trial by trial."""
 
-import subprocess
-import sys
 from dataclasses import replace
 
 import pytest
 
+from bro_console.cli import main
 from bro_console.experiments.compare import comparison_report, q_star_agreement
 from bro_console.experiments.runner import folder_study, run_experiment
 
 
-def test_a_study_compared_with_its_rerun_agrees_and_another_setting_is_named(tmp_path, tiny_config, untrained):
+def test_a_study_compared_with_its_rerun_agrees_and_another_setting_is_named(tmp_path, tiny_config, untrained,
+                                                                           units_in_this_process, capsys):
     config = replace(tiny_config, trials=1, methods=("ei",), noise_study=False)
     for name, study in (("a", config), ("b", config), ("c", replace(config, em_iterations=2))):
         run_experiment(study, tmp_path / name, untrained, workers=1, progress=False)
@@ -27,9 +27,11 @@ def test_a_study_compared_with_its_rerun_agrees_and_another_setting_is_named(tmp
     run_experiment(replace(config, seed=1), tmp_path / "d", untrained, workers=1, progress=False)
     with pytest.raises(ValueError, match="master seed"):
         comparison_report(tmp_path / "d", tmp_path / "a")
-    done = subprocess.run([sys.executable, "-m", "bro_console.cli", "experiment", "--compare", str(tmp_path / "c"),
-                           str(tmp_path / "a")], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and done.stdout == other
-    missing = subprocess.run([sys.executable, "-m", "bro_console.cli", "experiment", "--compare", str(tmp_path / "x"),
-                              str(tmp_path / "a")], capture_output=True, text=True, timeout=120)
-    assert missing.returncode == 2 and "no study" in missing.stderr
+    # the command prints the same report (``python -m bro_console.cli experiment`` runs in test_experiments_cli)
+    capsys.readouterr()
+    assert main(["experiment", "--compare", str(tmp_path / "c"), str(tmp_path / "a")]) == 0
+    done = capsys.readouterr()
+    assert done.out == other
+    assert main(["experiment", "--compare", str(tmp_path / "x"), str(tmp_path / "a")]) == 2
+    missing = capsys.readouterr()
+    assert missing.out == "" and "no study" in missing.err

@@ -18,7 +18,7 @@ REQUIRED = {"scene", "trial", "method", "step", "auprc", "discs_left", "incision
             "seconds"}
 
 
-def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config, untrained):
+def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config, untrained, run_units_here):
     outputs = run_experiment(tiny_config, tmp_path, untrained, workers=2, progress=False, command="pytest")
     assert outputs.units_run == 8 and outputs.units_resumed == 0 and outputs.failures == {}
     with outputs.steps_csv.open(newline="") as file:
@@ -46,9 +46,13 @@ def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config,
     assert "![AUPRC per step](auprc_per_step.png)" in report
 
     before = outputs.steps_csv.read_text()
-    (tmp_path / "trials" / "tiny_box-001-ei.json").unlink()
+    for key in ("tiny_box-001-ei", "tiny_box-000-random", "tiny_box-001-bald", "tiny_box-000-noise"):
+        (tmp_path / "trials" / f"{key}.json").unlink()
+    # rerun in this process, every method: the same numbers as the pool's workers (the Ray test compares
+    # Ray with this process)
+    run_units_here()
     again = run_experiment(tiny_config, tmp_path, untrained, workers=1, progress=False)
-    assert again.units_run == 1 and again.units_resumed == 7
+    assert again.units_run == 4 and again.units_resumed == 4
     def timeless(text: str) -> list[dict[str, str]]:  # every column but the step's wall time
         return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(io.StringIO(text))]
     assert timeless(again.steps_csv.read_text()) == timeless(before)
@@ -57,7 +61,7 @@ def test_tiny_study_writes_csv_figures_report_and_resumes(tmp_path, tiny_config,
         run_experiment(replace(tiny_config, steps=4), tmp_path, untrained, progress=False)
 
 
-def test_trial_files_are_json_and_round_trip_through_the_csv(tmp_path, tiny_config, untrained):
+def test_trial_files_are_json_and_round_trip_through_the_csv(tmp_path, tiny_config, untrained, units_in_this_process):
     config = replace(tiny_config, trials=1, methods=("random",), noise_study=False)
     outputs = run_experiment(config, tmp_path, untrained, workers=1, progress=False)
     stored = json.loads((tmp_path / "trials" / "tiny_box-000-random.json").read_text())
@@ -104,18 +108,20 @@ def test_presets_and_bad_input(untrained):
     assert len(seeds) == 9  # distinct tissue per (scene, trial)
 
 
-def test_time_budget_reports_a_partial_study_and_a_later_call_completes_it(tmp_path, tiny_config, untrained):
+def test_time_budget_reports_a_partial_study_and_a_later_call_completes_it(tmp_path, tiny_config, untrained,
+                                                                           run_units_here):
     config = replace(tiny_config, methods=("random",), noise_study=False)
     partial = run_experiment(config, tmp_path, untrained, workers=1, progress=False, time_budget_s=1e-3)
     assert partial.units_run == 1  # the first result spends the budget; the queued unit is cancelled
     assert "1 of 2 dissections finished (PARTIAL" in partial.report.read_text()
+    run_units_here()  # the rest is the runner's bookkeeping
     only_report = run_experiment(config, tmp_path, untrained, progress=False, time_budget_s=0)
     assert only_report.units_run == 0 and only_report.units_resumed == 1
     rest = run_experiment(config, tmp_path, untrained, workers=1, progress=False)
     assert rest.units_run == 1 and "2 of 2 dissections finished" in rest.report.read_text()
 
 
-def test_every_invocation_is_recorded_in_runs_json(tmp_path, tiny_config, untrained):
+def test_every_invocation_is_recorded_in_runs_json(tmp_path, tiny_config, untrained, units_in_this_process):
     config = replace(tiny_config, trials=1, methods=("random",), noise_study=False)
     run_experiment(config, tmp_path, untrained, workers=1, progress=False, command="first")
     outputs = run_experiment(config, tmp_path, untrained, progress=False, command="second", time_budget_s=0)
