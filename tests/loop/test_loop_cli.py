@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bro_console.cli import main
 from bro_console.store import SessionStore
 
 TINY = str(Path(__file__).with_name("tiny_box.toml"))
@@ -25,12 +26,11 @@ def _lines(out: str) -> list[dict]:
     return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
-def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, capsys):
     common = ("--scene", TINY, "--seed", "3", "--steps", "4", "--json")
-    full = _run(*common, "--session", str(tmp_path / "full.db"))
-    full_out, full_err = full.communicate(timeout=600)
-    assert full.returncode in (0, 1), full_err
-    steps = _lines(full_out)
+    # the uninterrupted run and the resume in this process (the killed run is the console script's process)
+    assert main(["run", *common, "--session", str(tmp_path / "full.db")]) in (0, 1)
+    steps = _lines(capsys.readouterr().out)
     assert steps[-1]["summary"] is True
     assert {"step", "discs_left", "auprc", "incision_accuracy", "q_star", "seconds"} <= set(steps[0])
 
@@ -47,10 +47,8 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     committed = session.n_steps
     assert committed >= 2
 
-    resumed = _run("--session", str(tmp_path / "cut.db"), "--resume", str(session.id), "--json")
-    out, err = resumed.communicate(timeout=600)
-    assert resumed.returncode in (0, 1), err
-    assert _lines(out)[0]["step"] == committed
+    assert main(["run", "--session", str(tmp_path / "cut.db"), "--resume", str(session.id), "--json"]) in (0, 1)
+    assert _lines(capsys.readouterr().out)[0]["step"] == committed
     reference = SessionStore(tmp_path / "full.db")
     (ref_session,) = reference.sessions()
     assert store.session(session.id).n_steps == reference.session(ref_session.id).n_steps
