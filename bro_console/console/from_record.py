@@ -7,6 +7,8 @@ session alike, so both show the same thing.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from bro_console.camera.frames import CameraPose
@@ -51,11 +53,23 @@ def record_layers(record: StepRecord, *, acquisition: str = "ei",
     return layers
 
 
+_MOMENTS: weakref.WeakKeyDictionary[StepRecord, PredictiveMoments] = weakref.WeakKeyDictionary()
+
+
 def record_moments(record: StepRecord) -> PredictiveMoments:
     """The step's exact predictive moments, recomputed from its map (the ones the loop decided on).
 
-    A record whose map state lacks the hinge points (a hand-built one) falls back to (mu_f, Sigma_f).
+    Computed once per record (records are immutable; the console composes the live view from the last record
+    at every refresh, and on a 2.5 mm grid the moments take a few tenths of a second). A record whose map
+    state lacks the hinge points (a hand-built one) falls back to (mu_f, Sigma_f).
     """
+    known = _MOMENTS.get(record)
+    if known is None:
+        known = _MOMENTS[record] = _moments_of(record)
+    return known
+
+
+def _moments_of(record: StepRecord) -> PredictiveMoments:
     state = record.sbhm_state
     if "hinge_points" in state and "gamma" in state and "prior_variance" in state:
         sbhm = SBHM.from_dict(state)

@@ -938,9 +938,21 @@ class SBHM:
         reduced = self.spectral_posterior()
         if reduced is not None:
             return reduced.moments(self._check_points(points))
+        if self._initial_prior:
+            pts = self._check_points(points)
+            return np.zeros(len(pts)), self._prior_covariance(pts, None)
         phi = self.features(points)
         projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
         return phi @ self.mean, np.einsum("ij,ij->j", projected, projected)
+
+    def _prior_covariance(self, points: np.ndarray, point: np.ndarray | None) -> np.ndarray:
+        """Under the initial prior w ~ N(0, sigma I): Var a(q) = sigma + k_g(q, q) (``point`` None), else
+        Cov(a(q), a(point)) = sigma + k_g(q, point), from the prior kernel (per lattice axis on a lattice)
+        without the d x d factor."""
+        kernel = self.prior_kernel()
+        if point is None:
+            return self.prior_variance + kernel.diagonal(points)
+        return self.prior_variance + kernel(points, point[None, :])[:, 0]
 
     def predict_mean(self, points: np.ndarray) -> np.ndarray:
         """Probit-approximated p(y = 1 | q, m, S) = sigmoid(m^T phi / sqrt(1 + pi s2 / 8)).
@@ -993,6 +1005,8 @@ class SBHM:
             latent_mean, latent_variance = windowed.moments(pts)
         elif reduced is not None:
             latent_mean, latent_variance = reduced.moments(pts)
+        elif self._initial_prior:
+            latent_mean, latent_variance = np.zeros(len(pts)), self._prior_covariance(pts, None)
         else:
             phi = self._features(pts)
             projected = solve_triangular(self.cholesky_factor(), phi.T, lower=True, check_finite=False)
@@ -1003,6 +1017,9 @@ class SBHM:
         best = int(np.argmax(mu))
         if windowed is not None or reduced is not None:
             cross = (windowed or reduced).covariance_with(pts, pts[best])  # type: ignore[union-attr]
+            cross[best] = latent_variance[best]
+        elif self._initial_prior:
+            cross = self._prior_covariance(pts, pts[best])
             cross[best] = latent_variance[best]
         else:
             cross = projected.T @ projected[:, best]

@@ -6,7 +6,7 @@ import pytest
 from test_core_sbhm import ensemble_data, grid, naive_features, naive_update
 from test_core_sbhm_local import naive_moments
 
-from bro_console.core.sbhm import SBHM
+from bro_console.core.sbhm import SBHM, sigmoid_gaussian_difference_variance
 from bro_console.core.sbhm_spectral import SpectralBasis, SpectralSettings
 
 GAMMA = 1e4
@@ -162,3 +162,25 @@ def test_monte_carlo_draws_of_the_reduced_weights_match_the_exact_marginals():
     mu, cov = sbhm.predict(queries, n_samples=4000, rng=np.random.default_rng(0))
     np.testing.assert_allclose(np.sqrt(np.diag(cov)), sbhm.predict_std(queries), atol=0.01)
     np.testing.assert_array_equal(mu, sbhm.predict_mean(queries))
+
+
+@pytest.mark.parametrize("spacing", [0.0025, 0.005])
+def test_the_initial_priors_moments_come_from_its_kernel(spacing):
+    """Before any update a = w^T phi with w ~ N(0, sigma I): mean 0, Var a(q) = sigma ||phi(q)||^2 and
+    Cov(a(q), a(q+)) = sigma phi(q)^T phi(q+) (the naive features, bias included), on and off the lattice."""
+    queries = grid(14, spacing=spacing)
+    off = np.random.default_rng(1).uniform(0.0, 13 * spacing, (20, 2))
+    sigma = 3.0
+    fresh = SBHM(queries, GAMMA, sigma)
+    for points in (queries, off):
+        phi = naive_features(points, queries, GAMMA)
+        mean, variance = fresh.latent_moments(points)
+        np.testing.assert_array_equal(mean, 0.0)
+        np.testing.assert_allclose(variance, sigma * np.sum(phi**2, axis=1), rtol=1e-12)
+        moments = fresh.predictive_moments(points)
+        naive = naive_moments(np.zeros(len(queries) + 1), sigma * np.eye(len(queries) + 1), phi)
+        np.testing.assert_allclose(moments.std, naive[1], rtol=1e-10)
+        best = moments.best_index
+        cross = sigma * phi @ phi[best]
+        expected = sigmoid_gaussian_difference_variance(np.zeros(len(points)), variance, cross, best)
+        np.testing.assert_allclose(moments.difference_variance, expected, rtol=1e-9, atol=1e-15)
