@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
 from scipy.special import expit, ndtr, ndtri
+from scipy.stats import qmc  # at import, not at the first nEI moments: about 0.3-0.5 s no step should pay
 
 from bro_console.core.sbhm_local import LocalPosterior, LocalSettings, PriorKernel, lattice_axes
 from bro_console.core.sbhm_spectral import SpectralBasis, SpectralPosterior, SpectralSettings
@@ -261,8 +262,6 @@ def sigmoid_gaussian_difference_variance(mean: np.ndarray, variance: np.ndarray,
 @functools.lru_cache(maxsize=1)
 def _joint_normal_points() -> np.ndarray:
     """(2048, 2) standard-normal quasi-random points: one fixed scrambled Sobol sequence."""
-    from scipy.stats import qmc
-
     uniform = qmc.Sobol(d=2, scramble=True, seed=_QMC_SEED).random(_QMC_POINTS)
     return ndtri(np.clip(uniform, 1e-12, 1.0 - 1e-12))
 
