@@ -34,9 +34,11 @@ def driver():
     from bro_console.robot.ros_processes import EmulatorProcess, shared_rosmaster
 
     master = shared_rosmaster()
-    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.2"))
+    # 3x the calibrate command's speed cap: every pose is read with the arm at rest (the driver converges first),
+    # so the speed changes only how long the 19 moves of each placement take (about 6 s -> 2.6 s)
+    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.6"))
     emulator.start()
-    yield DvrkDriver.over_ros1("PSM1", config=DvrkDriverConfig(max_speed_m_s=0.1, max_step_m=0.01))
+    yield DvrkDriver.over_ros1("PSM1", config=DvrkDriverConfig(max_speed_m_s=0.3, max_step_m=0.01))
     emulator.stop()
 
 
