@@ -42,10 +42,11 @@ def test_a_calibrated_retraction_grasps_within_2_mm_of_the_plan_in_truth(untrain
     truth[:3, :] = np.array([[np.cos(turn), -np.sin(turn), 0], [np.sin(turn), np.cos(turn), 0], [0, 0, 1]]) @ truth[:3, :]
     truth[:3, 3] += [0.006, -0.005, 0.004]
 
-    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.2"))
+    # the calibration's poses are read at rest, so its moves go at 3x the calibrate command's cap (saves ~3 s)
+    emulator = EmulatorProcess(master.uri, "PSM1", ("--max-speed", "0.6"))
     emulator.start()
     try:
-        driver = DvrkDriver.over_ros1("PSM1", config=DvrkDriverConfig(max_speed_m_s=0.1, max_step_m=0.01))
+        driver = DvrkDriver.over_ros1("PSM1", config=DvrkDriverConfig(max_speed_m_s=0.3, max_step_m=0.01))
         read, _ = emulated_marker_camera(world, driver, truth, MarkerSimConfig(wrong_fraction=0.1))
         registration = solve_registration(measure_registration(driver, read, ProcedureConfig(settle_s=0.0)).inputs,
                                           arm="PSM1", camera_serial=None)
