@@ -39,7 +39,9 @@ def test_arm_lost_mid_retraction_faults_pauses_and_continues(tmp_path, tiny_scen
     emulator = InMemoryTransport("PSM1", config=EmulatorConfig(max_speed_m_s=0.1))
     try:
         sim = SimulatedDissection.sample(load_scene_config(tiny_scene), 3)
-        driver = DvrkDriver(emulator, observe_frame=sim.observe, config=DvrkDriverConfig())
+        # 0.05 m/s, not the default 0.02: the tissue is still carried for about 1.7 s after the jaw closes
+        # (4.1 s at 0.02), ample for the 10 ms poll below to kill the arm mid-retraction
+        driver = DvrkDriver(emulator, observe_frame=sim.observe, config=DvrkDriverConfig(max_speed_m_s=0.05))
         store = SessionStore(tmp_path / "s.db")
         info = SessionInfo(scene="tiny", settings={}, seed=1, robot_backend="dvrk-emulator")
         loop = DissectionLoop(driver, untrained_ensemble, sim.query_points,
