@@ -11,8 +11,11 @@ at the moment of the click. With ``--register`` (issue 24) the clients are tabs 
 camera message, so viser builds it a tab and streams it the scene, which it reads like a browser, and a
 refused one retries after 50 ms, and a third condition runs the same flood against a console without the
 viewer admission limit and refusal delay (every retry admitted up to the cap, refusals answered at once, as
-before issue 24). The status latency is from the pointerdown to the page's status line showing the stop. The conditions
-alternate, ``--repeats`` trials each.
+before issue 24), and a fourth the same flood against a console that does not settle its heap at start (as
+before this change: ``controller.settle_the_heap`` skipped and the process's frozen objects unfrozen, so every
+full garbage collection scans the ~440,000 objects the console was built from, holding the interpreter lock
+for up to half a second). The status latency is from
+the pointerdown to the page's status line showing the stop. The conditions alternate, ``--repeats`` trials each.
 
 With ``--raw-probes N`` it then also probes the E-STOP endpoint N times without the browser's help, in the
 trials' setting (the loop at its gate, the operator's tab open) under the same registering flood and login
@@ -28,6 +31,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
+from unittest import mock
 import socket
 import threading
 import time
@@ -36,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bro_console.console import controller as controller_module
 from bro_console.console.access_probe import (EndpointStages, FloodProcess, StopTiming, press_emergency_stop, served_loop,
                                               wait_until)
 from bro_console.loop.settings import LoopSettings
@@ -52,13 +58,18 @@ UNLIMITED = {"viewer_admissions": (1e9, 1e9), "refusal_delay_s": 0.0}
 
 @contextlib.contextmanager
 def _at_the_gate(browser, classifier, *, flood: bool, viewers: int, register: bool,
-                 admissions: dict[str, object] | None = None):
+                 admissions: dict[str, object] | None = None, settled: bool = True):
     """A simulated loop waiting at its retraction gate behind a console (``admissions``: the console's viewer
-    admission options, None: its defaults), the operator's tab open in Chromium and, with ``flood``, the
+    admission options, None: its defaults; ``settled``: False, a console that does not settle its heap, with
+    the objects earlier trials froze unfrozen), the operator's tab open in Chromium and, with ``flood``, the
     tokenless clients connected; yields (loop, console, page, the flood or None)."""
     settings = LoopSettings(mode="supervised", max_steps=3, mc_samples=50, plane_samples=200, seed=2)
     loop = simulated_loop(str(TINY_SCENE), 3, settings, classifier=classifier)
-    with served_loop(loop, **(admissions or {})) as (console, _controller):
+    if not settled:
+        gc.unfreeze()
+    unsettled = mock.patch.object(controller_module, "settle_the_heap", lambda: None)
+    with unsettled if not settled else contextlib.nullcontext(), \
+            served_loop(loop, **(admissions or {})) as (console, _controller):
         attack = FloodProcess(console.port) if flood else None
         context = browser.new_context(viewport={"width": 1100, "height": 720})
         try:
@@ -78,11 +89,11 @@ def _at_the_gate(browser, classifier, *, flood: bool, viewers: int, register: bo
             context.close()
 
 
-def trial(browser, classifier, *, flood: bool, viewers: int, logins: int,
-          register: bool, admissions: dict[str, object] | None = None) -> tuple[StopTiming, dict[str, int]]:
+def trial(browser, classifier, *, flood: bool, viewers: int, logins: int, register: bool,
+          admissions: dict[str, object] | None = None, settled: bool = True) -> tuple[StopTiming, dict[str, int]]:
     """One E-STOP press; (its timing, the flood's outcomes)."""
     with _at_the_gate(browser, classifier, flood=flood, viewers=viewers, register=register,
-                      admissions=admissions) as (loop, console, page, attack):
+                      admissions=admissions, settled=settled) as (loop, console, page, attack):
         bursts: list[threading.Thread] = []
         timing = press_emergency_stop(
             page, loop, console,
@@ -135,16 +146,17 @@ def main() -> None:
     from bro_console.perception.model import AttachmentNet, ModelConfig
 
     classifier = AttachmentEnsemble(AttachmentNet(ModelConfig(), [0, 1, 2]))
-    conditions = [("none", False, None), ("flood", True, None)] + ([("unlimited", True, UNLIMITED)] if args.register else [])
-    timings: dict[str, list[StopTiming]] = {name: [] for name, _, _ in conditions}
+    conditions = [("none", False, None, True), ("flood", True, None, True)] + (
+        [("unlimited", True, UNLIMITED, True), ("unsettled", True, None, False)] if args.register else [])
+    timings: dict[str, list[StopTiming]] = {name: [] for name, _, _, _ in conditions}
     outcomes: dict[str, int] = {}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS, headless=True)
         try:
             for i in range(args.repeats):
-                for name, flood, admissions in conditions:
+                for name, flood, admissions, settled in conditions:
                     timing, seen = trial(browser, classifier, flood=flood, viewers=args.viewers, logins=args.logins,
-                                         register=args.register, admissions=admissions)
+                                         register=args.register, admissions=admissions, settled=settled)
                     timings[name].append(timing)
                     for k, v in seen.items():
                         outcomes[f"{name}: {k}"] = outcomes.get(f"{name}: {k}", 0) + v
@@ -162,7 +174,8 @@ def main() -> None:
     print()
     clients = f"{args.viewers} tokenless {'tabs that register' if args.register else 'clients'}"
     labels = {"none": "without the flood", "flood": f"with the flood ({clients}, {args.logins} empty logins)",
-              "unlimited": "with the same flood, admissions unlimited, refusals at once (before issue 24)"}
+              "unlimited": "with the same flood, admissions unlimited, refusals at once (before issue 24)",
+              "unsettled": "with the same flood, a console that does not settle its heap (before this change)"}
     for flood, label in labels.items():
         if flood not in timings:
             continue

@@ -31,6 +31,7 @@ stopped, when the loop waits (at a gate, paused, stopped or done) and the simula
 
 from __future__ import annotations
 
+import gc
 import logging
 import queue
 import threading
@@ -299,6 +300,7 @@ class ConsoleController:
                          threading.Thread(target=self._animator, name="console-animation", daemon=True))
         for thread in self._helpers:
             thread.start()
+        settle_the_heap()
 
     def join(self, timeout_s: float | None = None) -> None:
         """Wait for the loop thread to end."""
@@ -325,3 +327,19 @@ class ConsoleController:
         alive += [t.name for t in self._helpers if t.is_alive()]
         if alive:
             raise TimeoutError(f"console threads still running after {timeout_s:.0f} s: {', '.join(alive)}")
+
+
+def settle_the_heap() -> None:
+    """Keep what the console was built from out of the garbage collector's full collections (issue 24).
+
+    A full (generation 2) collection holds the interpreter lock while it scans every tracked object, and
+    every thread waits, the E-STOP's included. A started console holds about 440,000 (torch, viser, the
+    scene, the classifier), all alive until it stops, and a burst of 500 tokenless logins allocates enough
+    to set off full collections: they took up to 517 ms, the slowest E-STOP presses under the flood. So
+    the garbage there is now is collected once and the survivors are frozen (``gc.freeze``: moved to a
+    generation the collector never scans; refcounting still frees them). Later full collections scan only
+    what came after (about 33,000 objects: tens of ms). Cyclic garbage among the frozen objects would never
+    be collected; they are the console's own long-lived objects.
+    """
+    gc.collect()
+    gc.freeze()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -235,3 +236,17 @@ def test_disconnect_mid_proposal_keeps_the_loop_waiting_and_viewers_watch(tmp_pa
         wait_until(lambda: store.session(loop.session_id).n_steps == 1, what="the step in the store")
         assert store.step(loop.session_id, 0).executed.q_star_index == proposal.q_star_index
         assert viewer.get_by_role("button", name="Approve").count() == 0  # the viewer still cannot act
+
+
+def test_a_started_console_keeps_what_it_was_built_from_out_of_full_collections(tmp_path, tiny_scene,
+                                                                               untrained_ensemble):
+    """Issue 24: a full garbage collection holds the interpreter lock while it scans every tracked object (the
+    E-STOP's thread waits too). Once the console has started, what it was built from is frozen out of the
+    collector's reach: the objects a full collection still scans are a small fraction of those."""
+    store = SessionStore(tmp_path / "s.db")
+    settings = LoopSettings(mode="supervised", max_steps=2, mc_samples=50, plane_samples=200, seed=2)
+    loop = simulated_loop(tiny_scene, 3, settings, store=store, classifier=untrained_ensemble)
+    with _serving(loop, store):
+        frozen, scanned = gc.get_freeze_count(), len(gc.get_objects())
+        assert frozen > 100_000  # torch, viser, the scene, the classifier
+        assert scanned < frozen / 5, (scanned, frozen)

@@ -79,10 +79,8 @@ def test_a_2_5_mm_grid_runs_on_the_spectral_solver_and_agrees_with_the_exact_one
     fine.write_text(Path(TINY).read_text().replace("spacing_m = 0.01", "spacing_m = 0.0025"))
     runs = {}
     for solver in ("auto", "data"):
-        process = _run("--scene", str(fine), "--seed", "3", "--steps", "2", "--prior-variance", "1", "--json",
-                       "--sbhm-solver", solver, "--session", str(tmp_path / f"{solver}.db"))
-        out, err = process.communicate(timeout=600)
-        assert process.returncode in (0, 1), err
+        assert main(["run", "--scene", str(fine), "--seed", "3", "--steps", "2", "--prior-variance", "1",
+                     "--sbhm-solver", solver, "--session", str(tmp_path / f"{solver}.db")]) in (0, 1)
         store = SessionStore(tmp_path / f"{solver}.db")
         (session,) = store.sessions()
         runs[solver] = list(store.steps(session.id))
