@@ -132,6 +132,16 @@ class Console:
         """The view on screen (None before the first :meth:`show`)."""
         return self.scene.view
 
+    def inspector_history(self) -> dict[int, dict[str, Floats]]:
+        """A copy of the layers the inspector can read, by step: the last ``INSPECTOR_STEPS`` steps shown."""
+        with self._lock:
+            return {step: dict(layers) for step, layers in self._history.items()}
+
+    def metrics_steps(self) -> list[int]:
+        """The steps whose metrics the summary holds (every step shown), in order."""
+        with self._lock:
+            return sorted(self._metrics)
+
     def operator_panel(self, client_id: int) -> OperatorPanel | None:
         """The control panel of operator tab ``client_id`` (None for a viewer or a tab that is gone)."""
         with self._lock:

@@ -697,7 +697,7 @@ class SBHM:
         """
         assert merged is not None
         points, base, targets, current = merged
-        posterior = LocalPosterior(self.prior_kernel(), points, targets, settings, self._bounds())
+        posterior = LocalPosterior(self.prior_kernel(), points, targets, settings, self.tiling_bounds())
         run = _EMRun(n_iter, tol)
 
         def weights_at(xi: np.ndarray) -> np.ndarray:
@@ -798,7 +798,8 @@ class SBHM:
         """The latent prior kernel k(q, q') = sigma (1 + phi_rbf(q)^T phi_rbf(q')) of S_0 = sigma I."""
         return PriorKernel(self.hinge_points, self.gamma, self.prior_variance)
 
-    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+    def tiling_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) of the hinge points: the box the local solver's tiles cover."""
         return self.hinge_points.min(axis=0), self.hinge_points.max(axis=0)
 
     def local_posterior(self) -> LocalPosterior | None:
@@ -808,7 +809,7 @@ class SBHM:
         if self._local_posterior is None:
             assert self.data_points is not None
             self._local_posterior = LocalPosterior(self.prior_kernel(), self.data_points, self.data_targets,
-                                                   self.local, self._bounds())
+                                                   self.local, self.tiling_bounds())
             self._local_posterior.e_step(self.data_weights, self._local_solution)
         return self._local_posterior
 

@@ -288,6 +288,16 @@ class LocalPosterior:
         self.alpha_rbf = self.alpha_one = np.zeros(len(points))
         self.bias_mean = self.bias_variance = 0.0
 
+    @property
+    def factors(self) -> tuple[np.ndarray, ...]:
+        """The windows' current Cholesky factors L_w (lower triangles), in window order."""
+        return tuple(self._factors)
+
+    def partition_sums(self) -> np.ndarray:
+        """sum_w D_w^2 at each data point over the windows holding it (1 by construction: the preconditioner's
+        weights are a partition of unity)."""
+        return np.bincount(self._stacked, weights=self._unity**2, minlength=len(self.points))
+
     def tile_of(self, points: np.ndarray) -> np.ndarray:
         """(n, D) integer tile of each point (points outside the bounds go to the nearest tile)."""
         key = np.floor((points - self.lo) / self.settings.tile_m).astype(int)
@@ -319,7 +329,7 @@ class LocalPosterior:
         iterations = 0
         if solved is None:
             rhs = np.stack([self.targets / weights, np.ones_like(weights)], axis=1)
-            z, iterations = self._solve(rhs, np.stack([self.alpha_rbf, self.alpha_one], axis=1),
+            z, iterations = self.solve(rhs, np.stack([self.alpha_rbf, self.alpha_one], axis=1),
                                         self.settings.cg_tol if tolerance is None else tolerance)
             solved = z[:, 0].copy(), z[:, 1].copy()
         self.alpha_rbf, self.alpha_one = solved
@@ -397,7 +407,7 @@ class LocalPosterior:
         k_g(q, p) - k_g(q, X) A^-1 k_g(X, p) + rho(q) rho(p) v_b, A^-1 k_g(X, p) by one more conjugate-gradient
         solve."""
         k_point = self.kernel(self.points, point[None, :])
-        solved, _ = self._solve(k_point, np.zeros_like(k_point), self.settings.cg_tol)
+        solved, _ = self.solve(k_point, np.zeros_like(k_point), self.settings.cg_tol)
         products = self._kernel_times(queries, np.stack([solved[:, 0], self.alpha_one], axis=1))
         rbf = self.kernel(queries, point[None, :])[:, 0] - products[:, 0]
         rho = 1.0 - products[:, 1]
@@ -426,7 +436,7 @@ class LocalPosterior:
         assert self.index is not None
         return self.kernel.lattice_matvec(self.index, v)[self.index] + v / self.weights[:, None]
 
-    def _precondition(self, r: np.ndarray) -> np.ndarray:
+    def precondition(self, r: np.ndarray) -> np.ndarray:
         """P r = sum_w E_w D_w A_w^-1 D_w E_w^T r for each column of r (u, c): every window's rows gathered
         and weighted at once, solved by its factor, and the sums scattered back at once."""
         stacked = r[self._stacked] * self._unity[:, None]
@@ -436,7 +446,7 @@ class LocalPosterior:
         return np.stack([np.bincount(self._stacked, weights=column, minlength=r.shape[0]) for column in stacked.T],
                         axis=1)
 
-    def _solve(self, rhs: np.ndarray, start: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
+    def solve(self, rhs: np.ndarray, start: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
         """A^-1 rhs for each column of rhs (u, c), by preconditioned conjugate gradients (one per column,
         run together) from ``start`` until ||W^1/2 r|| <= tolerance ||W^1/2 rhs|| (M_g's relative residual);
         returns (solution, iterations). A start that already meets the tolerance costs one product."""
@@ -449,7 +459,7 @@ class LocalPosterior:
         for iteration in range(self.settings.cg_max_iterations + 1):
             if np.all(np.linalg.norm(root * r, axis=0) <= target):
                 return x, iteration
-            z = self._precondition(r)
+            z = self.precondition(r)
             rz, rz_old = np.sum(r * z, axis=0), rz
             p = z + np.divide(rz, rz_old, out=np.zeros_like(rz), where=rz_old > 0) * p  # p = z at the start
             q = self._matvec(p)

@@ -177,12 +177,12 @@ def test_console_keeps_only_the_steps_the_inspector_draws() -> None:
         views = [demo_view(step, subdivisions=0) for step in range(INSPECTOR_STEPS + 5)]
         for view in views:
             app.show(view)
-        history = app._history  # what every operator panel's inspector reads (panels get this dict)
+        history = app.inspector_history()  # what every operator panel's inspector reads
         assert sorted(history) == [v.step for v in views[-INSPECTOR_STEPS:]]
         for view in views[-INSPECTOR_STEPS:]:
             assert history[view.step].keys() == view.layers.keys()
             assert all(np.array_equal(history[view.step][n], v) for n, v in view.layers.items())
-        assert sorted(app._metrics) == [v.step for v in views]
+        assert app.metrics_steps() == [v.step for v in views]
     finally:
         app.stop()
 

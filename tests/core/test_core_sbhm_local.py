@@ -224,14 +224,13 @@ def test_weighted_schwarz_preconditioner_is_spd_and_the_solves_exact(seed):
     """P = sum_w E_w D_w A_w^-1 D_w E_w^T with sum_w D_w^2 = 1; CG on A = K_g + W^-1 against a dense solve."""
     rng, _, windowed = _local_map(seed)
     u = len(windowed.weights)
-    np.testing.assert_allclose(np.bincount(windowed._stacked, weights=windowed._unity ** 2, minlength=u), 1.0,
-                               rtol=1e-12)
-    preconditioner = windowed._precondition(np.eye(u))
+    np.testing.assert_allclose(windowed.partition_sums(), 1.0, rtol=1e-12)
+    preconditioner = windowed.precondition(np.eye(u))
     np.testing.assert_allclose(preconditioner, preconditioner.T, atol=1e-10 * np.abs(preconditioner).max())
     assert np.linalg.eigvalsh(preconditioner).min() > 0
     matrix = windowed.kernel(windowed.points, windowed.points) + np.diag(1.0 / windowed.weights)
     rhs = rng.standard_normal((u, 2))
-    solved, iterations = windowed._solve(rhs, np.zeros_like(rhs), 1e-12)
+    solved, iterations = windowed.solve(rhs, np.zeros_like(rhs), 1e-12)
     np.testing.assert_allclose(solved, np.linalg.solve(matrix, rhs), rtol=1e-8, atol=1e-10 * np.abs(solved).max())
     assert 0 < iterations < 40
 
@@ -244,22 +243,22 @@ def test_windows_are_refactored_only_where_their_weights_moved():
     first = windowed.windows[0]
     moved = weights.copy()
     moved[first.members[-first.n_owned:]] *= 1.5
-    before = [factor.copy() for factor in windowed._factors]
+    before = [factor.copy() for factor in windowed.factors]
     iterate = windowed.e_step(moved)
     touched = [np.any(np.isin(w.members, first.members[-first.n_owned:])) for w in windowed.windows]
     assert 0 < sum(touched) < len(touched)
-    for factor, old, hit in zip(windowed._factors, before, touched):
+    for factor, old, hit in zip(windowed.factors, before, touched):
         assert np.array_equal(factor, old) != hit
-    fresh = LocalPosterior(windowed.kernel, windowed.points, windowed.targets, windowed.settings, sbhm._bounds())
+    fresh = LocalPosterior(windowed.kernel, windowed.points, windowed.targets, windowed.settings, sbhm.tiling_bounds())
     exact = fresh.e_step(moved)
     np.testing.assert_allclose(iterate.latent_variance, exact.latent_variance, rtol=1e-9)
     np.testing.assert_allclose(iterate.latent_mean, exact.latent_mean, atol=1e-8 * np.abs(exact.latent_mean).max())
     np.testing.assert_allclose(iterate.log_det, exact.log_det, rtol=1e-9)
     # Within the reuse fraction every factor is kept; the windowed variances move by about 2 eps at most.
     nudged = moved * (1.0 + 1e-9 * rng.random(len(moved)))
-    kept = [factor.copy() for factor in windowed._factors]
+    kept = [factor.copy() for factor in windowed.factors]
     close = windowed.e_step(nudged, reuse_within=1e-8)
-    assert all(np.array_equal(factor, old) for factor, old in zip(windowed._factors, kept))
+    assert all(np.array_equal(factor, old) for factor, old in zip(windowed.factors, kept))
     np.testing.assert_allclose(close.latent_variance, fresh.e_step(nudged).latent_variance, rtol=1e-8)
 
 
