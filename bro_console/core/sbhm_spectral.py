@@ -21,9 +21,10 @@ than the same cut per axis) and drops the rest: a Gaussian model with d' weights
 lattice differs from the full one by the dropped modes, whose trace is ``SpectralBasis.dropped_variance``.
 The cut is absolute because the data pull on every mode alike: under the paper's sigma = 1e4 a mode 1e-7
 below the largest still adds a variance of about 0.05 (a cut relative to the largest mode moved p by up to
-3.7e-2, measured), so a wider prior keeps more modes. On the 2.5 mm BOX grid (69 x 69, gamma = 1e4 m^-2) the default keeps d' = 824 of 4,762 weights under
-sigma = 1 (the converged preset) and 1,316 under sigma = 1e4; the moments then differ from the exact
-solver's by about 2e-5 in p (``benchmarks/bench_sbhm.py``, the tests).
+3.7e-2, measured), so a wider prior keeps more modes. On the 2.5 mm BOX grid (69 x 69, gamma = 1e4 m^-2)
+the default keeps d' = 824 of 4,762 weights under sigma = 1 (the converged preset) and 1,316 under
+sigma = 1e4; the moments then differ from the exact solver's by about 2e-5 in p (``benchmarks/bench_sbhm.py``,
+the tests).
 
 Everything else is the SBHM's own algebra in d' dimensions over the pseudo-observations (w_j, t_j) on the
 lattice (``sbhm_local``'s module docstring): P = I / sigma + Psi^T diag(w) Psi, P m = Psi^T t. Data on
