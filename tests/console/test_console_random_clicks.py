@@ -36,6 +36,7 @@ pytest.importorskip("playwright")
 SEED = 22
 MIN_DWELL_S = 0.4
 READY_TIMEOUT_MS = 2500
+FINAL_READY_TIMEOUT_MS = 60_000  # the final phase must decide its incision gate (bounds a failure, never a pass)
 MAX_LAG_S = 60.0  # a click reaches the loop within this (bounds a pairing, never a pass)
 WEIGHTS = {"approve when ready": 30, "approve at once": 12, "skip when ready": 7, "previous step": 13,
            "next step": 6, "back to live": 11, "pause": 4, "resume": 9, "reload": 2}
@@ -257,8 +258,10 @@ def test_random_clicks_decide_only_what_the_clicking_tab_showed(tmp_path, tiny_s
         console.show_live(tab)  # (not a click: nothing to pair)
         controller.on_command(oc.Resume(client_id=tab, step=loop.step_index))  # (no decision: nothing to pair)
         wait_until(lambda: loop.pending()[0] is not None and not loop.paused, what="a gate open, not paused")
-        if loop.pending()[0] == "incision":
-            _when_ready(page, "Approve")
+        if loop.pending()[0] == "incision":  # this phase needs the step decided: wait until the tab may decide it
+            wait_until(lambda: console.on_screen(tab).proposal_id == _pid(loop)
+                       and console.on_screen(tab).on_screen_s >= MIN_DWELL_S, what="the incision gate shown in tab 0")
+            page.wait_for_function(READY, arg="Approve", timeout=FINAL_READY_TIMEOUT_MS, polling=100)
             clicks.append(_click(page, tab, "Approve"))
         wait_until(lambda: loop.pending()[0] == "retraction" and console.on_screen(tab).proposal_id == _pid(loop),
                    what="a retraction gate drawn in tab 0")
