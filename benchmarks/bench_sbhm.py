@@ -19,9 +19,10 @@ is extrapolated from the two (set-up plus 20 times the time per iteration; said 
 taken between both solvers at ``--short-iterations``.
 
 ``--fine-grids`` (default 69: the 15 cm BOX with its 1 cm margins on a 2.5 mm grid, ``--fine-spacing``) runs
-the three solvers on a grid finer than the RBF, 20 EM iterations each, all in this run: the exact data-space
-form, the spectral one (:mod:`bro_console.core.sbhm_spectral`, default truncation) and, under a prior variance
-of at most 1, the local one; each against the exact map (p, std, nEI's sigma_hat) with update, moments and
+the solvers on a grid finer than the RBF, 20 EM iterations each, all in this run: the exact data-space
+form, the spectral one (:mod:`bro_console.core.sbhm_spectral`, default settings: exact mean, block covariance),
+the spectral one with every kept mode in its dense block (``covariance_tol=None``: the exact posterior of the
+truncated model) and, under a prior variance of at most 1, the local one; each against the exact map (p, std, nEI's sigma_hat) with update, moments and
 peak memory. Its labels are a disc pattern (six 1 cm discs, 10 % of labels flipped) with an occluded band.
 """
 
@@ -136,23 +137,29 @@ def bench_fine(grid_size: int, spacing: float, members: int, prior_variance: flo
     points = np.repeat(queries[visible], members, axis=0)
     labels = (np.repeat(attached[visible], members) ^ (rng.random(len(points)) < 0.1)).astype(float)
 
-    def fitted(solver: str) -> SBHM:
+    whole_block = SpectralSettings(covariance_tol=None)
+    runs = {"data": ("data", None), "spectral": ("spectral", SpectralSettings()),
+            "spectral (one block)": ("spectral", whole_block)}
+    if prior_variance <= 1.0:
+        runs["local"] = ("local", None)
+
+    def fitted(solver: str, settings: SpectralSettings | None) -> SBHM:
         sbhm = SBHM(queries, prior_variance=prior_variance)
-        sbhm.update(points, labels, n_iter=20, solver=solver)
+        sbhm.update(points, labels, n_iter=20, solver=solver, spectral_settings=settings)
         return sbhm
 
-    solvers = ["data", "spectral"] + (["local"] if prior_variance <= 1.0 else [])
-    maps, lines = {}, []
-    for solver in solvers:
-        maps[solver], update_s, update_mb = measured(lambda: fitted(solver))
-        maps[solver].predictive_moments(queries[:2])  # one-off: the dense map's factor, built on first use
-        moments, moments_s, moments_mb = measured(lambda: maps[solver].predictive_moments(queries))
-        maps[solver] = (maps[solver], moments)
-        lines.append((solver, update_s, update_mb, moments_s, moments_mb, moments))
+    lines = []
+    for name, (solver, settings) in runs.items():
+        sbhm, update_s, update_mb = measured(lambda: fitted(solver, settings))
+        sbhm.predictive_moments(queries[:2])  # one-off: the dense map's factor, built on first use
+        moments, moments_s, moments_mb = measured(lambda: sbhm.predictive_moments(queries))
+        lines.append((name, update_s, update_mb, moments_s, moments_mb, moments))
+        if name == "spectral":
+            basis = sbhm.spectral_basis(SpectralSettings())
     exact = lines[0][5]
-    dim = maps["spectral"][0].spectral_basis(SpectralSettings()).dim
-    print(f"fine grid {grid_size}x{grid_size} at {spacing * 1000:g} mm (d={len(queries) + 1}, spectral d'={dim}, "
-          f"{len(points)} labels at u={int(visible.sum())} points), prior variance {prior_variance:g}, 20 EM iterations:")
+    print(f"fine grid {grid_size}x{grid_size} at {spacing * 1000:g} mm (d={len(queries) + 1}, spectral d'={basis.dim} "
+          f"with a dense block of {basis.dense_dim}; one block: all {basis.dim} dense), {len(points)} labels at "
+          f"u={int(visible.sum())} points, prior variance {prior_variance:g}, 20 EM iterations:")
     for solver, update_s, update_mb, moments_s, moments_mb, moments in lines:
         against = "" if solver == "data" else (
             f" | vs exact: max |p diff| {np.abs(moments.mu - exact.mu).max():.1e}, max |std diff| "
@@ -160,7 +167,7 @@ def bench_fine(grid_size: int, spacing: float, members: int, prior_variance: flo
             f"{np.abs(np.sqrt(moments.difference_variance) - np.sqrt(exact.difference_variance)).max():.1e}, "
             f"best point {'same' if moments.best_index == exact.best_index else 'differs'}, update "
             f"{lines[0][1] / update_s:.1f}x faster")
-        print(f"  {solver:8s} update {update_s:7.2f} s ({update_mb:5.0f} MB), moments {moments_s:5.2f} s "
+        print(f"  {solver:20s} update {update_s:7.2f} s ({update_mb:5.0f} MB), moments {moments_s:5.2f} s "
               f"({moments_mb:5.0f} MB){against}", flush=True)
 
 

@@ -47,6 +47,12 @@ from scipy.linalg import lapack, solve_triangular
 
 from bro_console.core.sbhm_local import lattice_axes
 
+VARIANCE_ROWS = 64
+"""Rows of L^-1 per block in :meth:`SpectralPosterior.lattice_moments` (bounds its buffers to a few MB)."""
+MEAN_CG_TOL = 1e-10
+"""Relative preconditioned residual at which the mean's conjugate gradients stop (:meth:`SpectralPosterior._solve_mean`)."""
+MEAN_CG_MAX_ITERATIONS = 500
+
 
 @dataclass(frozen=True)
 class SpectralSettings:
@@ -54,13 +60,21 @@ class SpectralSettings:
         tol: the 2D modes (a, b) with sigma e_x,a^2 e_y,b^2 > tol are kept (e the eigenvalues of the axes'
             kernel matrices, sigma the prior variance): the prior variance a mode adds to the latent, summed
             over the lattice's nodes (latent units squared).
+        covariance_tol: the kept modes with a variance above max(tol, covariance_tol) form the dense block,
+            whose joint posterior covariance is exact; the others, the light modes, enter the posterior mean
+            exactly (conjugate gradients over every kept mode) and the covariance through the diagonal of their
+            precision alone (the module docstring). None: every kept mode is dense, the exact posterior of the
+            truncated model.
     """
 
     tol: float = 2.5e-4
+    covariance_tol: float | None = 1.6e-2
 
     def __post_init__(self) -> None:
         if not (0 < self.tol < 1):
             raise ValueError(f"SpectralSettings: need 0 < tol < 1, got {self.tol}")
+        if self.covariance_tol is not None and not (0 < self.covariance_tol < 1):
+            raise ValueError(f"SpectralSettings: need covariance_tol None or in (0, 1), got {self.covariance_tol}")
 
 
 class SpectralBasis:
@@ -103,15 +117,29 @@ class SpectralBasis:
         self.dropped_variance = float(variance[~kept].sum())
         self.total_variance = float(variance.sum())
         # Rows of the kept weights in a tensor-grid vector [bias, mode (a, b) at 1 + a r_y + b], and the
-        # modes' per-axis indices.
+        # modes' per-axis indices (ordered by a, then b).
         self.selected = np.concatenate([[0], 1 + np.flatnonzero(self.kept.ravel())])
         self.mode_x, self.mode_y = np.nonzero(self.kept)
-        # P_RBF[k, l] = M[a_k r_x + a_l, b_k r_y + b_l] of M = sum_i (psi_x[i] psi_x[i]^T) (x) G_i (flattened).
-        self._gather_x = (self.mode_x[:, None] * self.ranks[0] + self.mode_x[None, :]).ravel()
-        self._gather_y = (self.mode_y[:, None] * self.ranks[1] + self.mode_y[None, :]).ravel()
-        # One-hot (modes, r_y) of each mode's y index: sums over the modes with a given b.
-        self.by_y = np.zeros((len(self.mode_y), self.ranks[1]))
-        self.by_y[np.arange(len(self.mode_y)), self.mode_y] = 1.0
+        # The dense block: the bias and the modes above the covariance cut (a hyperbolic cross inside the kept
+        # one), as positions in the reduced vector; the light modes are the rest.
+        cut = max(settings.tol, settings.covariance_tol or 0.0)
+        dense = variance[self.mode_x, self.mode_y] > cut
+        self.dense_positions = np.concatenate([[0], 1 + np.flatnonzero(dense)])
+        self.light_positions = 1 + np.flatnonzero(~dense)
+        self.dense_x, self.dense_y = self.mode_x[dense], self.mode_y[dense]
+        self.light_x, self.light_y = self.mode_x[~dense], self.mode_y[~dense]
+        self.dense_offsets = self.dense_x * self.ranks[1] + self.dense_y  # a r_y + b
+        # P_RBF[k, l] = sum_i psi_x[i, a_k] psi_x[i, a_l] G_i[b_k, b_l] is symmetric, so it is gathered from
+        # the products of the x pairs a >= c alone (row a (a + 1) / 2 + c) with the y pair (b, d) of the same
+        # order (column b r + d, r the dense block's y modes).
+        self.dense_ranks = (int(self.dense_x.max(initial=0)) + 1, int(self.dense_y.max(initial=0)) + 1)
+        self.x_pairs = np.tril_indices(self.dense_ranks[0])
+        ordered = self.dense_x[:, None] >= self.dense_x[None, :]
+        high, low = np.maximum.outer(self.dense_x, self.dense_x), np.minimum.outer(self.dense_x, self.dense_x)
+        first = np.where(ordered, self.dense_y[:, None], self.dense_y[None, :])
+        second = np.where(ordered, self.dense_y[None, :], self.dense_y[:, None])
+        self._gather = ((high * (high + 1) // 2 + low) * self.dense_ranks[1] ** 2
+                        + first * self.dense_ranks[1] + second).ravel()
 
     @property
     def ranks(self) -> tuple[int, int]:
@@ -122,6 +150,11 @@ class SpectralBasis:
     def dim(self) -> int:
         """d' = 1 + the kept modes (the bias first)."""
         return len(self.selected)
+
+    @property
+    def dense_dim(self) -> int:
+        """1 + the dense block's modes (d' when every kept mode is dense)."""
+        return len(self.dense_positions)
 
     @property
     def grid_dim(self) -> int:
@@ -156,10 +189,10 @@ class SpectralBasis:
         return np.concatenate([np.ones((len(points), 1)), rbf], axis=1)[:, self.selected]
 
     def rbf_block(self, products: np.ndarray) -> np.ndarray:
-        """The kept modes' (d'-1, d'-1) block of sum_i (psi_x[i] psi_x[i]^T) (x) G_i from ``products``
-        (r_x^2, r_y^2) = [(a, c), (b, d)]."""
-        n = len(self.mode_x)
-        return products[self._gather_x, self._gather_y].reshape(n, n)
+        """The dense modes' block of sum_i (psi_x[i] psi_x[i]^T) (x) G_i from ``products`` [(a, c), (b, d)] over
+        the x pairs ``x_pairs`` (a >= c) and every y pair of the dense block."""
+        n = len(self.dense_x)
+        return products.ravel().take(self._gather).reshape(n, n)
 
     def to_grid(self, reduced: np.ndarray) -> np.ndarray:
         """A reduced vector (d',) as the tensor grid's (r_x r_y + 1,), zero at the dropped modes."""
@@ -179,7 +212,8 @@ class SpectralIterate:
 
 
 class SpectralPosterior:
-    """The reduced posterior N(m, P^-1) over d' weights given pseudo-observations on the lattice.
+    """The reduced posterior over d' weights given pseudo-observations on the lattice: N(m, P^-1) when every kept
+    mode is dense, else the block approximation of the module docstring (exact m, approximate covariance).
 
     Args:
         basis: the lattice's eigenbasis.  sigma: prior variance of every weight.
@@ -192,8 +226,9 @@ class SpectralPosterior:
         self.shape = (basis.on_lattice[0].shape[0], basis.on_lattice[1].shape[0])
         self._rhs = self._project(self._on_grid(targets))
         self.mean = np.zeros(basis.dim)
-        self.cholesky = np.eye(basis.dim) / np.sqrt(self.sigma)
-        self._covariance: np.ndarray | None = None
+        self.cholesky = np.eye(basis.dense_dim) / np.sqrt(self.sigma)  # of the dense block of P
+        self.light_precision = np.full(len(basis.light_positions), 1.0 / self.sigma)  # P's diagonal at the light modes
+        self.mean_iterations = 0  # conjugate-gradient iterations of the last mean (0: a direct solve)
         self._lattice_moments: tuple[np.ndarray, np.ndarray] | None = None
 
     def _on_grid(self, values: np.ndarray) -> np.ndarray:
@@ -206,66 +241,124 @@ class SpectralPosterior:
         px, py = self.basis.on_lattice
         return np.concatenate([[grid.sum()], (px.T @ grid @ py).ravel()])[self.basis.selected]
 
-    def precision(self, weights: np.ndarray) -> np.ndarray:
-        """P = I / sigma + Psi^T diag(weights) Psi, over the tensor grid, then at the kept modes."""
+    def dense_precision(self, weights: np.ndarray) -> np.ndarray:
+        """The dense block of P = I / sigma + Psi^T diag(weights) Psi (all of P when every mode is dense)."""
+        return self._dense_precision(self._on_grid(weights))
+
+    def _dense_precision(self, grid: np.ndarray) -> np.ndarray:
         px, py = self.basis.on_lattice
-        (nx, rx), ry = px.shape, py.shape[1]
-        grid = self._on_grid(weights)
+        py = py[:, :self.basis.dense_ranks[1]]
+        nx, ry = px.shape[0], py.shape[1]
         # G_i[b, d] = sum_j w_ij psi_y[j, b] psi_y[j, d]; then P_RBF = sum_i (psi_x[i] psi_x[i]^T) (x) G_i.
-        blocks = (py.T[None, :, :] * grid[:, None, :]) @ py  # (n_x, r_y, r_y)
-        outer = (px[:, :, None] * px[:, None, :]).reshape(nx, rx * rx)
-        precision = np.empty((self.basis.dim, self.basis.dim))
+        blocks = (py.T[None, :, :] * grid[:, None, :]) @ py  # (n_x, r, r)
+        high, low = self.basis.x_pairs
+        outer = px[:, high] * px[:, low]  # (n_x, x pairs)
+        dim = self.basis.dense_dim
+        precision = np.empty((dim, dim))
         precision[1:, 1:] = self.basis.rbf_block(outer.T @ blocks.reshape(nx, ry * ry))
-        precision[0, :] = precision[:, 0] = self._project(grid)
-        precision[np.diag_indices(self.basis.dim)] += 1.0 / self.sigma
+        precision[0, :] = precision[:, 0] = self._project(grid)[self.basis.dense_positions]
+        precision[np.diag_indices(dim)] += 1.0 / self.sigma
         return precision
 
+    def _light_diagonal(self, grid: np.ndarray) -> np.ndarray:
+        """P's diagonal at the light modes: 1 / sigma + sum_ij w_ij psi_x[i, a]^2 psi_y[j, b]^2."""
+        px, py = self.basis.on_lattice
+        return 1.0 / self.sigma + ((px**2).T @ grid @ py**2)[self.basis.light_x, self.basis.light_y]
+
+    def _times_precision(self, vector: np.ndarray, grid: np.ndarray) -> np.ndarray:
+        """P v = v / sigma + Psi^T (w * Psi v) over every kept mode, by lattice products (never forms P)."""
+        return vector / self.sigma + self._project(grid * self._on_lattice(vector))
+
+    def _precondition(self, residual: np.ndarray) -> np.ndarray:
+        """The block-diagonal approximation's inverse applied to a residual: the dense block solved by its
+        factor, the light modes divided by their diagonal."""
+        solved = np.empty_like(residual)
+        solved[self.basis.dense_positions] = lapack.dpotrs(self.cholesky, residual[self.basis.dense_positions],
+                                                           lower=1)[0]
+        solved[self.basis.light_positions] = residual[self.basis.light_positions] / self.light_precision
+        return solved
+
+    def _solve_mean(self, grid: np.ndarray) -> np.ndarray:
+        """m = P^-1 Psi^T t over every kept mode: directly when all are dense, else by conjugate gradients
+        preconditioned with the block-diagonal approximation, from its own solution (so the mean depends on
+        the weights alone: a reloaded map is bit for bit the same), to a preconditioned residual of
+        ``MEAN_CG_TOL`` relative."""
+        if len(self.basis.light_positions) == 0:
+            self.mean_iterations = 0
+            return lapack.dpotrs(self.cholesky, self._rhs, lower=1)[0]
+        solution = self._precondition(self._rhs)
+        residual = self._rhs - self._times_precision(solution, grid)
+        direction = self._precondition(residual)
+        scaled = float(residual @ direction)
+        target = MEAN_CG_TOL**2 * float(self._rhs @ solution)
+        for iteration in range(MEAN_CG_MAX_ITERATIONS):
+            if scaled <= target:
+                self.mean_iterations = iteration
+                return solution
+            product = self._times_precision(direction, grid)
+            step = scaled / float(direction @ product)
+            solution = solution + step * direction
+            residual = residual - step * product
+            preconditioned = self._precondition(residual)
+            scaled, previous = float(residual @ preconditioned), scaled
+            direction = preconditioned + (scaled / previous) * direction
+        raise np.linalg.LinAlgError(f"spectral SBHM: the mean's conjugate gradients did not converge in "
+                                    f"{MEAN_CG_MAX_ITERATIONS} iterations")
+
     def e_step(self, weights: np.ndarray, moments: bool = True) -> SpectralIterate:
-        """Factor P at ``weights`` (all pseudo-observations), solve m, and the latent moments at the data
-        (``moments=False``: only the bound's parts; the moments then come back empty)."""
-        chol, info = lapack.dpotrf(self.precision(weights), lower=1, clean=1, overwrite_a=1)
+        """Factor P's dense block at ``weights`` (all pseudo-observations), solve m, and the latent moments at
+        the data (``moments=False``: only the bound's parts; the moments then come back empty). The bound's
+        log det P is the block-diagonal approximation's (exact when every mode is dense)."""
+        grid = self._on_grid(weights)
+        chol, info = lapack.dpotrf(self._dense_precision(grid), lower=1, clean=1, overwrite_a=1)
         if info != 0:
             raise np.linalg.LinAlgError(f"dpotrf failed (info {info})")
-        self.cholesky = chol
-        self.mean = lapack.dpotrs(chol, self._rhs, lower=1)[0]
-        self._covariance = self._lattice_moments = None
+        self.cholesky, self.light_precision = chol, self._light_diagonal(grid)
+        self.mean = self._solve_mean(grid)
+        self._lattice_moments = None
         mean, variance = self.lattice_moments() if moments else (np.zeros(self.shape), np.zeros(self.shape))
-        return SpectralIterate(mean[self.index], variance[self.index], 2.0 * float(np.sum(np.log(np.diag(chol)))),
-                               float(self._rhs @ self.mean))
-
-    def covariance(self) -> np.ndarray:
-        """S = P^-1 (d', d'), from the factor (cached until the next E-step)."""
-        if self._covariance is None:
-            inverse, info = lapack.dpotri(self.cholesky, lower=1)  # the lower triangle; above it the factor's 0
-            if info != 0:
-                raise np.linalg.LinAlgError(f"dpotri failed (info {info})")
-            diagonal = np.diag(inverse).copy()
-            inverse += inverse.T
-            inverse[np.diag_indices(len(diagonal))] = diagonal
-            self._covariance = inverse
-        return self._covariance
+        log_det = 2.0 * float(np.sum(np.log(np.diag(chol)))) + float(np.sum(np.log(self.light_precision)))
+        return SpectralIterate(mean[self.index], variance[self.index], log_det, float(self._rhs @ self.mean))
 
     def lattice_moments(self) -> tuple[np.ndarray, np.ndarray]:
-        """Latent mean psi^T m and variance psi^T S psi at every lattice node, (n_x, n_y) each, with S and m
-        on the tensor grid (0 at the dropped modes):
+        """Latent mean psi^T m and variance at every lattice node, (n_x, n_y) each.
 
-            Var a(i, j) = s_00 + 2 psi_x[i]^T S_0. psi_y[j] + sum_bd psi_y[j,b] T_i[b,d] psi_y[j,d],
-            T_i[b, d] = sum_ac psi_x[i,a] S[(a,b),(c,d)] psi_x[i,c]   (O(n_x r_x^2 r_y^2))."""
+        The dense block's part: with its covariance S_D = L^-T L^-1 (L the block's factor) it is a sum of
+        squares over the rows k of B = L^-1 (one triangular inverse, d_D^3 / 3), and each row is a lattice map,
+
+            Var_D a(i, j) = sum_k ((B psi_D)_k(i, j))^2,   (B psi_D)_k(i, j) = B_k0 + (psi_x B_k psi_y^T)_ij
+                          = x_i^T H_j x_i,   H_j = sum_k y_kj y_kj^T,   y_kj = [B_k0, (B_k psi_y^T)_.j],
+
+        with B_k the row's RBF part on the (r_x, r_y) grid and x_i = [1, psi_x[i]]: one product per row along
+        y, then a (1 + r_x)^2 Gram matrix per y node, O(d_D r_x (r_y + r_x) n_y); S_D is never formed. B is
+        lower triangular and the modes are ordered by their x index, so row k involves only the x modes up
+        to the k-th's. The light modes add sum_l psi_l(i, j)^2 / P_ll."""
         if self._lattice_moments is None:
             basis = self.basis
             px, py = basis.on_lattice
-            (nx, rx), ry = px.shape, py.shape[1]
-            mean = self._on_lattice(self.mean)
-            cov = self.covariance()
-            # rows (a, b) of S's RBF block on the tensor grid (0 at dropped modes), columns the kept modes l
-            rows = np.zeros((rx * ry, basis.dim - 1))
-            rows[basis.selected[1:] - 1] = cov[1:, 1:]
-            half = (px @ rows.reshape(rx, ry * (basis.dim - 1))).reshape(nx, ry, basis.dim - 1)
-            # T_i[b, d] = sum_l half[i, b, l] psi_x[i, a_l] [d_l = d]
-            blocks = (half * px[:, basis.mode_x][:, None, :]) @ basis.by_y
-            quadratic = np.einsum("ibd,jd,jb->ij", blocks, py, py, optimize=True)
-            variance = np.maximum(cov[0, 0] + 2.0 * (self._on_lattice(cov[0]) - cov[0, 0]) + quadratic, 0.0)
-            self._lattice_moments = (mean, variance)
+            (nx, rx), (ny, ry) = px.shape, py.shape
+            inverse, info = lapack.dtrtri(self.cholesky, lower=1)
+            if info != 0:
+                raise np.linalg.LinAlgError(f"dtrtri failed (info {info})")
+            light = np.zeros((rx, ry))
+            light[basis.light_x, basis.light_y] = 1.0 / self.light_precision
+            variance = (px**2) @ light @ (py**2).T
+            span_all = basis.dense_ranks[0]
+            gram = np.zeros((ny, 1 + span_all, 1 + span_all))  # H_j
+            for start in range(0, basis.dense_dim, VARIANCE_ROWS):
+                rows = inverse[start:start + VARIANCE_ROWS]
+                stop = start + len(rows)  # row k < stop has no entry beyond column stop - 1
+                span = 0 if stop < 2 else int(basis.dense_x[stop - 2]) + 1  # x modes that occur
+                grid = np.zeros((len(rows), span * ry))
+                grid[:, basis.dense_offsets[:stop - 1]] = rows[:, 1:stop]
+                along = np.empty((len(rows), 1 + span, ny))  # y_kj, [k, (bias, a), j]
+                along[:, 0] = rows[:, :1]
+                along[:, 1:] = (grid.reshape(-1, ry) @ py.T).reshape(len(rows), span, ny)
+                by_node = along.transpose(2, 0, 1)
+                gram[:, :1 + span, :1 + span] += by_node.transpose(0, 2, 1) @ by_node
+            lifted = np.concatenate([np.ones((nx, 1)), px[:, :span_all]], axis=1)  # x_i
+            variance += np.einsum("ia,jac,ic->ij", lifted, gram, lifted, optimize=True)
+            self._lattice_moments = (self._on_lattice(self.mean), variance)
         return self._lattice_moments
 
     def _on_lattice(self, reduced: np.ndarray) -> np.ndarray:
@@ -282,17 +375,29 @@ class SpectralPosterior:
             mean, variance = self.lattice_moments()
             return mean[index], variance[index]
         psi = self.basis.features(points)
-        projected = solve_triangular(self.cholesky, psi.T, lower=True, check_finite=False)
-        return psi @ self.mean, np.einsum("ij,ij->j", projected, projected)
+        projected = solve_triangular(self.cholesky, psi[:, self.basis.dense_positions].T, lower=True,
+                                     check_finite=False)
+        light = psi[:, self.basis.light_positions]
+        return psi @ self.mean, np.einsum("ij,ij->j", projected, projected) + (light**2) @ (1.0 / self.light_precision)
 
     def covariance_with(self, points: np.ndarray, point: np.ndarray) -> np.ndarray:
-        """Cov(a(q), a(point)) = psi(q)^T S psi(point) for every q in ``points`` (nEI's joint quantity)."""
-        column = self.covariance() @ self.basis.features(point[None, :])[0]
+        """Cov(a(q), a(point)) = psi(q)^T S psi(point) for every q in ``points`` (nEI's joint quantity), S the
+        block approximation's covariance."""
+        features = self.basis.features(point[None, :])[0]
+        column = np.empty_like(features)
+        column[self.basis.dense_positions] = lapack.dpotrs(self.cholesky, features[self.basis.dense_positions],
+                                                           lower=1)[0]
+        column[self.basis.light_positions] = features[self.basis.light_positions] / self.light_precision
         index = self.basis.lattice_index(points)
         if index is None:
             return self.basis.features(points) @ column
         return self._on_lattice(column)[index]
 
     def sample_weights(self, z: np.ndarray) -> np.ndarray:
-        """Draws m + L^-T z of the reduced weights for standard normal z (d', S)."""
-        return self.mean[:, None] + solve_triangular(self.cholesky, z, lower=True, trans="T", check_finite=False)
+        """Draws of the reduced weights for standard normal z (d', S): m + L^-T z on the dense block,
+        m + z / sqrt(P_ll) at the light modes."""
+        draws = np.empty_like(z)
+        draws[self.basis.dense_positions] = solve_triangular(self.cholesky, z[self.basis.dense_positions],
+                                                             lower=True, trans="T", check_finite=False)
+        draws[self.basis.light_positions] = z[self.basis.light_positions] / np.sqrt(self.light_precision)[:, None]
+        return self.mean[:, None] + draws

@@ -21,7 +21,7 @@ def test_two_sequential_updates_match_the_naive_dense_posterior(seed):
     prior = float(10.0 ** rng.uniform(-1, 4))
     sbhm = SBHM(queries, gamma=GAMMA, prior_variance=prior)
     d = len(queries) + 1
-    settings = SpectralSettings(1e-9)
+    settings = SpectralSettings(1e-9, covariance_tol=None)
     assert sbhm.spectral_basis(settings).dim < 0.8 * d  # modes were dropped
     m, s = np.zeros(d), prior * np.eye(d)
     for _ in range(2):
@@ -112,7 +112,7 @@ def test_off_lattice_predictions_and_3d_hinges_match_the_exact_solver():
     pts, labels = ensemble_data(rng, queries, members=3)
     exact, spectral = SBHM(queries, GAMMA, 1e4), SBHM(queries, GAMMA, 1e4)
     exact.update(pts, labels, n_iter=10, solver="data")
-    spectral.update(pts, labels, n_iter=10, solver="spectral", spectral_settings=SpectralSettings(1e-10))
+    spectral.update(pts, labels, n_iter=10, solver="spectral", spectral_settings=SpectralSettings(1e-10, covariance_tol=None))
     between = np.column_stack([rng.uniform(0.0, 0.034, (30, 2)), rng.uniform(-0.003, 0.003, 30)])
     for points in (queries, between):
         np.testing.assert_allclose(spectral.predict_mean(points), exact.predict_mean(points), atol=1e-6)
