@@ -60,8 +60,8 @@ SPECTRAL_MAX_SHARE = 0.35
 eigenbasis keeps at most this share of the weights: a lattice finer than its RBF (2.5 mm at gamma = 1e4: 0.17
 under sigma = 1, 0.28 under 1e4; 5 mm keeps 0.55-0.89, so the 5 mm scenes and their studies are unchanged) ..."""
 SPECTRAL_DATA_RATIO = 1.5
-"""... and the exact data-space form would cost more: (2/3) u^3 > d'^3 (one factorisation and inverse), i.e.
-u^3 > 1.5 d'^3."""
+"""... and the exact data-space form would cost more: (2/3) u^3 > d_D^3 (d_D the spectral posterior's dense
+block; one factorisation and triangular inverse, plus lattice products of the same order), i.e. u^3 > 1.5 d_D^3."""
 
 
 @dataclass(frozen=True)
@@ -559,17 +559,18 @@ class SBHM:
                 weight-space form, 2 u d^2 + d^3 / 3: the reference), "local" (the windowed E-step of
                 :mod:`bro_console.core.sbhm_local` with ``local_settings``: exact means, windowed variances,
                 linear in the number of points), "spectral" (the d' weights of the hinge lattice's per-axis
-                eigenbasis, :mod:`bro_console.core.sbhm_spectral` with ``spectral_settings``: exact to the
-                dropped modes' prior variance, for a lattice finer than its RBF and points on it) or "auto":
+                eigenbasis, :mod:`bro_console.core.sbhm_spectral` with ``spectral_settings``: the mean exact
+                to the dropped modes' prior variance, the covariance exact on its dense block, for a lattice
+                finer than its RBF and points on it) or "auto":
                 "spectral" when the map has its pseudo-observations, the points lie on the hinge lattice,
                 its basis keeps at most ``SPECTRAL_MAX_SHARE`` of the weights and u^3 > ``SPECTRAL_DATA_RATIO``
-                d'^3; else "local" from ``LOCAL_MIN_DIM`` weights on when the
+                d_D^3; else "local" from ``LOCAL_MIN_DIM`` weights on when the
                 hinges form a lattice, the prior variance is at most ``LOCAL_MAX_PRIOR_VARIANCE`` and the map
                 has its pseudo-observations, else data space when the update has
                 fewer distinct points u than weights d, else weight space. "data" and "weight" are exact; they
                 agree to rounding.
             local_settings: tiles and halo of the local solver (default ``LocalSettings()``).
-            spectral_settings: the spectral solver's truncation (default ``SpectralSettings()``).
+            spectral_settings: the spectral solver's truncation and dense block (default ``SpectralSettings()``).
 
         Returns:
             An :class:`SBHMUpdateResult`. An empty dataset (n = 0) is a documented no-op: the map is
@@ -653,7 +654,7 @@ class SBHM:
             except ValueError:
                 basis = None
             if (basis is not None and basis.dim <= SPECTRAL_MAX_SHARE * self.dim
-                    and float(n_points) ** 3 > SPECTRAL_DATA_RATIO * float(basis.dim) ** 3
+                    and float(n_points) ** 3 > SPECTRAL_DATA_RATIO * float(basis.dense_dim) ** 3
                     and basis.lattice_index(points) is not None
                     and (len(self.data_points) == 0 or basis.lattice_index(self.data_points) is not None)):
                 return "spectral"
@@ -738,12 +739,13 @@ class SBHM:
         xi_init: np.ndarray,
         accelerate: bool,
     ) -> tuple[SpectralPosterior, "_EMRun"]:
-        """The EM of :meth:`_em` in the reduced basis over all pseudo-observations (exact bound).
+        """The EM of :meth:`_em` in the reduced basis over all pseudo-observations.
 
-        Each E-step factors P = I / sigma + Psi^T W Psi at every pseudo-observation's weight (the earlier
-        updates' fixed, this update's 2 n lambda(xi)); the bound is :class:`SBHMUpdateResult`'s L with the
-        previous posterior's log det P_prev and rhs_prev^T m_prev from one factorisation at the start, so it
-        is the exact solvers' L up to the dropped modes.
+        Each E-step factors the dense block of P = I / sigma + Psi^T W Psi at every pseudo-observation's
+        weight (the earlier updates' fixed, this update's 2 n lambda(xi)) and solves m over every kept mode;
+        the bound is :class:`SBHMUpdateResult`'s L with the previous posterior's log det P_prev and
+        rhs_prev^T m_prev from one factorisation at the start, so it is the exact solvers' L up to the dropped
+        modes and, with light modes, up to log det P's block-diagonal approximation.
         """
         points, base, targets, current = merged
         index = basis.lattice_index(points)
@@ -1090,6 +1092,8 @@ class SBHM:
                          local_alpha=windowed.alpha_rbf.copy(), local_alpha_one=windowed.alpha_one.copy())
         elif self.spectral is not None:
             state.update(spectral_tol=self.spectral.tol)
+            if self.spectral.covariance_tol is not None:
+                state.update(spectral_covariance_tol=self.spectral.covariance_tol)
         elif self._precision is not None or self.data_points is None:
             state.update(mean=self.mean.copy(), precision=self.precision.copy())
         if self.data_points is not None:
@@ -1121,7 +1125,9 @@ class SBHM:
                 sbhm._local_solution = (np.array(state["local_alpha"], dtype=np.float64).reshape(-1),
                                         np.array(state["local_alpha_one"], dtype=np.float64).reshape(-1))
         elif "spectral_tol" in state and has_data:
-            sbhm.spectral = SpectralSettings(float(state["spectral_tol"]))
+            covariance_tol = state.get("spectral_covariance_tol")  # absent: one dense block (and before it existed)
+            sbhm.spectral = SpectralSettings(float(state["spectral_tol"]),
+                                             None if covariance_tol is None else float(covariance_tol))
             assert sbhm.data_points is not None
             if sbhm.spectral_basis(sbhm.spectral).lattice_index(sbhm.data_points) is None:
                 raise ValueError("SBHM state: a spectral map's pseudo-observations are not on its hinge lattice")

@@ -31,11 +31,27 @@ lattice (``sbhm_local``'s module docstring): P = I / sigma + Psi^T diag(w) Psi, 
 the lattice make Psi a Kronecker product restricted to data points, and the products never form Psi:
 
     P_RBF[(a,b),(c,d)] = sum_i psi_x[i,a] psi_x[i,c] G_i[b,d],   G_i = psi_y^T diag(w_i.) psi_y,
-    Var a(i, j) = psi(i, j)^T S psi(i, j), S = P^-1, by three contractions of S with psi_x and psi_y,
+    P v = v / sigma + Psi^T (w * Psi v),   Psi v and Psi^T v by two small products per axis,
+    Var a(i, j) = psi(i, j)^T S psi(i, j), from L^-1 by per-node Gram matrices (:meth:`SpectralPosterior.lattice_moments`).
 
-over the tensor grid of the r_x r_y modes that have a kept partner, from which the kept ones are selected.
-An E-step costs one d' x d' Cholesky and inverse (d'^3) plus O(n_x r_x^2 r_y^2): independent of how many
-points were observed, where the exact data-space form costs (2/3) u^3.
+**The dense block and the light modes.** The paper's sigma = 1e4 keeps many modes (1,316 on the 2.5 mm BOX),
+and a factorisation of all of them per EM iteration is the update's whole cost. Their prior variances span
+decades, and a mode near the cut is weakly informed: its data precision sum w psi^2 is a small multiple of
+its prior precision 1 / sigma. So the kept modes are split at ``SpectralSettings.covariance_tol``:
+
+- the dense block D (the bias and the modes above the cut) has its exact joint precision P_DD, factored;
+- the light modes F (the rest of the kept modes) keep only the diagonal of P_FF;
+- the posterior mean m is exact over every kept mode: P m = Psi^T t solved by conjugate gradients,
+  preconditioned by the block-diagonal M = diag(P_DD, diag P_FF), from M^-1 Psi^T t (about 6 iterations);
+- the covariance is M^-1: exact within D, the light modes uncorrelated with variance 1 / P_ll. So every
+  variance, cross-covariance and draw is that of N(m, M^-1), and log det P in the bound is log det M.
+
+Dropping the light modes outright moves p by 1e-3 on the BOX grid (their pull on the mean is first order
+in their variance); keeping their mean exact and only their correlations approximate leaves about 1e-4
+(``benchmarks/bench_sbhm.py``, the tests). ``covariance_tol=None`` makes every kept mode dense: the exact
+posterior of the truncated model. An E-step costs one d_D x d_D Cholesky and triangular inverse
+((2/3) d_D^3) plus lattice products O(d_D r (r + n)) and the conjugate gradients' O(r n^2) each:
+independent of how many points were observed, where the exact data-space form costs (2/3) u^3.
 """
 
 from __future__ import annotations

@@ -40,7 +40,12 @@ def test_two_sequential_updates_match_the_naive_dense_posterior(seed):
 
 
 @pytest.mark.parametrize("prior", [1.0, 1e4])
-def test_the_20_iteration_update_and_its_bound_match_the_exact_data_space_solver(prior):
+@pytest.mark.parametrize("settings, moments_tol, bound_rtol", [
+    (SpectralSettings(covariance_tol=None), 1e-4, 1e-5),  # one dense block: the truncated model, exactly
+    (SpectralSettings(), 3e-4, 3e-5),  # the default dense block and light modes (measured: <= 1e-4)
+])
+def test_the_20_iteration_update_and_its_bound_match_the_exact_data_space_solver(prior, settings, moments_tol,
+                                                                                 bound_rtol):
     """The paper's 20 iterations on a 2.5 mm lattice with five members: p, std, nEI's difference variance
     and the whole bound trace against the exact data-space form, under the converged preset's prior and the
     paper's."""
@@ -49,13 +54,13 @@ def test_the_20_iteration_update_and_its_bound_match_the_exact_data_space_solver
     pts, labels = ensemble_data(rng, queries, members=5, visible=0.8)
     exact, spectral = SBHM(queries, GAMMA, prior), SBHM(queries, GAMMA, prior)
     exact_result = exact.update(pts, labels, n_iter=20, solver="data")
-    result = spectral.update(pts, labels, n_iter=20, solver="spectral")
+    result = spectral.update(pts, labels, n_iter=20, solver="spectral", spectral_settings=settings)
     a, b = exact.predictive_moments(queries), spectral.predictive_moments(queries)
-    assert np.max(np.abs(a.mu - b.mu)) < 1e-4
-    assert np.max(np.abs(a.std - b.std)) < 1e-4
+    assert np.max(np.abs(a.mu - b.mu)) < moments_tol
+    assert np.max(np.abs(a.std - b.std)) < moments_tol
     assert a.best_index == b.best_index
-    assert np.max(np.abs(a.difference_variance - b.difference_variance)) < 1e-4
-    np.testing.assert_allclose(result.elbo, exact_result.elbo, rtol=1e-5)
+    assert np.max(np.abs(a.difference_variance - b.difference_variance)) < moments_tol
+    np.testing.assert_allclose(result.elbo, exact_result.elbo, rtol=bound_rtol)
     assert result.iterations == exact_result.iterations == 20
 
 
