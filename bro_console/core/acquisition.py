@@ -180,6 +180,9 @@ Scores = Callable[[PredictiveMoments, float, "np.ndarray | None"], np.ndarray]
 def _ei_values(noisy: bool, log: bool) -> Scores:
     def scores(moments: PredictiveMoments, eps: float, samples: np.ndarray | None) -> np.ndarray:
         mu = moments.mu
+        if noisy and not (moments.difference_variance.shape == mu.shape
+                          and np.all(np.isfinite(moments.difference_variance))):
+            raise ValueError("moments.difference_variance must be a finite (N,) array")
         sigma = _std(moments.difference_variance if noisy else moments.variance)
         improvement = mu - mu[moments.best_index] - eps
         if log:
@@ -278,7 +281,7 @@ def _checked(moments: PredictiveMoments) -> PredictiveMoments:
     n = moments.mu.shape[0] if moments.mu.ndim == 1 else 0
     if n == 0:
         raise ValueError(f"moments.mu must have shape (N,) with N >= 1, got {moments.mu.shape}")
-    arrays = [moments.mu, moments.variance, moments.difference_variance]
+    arrays = [moments.mu, moments.variance]  # nEI's difference variance is checked where it is read
     if any(a.shape != (n,) for a in arrays) or not 0 <= moments.best_index < n:
         raise ValueError(f"moments must hold (N,) = ({n},) arrays and a best_index in [0, {n})")
     if not all(np.all(np.isfinite(a)) for a in arrays):

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import blas, cho_solve, cholesky, lapack, solve_triangular
@@ -139,8 +139,8 @@ class PredictiveMoments:
         mu: (N,) probit-approximated predictive mean (paper; what the incision rule thresholds).
         variance: (N,) exact marginal Var f(q) (Gauss-Hermite quadrature over a(q)).
         best_index: q+ = argmax mu over all N points.
-        difference_variance: (N,) Var[f(q) - f(q+)], nEI's sigma_hat^2 (fixed quasi-Monte-Carlo over the
-            exact bivariate latent: common random numbers, no generator; 0 at q+).
+        difference_variance_of: () -> (N,) Var[f(q) - f(q+)], called once, on the first read of
+            :attr:`difference_variance` (only nEI needs it: on a 2.5 mm grid it is 0.1 s of a step).
         latent_mean, latent_variance: (N,) m^T phi and phi^T S phi, or None when the moments were built
             from a covariance matrix (:meth:`from_covariance`), i.e. without the map.
     """
@@ -148,7 +148,7 @@ class PredictiveMoments:
     mu: np.ndarray
     variance: np.ndarray
     best_index: int
-    difference_variance: np.ndarray
+    difference_variance_of: Callable[[], np.ndarray] = field(repr=False)
     latent_mean: np.ndarray | None = None
     latent_variance: np.ndarray | None = None
 
@@ -156,6 +156,12 @@ class PredictiveMoments:
     def std(self) -> np.ndarray:
         """sqrt(variance), (N,)."""
         return np.sqrt(np.maximum(self.variance, 0.0))
+
+    @functools.cached_property
+    def difference_variance(self) -> np.ndarray:
+        """(N,) Var[f(q) - f(q+)], nEI's sigma_hat^2 (from the map: fixed quasi-Monte-Carlo over the exact
+        bivariate latent, common random numbers and no generator; 0 at q+), computed on first read."""
+        return self.difference_variance_of()
 
     @classmethod
     def from_covariance(cls, mu: np.ndarray, cov: np.ndarray) -> "PredictiveMoments":
@@ -166,7 +172,8 @@ class PredictiveMoments:
         best = int(np.argmax(mu))
         diag = np.diag(cov).copy() if cov.ndim == 2 else cov.copy()
         cross = cov[:, best] if cov.ndim == 2 else np.where(np.arange(len(diag)) == best, diag, 0.0)
-        return cls(mu, diag, best, diag + diag[best] - 2.0 * cross)
+        difference = diag + diag[best] - 2.0 * cross
+        return cls(mu, diag, best, lambda: difference)
 
 
 _NODES_PER_PIECE = 64
@@ -1025,8 +1032,9 @@ class SBHM:
             cross[best] = latent_variance[best]
         else:
             cross = projected.T @ projected[:, best]
-        difference = sigmoid_gaussian_difference_variance(latent_mean, latent_variance, cross, best)
-        return PredictiveMoments(mu, variance, best, difference, latent_mean, latent_variance)
+        return PredictiveMoments(mu, variance, best,
+                                 lambda: sigmoid_gaussian_difference_variance(latent_mean, latent_variance, cross, best),
+                                 latent_mean, latent_variance)
 
     def predict(
         self, points: np.ndarray, n_samples: int = 500, rng: np.random.Generator | None = None

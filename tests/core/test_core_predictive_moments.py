@@ -118,3 +118,27 @@ def test_with_marginal_variances_keeps_correlations_and_definiteness():
     corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
     np.testing.assert_allclose(out / np.sqrt(np.outer(variance, variance)), corr, atol=1e-12)
     assert np.linalg.eigvalsh(out).min() > -1e-12
+
+
+def test_nei_s_difference_variance_is_computed_once_and_only_when_read(monkeypatch):
+    """The quasi-Monte-Carlo difference variance (0.1 s on a 2.5 mm grid) waits for its first read: EI, UCB
+    and BALD never pay for it, nEI computes it once and gets the same values as computed at once."""
+    from bro_console.core import sbhm as sbhm_module
+
+    sbhm, queries = fitted_map(3)
+    best = sbhm.predictive_moments(queries).best_index
+    phi = sbhm.features(queries)
+    cross = phi @ sbhm.covariance() @ phi[best]
+    eager = sbhm_module.sigmoid_gaussian_difference_variance(*sbhm.latent_moments(queries), cross, best)
+    calls = []
+    original = sbhm_module.sigmoid_gaussian_difference_variance
+    monkeypatch.setattr(sbhm_module, "sigmoid_gaussian_difference_variance",
+                        lambda *args: calls.append(1) or original(*args))
+    moments = sbhm.predictive_moments(queries)
+    for name in ("ei", "ucb", "bald"):
+        acquisition_values_from_moments(name, moments)
+    assert calls == []
+    first = acquisition_values_from_moments("nei", moments)
+    np.testing.assert_array_equal(acquisition_values_from_moments("nei", moments), first)
+    assert calls == [1]
+    np.testing.assert_allclose(moments.difference_variance, eager, rtol=1e-9, atol=1e-15)
