@@ -68,6 +68,7 @@ VARIANCE_ROWS = 64
 MEAN_CG_TOL = 1e-10
 """Relative preconditioned residual at which the mean's conjugate gradients stop (:meth:`SpectralPosterior._solve_mean`)."""
 MEAN_CG_MAX_ITERATIONS = 500
+"""Past this the mean's conjugate gradients fail (LinAlgError; the update then changes nothing): 5-11 are usual."""
 
 
 @dataclass(frozen=True)
