@@ -42,7 +42,7 @@ its prior precision 1 / sigma. So the kept modes are split at ``SpectralSettings
 - the dense block D (the bias and the modes above the cut) has its exact joint precision P_DD, factored;
 - the light modes F (the rest of the kept modes) keep only the diagonal of P_FF;
 - the posterior mean m is exact over every kept mode: P m = Psi^T t solved by conjugate gradients,
-  preconditioned by the block-diagonal M = diag(P_DD, diag P_FF), from M^-1 Psi^T t (about 6 iterations);
+  preconditioned by the block-diagonal M = diag(P_DD, diag P_FF), from M^-1 Psi^T t (scipy's ``cg``, about 6 iterations);
 - the covariance is M^-1: exact within D, the light modes uncorrelated with variance 1 / P_ll. So every
   variance, cross-covariance and draw is that of N(m, M^-1), and log det P in the bound is log det M.
 
@@ -60,13 +60,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import lapack, solve_triangular
+from scipy.sparse.linalg import LinearOperator, cg
 
 from bro_console.core.sbhm_local import lattice_axes
 
 VARIANCE_ROWS = 64
 """Rows of L^-1 per block in :meth:`SpectralPosterior.lattice_moments` (bounds its buffers to a few MB)."""
-MEAN_CG_TOL = 1e-10
-"""Relative preconditioned residual at which the mean's conjugate gradients stop (:meth:`SpectralPosterior._solve_mean`)."""
+MEAN_CG_TOL = 1e-12
+"""Relative residual at which the mean's conjugate gradients stop (:meth:`SpectralPosterior._solve_mean`): the
+lattice mean then agrees with one dense block's direct solve to about 1e-9 on the 2.5 mm BOX."""
 MEAN_CG_MAX_ITERATIONS = 500
 """Past this the mean's conjugate gradients fail (LinAlgError; the update then changes nothing): 5-11 are usual."""
 
@@ -258,11 +260,9 @@ class SpectralPosterior:
         px, py = self.basis.on_lattice
         return np.concatenate([[grid.sum()], (px.T @ grid @ py).ravel()])[self.basis.selected]
 
-    def dense_precision(self, weights: np.ndarray) -> np.ndarray:
-        """The dense block of P = I / sigma + Psi^T diag(weights) Psi (all of P when every mode is dense)."""
-        return self._dense_precision(self._on_grid(weights))
-
     def _dense_precision(self, grid: np.ndarray) -> np.ndarray:
+        """The dense block of P = I / sigma + Psi^T diag(w) Psi for the weights w on the lattice (all of P when
+        every mode is dense)."""
         px, py = self.basis.on_lattice
         py = py[:, :self.basis.dense_ranks[1]]
         nx, ry = px.shape[0], py.shape[1]
@@ -296,31 +296,25 @@ class SpectralPosterior:
         return solved
 
     def _solve_mean(self, grid: np.ndarray) -> np.ndarray:
-        """m = P^-1 Psi^T t over every kept mode: directly when all are dense, else by conjugate gradients
-        preconditioned with the block-diagonal approximation, from its own solution (so the mean depends on
-        the weights alone: a reloaded map is bit for bit the same), to a preconditioned residual of
-        ``MEAN_CG_TOL`` relative."""
+        """m = P^-1 Psi^T t over every kept mode: directly when all are dense, else by scipy's conjugate
+        gradients preconditioned with the block-diagonal approximation, from its own solution (so the mean
+        depends on the weights alone: a reloaded map is bit for bit the same), until
+        ||P m - Psi^T t|| <= ``MEAN_CG_TOL`` ||Psi^T t||."""
         if len(self.basis.light_positions) == 0:
             self.mean_iterations = 0
             return lapack.dpotrs(self.cholesky, self._rhs, lower=1)[0]
-        solution = self._precondition(self._rhs)
-        residual = self._rhs - self._times_precision(solution, grid)
-        direction = self._precondition(residual)
-        scaled = float(residual @ direction)
-        target = MEAN_CG_TOL**2 * float(self._rhs @ solution)
-        for iteration in range(MEAN_CG_MAX_ITERATIONS):
-            if scaled <= target:
-                self.mean_iterations = iteration
-                return solution
-            product = self._times_precision(direction, grid)
-            step = scaled / float(direction @ product)
-            solution = solution + step * direction
-            residual = residual - step * product
-            preconditioned = self._precondition(residual)
-            scaled, previous = float(residual @ preconditioned), scaled
-            direction = preconditioned + (scaled / previous) * direction
-        raise np.linalg.LinAlgError(f"spectral SBHM: the mean's conjugate gradients did not converge in "
-                                    f"{MEAN_CG_MAX_ITERATIONS} iterations")
+        shape = (self.basis.dim, self.basis.dim)
+        precision = LinearOperator(shape, matvec=lambda v: self._times_precision(v, grid), dtype=np.float64)
+        approximation = LinearOperator(shape, matvec=self._precondition, dtype=np.float64)
+        iterations = [0]
+        solution, info = cg(precision, self._rhs, x0=self._precondition(self._rhs), rtol=MEAN_CG_TOL, atol=0.0,
+                            M=approximation, maxiter=MEAN_CG_MAX_ITERATIONS,
+                            callback=lambda _: iterations.__setitem__(0, iterations[0] + 1))
+        if info != 0:
+            raise np.linalg.LinAlgError(f"spectral SBHM: the mean's conjugate gradients did not converge in "
+                                        f"{MEAN_CG_MAX_ITERATIONS} iterations")
+        self.mean_iterations = iterations[0]
+        return solution
 
     def e_step(self, weights: np.ndarray, moments: bool = True) -> SpectralIterate:
         """Factor P's dense block at ``weights`` (all pseudo-observations), solve m, and the latent moments at
