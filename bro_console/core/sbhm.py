@@ -273,6 +273,15 @@ def _joint_normal_points() -> np.ndarray:
     return ndtri(np.clip(uniform, 1e-12, 1.0 - 1e-12))
 
 
+@functools.lru_cache(maxsize=4)
+def _shared_spectral_basis(hinges: bytes, shape: tuple[int, ...], gamma: float, sigma: float,
+                           settings: SpectralSettings) -> SpectralBasis:
+    """One :class:`SpectralBasis` per hinge lattice, gamma, sigma and settings, shared by every map that has them
+    (the basis is read-only; the loop copies its map each step and the console rebuilds each record's, and
+    building it takes about 30 ms on the 2.5 mm BOX grid)."""
+    return SpectralBasis(np.frombuffer(hinges, dtype=np.float64).reshape(shape), gamma, sigma, settings)
+
+
 def with_marginal_variances(cov: np.ndarray, variance: np.ndarray) -> np.ndarray:
     """D R D: the correlations R of ``cov`` (e.g. Monte-Carlo) with ``variance`` on the diagonal.
 
@@ -732,7 +741,9 @@ class SBHM:
     def spectral_basis(self, settings: SpectralSettings) -> SpectralBasis:
         """The hinge lattice's eigenbasis under ``settings`` (cached; ValueError when the hinges are no 2D lattice)."""
         if self._spectral_basis is None or self._spectral_basis.settings != settings:
-            self._spectral_basis = SpectralBasis(self.hinge_points, self.gamma, self.prior_variance, settings)
+            hinges = np.ascontiguousarray(self.hinge_points, dtype=np.float64)
+            self._spectral_basis = _shared_spectral_basis(hinges.tobytes(), hinges.shape, self.gamma,
+                                                          self.prior_variance, settings)
         return self._spectral_basis
 
     def _spectral_em(

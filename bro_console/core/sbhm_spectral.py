@@ -159,6 +159,10 @@ class SpectralBasis:
         second = np.where(ordered, self.dense_y[None, :], self.dense_y[:, None])
         self._gather = ((high * (high + 1) // 2 + low) * self.dense_ranks[1] ** 2
                         + first * self.dense_ranks[1] + second).ravel()
+        for value in vars(self).values():  # read-only: maps with the same lattice share one basis
+            for array in value if isinstance(value, (list, tuple)) else [value]:
+                if isinstance(array, np.ndarray):
+                    array.flags.writeable = False
 
     @property
     def ranks(self) -> tuple[int, int]:

@@ -104,3 +104,19 @@ def test_a_mean_that_does_not_converge_is_refused_and_changes_nothing(monkeypatc
     assert sbhm.n_updates == 1
     np.testing.assert_array_equal(sbhm.predictive_moments(queries).mu, before)
     np.testing.assert_array_equal(sbhm.to_dict()["data_weights"], state["data_weights"])
+
+
+def test_maps_of_the_same_lattice_share_one_read_only_basis():
+    """The loop copies its map every step and the console rebuilds each record's: the basis (about 30 ms on
+    the 2.5 mm BOX) is built once per lattice, prior and settings, and nobody can change it under another map."""
+    queries = grid(16, spacing=0.0025)
+    sbhm = SBHM(queries, GAMMA, 1e4)
+    sbhm.update(*ensemble_data(np.random.default_rng(14), queries, members=2), n_iter=3, solver="spectral")
+    copy = SBHM.from_dict(sbhm.to_dict())
+    basis = sbhm.spectral_basis(SpectralSettings())
+    assert copy.spectral_basis(SpectralSettings()) is basis
+    assert SBHM(queries, GAMMA, 1.0).spectral_basis(SpectralSettings()) is not basis
+    assert sbhm.spectral_basis(SpectralSettings(covariance_tol=None)) is not basis
+    with pytest.raises(ValueError, match="read-only"):
+        basis.on_lattice[0][0, 0] = 1.0
+    np.testing.assert_array_equal(copy.predict_mean(queries), sbhm.predict_mean(queries))
