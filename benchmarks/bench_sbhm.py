@@ -9,8 +9,8 @@ points (u distinct points; labels 1 with probability 0.3). Printed per grid, all
   windowed E-step, ``--tile``/``--halo``), and the speed-up.
 - the largest differences of the local map against the dense one over the grid: posterior mean p
   (``predict_mean``), exact std of f (``predict_std``), and nEI's sigma_hat^2 (``difference_variance``).
-- ``predictive_moments`` (every acquisition's moments) of each map, and the dense map's Monte-Carlo
-  N x N covariance (500 draws) that the loop records for small grids.
+- ``predictive_moments`` (every acquisition's moments, nEI's difference variance included) of each map, and
+  the dense map's Monte-Carlo N x N covariance (500 draws) that the loop records for small grids.
 - peak memory of each (tracemalloc: numpy's buffers, not BLAS workspace), from a second run: the times are
   of an untraced run (tracing every allocation slows the local solver's many small ones by about 40 %), after
   a warm-up of both solvers on a small grid (one-off imports and first calls stay out of the timings).
@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from bro_console.core.sbhm import SBHM
+from bro_console.core.sbhm import PredictiveMoments, SBHM
 from bro_console.core.sbhm_local import LocalSettings
 from bro_console.core.sbhm_spectral import SpectralSettings
 
@@ -65,6 +65,13 @@ def measured(fn: Callable[[], Any]) -> tuple[Any, float, float]:
     return result, seconds, peak
 
 
+def every_moment(sbhm: SBHM, queries: np.ndarray) -> PredictiveMoments:
+    """``predictive_moments`` with nEI's difference variance, which is otherwise computed on first read."""
+    moments = sbhm.predictive_moments(queries)
+    moments.difference_variance  # noqa: B018 (the read computes it)
+    return moments
+
+
 def warm_up(local: LocalSettings) -> None:
     """Both solvers and the moments once on a small grid, so no grid's timings carry one-off costs."""
     rng = np.random.default_rng(1)
@@ -74,7 +81,7 @@ def warm_up(local: LocalSettings) -> None:
     for solver in ("data", "local"):
         sbhm = SBHM(queries, prior_variance=1.0)
         sbhm.update(points, labels, n_iter=2, solver=solver, local_settings=local)
-        sbhm.predictive_moments(queries)
+        every_moment(sbhm, queries)
 
 
 def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: int, local: LocalSettings,
@@ -100,11 +107,11 @@ def bench(grid_size: int, members: int, dense_max_grid: int, short_iterations: i
         dense_s = one_s + (20 - 1) * (dense_s - one_s) / (dense_iters - 1)
     compared = windowed if not short else fitted("local", dense_iters)
     dense.predictive_moments(queries[:2])  # one-off: the dense map's precision and factor, built on first use
-    dense_moments, dense_moments_s, dense_moments_mb = measured(lambda: dense.predictive_moments(queries))
+    dense_moments, dense_moments_s, dense_moments_mb = measured(lambda: every_moment(dense, queries))
     _, mc_s, mc_mb = measured(lambda: dense.predict(queries, n_samples=500, rng=np.random.default_rng(1)))
-    local_moments, local_moments_s, local_moments_mb = measured(lambda: windowed.predictive_moments(queries))
+    local_moments, local_moments_s, local_moments_mb = measured(lambda: every_moment(windowed, queries))
     if short:
-        dense_moments_cmp, local_moments_cmp = dense_moments, compared.predictive_moments(queries)
+        dense_moments_cmp, local_moments_cmp = dense_moments, every_moment(compared, queries)
     else:
         dense_moments_cmp, local_moments_cmp = dense_moments, local_moments
     p_diff = np.abs(local_moments_cmp.mu - dense_moments_cmp.mu).max()
@@ -152,7 +159,7 @@ def bench_fine(grid_size: int, spacing: float, members: int, prior_variance: flo
     for name, (solver, settings) in runs.items():
         sbhm, update_s, update_mb = measured(lambda: fitted(solver, settings))
         sbhm.predictive_moments(queries[:2])  # one-off: the dense map's factor, built on first use
-        moments, moments_s, moments_mb = measured(lambda: sbhm.predictive_moments(queries))
+        moments, moments_s, moments_mb = measured(lambda: every_moment(sbhm, queries))
         lines.append((name, update_s, update_mb, moments_s, moments_mb, moments))
         if name == "spectral":
             basis = sbhm.spectral_basis(SpectralSettings())
