@@ -152,9 +152,7 @@ class ConsoleController:
         else:
             self.console.status.show_progress(stage.label, stage.elapsed_s(), stage.fraction)
         self._renew_frame()
-        picture = self.camera_feed.image_if_changed(self.console.view, self.port.tool_tip_pixel)
-        if picture is not None:
-            self.console.camera.show(*picture)
+        self.camera_feed.draw_if_changed(self.console.view, self.port.tool_tip_pixel, self.console.camera.show)
         self.console.arm.show(self.port.arm_readout(self.fault))
 
     def _renew_frame(self) -> None:

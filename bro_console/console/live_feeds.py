@@ -1,7 +1,7 @@
 """What the controller feeds the read-only panels besides the view: the stage in progress, the latest
 camera frame with the proposal projected, and the arm's readout.
 
-Each feed keeps the newest value under its own lock; the controller's refresh thread draws them.
+Each feed keeps the newest value under its own lock; the controller's redraw and animation threads draw them.
 """
 
 from __future__ import annotations
@@ -65,10 +65,12 @@ class ProgressFeed:
 
 
 class CameraFeed:
-    """The latest camera frame and the image drawn from it (redrawn when the proposal on it changes)."""
+    """The latest camera frame and the image drawn from it (redrawn when the frame, the proposal on it or the
+    tool tip's pixel changes)."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the newest frame and its count
+        self._draw_lock = threading.Lock()  # one drawing at a time, from reading the frame to showing it
         self._frame: RGBDFrame | None = None
         self._frames = 0
         self._drawn_key: tuple[int, bytes | None, tuple[int, int] | None] | None = None
@@ -78,23 +80,32 @@ class CameraFeed:
             self._frame = frame
             self._frames += 1
 
-    def image_if_changed(self, view: ConsoleView | None, tool_tip: Callable[[CameraIntrinsics], tuple[float, float] | None]
-                         | None = None) -> tuple[Image, Image, str] | None:
-        """The camera panel's RGB and depth images and caption for ``view``'s plan (q*, candidates, grasp,
-        hinge, lifted outline; framed on its query grid), or None when nothing changed since the last call."""
-        with self._lock:
-            frame, count = self._frame, self._frames
-        if frame is None:
-            return None
-        plan = None if view is None else plan_overlay(view)
-        uv = None if tool_tip is None else tool_tip(frame.intrinsics)
-        key = (count, None if plan is None else plan.key(), None if uv is None else (round(uv[0]), round(uv[1])))
-        if key == self._drawn_key:
-            return None
-        self._drawn_key = key
-        region = None if view is None else view.query_points
-        rgb, depth = camera_panel_images(frame, region=region, plan=plan, tool_tip_uv=uv)
-        return rgb, depth, camera_caption(count, frame.intrinsics, plan)
+    def draw_if_changed(self, view: ConsoleView | None,
+                        tool_tip: Callable[[CameraIntrinsics], tuple[float, float] | None] | None,
+                        show: Callable[[Image, Image, str], None]) -> bool:
+        """Draw the newest frame for ``view``'s plan (q*, candidates, grasp, hinge, lifted outline; framed on
+        its query grid): ``show(rgb, depth, caption)``, unless that frame with that plan and tool tip was the
+        last shown. Returns whether it drew.
+
+        Any thread may call it (the redraw and the animation threads both do): the drawings take turns, each
+        reads the frame once its turn comes, so an older frame is never shown after a newer one; a drawing
+        that raises is not remembered as shown.
+        """
+        with self._draw_lock:
+            with self._lock:
+                frame, count = self._frame, self._frames
+            if frame is None:
+                return False
+            plan = None if view is None else plan_overlay(view)
+            uv = None if tool_tip is None else tool_tip(frame.intrinsics)
+            key = (count, None if plan is None else plan.key(), None if uv is None else (round(uv[0]), round(uv[1])))
+            if key == self._drawn_key:
+                return False
+            region = None if view is None else view.query_points
+            rgb, depth = camera_panel_images(frame, region=region, plan=plan, tool_tip_uv=uv)
+            show(rgb, depth, camera_caption(count, frame.intrinsics, plan))
+            self._drawn_key = key
+            return True
 
 
 def camera_caption(count: int, intrinsics: CameraIntrinsics, plan: PlanOverlay | None) -> str:

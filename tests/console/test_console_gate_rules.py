@@ -39,8 +39,9 @@ def _camera_is_now(controller) -> bool:
     frame = controller.port.first_frame()
     assert frame is not None  # the simulator renders freely
     fresh.on_frame(frame)
-    drawn = fresh.image_if_changed(controller.console.view, controller.port.tool_tip_pixel)
-    assert drawn is not None
+    drawn: list = []
+    assert fresh.draw_if_changed(controller.console.view, controller.port.tool_tip_pixel,
+                                 lambda rgb, depth, caption: drawn.append(rgb))
     return bool(np.array_equal(controller.console.camera.image.image, drawn[0]))
 
 
