@@ -2,14 +2,15 @@
 the loop on its subscribers.
 
 Each subscriber gets its own bounded queue drained by its own daemon thread: a slow console or log
-falls behind (oldest events dropped, counted) but cannot stall a retraction.
+falls behind but cannot stall a retraction. A full queue drops its oldest motion frame (a newer one shows
+the same retraction further on), and only when it holds none its oldest event; drops are counted.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Union
@@ -130,29 +131,47 @@ LoopEvent = Union[StateChanged, ProposalOpened, Observed, PosteriorReady, GateDe
 class _Subscriber:
     def __init__(self, callback: Callable[[LoopEvent], None], maxsize: int) -> None:
         self.callback = callback
-        self.queue: queue.Queue[LoopEvent | None] = queue.Queue(maxsize=maxsize)
+        self.maxsize = maxsize
         self.dropped = 0
+        self._events: deque[LoopEvent] = deque()
+        self._ready = threading.Condition()
+        self._stopping = False
         self.thread = threading.Thread(target=self._drain, daemon=True, name="loop-event-subscriber")
         self.thread.start()
 
     def _drain(self) -> None:
-        while (event := self.queue.get()) is not None:
+        while True:
+            with self._ready:
+                self._ready.wait_for(lambda: self._events or self._stopping)
+                if not self._events:
+                    return
+                event = self._events.popleft()
             try:
                 self.callback(event)
             except Exception:  # a broken subscriber must not take the loop down
                 LOG.exception("loop event subscriber failed on %s", type(event).__name__)
 
     def offer(self, event: LoopEvent) -> None:
-        while True:
-            try:
-                self.queue.put_nowait(event)
+        """Queue ``event`` without waiting; a full queue first drops its oldest motion frame, else its
+        oldest event."""
+        with self._ready:
+            if self._stopping:
                 return
-            except queue.Full:
-                try:
-                    self.queue.get_nowait()
-                    self.dropped += 1
-                except queue.Empty:
-                    pass
+            if len(self._events) >= self.maxsize:
+                oldest_motion = next((e for e in self._events if isinstance(e, MotionFramed)), None)
+                if oldest_motion is not None:
+                    self._events.remove(oldest_motion)
+                else:
+                    self._events.popleft()
+                self.dropped += 1
+            self._events.append(event)
+            self._ready.notify()
+
+    def stop(self) -> None:
+        """Deliver what is queued, then end the thread; returns at once, even if the callback is stuck."""
+        with self._ready:
+            self._stopping = True
+            self._ready.notify()
 
 
 class EventBus:
@@ -173,7 +192,7 @@ class EventBus:
             with self._lock:
                 if subscriber in self._subscribers:
                     self._subscribers.remove(subscriber)
-            subscriber.queue.put(None)
+            subscriber.stop()
 
         return unsubscribe
 
@@ -189,6 +208,6 @@ class EventBus:
         with self._lock:
             subscribers, self._subscribers = self._subscribers, []
         for subscriber in subscribers:
-            subscriber.queue.put(None)
+            subscriber.stop()
         for subscriber in subscribers:
             subscriber.thread.join(timeout=5.0)
