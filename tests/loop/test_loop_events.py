@@ -18,7 +18,8 @@ def _motion(k: int) -> MotionFramed:
 
 
 def _held_subscriber(bus: EventBus):
-    """A subscriber stuck in its first callback until ``release`` is set; returns (heard, entered, release)."""
+    """A subscriber stuck in its first callback (on a "first" event published here) until ``release`` is
+    set, so that what is published next queues; returns (heard, release)."""
     heard, entered, release = [], threading.Event(), threading.Event()
 
     def callback(event) -> None:
@@ -27,14 +28,14 @@ def _held_subscriber(bus: EventBus):
         heard.append(event)
 
     bus.subscribe(callback)
-    return heard, entered, release
+    bus.publish(StateChanged(0, "first"))
+    assert entered.wait(30)
+    return heard, release
 
 
 def test_a_subscriber_that_falls_behind_loses_motion_frames_first_and_keeps_every_other_event():
     bus = EventBus(maxsize=8)
-    heard, entered, release = _held_subscriber(bus)
-    bus.publish(StateChanged(0, "retracting"))
-    assert entered.wait(30)  # the subscriber is stuck on the first event; the next ones queue
+    heard, release = _held_subscriber(bus)
     kept = [StateChanged(0, "observing"), Faulted(0, "x"), StateChanged(0, "classifying")]
     started = time.monotonic()
     bus.publish(kept[0])
@@ -56,9 +57,7 @@ def test_a_subscriber_that_falls_behind_loses_motion_frames_first_and_keeps_ever
 
 def test_a_full_queue_without_motion_frames_drops_its_oldest_event():
     bus = EventBus(maxsize=3)
-    heard, entered, release = _held_subscriber(bus)
-    bus.publish(StateChanged(0, "first"))
-    assert entered.wait(30)
+    heard, release = _held_subscriber(bus)
     events = [StateChanged(0, f"s{k}") for k in range(5)]
     for event in events:
         bus.publish(event)
@@ -70,9 +69,7 @@ def test_a_full_queue_without_motion_frames_drops_its_oldest_event():
 
 def test_close_returns_with_a_subscriber_stuck_on_a_full_queue():
     bus = EventBus(maxsize=2)
-    heard, entered, release = _held_subscriber(bus)
-    bus.publish(StateChanged(0, "first"))
-    assert entered.wait(30)
+    heard, release = _held_subscriber(bus)
     for k in range(10):
         bus.publish(_motion(k))
     closing = threading.Thread(target=bus.close)
